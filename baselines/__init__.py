@@ -1,0 +1,1 @@
+"""Baseline planners: the exhaustive oracle, NSGA-II and heuristics."""

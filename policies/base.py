@@ -1,0 +1,82 @@
+"""The one policy interface used by DVIN, the baselines, ``compare``, ``record`` and ``demo``.
+
+A policy sees the live agents' observations and infos (what ``ParallelEnv.reset/step``
+return) and answers one action per live agent. ``reset(env)`` is called after every
+``env.reset``; planners with privileged knowledge (the exhaustive oracle knows the
+replay's future) read it from ``env`` there, and declare ``privileged = True``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+Observations = dict[str, dict[str, np.ndarray]]
+Infos = dict[str, dict[str, Any]]
+Actions = dict[str, int]
+
+
+class PolicyError(RuntimeError):
+    """A policy raised, or answered with invalid actions or the wrong agents."""
+
+
+class Policy:
+    """Base class: override :meth:`act`; :meth:`reset` if the policy keeps episode state."""
+
+    name: str = "policy"
+    #: True when the policy uses more than the observations (e.g. the replay's future).
+    privileged: bool = False
+
+    def reset(self, env: Any) -> None:
+        """Called after ``env.reset``; ``env`` is the :class:`UanetParallelEnv`."""
+
+    def act(self, observations: Observations, infos: Infos) -> Actions:
+        raise NotImplementedError
+
+    def __call__(self, observations: Observations, infos: Infos) -> Actions:
+        return self.act(observations, infos)
+
+
+class FunctionPolicy(Policy):
+    """Wrap any callable ``f(observations, infos) -> actions`` (or ``f(observations)``)."""
+
+    def __init__(self, fn: Callable[..., Actions], name: str | None = None):
+        self.fn = fn
+        self.name = name or getattr(fn, "__name__", "function")
+        try:
+            import inspect
+
+            self._with_infos = len(inspect.signature(fn).parameters) >= 2
+        except (TypeError, ValueError):
+            self._with_infos = True
+
+    def act(self, observations: Observations, infos: Infos) -> Actions:
+        return self.fn(observations, infos) if self._with_infos else self.fn(observations)
+
+
+def checked_actions(policy: Policy, observations: Observations, infos: Infos,
+                    n_actions: int = 9) -> Actions:
+    """Call ``policy`` and validate its answer, raising :class:`PolicyError` naming it."""
+    name = getattr(policy, "name", type(policy).__name__)
+    try:
+        actions = policy.act(observations, infos)
+    except Exception as err:  # a user's policy may raise anything
+        raise PolicyError(f"policy {name!r} raised {type(err).__name__}: {err}") from err
+    if not isinstance(actions, dict):
+        raise PolicyError(f"policy {name!r} returned {type(actions).__name__}, expected a dict "
+                          f"agent -> action")
+    wrong = sorted(set(actions) ^ set(observations))
+    if wrong:
+        raise PolicyError(f"policy {name!r} answered for the wrong agents: {wrong} "
+                          f"(live agents: {sorted(observations)})")
+    out = {}
+    for agent, action in actions.items():
+        value = action.item() if isinstance(action, np.ndarray) and action.size == 1 else action
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or \
+                not 0 <= int(value) < n_actions:
+            raise PolicyError(f"policy {name!r} returned invalid action {action!r} for agent "
+                              f"{agent!r} (expected an int in [0, {n_actions}))")
+        out[agent] = int(value)
+    return out

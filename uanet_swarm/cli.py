@@ -1,0 +1,42 @@
+"""The ``uanet-swarm`` command line.
+
+Each subcommand lives in its own module under ``uanet_swarm/commands/`` and exposes
+``register(subparsers)``; modules named ``plot_*`` register under ``uanet-swarm plot``.
+A subcommand's ``register`` sets ``func`` on its parser; ``func(args)`` returns an exit code.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import pkgutil
+import sys
+
+from uanet_swarm import commands
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="uanet-swarm",
+        description="UAV ad-hoc network swarm simulator and planners (DVIN, NSGA-II, exhaustive).",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    plot = sub.add_parser("plot", help="write the paper's figures and other pictures as PNG")
+    plot_sub = plot.add_subparsers(dest="plot", required=True, metavar="FIGURE")
+    for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
+        module = importlib.import_module(f"{commands.__name__}.{info.name}")
+        module.register(plot_sub if info.name.startswith("plot_") else sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, FileNotFoundError, PermissionError, IsADirectoryError) as err:
+        print(f"uanet-swarm {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

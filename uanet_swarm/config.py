@@ -1,0 +1,123 @@
+"""The environment's one validated configuration object, with the paper's values as defaults."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+from uanet_swarm.connectivity import DiskLinks, LinkModel
+
+COLLISION_RULES = ("allow", "block")
+SPLITS = ("train", "test")
+RENDER_MODES = ("human", "rgb_array")
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Settings of a UANET swarm episode. Every field is validated in ``__post_init__``."""
+
+    n_nodes: int = 50
+    """UAV nodes in total, learning agents included (paper: 50)."""
+    n_agents: int = 1
+    """Learning agents ``uav_0 ...``; the other ``n_nodes - n_agents`` replay trajectories."""
+    grid_size: int = 32
+    """The map is ``grid_size`` x ``grid_size`` cells."""
+    comm_range: float = 6.0
+    """Link range in cells for the default disk link model (paper: 6 grids)."""
+    threshold: float = 1.0
+    """FNC at or above which the episode succeeds (paper: 100 %)."""
+    max_steps: int = 20
+    """Truncation after this many steps (paper: about 16-17 steps per episode)."""
+    obstacle_density: float = 0.05
+    """Share of the cells no replayed node uses that become obstacles."""
+    mobility: Any = "synthetic"
+    """``"synthetic"`` (the four patterns), or a ``Mobility`` object."""
+    split: str = "train"
+    """``"train"`` or ``"test"``: test episodes never reuse training scenarios."""
+    reward_success: float = 1.0
+    """Reward to every live agent when FNC >= threshold (paper: +1)."""
+    reward_crash: float = -1.0
+    """Reward to an agent that moves onto an obstacle or off the map (paper: -1)."""
+    reward_step: float = -0.05
+    """Reward for every other step (paper: -0.05)."""
+    continuous: bool = False
+    """Running-phase mode: success does not end the episode; it runs to ``max_steps`` and
+    every step at or above threshold earns ``reward_success``."""
+    agent_collision: str = "allow"
+    """``"allow"``: agents may share a cell (UAVs at different altitudes); ``"block"``:
+    moves that would put two agents in one cell are cancelled (those agents stay)."""
+    history: int = 0
+    """Extra observation channels with the nodes' positions 1..history steps ago."""
+    fnc_field_channel: bool = False
+    """Add the FNC field (FNC a relay at each cell would give) as an observation channel."""
+    links: LinkModel | None = None
+    """Link model; ``None`` means disk links of radius ``comm_range``."""
+    render_mode: str | None = None
+    """``None``, ``"human"`` or ``"rgb_array"``."""
+    max_reset_tries: int = 64
+    """Scenario redraws allowed to find a start with FNC < threshold."""
+
+    def __post_init__(self) -> None:
+        def fail(name: str, why: str) -> None:
+            raise ValueError(f"invalid {name}={getattr(self, name)!r}: {why}")
+
+        for name in ("n_nodes", "n_agents", "grid_size", "max_steps", "history",
+                     "max_reset_tries"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int):
+                fail(name, "must be an int")
+        if self.n_nodes < 2:
+            fail("n_nodes", "need at least 2 nodes")
+        if not 1 <= self.n_agents <= self.n_nodes:
+            fail("n_agents", f"must be between 1 and n_nodes={self.n_nodes}")
+        if self.grid_size < 4:
+            fail("grid_size", "the grid must be at least 4x4")
+        if self.max_steps < 1:
+            fail("max_steps", "must be >= 1")
+        if self.history < 0:
+            fail("history", "must be >= 0")
+        if self.max_reset_tries < 1:
+            fail("max_reset_tries", "must be >= 1")
+        for name in ("comm_range", "threshold", "obstacle_density", "reward_success",
+                     "reward_crash", "reward_step"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(
+                    value):
+                fail(name, "must be a finite number")
+        if self.comm_range <= 0:
+            fail("comm_range", "must be > 0")
+        if not 0.0 <= self.threshold <= 1.0:
+            fail("threshold", "must be in [0, 1]")
+        if not 0.0 <= self.obstacle_density < 1.0:
+            fail("obstacle_density", "must be in [0, 1)")
+        if self.split not in SPLITS:
+            fail("split", f"must be one of {SPLITS}")
+        if self.agent_collision not in COLLISION_RULES:
+            fail("agent_collision", f"must be one of {COLLISION_RULES}")
+        if self.render_mode is not None and self.render_mode not in RENDER_MODES:
+            fail("render_mode", f"must be None or one of {RENDER_MODES}")
+        if self.links is not None and not isinstance(self.links, LinkModel):
+            fail("links", "must implement uanet_swarm.connectivity.LinkModel")
+        if not isinstance(self.mobility, (str, Path)) and not hasattr(self.mobility, "episode"):
+            fail("mobility", "must be a name, a path or a Mobility object")
+        if self.n_agents > self.grid_size * self.grid_size // 2:
+            fail("n_agents", f"too many agents for a {self.grid_size}x{self.grid_size} grid")
+
+    @property
+    def link_model(self) -> LinkModel:
+        return self.links if self.links is not None else DiskLinks(float(self.comm_range))
+
+    @classmethod
+    def from_kwargs(cls, **kwargs: Any) -> EnvConfig:
+        """Build from keywords, naming any unknown key."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(kwargs) - known)
+        if unknown:
+            raise ValueError(f"unknown env setting(s) {unknown}; known: {sorted(known)}")
+        return cls(**kwargs)
+
+    def replace(self, **changes: Any) -> EnvConfig:
+        current = {f.name: getattr(self, f.name) for f in fields(self)}
+        return EnvConfig.from_kwargs(**{**current, **changes})

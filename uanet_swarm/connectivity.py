@@ -1,0 +1,253 @@
+"""Links and network connectivity: NC and FNC (paper Eqs. 6-7) and the FNC field.
+
+Everything here takes a leading batch dimension: positions ``(B, n, 2)`` (or ``(n, 2)``
+for one world). One ``scipy.sparse.csgraph.connected_components`` call labels the
+components of all B worlds at once, on their block-diagonal graph.
+
+NC and FNC (our reading of Eqs. 6-7; see docs/connectivity.md). The paper writes
+``NC = con_count / n`` with con_count the nodes a node reaches, itself excluded; that can
+never reach its own 100 % threshold. We divide by the n - 1 other nodes instead::
+
+    NC_i = (|component(i)| - 1) / (n - 1),    FNC = mean_i NC_i,
+
+so FNC is in [0, 1] and equals 1 exactly when the network is connected. Inactive nodes
+(crashed agents) leave the network: they get NC = 0 and n counts only active nodes.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import connected_components
+
+__all__ = [
+    "DiskLinks",
+    "LinkModel",
+    "LogDistanceLinks",
+    "components",
+    "fnc_field",
+    "network_connectivity",
+]
+
+
+@runtime_checkable
+class LinkModel(Protocol):
+    """Decides which node pairs are linked, from their squared distance in cells.
+
+    Isotropic models only: a link depends on distance alone, which is what lets
+    ``fnc_field`` place a relay anywhere without a graph search.
+    """
+
+    def linked(self, d2: np.ndarray) -> np.ndarray:
+        """Boolean array, True where squared distance ``d2`` (cells²) gives a link."""
+        ...
+
+    @property
+    def max_range(self) -> float:
+        """Largest distance (cells) at which a link can exist."""
+        ...
+
+
+@dataclass(frozen=True)
+class DiskLinks:
+    """Unit-disk links: linked when Euclidean distance <= ``comm_range`` cells (paper: 6)."""
+
+    comm_range: float = 6.0
+
+    def __post_init__(self) -> None:
+        if not (self.comm_range > 0 and math.isfinite(self.comm_range)):
+            raise ValueError(f"comm_range must be a positive number, got {self.comm_range!r}")
+
+    def linked(self, d2: np.ndarray) -> np.ndarray:
+        return d2 <= self.comm_range * self.comm_range
+
+    @property
+    def max_range(self) -> float:
+        return float(self.comm_range)
+
+
+@dataclass(frozen=True)
+class LogDistanceLinks:
+    """Log-distance path loss, as Mininet-WiFi's ``logDistance`` propagation model.
+
+    Received power ``P_rx = P_tx + G_tx + G_rx - PL(d)`` with
+    ``PL(d) = PL(d0) + 10 * exp * log10(d / d0)`` and ``PL(d0)`` the free-space loss at
+    ``d0 = 1 m``; a link exists when ``P_rx >= sensitivity``. Defaults are Mininet-WiFi's
+    station defaults (14 dBm, 5 dBi antennas, 2.412 GHz, exponent 3, -91 dBm);
+    ``cell_size_m`` maps cells to metres. Deterministic, so it reduces to a disk of radius
+    ``max_range`` cells; it is here so users can set radio parameters instead of a range.
+    """
+
+    cell_size_m: float = 25.0
+    tx_power_dbm: float = 14.0
+    antenna_gain_dbi: float = 5.0
+    frequency_ghz: float = 2.412
+    exponent: float = 3.0
+    sensitivity_dbm: float = -91.0
+
+    def __post_init__(self) -> None:
+        for name in ("cell_size_m", "frequency_ghz", "exponent"):
+            value = getattr(self, name)
+            if not (value > 0 and math.isfinite(value)):
+                raise ValueError(f"{name} must be a positive number, got {value!r}")
+
+    @property
+    def max_range(self) -> float:
+        wavelength = 0.299792458 / self.frequency_ghz
+        pl_d0 = 20.0 * math.log10(4.0 * math.pi / wavelength)  # free space at d0 = 1 m
+        budget = self.tx_power_dbm + 2 * self.antenna_gain_dbi - self.sensitivity_dbm - pl_d0
+        return 10.0 ** (budget / (10.0 * self.exponent)) / self.cell_size_m
+
+    def linked(self, d2: np.ndarray) -> np.ndarray:
+        r = self.max_range
+        return d2 <= r * r
+
+
+def _as_batch(positions: np.ndarray) -> tuple[np.ndarray, bool]:
+    pos = np.asarray(positions)
+    if pos.ndim == 2:
+        return pos[None], True
+    if pos.ndim != 3 or pos.shape[-1] != 2:
+        raise ValueError(f"positions must be (n, 2) or (B, n, 2), got shape {pos.shape}")
+    return pos, False
+
+
+def adjacency(positions: np.ndarray, links: LinkModel,
+              active: np.ndarray | None = None) -> np.ndarray:
+    """Boolean ``(B, n, n)`` link matrix, no self-loops; inactive nodes have no links."""
+    pos = positions.astype(np.float64) if positions.dtype.kind == "f" else positions.astype(
+        np.int32)
+    x, y = pos[..., 0], pos[..., 1]
+    dx = x[:, :, None] - x[:, None, :]
+    dy = y[:, :, None] - y[:, None, :]
+    adj = links.linked(dx * dx + dy * dy)
+    n = pos.shape[1]
+    adj[:, np.arange(n), np.arange(n)] = False
+    if active is not None:
+        adj &= active[:, :, None] & active[:, None, :]
+    return adj
+
+
+def components(adj: np.ndarray) -> np.ndarray:
+    """Component labels ``(B, n)`` of B graphs, numbered ``0..B*n-1`` globally.
+
+    Builds the block-diagonal CSR matrix straight from the nonzeros (already in row
+    order) and calls csgraph once for all worlds.
+    """
+    b, n, _ = adj.shape
+    flat = np.flatnonzero(adj)  # index (w*n + i)*n + j, sorted by row w*n + i
+    rows = flat // n
+    cols = (flat % n + (rows // n) * n).astype(np.int32)
+    indptr = np.zeros(b * n + 1, np.int32)
+    np.cumsum(np.bincount(rows, minlength=b * n), out=indptr[1:])
+    graph = csr_matrix((np.ones(cols.size), cols, indptr), shape=(b * n, b * n))
+    # The graph is symmetric, so weak components are the undirected ones, without the
+    # transpose that directed=False builds.
+    _, labels = connected_components(graph, directed=True, connection="weak")
+    return labels.reshape(b, n)
+
+
+def connectivity_from_labels(labels: np.ndarray,
+                             active: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """NC ``(B, n)`` and FNC ``(B,)`` from component labels (Eqs. 6-7, n - 1 convention)."""
+    b, n = labels.shape
+    sizes = np.bincount(labels.ravel(), minlength=b * n)[labels]
+    if active is None:
+        n_active = np.full(b, n)
+    else:
+        n_active = active.sum(axis=1)
+        sizes = np.where(active, sizes, 1)
+    denom = np.maximum(n_active - 1, 1)[:, None]
+    nc = (sizes - 1) / denom
+    fnc = nc.sum(axis=1) / np.maximum(n_active, 1)
+    fnc = np.where(n_active <= 1, 1.0, fnc)
+    return nc, fnc
+
+
+def network_connectivity(
+    positions: np.ndarray,
+    comm_range: float | LinkModel = 6.0,
+    active: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray | float]:
+    """Per-node NC and the swarm's FNC (Eqs. 6-7).
+
+    Args:
+        positions: ``(n, 2)`` or ``(B, n, 2)`` node coordinates in cells.
+        comm_range: link range in cells (disk links), or any ``LinkModel``.
+        active: optional bool ``(n,)`` / ``(B, n)``; inactive nodes are out of the network.
+
+    Returns:
+        ``(nc, fnc)``: ``nc`` shaped like ``positions[..., 0]``; ``fnc`` a float for one
+        world, a ``(B,)`` array for a batch.
+    """
+    pos, single = _as_batch(positions)
+    links = comm_range if isinstance(comm_range, LinkModel) else DiskLinks(float(comm_range))
+    act = None
+    if active is not None:
+        act = np.asarray(active, bool).reshape(pos.shape[:2])
+    nc, fnc = connectivity_from_labels(components(adjacency(pos, links, act)), act)
+    if single:
+        return nc[0], float(fnc[0])
+    return nc, fnc
+
+
+def fnc_field(
+    positions: np.ndarray,
+    comm_range: float | LinkModel,
+    grid_size: int,
+    active: np.ndarray | None = None,
+    labels: np.ndarray | None = None,
+) -> np.ndarray:
+    """FNC the swarm would have with one more node (a relay) at each cell.
+
+    ``positions`` are the *other* nodes; the relay makes ``n + 1`` nodes. A relay at cell c
+    joins every component with a node in range of c into one of size ``1 + sum s_k``; the
+    others keep their sizes. With ``sum_i (|comp(i)| - 1) = sum_k s_k (s_k - 1)``::
+
+        FNC(c) = [sum_k s_k (s_k - 1) + (1 + S_c) S_c - sum_{k touched} s_k (s_k - 1)]
+                 / ((n + 1) n),        S_c = sum_{k touched by c} s_k
+
+    Component sizes and distances only: no graph search per cell.
+
+    Returns:
+        float64 ``(H, W)`` for ``(n, 2)`` input, ``(B, H, W)`` for a batch.
+    """
+    pos, single = _as_batch(positions)
+    links = comm_range if isinstance(comm_range, LinkModel) else DiskLinks(float(comm_range))
+    b, n, _ = pos.shape
+    act = np.ones((b, n), bool) if active is None else np.asarray(active, bool).reshape(b, n)
+    if labels is None:
+        labels = components(adjacency(pos, links, act))
+    else:
+        labels = np.asarray(labels).reshape(b, n)
+    # Group nodes by component (sorted by world, then label) and OR their coverage disks.
+    key = (np.arange(b)[:, None] * (b * n) + labels).ravel()
+    order = np.argsort(key, kind="stable")
+    key = key[order]
+    starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    comp_world = order[starts] // n
+    act_flat = act.ravel()[order]
+    s = np.add.reduceat(act_flat.astype(np.float64), starts)  # active nodes per component
+
+    cells = np.arange(grid_size, dtype=np.int32)
+    pi = pos.astype(np.int32) if pos.dtype.kind != "f" else pos
+    dr = (pi[..., 0, None] - cells).reshape(b * n, grid_size)[order]
+    dc = (pi[..., 1, None] - cells).reshape(b * n, grid_size)[order]
+    in_range = links.linked(dr[:, :, None] ** 2 + dc[:, None, :] ** 2)  # (B*n, H, W)
+    in_range &= act_flat[:, None, None]
+    touched = np.logical_or.reduceat(in_range, starts, axis=0)  # (n_comp, H, W)
+
+    base = np.bincount(comp_world, weights=s * (s - 1), minlength=b)  # (B,)
+    world_starts = np.searchsorted(comp_world, np.arange(b))
+    s_touch = np.add.reduceat(touched * s[:, None, None], world_starts, axis=0)
+    pair_touch = np.add.reduceat(touched * (s * (s - 1))[:, None, None], world_starts, axis=0)
+    n_act = act.sum(axis=1).astype(np.float64)  # the others; the relay makes n_act + 1
+    total = base[:, None, None] + (1 + s_touch) * s_touch - pair_touch
+    with np.errstate(invalid="ignore", divide="ignore"):
+        field = total / ((n_act + 1) * n_act)[:, None, None]
+    field[n_act == 0] = 1.0  # a relay alone is a connected network of one
+    return field[0] if single else field

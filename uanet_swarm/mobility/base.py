@@ -1,0 +1,87 @@
+"""The trajectory interface every mobility source implements.
+
+A mobility source turns a random generator into one episode of replayed motion: an integer
+array ``(n_steps + 1, n_nodes, 2)`` of grid cells ``(row, col)``, row 0 at the north edge.
+Row ``t`` is where every replayed node is after ``t`` env steps. Every cell lies inside the
+``grid_size`` x ``grid_size`` map and no node moves more than ``max_speed`` cells
+(Chebyshev distance) between consecutive rows, except where a node slot is handed over to
+a new flight (``MobilityEpisode.handover``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal, Protocol, runtime_checkable
+
+import numpy as np
+
+Split = Literal["train", "test"]
+
+#: The paper's four mobility patterns (Fig. 4), as integer labels.
+PATTERNS: tuple[str, ...] = ("straight", "fly_in", "land", "take_off")
+
+
+@dataclass(frozen=True)
+class MobilityEpisode:
+    """Replayed motion of one episode.
+
+    Attributes:
+        positions: int16 ``(n_steps + 1, n_nodes, 2)`` cells ``(row, col)``.
+        patterns: int8 ``(n_nodes,)`` index into ``PATTERNS`` of each slot's flight at t = 0.
+        airports: int16 ``(n_airports, 2)`` airport cells (for drawing; may be empty).
+        handover: bool ``(n_steps + 1, n_nodes)``, True where a slot starts a new flight at
+            that step (a jump, not a move); all False at t = 0.
+    """
+
+    positions: np.ndarray
+    patterns: np.ndarray
+    airports: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int16))
+    handover: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        pos = self.positions
+        if pos.ndim != 3 or pos.shape[2] != 2:
+            raise ValueError(f"positions must be (n_steps+1, n_nodes, 2), got {pos.shape}")
+        if self.patterns.shape != (pos.shape[1],):
+            raise ValueError(
+                f"patterns must be ({pos.shape[1]},), got {self.patterns.shape}"
+            )
+        if self.handover is None:
+            object.__setattr__(self, "handover", np.zeros(pos.shape[:2], bool))
+
+
+@runtime_checkable
+class Mobility(Protocol):
+    """A source of replayed node motion (synthetic generator, ADS-B replay, ...)."""
+
+    #: Most cells (Chebyshev) a node moves per step.
+    max_speed: int
+
+    def episode(
+        self,
+        rng: np.random.Generator,
+        n_nodes: int,
+        n_steps: int,
+        grid_size: int,
+        split: Split,
+    ) -> MobilityEpisode:
+        """Draw one episode of ``n_nodes`` replayed nodes for ``n_steps`` steps.
+
+        ``split="test"`` episodes must never show a configuration used by ``"train"``.
+        The result is a pure function of the generator's state and the arguments.
+        """
+        ...
+
+
+def check_episode(ep: MobilityEpisode, n_nodes: int, n_steps: int, grid_size: int,
+                  max_speed: int) -> None:
+    """Raise ``ValueError`` unless ``ep`` honours the trajectory interface."""
+    pos = ep.positions
+    if pos.shape != (n_steps + 1, n_nodes, 2):
+        raise ValueError(f"episode positions {pos.shape} != {(n_steps + 1, n_nodes, 2)}")
+    if pos.min() < 0 or pos.max() >= grid_size:
+        raise ValueError(f"episode leaves the {grid_size}x{grid_size} map")
+    step = np.abs(np.diff(pos.astype(np.int32), axis=0)).max(axis=2)
+    jumps = step > max_speed
+    if np.any(jumps & ~ep.handover[1:]):
+        raise ValueError(f"a node moves more than max_speed={max_speed} cells in one step")

@@ -1,0 +1,68 @@
+"""Episodes from seeds: replayed motion, obstacles and the agents' start cells.
+
+``generate_episode(config, seed)`` is a pure function: the same seed and config give the
+same episode bit for bit. The random stream is ``SeedSequence(seed, spawn_key=(split,))``,
+so the train and test splits draw from independent streams; a mobility source with
+recorded data (the ADS-B replay) also keeps their time windows disjoint.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from uanet_swarm.config import SPLITS, EnvConfig
+from uanet_swarm.connectivity import network_connectivity
+from uanet_swarm.mobility import Mobility, MobilityEpisode, check_episode, resolve_mobility
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One scenario: everything the simulator needs to replay an episode.
+
+    Attributes:
+        seed: the seed it was generated from.
+        mobility: replayed motion of the ``n_nodes - n_agents`` other nodes.
+        obstacles: bool ``(G, G)``; never on a cell a replayed node uses.
+        agent_start: int16 ``(n_agents, 2)`` start cells of the learning agents.
+        initial_fnc: FNC at t = 0 (below the threshold unless no redraw could make it so).
+    """
+
+    seed: int
+    mobility: MobilityEpisode
+    obstacles: np.ndarray
+    agent_start: np.ndarray
+    initial_fnc: float
+
+
+def episode_rng(seed: int, split: str) -> np.random.Generator:
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative int, got {seed!r}")
+    return np.random.default_rng(np.random.SeedSequence(int(seed),
+                                                        spawn_key=(SPLITS.index(split),)))
+
+
+def generate_episode(config: EnvConfig, seed: int, mobility: Mobility | None = None) -> Episode:
+    """Draw the episode of ``seed`` (Section 4: obstacles "set in proper positions")."""
+    rng = episode_rng(seed, config.split)
+    source = mobility if mobility is not None else resolve_mobility(config.mobility)
+    g, k = config.grid_size, config.n_agents
+    for _ in range(config.max_reset_tries):
+        mob = source.episode(rng, config.n_nodes - k, config.max_steps, g, config.split)
+        check_episode(mob, config.n_nodes - k, config.max_steps, g, source.max_speed)
+        used = np.zeros((g, g), bool)
+        cells = mob.positions.reshape(-1, 2)
+        used[cells[:, 0], cells[:, 1]] = True
+        free = np.flatnonzero(~used)
+        n_obst = int(round(config.obstacle_density * free.size))
+        obstacles = np.zeros(g * g, bool)
+        obstacles[rng.choice(free, n_obst, replace=False)] = True
+        open_cells = np.flatnonzero(~obstacles)
+        starts = rng.choice(open_cells, k, replace=config.agent_collision == "allow")
+        agent_start = np.stack(np.divmod(starts, g), axis=1).astype(np.int16)
+        nodes = np.concatenate([agent_start, mob.positions[0]])
+        _, fnc = network_connectivity(nodes, config.link_model)
+        if fnc < config.threshold - 1e-9:
+            break
+    return Episode(int(seed), mob, obstacles.reshape(g, g), agent_start, float(fnc))

@@ -1,0 +1,209 @@
+"""The batched simulator: B worlds stepped in lockstep (VMAS style).
+
+A ``World`` holds B episodes of the same config. Node order in every world is the
+``n_agents`` learning agents first (``uav_0 ...``), then the replayed nodes. One step:
+agents move (or crash), replayed nodes advance one row of their trajectory, connectivity
+is recomputed (Eqs. 6-7) and the paper's rewards are paid (Section 4). Worlds whose
+episode has ended are frozen; ``step`` ignores their actions.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from uanet_swarm.config import EnvConfig
+from uanet_swarm.connectivity import (
+    adjacency,
+    components,
+    connectivity_from_labels,
+    fnc_field,
+)
+from uanet_swarm.core import ACTION_DELTAS, N_ACTIONS
+from uanet_swarm.scenario import Episode, generate_episode
+
+_EPS = 1e-9  # FNC is a mean of fractions; compare thresholds with a hair of slack
+
+
+class World:
+    """B UANET episodes stepped together.
+
+    Attributes (``k`` agents, ``m`` replayed nodes, ``n = k + m``, ``T = max_steps``):
+        t: steps taken (the same in every world).
+        trajectories: int16 ``(B, T + 1, m, 2)`` replayed cells.
+        obstacles: bool ``(B, G, G)``.
+        agent_path: int16 ``(B, T + 1, k, 2)``; row ``t`` is where the agents are now.
+        alive: bool ``(B, k)``: not crashed.
+        done: bool ``(B,)``: the episode has ended.
+        success: bool ``(B,)``: FNC reached the threshold (first time, in continuous mode).
+        labels, nc, fnc: connectivity of the current positions.
+        steps_above: int ``(B,)`` steps ending with FNC >= threshold.
+    """
+
+    def __init__(self, config: EnvConfig, episodes: Sequence[Episode]):
+        if not episodes:
+            raise ValueError("a World needs at least one episode")
+        self.config = config
+        self.episodes = list(episodes)
+        b, k, t_max = len(episodes), config.n_agents, config.max_steps
+        self.batch_size = b
+        self.links = config.link_model
+        self.trajectories = np.stack([e.mobility.positions for e in episodes])
+        self.obstacles = np.stack([e.obstacles for e in episodes])
+        self.agent_path = np.zeros((b, t_max + 1, k, 2), np.int16)
+        self.agent_path[:, 0] = np.stack([e.agent_start for e in episodes])
+        self.t = 0
+        self.alive = np.ones((b, k), bool)
+        self.done = np.zeros(b, bool)
+        self.success = np.zeros(b, bool)
+        self.crashed_at = np.full((b, k), -1)
+        self.steps_above = np.zeros(b, np.int64)
+        self._update_connectivity()
+
+    @classmethod
+    def from_seeds(cls, config: EnvConfig, seeds: Sequence[int], mobility=None) -> World:
+        """Generate one episode per seed (``generate_episode``) and batch them."""
+        from uanet_swarm.mobility import resolve_mobility
+
+        source = mobility if mobility is not None else resolve_mobility(config.mobility)
+        return cls(config, [generate_episode(config, int(s), source) for s in seeds])
+
+    # --- state views -------------------------------------------------------------------
+    @property
+    def n_nodes(self) -> int:
+        return self.config.n_nodes
+
+    @property
+    def agent_pos(self) -> np.ndarray:
+        """int16 ``(B, k, 2)`` current agent cells."""
+        return self.agent_path[:, self.t]
+
+    def node_positions(self, t: int | None = None) -> np.ndarray:
+        """int16 ``(B, n, 2)`` cells of all nodes (agents first) after ``t`` steps."""
+        t = self.t if t is None else min(max(t, 0), self.t)
+        return np.concatenate([self.agent_path[:, t], self.trajectories[:, t]], axis=1)
+
+    @property
+    def active(self) -> np.ndarray:
+        """bool ``(B, n)``: nodes in the network (crashed agents have left it)."""
+        m = self.trajectories.shape[2]
+        return np.concatenate([self.alive, np.ones((self.batch_size, m), bool)], axis=1)
+
+    def _update_connectivity(self) -> None:
+        active = self.active
+        self.labels = components(adjacency(self.node_positions(), self.links, active))
+        self.nc, self.fnc = connectivity_from_labels(self.labels, active)
+
+    def action_mask(self) -> np.ndarray:
+        """int8 ``(B, k, 9)``: 1 for moves that stay on the map and off obstacles."""
+        g = self.config.grid_size
+        target = self.agent_pos[:, :, None, :] + ACTION_DELTAS  # (B, k, 9, 2)
+        inside = np.all((target >= 0) & (target < g), axis=-1)
+        tr, tc = np.clip(target[..., 0], 0, g - 1), np.clip(target[..., 1], 0, g - 1)
+        free = ~self.obstacles[np.arange(self.batch_size)[:, None, None], tr, tc]
+        return (inside & free).astype(np.int8)
+
+    def relay_field(self, agent: int) -> np.ndarray:
+        """FNC field ``(B, G, G)`` for ``agent``: FNC if it stood at each cell now."""
+        others = np.ones(self.n_nodes, bool)
+        others[agent] = False
+        return fnc_field(self.node_positions()[:, others], self.links, self.config.grid_size,
+                         active=self.active[:, others])
+
+    # --- dynamics ----------------------------------------------------------------------
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Advance every running world one step.
+
+        Args:
+            actions: int ``(B, k)`` in ``[0, 9)``; entries of dead agents / ended worlds
+                are ignored.
+
+        Returns:
+            ``(rewards, terminated, truncated)``, each ``(B, k)``; only agents alive at
+            the start of the step and in running worlds get non-zero / True entries.
+        """
+        cfg = self.config
+        actions = np.asarray(actions)
+        b, k = self.alive.shape
+        if actions.shape != (b, k):
+            raise ValueError(f"actions must have shape {(b, k)}, got {actions.shape}")
+        if actions.dtype.kind not in "iu":
+            raise ValueError(f"actions must be integers, got dtype {actions.dtype}")
+        if self.t >= cfg.max_steps:
+            raise RuntimeError("every episode has reached max_steps; reset first")
+        moving = self.alive & ~self.done[:, None]
+        if np.any((actions[moving] < 0) | (actions[moving] >= N_ACTIONS)):
+            bad = actions[moving][(actions[moving] < 0) | (actions[moving] >= N_ACTIONS)][0]
+            raise ValueError(f"action {bad} is outside Discrete({N_ACTIONS})")
+
+        g = cfg.grid_size
+        old = self.agent_pos
+        delta = ACTION_DELTAS[np.where(moving, actions, 0)]
+        new = old + delta
+        off_map = np.any((new < 0) | (new >= g), axis=-1) & moving
+        new = np.where(off_map[..., None], old, new)  # a node never leaves the map
+        hit = self.obstacles[np.arange(b)[:, None], new[..., 0], new[..., 1]] & moving
+        crash = off_map | hit
+        if cfg.agent_collision == "block" and k > 1:
+            new = _cancel_collisions(old, new, moving & ~crash)
+
+        self.t += 1
+        self.agent_path[:, self.t] = new
+        self.alive &= ~crash
+        self.crashed_at[crash] = self.t
+        self._update_connectivity()
+
+        reached = (self.fnc >= cfg.threshold - _EPS) & ~self.done
+        reached &= self.alive.any(axis=1)
+        self.steps_above += reached
+        live = moving & ~crash
+        rewards = np.where(live, cfg.reward_step, 0.0)
+        rewards = np.where(live & reached[:, None], cfg.reward_success, rewards)
+        rewards = np.where(crash, cfg.reward_crash, rewards)
+        terminated = crash.copy()
+        if not cfg.continuous:
+            terminated |= live & reached[:, None]
+        self.success |= reached
+        last = self.t >= cfg.max_steps
+        truncated = live & ~terminated & last
+        ended = ~self.alive.any(axis=1) | last
+        if not cfg.continuous:
+            ended |= reached
+        self.done |= ended
+        return rewards, terminated, truncated
+
+    def outcome(self) -> np.ndarray:
+        """Per-world outcome: "success", "crash" (no agent left), "timeout" or "running"."""
+        out = np.full(self.batch_size, "running", dtype=object)
+        out[self.done & ~self.success] = "timeout"
+        out[self.done & ~self.success & ~self.alive.any(axis=1)] = "crash"
+        out[self.success & (self.done | (not self.config.continuous))] = "success"
+        return out
+
+    # --- derived views for planners and renderers ---------------------------------------
+    def clone(self) -> World:
+        """An independent copy (planners roll it forward to look ahead)."""
+        other = object.__new__(World)
+        other.__dict__ = {key: (value.copy() if isinstance(value, np.ndarray) else value)
+                          for key, value in self.__dict__.items()}
+        other.episodes = list(self.episodes)
+        return other
+
+
+def _cancel_collisions(old: np.ndarray, new: np.ndarray, movable: np.ndarray) -> np.ndarray:
+    """Anti-collision: agents that would end in a cell shared with another agent stay put.
+
+    Repeats until no two movable agents share a cell (a reverted agent may now block
+    another); at most k rounds.
+    """
+    new = new.copy()
+    k = new.shape[1]
+    for _ in range(k):
+        same = np.all(new[:, :, None] == new[:, None, :], axis=-1)
+        same[:, np.arange(k), np.arange(k)] = False
+        clash = same.any(axis=2) & movable & np.any(new != old, axis=-1)
+        if not clash.any():
+            break
+        new[clash] = old[clash]
+    return new
