@@ -24,6 +24,13 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
+try:  # the kernel behind connected_components; the public call is the fallback
+    from scipy.sparse.csgraph._traversal import (
+        _connected_components_undirected as _cc_undirected,
+    )
+except ImportError:  # pragma: no cover - depends on the scipy version
+    _cc_undirected = None
+
 __all__ = [
     "DiskLinks",
     "LinkModel",
@@ -109,7 +116,7 @@ class LogDistanceLinks:
 
 def _as_batch(positions: np.ndarray) -> tuple[np.ndarray, bool]:
     pos = np.asarray(positions)
-    if pos.ndim == 2:
+    if pos.ndim == 2 and pos.shape[-1] == 2:
         return pos[None], True
     if pos.ndim != 3 or pos.shape[-1] != 2:
         raise ValueError(f"positions must be (n, 2) or (B, n, 2), got shape {pos.shape}")
@@ -119,24 +126,27 @@ def _as_batch(positions: np.ndarray) -> tuple[np.ndarray, bool]:
 def adjacency(positions: np.ndarray, links: LinkModel,
               active: np.ndarray | None = None) -> np.ndarray:
     """Boolean ``(B, n, n)`` link matrix, no self-loops; inactive nodes have no links."""
-    pos = positions.astype(np.float64) if positions.dtype.kind == "f" else positions.astype(
-        np.int32)
-    x, y = pos[..., 0], pos[..., 1]
+    dtype = np.float64 if positions.dtype.kind == "f" else np.int32
+    x, y = positions[..., 0].astype(dtype), positions[..., 1].astype(dtype)
     dx = x[:, :, None] - x[:, None, :]
     dy = y[:, :, None] - y[:, None, :]
-    adj = links.linked(dx * dx + dy * dy)
-    n = pos.shape[1]
+    dx *= dx  # in place: the (B, n, n) temporaries dominate the cost for big batches
+    dy *= dy
+    dx += dy
+    adj = links.linked(dx)
+    n = positions.shape[1]
     adj[:, np.arange(n), np.arange(n)] = False
     if active is not None:
-        adj &= active[:, :, None] & active[:, None, :]
+        adj &= active[:, :, None]
+        adj &= active[:, None, :]
     return adj
 
 
 def components(adj: np.ndarray) -> np.ndarray:
     """Component labels ``(B, n)`` of B graphs, numbered ``0..B*n-1`` globally.
 
-    Builds the block-diagonal CSR matrix straight from the nonzeros (already in row
-    order) and calls csgraph once for all worlds.
+    Builds the block-diagonal CSR arrays straight from the nonzeros (already in row
+    order) and labels all worlds in one csgraph call.
     """
     b, n, _ = adj.shape
     flat = np.flatnonzero(adj)  # index (w*n + i)*n + j, sorted by row w*n + i
@@ -144,10 +154,14 @@ def components(adj: np.ndarray) -> np.ndarray:
     cols = (flat % n + (rows // n) * n).astype(np.int32)
     indptr = np.zeros(b * n + 1, np.int32)
     np.cumsum(np.bincount(rows, minlength=b * n), out=indptr[1:])
-    graph = csr_matrix((np.ones(cols.size), cols, indptr), shape=(b * n, b * n))
-    # The graph is symmetric, so weak components are the undirected ones, without the
-    # transpose that directed=False builds.
-    _, labels = connected_components(graph, directed=True, connection="weak")
+    if _cc_undirected is not None:
+        # csgraph's own kernel, given the graph as its own transpose (it is symmetric):
+        # skips the three CSR constructions of the public call, ~4x faster for one world.
+        labels = np.empty(b * n, np.int32)
+        _cc_undirected(cols, indptr, cols, indptr, labels)
+    else:
+        graph = csr_matrix((np.ones(cols.size), cols, indptr), shape=(b * n, b * n))
+        _, labels = connected_components(graph, directed=False)
     return labels.reshape(b, n)
 
 

@@ -1,0 +1,152 @@
+"""NC/FNC (Eqs. 6-7) against networkx, and the FNC field against brute-force relays."""
+
+from __future__ import annotations
+
+import networkx as nx
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from uanet_swarm.connectivity import (
+    DiskLinks,
+    LogDistanceLinks,
+    adjacency,
+    components,
+    fnc_field,
+    network_connectivity,
+)
+
+
+def reference_connectivity(pos: np.ndarray, comm_range: float,
+                           active: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+    """NC_i = (|component(i)| - 1) / (n - 1) over active nodes, by networkx."""
+    n = len(pos)
+    active = np.ones(n, bool) if active is None else active
+    graph = nx.Graph()
+    nodes = [i for i in range(n) if active[i]]
+    graph.add_nodes_from(nodes)
+    for i in nodes:
+        for j in nodes:
+            if i < j and np.hypot(*(pos[i] - pos[j]).astype(float)) <= comm_range + 1e-12:
+                graph.add_edge(i, j)
+    nc = np.zeros(n)
+    n_act = len(nodes)
+    for comp in nx.connected_components(graph):
+        for i in comp:
+            nc[i] = (len(comp) - 1) / max(n_act - 1, 1)
+    fnc = nc.sum() / n_act if n_act > 1 else 1.0
+    return nc, fnc
+
+
+positions = st.integers(2, 40).flatmap(
+    lambda n: arrays(np.int16, (n, 2), elements=st.integers(0, 31)))
+
+
+@settings(max_examples=1500, deadline=None)
+@given(pos=positions, comm_range=st.sampled_from([1.0, 1.5, 2.0, 3.0, 6.0, 9.5]))
+def test_network_connectivity_matches_networkx(pos, comm_range):
+    nc, fnc = network_connectivity(pos, comm_range)
+    ref_nc, ref_fnc = reference_connectivity(pos, comm_range)
+    np.testing.assert_allclose(nc, ref_nc, atol=1e-12)
+    assert fnc == pytest.approx(ref_fnc, abs=1e-12)
+    assert 0.0 <= fnc <= 1.0
+    graph_connected = np.allclose(ref_nc, 1.0)
+    assert (fnc == 1.0) == graph_connected
+
+
+@settings(max_examples=300, deadline=None)
+@given(pos=positions, data=st.data())
+def test_inactive_nodes_leave_the_network(pos, data):
+    active = np.array(data.draw(st.lists(st.booleans(), min_size=len(pos),
+                                         max_size=len(pos))))
+    nc, fnc = network_connectivity(pos, 4.0, active=active)
+    ref_nc, ref_fnc = reference_connectivity(pos, 4.0, active)
+    np.testing.assert_allclose(nc, ref_nc, atol=1e-12)
+    assert fnc == pytest.approx(ref_fnc, abs=1e-12)
+
+
+def test_batch_equals_one_world_at_a_time():
+    rng = np.random.default_rng(0)
+    batch = rng.integers(0, 32, (64, 50, 2))
+    nc, fnc = network_connectivity(batch, 6.0)
+    assert nc.shape == (64, 50) and fnc.shape == (64,)
+    for b in range(64):
+        nc_b, fnc_b = network_connectivity(batch[b], 6.0)
+        np.testing.assert_array_equal(nc[b], nc_b)
+        assert fnc[b] == fnc_b
+
+
+def test_labels_are_world_local_components():
+    rng = np.random.default_rng(1)
+    batch = rng.integers(0, 20, (8, 30, 2))
+    labels = components(adjacency(batch, DiskLinks(4.0)))
+    for b in range(8):
+        assert np.all(labels[b] >= 0)
+        others = np.delete(labels, b, axis=0)
+        assert not np.isin(labels[b], others).any()  # no component spans two worlds
+
+
+def test_connected_line_and_split_pair():
+    line = np.array([[0, 0], [0, 6], [0, 12], [0, 18]])
+    assert network_connectivity(line, 6.0)[1] == 1.0
+    nc, fnc = network_connectivity(line, 5.9)
+    assert fnc == 0.0 and np.all(nc == 0)
+    two_pairs = np.array([[0, 0], [0, 1], [20, 20], [20, 21]])
+    nc, fnc = network_connectivity(two_pairs, 2.0)
+    np.testing.assert_allclose(nc, 1 / 3)
+    assert fnc == pytest.approx(1 / 3)
+
+
+def test_bad_positions_rejected():
+    with pytest.raises(ValueError, match="shape"):
+        network_connectivity(np.zeros((3, 3)), 6.0)
+    with pytest.raises(ValueError, match="comm_range"):
+        network_connectivity(np.zeros((3, 2)), -1.0)
+
+
+def brute_field(others: np.ndarray, comm_range: float, g: int,
+                active: np.ndarray | None = None) -> np.ndarray:
+    out = np.zeros((g, g))
+    act = np.ones(len(others), bool) if active is None else active
+    for r in range(g):
+        for c in range(g):
+            pos = np.vstack([others, [[r, c]]])
+            out[r, c] = network_connectivity(pos, comm_range, active=np.r_[act, True])[1]
+    return out
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_fnc_field_equals_brute_force_relay(seed):
+    rng = np.random.default_rng(seed)
+    g = 12
+    others = rng.integers(0, g, (int(rng.integers(1, 25)), 2))
+    active = rng.random(len(others)) > 0.15
+    comm_range = float(rng.choice([1.5, 2.0, 3.0, 4.5]))
+    field = fnc_field(others, comm_range, g, active=active)
+    np.testing.assert_allclose(field, brute_field(others, comm_range, g, active), atol=1e-12)
+
+
+def test_fnc_field_batched_and_default_size():
+    rng = np.random.default_rng(5)
+    batch = rng.integers(0, 32, (3, 49, 2))
+    field = fnc_field(batch, 6.0, 32)
+    assert field.shape == (3, 32, 32)
+    for b in range(3):
+        np.testing.assert_array_equal(field[b], fnc_field(batch[b], 6.0, 32))
+    spot = [(0, 0), (31, 31), (15, 16)]
+    for r, c in spot:
+        pos = np.vstack([batch[1], [[r, c]]])
+        assert field[1, r, c] == pytest.approx(network_connectivity(pos, 6.0)[1], abs=1e-12)
+
+
+def test_log_distance_links_reduce_to_a_disk():
+    links = LogDistanceLinks()
+    radius = links.max_range
+    assert 1.0 < radius < 100.0
+    pos = np.array([[0, 0], [0, int(np.floor(radius))], [0, int(np.floor(radius)) + 1]])
+    nc, _ = network_connectivity(pos, links)
+    assert nc[0] > 0  # the node within max_range is linked
+    with pytest.raises(ValueError, match="exponent"):
+        LogDistanceLinks(exponent=0)

@@ -1,0 +1,305 @@
+"""The PettingZoo environment: API conformance, dynamics and rewards, seeding, bad input."""
+
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+import pytest
+from pettingzoo.test import api_test, parallel_api_test
+
+import uanet_swarm
+from uanet_swarm import EnvConfig, Episode, World, network_connectivity
+from uanet_swarm.mobility import MobilityEpisode
+
+
+def test_parallel_api():
+    parallel_api_test(uanet_swarm.parallel_env(), num_cycles=200)
+
+
+def test_aec_api():
+    api_test(uanet_swarm.env(), num_cycles=200)
+
+
+def test_multi_agent_api_with_all_options():
+    env = uanet_swarm.parallel_env(n_agents=4, agent_collision="block", history=2,
+                                   fnc_field_channel=True, max_steps=15)
+    parallel_api_test(env, num_cycles=200)
+
+
+def test_metadata_and_spaces():
+    env = uanet_swarm.parallel_env()
+    assert env.metadata["name"] and env.metadata["is_parallelizable"]
+    assert env.metadata["render_modes"] == ["human", "rgb_array"]
+    space = env.observation_space("uav_0")
+    assert space["observation"].shape == (4, 32, 32)
+    assert space["observation"].dtype == np.float32
+    assert space["action_mask"].dtype == np.int8
+    assert env.action_space("uav_0").n == 9
+
+
+def rollout(env, seed, steps, action_seed=0):
+    """(obs, rewards, infos) over several episodes with seeded random legal actions."""
+    rng = np.random.default_rng(action_seed)
+    trace = []
+    obs, infos = env.reset(seed=seed)
+    for _ in range(steps):
+        if not env.agents:
+            obs, infos = env.reset()
+            trace.append(("reset", obs, infos))
+            continue
+        actions = {a: int(rng.choice(np.flatnonzero(obs[a]["action_mask"])))
+                   for a in env.agents}
+        obs, rew, term, trunc, infos = env.step(actions)
+        trace.append((obs, rew, term, trunc, infos))
+    return trace
+
+
+def assert_same(a, b):
+    if isinstance(a, dict):
+        assert a.keys() == b.keys()
+        for key in a:
+            assert_same(a[key], b[key])
+    elif isinstance(a, (tuple, list)):
+        assert len(a) == len(b)
+        for x, y in zip(a, b):
+            assert_same(x, y)
+    elif isinstance(a, np.ndarray):
+        assert a.dtype == b.dtype and np.array_equal(a, b)
+    else:
+        assert a == b
+
+
+@pytest.mark.parametrize("config", [{}, {"n_agents": 3, "history": 1}, {"continuous": True}])
+def test_seeded_runs_are_reproducible_over_many_steps(config):
+    # pettingzoo's parallel_seed_test stops after one step; this runs several episodes.
+    a = rollout(uanet_swarm.parallel_env(**config), seed=7, steps=120)
+    b = rollout(uanet_swarm.parallel_env(**config), seed=7, steps=120)
+    assert_same(a, b)
+    c = rollout(uanet_swarm.parallel_env(**config), seed=8, steps=120)
+    with pytest.raises(AssertionError):
+        assert_same(a, c)
+
+
+def test_reset_with_same_seed_replays_the_same_episode():
+    env = uanet_swarm.parallel_env()
+    obs1, _ = env.reset(seed=3)
+    traj1 = env.world.trajectories.copy()
+    env.reset(seed=4)
+    obs2, _ = env.reset(seed=3)
+    assert np.array_equal(obs1["uav_0"]["observation"], obs2["uav_0"]["observation"])
+    assert np.array_equal(traj1, env.world.trajectories)
+
+
+def test_pickle_copy_keeps_config():
+    env = uanet_swarm.parallel_env(n_agents=2, grid_size=20)
+    clone = pickle.loads(pickle.dumps(env))
+    assert clone.config == env.config
+
+
+def test_scenarios_are_well_formed():
+    cfg = EnvConfig()
+    world = World.from_seeds(cfg, range(40))
+    g = cfg.grid_size
+    for b in range(world.batch_size):
+        traj = world.trajectories[b]
+        assert traj.min() >= 0 and traj.max() < g
+        used = np.zeros((g, g), bool)
+        used[traj[..., 0].ravel(), traj[..., 1].ravel()] = True
+        assert not np.any(world.obstacles[b] & used)  # obstacles off every replayed cell
+        start = world.agent_pos[b, 0]
+        assert not world.obstacles[b, start[0], start[1]]
+        assert world.fnc[b] < cfg.threshold  # no trivial episodes
+    assert 0.02 < world.obstacles.mean() < 0.08
+
+
+def test_test_split_differs_from_train():
+    train = World.from_seeds(EnvConfig(split="train"), range(20))
+    test = World.from_seeds(EnvConfig(split="test"), range(20))
+    for b in range(20):
+        assert not np.array_equal(train.trajectories[b], test.trajectories[b])
+
+
+def test_nodes_stay_in_the_map_every_step():
+    env = uanet_swarm.parallel_env(n_agents=5, max_steps=40)
+    rng = np.random.default_rng(0)
+    for seed in range(5):
+        env.reset(seed=seed)
+        while env.agents:
+            env.step({a: int(rng.integers(9)) for a in env.agents})
+            pos = env.world.node_positions()
+            assert pos.min() >= 0 and pos.max() < 32
+
+
+def hand_episode(nodes_t: np.ndarray, start, obstacles=(), g=10, seed=0) -> Episode:
+    """An episode whose replayed nodes follow ``nodes_t`` (T+1, m, 2)."""
+    obst = np.zeros((g, g), bool)
+    for r, c in obstacles:
+        obst[r, c] = True
+    mob = MobilityEpisode(np.asarray(nodes_t, np.int16), np.zeros(nodes_t.shape[1], np.int8))
+    return Episode(seed, mob, obst, np.array([start], np.int16), 0.0)
+
+
+def small_env(**config):
+    base = dict(n_nodes=3, grid_size=10, comm_range=2.0, max_steps=4)
+    return uanet_swarm.parallel_env(**{**base, **config})
+
+
+def test_rewards_success_step_and_crash():
+    # Two static nodes 4 cells apart; a relay in the middle connects them.
+    nodes = np.tile(np.array([[[5, 1], [5, 5]]]), (5, 1, 1))
+    env = small_env()
+    env.reset(options={"episode": hand_episode(nodes, (8, 3))})
+    _, rew, term, trunc, info = env.step({"uav_0": 1})  # N to (7, 3): not yet
+    assert rew["uav_0"] == pytest.approx(-0.05) and not term["uav_0"]
+    assert info["uav_0"]["outcome"] == "running"
+    _, rew, term, trunc, info = env.step({"uav_0": 1})  # (6, 3): both nodes in range 2? no
+    _, rew, term, trunc, info = env.step({"uav_0": 1})  # (5, 3): links both -> FNC 1
+    assert info["uav_0"]["fnc"] == 1.0
+    assert rew["uav_0"] == 1.0 and term["uav_0"] and info["uav_0"]["outcome"] == "success"
+    assert env.agents == []
+
+    env.reset(options={"episode": hand_episode(nodes, (9, 3))})
+    _, rew, term, _, info = env.step({"uav_0": 5})  # S: off the map
+    assert rew["uav_0"] == -1.0 and term["uav_0"] and info["uav_0"]["outcome"] == "crash"
+    assert env.world.agent_pos[0, 0].tolist() == [9, 3]  # a node never leaves the map
+
+    env.reset(options={"episode": hand_episode(nodes, (8, 3), obstacles=[(7, 3)])})
+    obs, _ = env.reset(options={"episode": hand_episode(nodes, (8, 3), obstacles=[(7, 3)])})
+    assert obs["uav_0"]["action_mask"][1] == 0  # the mask forbids moving onto it
+    _, rew, term, _, info = env.step({"uav_0": 1})
+    assert rew["uav_0"] == -1.0 and info["uav_0"]["outcome"] == "crash"
+
+
+def test_truncation_at_max_steps():
+    nodes = np.tile(np.array([[[0, 0], [9, 9]]]), (5, 1, 1))
+    env = small_env()
+    env.reset(options={"episode": hand_episode(nodes, (5, 5))})
+    for _ in range(3):
+        _, _, term, trunc, _ = env.step({"uav_0": 0})
+        assert not term["uav_0"] and not trunc["uav_0"]
+    _, _, term, trunc, info = env.step({"uav_0": 0})
+    assert trunc["uav_0"] and not term["uav_0"] and info["uav_0"]["outcome"] == "timeout"
+
+
+def test_continuous_mode_keeps_running_and_counts_steps_above():
+    nodes = np.tile(np.array([[[5, 1], [5, 5]]]), (5, 1, 1))
+    env = small_env(continuous=True)
+    env.reset(options={"episode": hand_episode(nodes, (6, 3))})
+    _, rew, term, _, info = env.step({"uav_0": 1})  # to (5, 3): connected
+    assert rew["uav_0"] == 1.0 and not term["uav_0"]
+    _, rew, _, _, info = env.step({"uav_0": 0})  # stay: still connected
+    _, rew, _, _, info = env.step({"uav_0": 5})  # away: disconnected
+    assert rew["uav_0"] == pytest.approx(-0.05)
+    _, _, _, trunc, info = env.step({"uav_0": 0})
+    assert trunc["uav_0"] and info["uav_0"]["outcome"] == "success"
+    assert info["uav_0"]["steps_above"] == 2 and info["uav_0"]["fraction_above"] == 0.5
+
+
+def test_crashed_agent_leaves_the_network():
+    env = uanet_swarm.parallel_env(n_nodes=4, n_agents=2, grid_size=10, comm_range=2.0,
+                                   max_steps=4)
+    nodes = np.tile(np.array([[[5, 1], [5, 5]]]), (5, 1, 1))
+    ep = Episode(0, MobilityEpisode(nodes.astype(np.int16), np.zeros(2, np.int8)),
+                 np.zeros((10, 10), bool), np.array([[9, 9], [6, 3]], np.int16), 0.0)
+    env.reset(options={"episode": ep})
+    _, rew, term, _, info = env.step({"uav_0": 4, "uav_1": 1})  # uav_0 off map, uav_1 joins
+    assert term["uav_0"] and rew["uav_0"] == -1.0
+    # uav_1 connects the two replayed nodes: FNC over the 3 nodes left is 1.
+    assert info["uav_1"]["fnc"] == 1.0 and rew["uav_1"] == 1.0
+    assert info["uav_1"]["nc"][0] == 0.0
+
+
+def test_agent_collision_block():
+    env = uanet_swarm.parallel_env(n_nodes=4, n_agents=2, grid_size=10, comm_range=1.0,
+                                   max_steps=4, agent_collision="block")
+    nodes = np.tile(np.array([[[0, 0], [9, 9]]]), (5, 1, 1))
+    ep = Episode(0, MobilityEpisode(nodes.astype(np.int16), np.zeros(2, np.int8)),
+                 np.zeros((10, 10), bool), np.array([[5, 3], [5, 5]], np.int16), 0.0)
+    env.reset(options={"episode": ep})
+    env.step({"uav_0": 3, "uav_1": 7})  # both into (5, 4): both stay
+    assert env.world.agent_pos[0].tolist() == [[5, 3], [5, 5]]
+    env.step({"uav_0": 3, "uav_1": 0})  # uav_0 into (5, 4) alone
+    assert env.world.agent_pos[0].tolist() == [[5, 4], [5, 5]]
+
+
+def test_goal_map_marks_the_agents_component():
+    env = uanet_swarm.parallel_env(n_agents=2)
+    obs, _ = env.reset(seed=11)
+    w = env.world
+    pos = w.node_positions()[0]
+    nc, _ = network_connectivity(pos, 6.0)
+    for a in range(2):
+        goal = obs[f"uav_{a}"]["observation"][2]
+        same = w.labels[0] == w.labels[0, a]
+        same[a] = False
+        expected = np.zeros((32, 32), np.float32)
+        expected[pos[same, 0], pos[same, 1]] = 1
+        assert np.array_equal(goal, expected)
+        own = obs[f"uav_{a}"]["observation"][3]
+        assert own[pos[a, 0], pos[a, 1]] == 1 and own.sum() == 1
+
+
+def test_history_channel_shows_previous_positions():
+    env = uanet_swarm.parallel_env(history=1)
+    obs0, _ = env.reset(seed=2)
+    obs1, *_ = env.step({"uav_0": 0})
+    prev = obs1["uav_0"]["observation"][4]
+    now0 = obs0["uav_0"]["observation"][1]
+    # t-1 channel at step 1 shows all nodes at t = 0 (the agent's own cell included).
+    own = obs0["uav_0"]["observation"][3]
+    assert np.array_equal(prev, np.maximum(now0, own))
+
+
+def test_fnc_field_channel_is_the_relay_field():
+    env = uanet_swarm.parallel_env(fnc_field_channel=True)
+    obs, _ = env.reset(seed=5)
+    field = obs["uav_0"]["observation"][-1]
+    assert np.allclose(field, env.world.relay_field(0)[0])
+
+
+@pytest.mark.parametrize("bad, match", [
+    ({"uav_9": 0}, "unknown agent 'uav_9'"),
+    ({"uav_0": 9}, "action 9"),
+    ({"uav_0": -1}, "action -1"),
+    ({"uav_0": 1.0}, "must be an int"),
+    ({"uav_0": True}, "must be an int"),
+    ({"uav_0": "N"}, "must be an int"),
+    ({}, "no action for live agent 'uav_0'"),
+])
+def test_bad_actions_rejected_before_any_state_change(bad, match):
+    env = uanet_swarm.parallel_env()
+    env.reset(seed=0)
+    before = (env.world.t, env.world.agent_path.copy(), env.world.fnc.copy())
+    with pytest.raises(ValueError, match=match):
+        env.step(bad)
+    assert env.world.t == before[0]
+    assert np.array_equal(env.world.agent_path, before[1])
+    env.step({"uav_0": np.int64(0)})  # still usable, numpy ints accepted
+
+
+@pytest.mark.parametrize("config, name", [
+    ({"n_agents": 51}, "n_agents"),
+    ({"n_agents": 0}, "n_agents"),
+    ({"comm_range": 0}, "comm_range"),
+    ({"comm_range": -2.0}, "comm_range"),
+    ({"threshold": 1.5}, "threshold"),
+    ({"threshold": -0.1}, "threshold"),
+    ({"grid_size": 2}, "grid_size"),
+    ({"max_steps": 0}, "max_steps"),
+    ({"obstacle_density": 1.0}, "obstacle_density"),
+    ({"split": "valid"}, "split"),
+    ({"render_mode": "ascii"}, "render_mode"),
+    ({"mobility": "nowhere"}, "mobility"),
+    ({"n_nodes": "50"}, "n_nodes"),
+    ({"colour": "red"}, "colour"),
+])
+def test_invalid_config_named(config, name):
+    with pytest.raises(ValueError, match=name):
+        uanet_swarm.parallel_env(**config)
+
+
+def test_bad_seed_rejected():
+    env = uanet_swarm.parallel_env()
+    with pytest.raises(ValueError, match="seed"):
+        env.reset(seed=-1)
