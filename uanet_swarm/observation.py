@@ -10,7 +10,8 @@ idx   name              content
 2     ``goal``          connectivity goal map: 1 on cells of nodes that can communicate with
                         this agent now (same component, directly or over hops), 0 elsewhere
 3     ``self``          1 on the agent's own cell
-4..   ``nodes_t-j``     (``history`` = h > 0) channel 1 as it was j = 1..h steps ago
+4..   ``nodes_t-j``     (``history`` = h > 0) 1 on the cells of all nodes in the network
+                        (this agent included) j = 1..h steps ago
 last  ``fnc_field``     (``fnc_field_channel``) FNC the swarm would have with this agent at
                         each cell, other nodes where they are now
 ====  ================  ======================================================================
@@ -36,32 +37,28 @@ def observe(world: World) -> np.ndarray:
     """float32 ``(B, k, C, G, G)`` observations of every agent in every world."""
     cfg = world.config
     b, k, g = world.batch_size, cfg.n_agents, cfg.grid_size
-    n = cfg.n_nodes
     c = len(channel_names(cfg))
     obs = np.zeros((b, k, c, g * g), np.float32)
     active = world.active
-    bi = np.arange(b)[:, None]
+    now = _flat_cells(world.node_positions(), g)  # (B, n)
+    diag = np.arange(k)
 
     obs[:, :, 0] = world.obstacles.reshape(b, 1, g * g)
-    for j in range(cfg.history + 1):
-        cell = _flat_cells(world.node_positions(world.t - j), g)  # (B, n)
-        count = np.zeros((b, g * g), np.int32)
-        np.add.at(count, (np.broadcast_to(bi, (b, n)), cell), active)
-        ch = 1 if j == 0 else 3 + j
-        obs[:, :, ch] = count[:, None, :] > 0
-        if j == 0:
-            now, count_now = cell, count
-    # channel 1 shows the *other* nodes: take this agent out of its own cell's count
-    own = now[:, :k]
-    ai = np.arange(k)[None, :]
-    obs[bi, ai, 1, own] = (count_now[bi, own] - world.alive) > 0
-    obs[bi, ai, 3, own] = 1.0
-
-    labels = world.labels
-    same = (labels[:, :k, None] == labels[:, None, :]) & active[:, None, :]  # (B, k, n)
-    same[:, np.arange(k), np.arange(k)] = False
+    others = np.repeat(active[:, None, :], k, axis=1)  # (B, k, n): nodes agent a sees
+    others[:, diag, diag] = False
+    wb, wa, wj = np.nonzero(others)
+    obs[wb, wa, 1, now[wb, wj]] = 1.0
+    same = others & (world.labels[:, :k, None] == world.labels[:, None, :])
     wb, wa, wj = np.nonzero(same)
     obs[wb, wa, 2, now[wb, wj]] = 1.0
+    obs[np.arange(b)[:, None], diag, 3, now[:, :k]] = 1.0
+
+    for j in range(1, cfg.history + 1):
+        past = _flat_cells(world.node_positions(world.t - j), g)
+        wb, wj = np.nonzero(active)
+        seen = np.zeros((b, g * g), np.float32)
+        seen[wb, past[wb, wj]] = 1.0
+        obs[:, :, 3 + j] = seen[:, None, :]
 
     if cfg.fnc_field_channel:
         for a in range(k):

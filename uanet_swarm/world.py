@@ -23,6 +23,7 @@ from uanet_swarm.connectivity import (
 from uanet_swarm.core import ACTION_DELTAS, N_ACTIONS
 from uanet_swarm.scenario import Episode, generate_episode
 
+_PADDED_DELTAS = ACTION_DELTAS + 1  # index into the padded obstacle map
 _EPS = 1e-9  # FNC is a mean of fractions; compare thresholds with a hair of slack
 
 
@@ -48,13 +49,16 @@ class World:
         self.episodes = list(episodes)
         b, k, t_max = len(episodes), config.n_agents, config.max_steps
         self.batch_size = b
+        self._world_index = np.arange(b)[:, None]
         self.links = config.link_model
         self.trajectories = np.stack([e.mobility.positions for e in episodes])
         self.obstacles = np.stack([e.obstacles for e in episodes])
+        # obstacles with a one-cell border of "off the map": one gather gives the mask
+        self._blocked = np.pad(self.obstacles, ((0, 0), (1, 1), (1, 1)), constant_values=True)
         self.agent_path = np.zeros((b, t_max + 1, k, 2), np.int16)
         self.agent_path[:, 0] = np.stack([e.agent_start for e in episodes])
         self.t = 0
-        self.alive = np.ones((b, k), bool)
+        self._set_alive(np.ones((b, k), bool))
         self.done = np.zeros(b, bool)
         self.success = np.zeros(b, bool)
         self.crashed_at = np.full((b, k), -1)
@@ -87,22 +91,24 @@ class World:
     @property
     def active(self) -> np.ndarray:
         """bool ``(B, n)``: nodes in the network (crashed agents have left it)."""
+        return self._active
+
+    def _set_alive(self, alive: np.ndarray) -> None:
+        self.alive = alive
         m = self.trajectories.shape[2]
-        return np.concatenate([self.alive, np.ones((self.batch_size, m), bool)], axis=1)
+        self._active = np.concatenate([alive, np.ones((self.batch_size, m), bool)], axis=1)
 
     def _update_connectivity(self) -> None:
         active = self.active
-        self.labels = components(adjacency(self.node_positions(), self.links, active))
+        pos = np.concatenate([self.agent_path[:, self.t], self.trajectories[:, self.t]], axis=1)
+        self.labels = components(adjacency(pos, self.links, active))
         self.nc, self.fnc = connectivity_from_labels(self.labels, active)
 
     def action_mask(self) -> np.ndarray:
         """int8 ``(B, k, 9)``: 1 for moves that stay on the map and off obstacles."""
-        g = self.config.grid_size
-        target = self.agent_pos[:, :, None, :] + ACTION_DELTAS  # (B, k, 9, 2)
-        inside = np.all((target >= 0) & (target < g), axis=-1)
-        tr, tc = np.clip(target[..., 0], 0, g - 1), np.clip(target[..., 1], 0, g - 1)
-        free = ~self.obstacles[np.arange(self.batch_size)[:, None, None], tr, tc]
-        return (inside & free).astype(np.int8)
+        target = self.agent_path[:, self.t, :, None, :] + _PADDED_DELTAS  # (B, k, 9, 2)
+        blocked = self._blocked[self._world_index[:, :, None], target[..., 0], target[..., 1]]
+        return (~blocked).view(np.int8)
 
     def relay_field(self, agent: int) -> np.ndarray:
         """FNC field ``(B, G, G)`` for ``agent``: FNC if it stood at each cell now."""
@@ -133,41 +139,44 @@ class World:
         if self.t >= cfg.max_steps:
             raise RuntimeError("every episode has reached max_steps; reset first")
         moving = self.alive & ~self.done[:, None]
-        if np.any((actions[moving] < 0) | (actions[moving] >= N_ACTIONS)):
-            bad = actions[moving][(actions[moving] < 0) | (actions[moving] >= N_ACTIONS)][0]
-            raise ValueError(f"action {bad} is outside Discrete({N_ACTIONS})")
+        bad = moving & ((actions < 0) | (actions >= N_ACTIONS))
+        if bad.any():
+            raise ValueError(f"action {actions[bad][0]} is outside Discrete({N_ACTIONS})")
 
         g = cfg.grid_size
-        old = self.agent_pos
-        delta = ACTION_DELTAS[np.where(moving, actions, 0)]
-        new = old + delta
-        off_map = np.any((new < 0) | (new >= g), axis=-1) & moving
-        new = np.where(off_map[..., None], old, new)  # a node never leaves the map
-        hit = self.obstacles[np.arange(b)[:, None], new[..., 0], new[..., 1]] & moving
-        crash = off_map | hit
-        if cfg.agent_collision == "block" and k > 1:
+        old = self.agent_path[:, self.t]
+        new = old + ACTION_DELTAS[actions * moving]
+        off_map = ((new < 0) | (new >= g)).any(axis=-1)  # only movers can leave the map
+        if off_map.any():
+            new[off_map] = old[off_map]  # a node never leaves the map
+        crash = self.obstacles[self._world_index, new[..., 0], new[..., 1]]
+        crash &= moving
+        crash |= off_map
+        if k > 1 and cfg.agent_collision == "block":
             new = _cancel_collisions(old, new, moving & ~crash)
 
         self.t += 1
         self.agent_path[:, self.t] = new
-        self.alive &= ~crash
-        self.crashed_at[crash] = self.t
+        if crash.any():
+            self._set_alive(self.alive & ~crash)
+            self.crashed_at[crash] = self.t
         self._update_connectivity()
 
-        reached = (self.fnc >= cfg.threshold - _EPS) & ~self.done
+        reached = self.fnc >= cfg.threshold - _EPS
+        reached &= ~self.done
         reached &= self.alive.any(axis=1)
         self.steps_above += reached
-        live = moving & ~crash
-        rewards = np.where(live, cfg.reward_step, 0.0)
-        rewards = np.where(live & reached[:, None], cfg.reward_success, rewards)
-        rewards = np.where(crash, cfg.reward_crash, rewards)
-        terminated = crash.copy()
-        if not cfg.continuous:
-            terminated |= live & reached[:, None]
         self.success |= reached
+        live = moving & ~crash
+        won = live & reached[:, None]
+        rewards = cfg.reward_step * live + (cfg.reward_success - cfg.reward_step) * won
+        rewards += cfg.reward_crash * crash
+        terminated = crash if cfg.continuous else crash | won
         last = self.t >= cfg.max_steps
-        truncated = live & ~terminated & last
-        ended = ~self.alive.any(axis=1) | last
+        truncated = live & ~terminated if last else np.zeros_like(live)
+        ended = ~self.alive.any(axis=1)
+        if last:
+            ended[:] = True
         if not cfg.continuous:
             ended |= reached
         self.done |= ended

@@ -79,9 +79,9 @@ def check_episode(ep: MobilityEpisode, n_nodes: int, n_steps: int, grid_size: in
     pos = ep.positions
     if pos.shape != (n_steps + 1, n_nodes, 2):
         raise ValueError(f"episode positions {pos.shape} != {(n_steps + 1, n_nodes, 2)}")
-    if pos.min() < 0 or pos.max() >= grid_size:
+    if pos.size and (pos.min() < 0 or pos.max() >= grid_size):
         raise ValueError(f"episode leaves the {grid_size}x{grid_size} map")
-    step = np.abs(np.diff(pos.astype(np.int32), axis=0)).max(axis=2)
+    step = np.abs(np.diff(pos.astype(np.int32), axis=0)).max(axis=2, initial=0)
     jumps = step > max_speed
-    if np.any(jumps & ~ep.handover[1:]):
+    if pos.size and np.any(jumps & ~ep.handover[1:]):
         raise ValueError(f"a node moves more than max_speed={max_speed} cells in one step")

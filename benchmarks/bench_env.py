@@ -1,0 +1,91 @@
+"""Env steps per second with random actions, side by side with MPE2 simple_spread.
+
+    python benchmarks/bench_env.py [--seconds 5] [--batch 1024]
+
+Prints steps/s for: the default swarm (50 nodes, 1 agent), all 50 nodes as agents, MPE's
+simple_spread with 3 and 50 agents (package ``mpe2``, the ``[bench]`` extra), and the
+batched ``World`` (world-steps/s, no observations). Resets are included in the env
+figures: an episode that ends is reset and the clock keeps running. Issue 2's targets:
+>= 5,000 steps/s (default), >= 1,000 (50 agents), >= 100,000 batched world-steps/s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core, as the targets say
+
+import numpy as np  # noqa: E402
+
+import uanet_swarm  # noqa: E402
+from uanet_swarm import EnvConfig, World  # noqa: E402
+
+
+def parallel_steps_per_second(env, seconds: float, masked: bool) -> float:
+    rng = np.random.default_rng(0)
+    obs, _ = env.reset(seed=0)
+    steps, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        if not env.agents:
+            obs, _ = env.reset()
+        if masked:
+            actions = {a: int(rng.choice(np.flatnonzero(obs[a]["action_mask"])))
+                       for a in env.agents}
+        else:
+            actions = {a: env.action_space(a).sample() for a in env.agents}
+        obs, *_ = env.step(actions)
+        steps += 1
+    return steps / (time.perf_counter() - start)
+
+
+def world_steps_per_second(batch: int, seconds: float) -> float:
+    cfg = EnvConfig()
+    world = World.from_seeds(cfg, range(batch))
+    rng = np.random.default_rng(0)
+    actions = rng.integers(0, 9, (cfg.max_steps, batch, cfg.n_agents))
+    steps, elapsed = 0, 0.0
+    while elapsed < seconds:
+        w = world.clone()
+        start = time.perf_counter()
+        for t in range(cfg.max_steps):
+            w.step(actions[t])
+        elapsed += time.perf_counter() - start
+        steps += cfg.max_steps * batch
+    return steps / elapsed
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=5.0)
+    parser.add_argument("--batch", type=int, default=1024)
+    args = parser.parse_args()
+    rows = [
+        ("uanet-swarm default (50 nodes, 1 agent)",
+         lambda: parallel_steps_per_second(uanet_swarm.parallel_env(), args.seconds, True)),
+        ("uanet-swarm 50 nodes, 50 agents",
+         lambda: parallel_steps_per_second(uanet_swarm.parallel_env(n_agents=50),
+                                           args.seconds, True)),
+    ]
+    try:
+        from mpe2 import simple_spread_v3
+
+        rows += [
+            ("mpe2 simple_spread_v3 (3 agents)",
+             lambda: parallel_steps_per_second(simple_spread_v3.parallel_env(), args.seconds,
+                                               False)),
+            ("mpe2 simple_spread_v3 (50 agents)",
+             lambda: parallel_steps_per_second(simple_spread_v3.parallel_env(N=50),
+                                               args.seconds, False)),
+        ]
+    except ImportError:
+        print("(mpe2 not installed: pip install -e '.[bench]' for the MPE peer)")
+    for name, run in rows:
+        print(f"{name:45s} {run():>12,.0f} steps/s")
+    rate = world_steps_per_second(args.batch, args.seconds)
+    print(f"{f'batched World, B={args.batch} (1 agent)':45s} {rate:>12,.0f} world-steps/s")
+
+
+if __name__ == "__main__":
+    main()
