@@ -32,8 +32,9 @@ class EnvConfig:
     """Truncation after this many steps (paper: about 16-17 steps per episode)."""
     obstacle_density: float = 0.05
     """Share of the cells no replayed node uses that become obstacles."""
-    mobility: Any = "synthetic"
-    """``"synthetic"`` (the four patterns), or a ``Mobility`` object."""
+    mobility: Any = "paris"
+    """``"paris"`` (replayed real flight tracks), ``"synthetic"`` (the four patterns), a
+    file of tracks or ADS-B reports, or a ``Mobility`` object."""
     split: str = "train"
     """``"train"`` or ``"test"``: test episodes never reuse training scenarios."""
     reward_success: float = 1.0

@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 from uanet_swarm.mobility.base import PATTERNS, Mobility, MobilityEpisode, Split, check_episode
+from uanet_swarm.mobility.replay import ReplayMobility
 from uanet_swarm.mobility.synthetic import SyntheticMobility
 
 __all__ = [
     "PATTERNS",
     "Mobility",
     "MobilityEpisode",
+    "ReplayMobility",
     "Split",
     "SyntheticMobility",
     "check_episode",
@@ -21,11 +24,23 @@ __all__ = [
 def resolve_mobility(spec: str | Path | Mobility) -> Mobility:
     """Turn the env's ``mobility`` setting into a source.
 
-    ``"synthetic"``: the seeded generator of the paper's four patterns; a ``Mobility``
-    object is used as it is.
+    ``"paris"``: the shipped replay of real flight tracks around Paris-CDG;
+    ``"synthetic"``: the seeded generator of the paper's four patterns; a path: a replay
+    dataset (``.npz`` from ``uanet-swarm data build``) or a file of ADS-B reports (JSON,
+    CSV, Parquet) processed with the default settings; a ``Mobility`` object is used as it is.
     """
     if isinstance(spec, Mobility):
         return spec
+    if spec == "paris":
+        return _paris()
     if spec == "synthetic":
         return SyntheticMobility()
-    raise ValueError(f"unknown mobility {spec!r}: expected 'synthetic' or a Mobility object")
+    if isinstance(spec, Path) or (isinstance(spec, str) and Path(spec).suffix):
+        return ReplayMobility.from_file(spec)
+    raise ValueError(f"unknown mobility {spec!r}: expected 'paris', 'synthetic', a file path "
+                     "or a Mobility object")
+
+
+@functools.lru_cache(maxsize=1)
+def _paris() -> ReplayMobility:
+    return ReplayMobility.paris()

@@ -1,0 +1,214 @@
+"""Replay of flight tracks: processing, labels, splits and episodes on the grid."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from uanet_swarm.mobility import PATTERNS, check_episode, resolve_mobility
+from uanet_swarm.mobility.adsb import Reports
+from uanet_swarm.mobility.replay import (
+    KT_TO_KMS,
+    ReplayConfig,
+    ReplayMobility,
+    ReplayTracks,
+    build_tracks,
+    label_track,
+    to_cells,
+)
+
+CFG = ReplayConfig()
+
+
+def reports_of(flights: list[dict]) -> Reports:
+    """Reports from ``{"t": seconds, "x": km east, "y": km north, "alt": ft}`` per flight."""
+    cols: dict[str, list] = {k: [] for k in ("aircraft", "t", "lat", "lon", "alt", "og")}
+    for i, f in enumerate(flights):
+        n = len(f["t"])
+        cols["aircraft"] += [i] * n
+        cols["t"] += list(f["t"])
+        cols["lat"] += list(CFG.centre_lat + np.degrees(np.asarray(f["y"]) / 6371.0))
+        cols["lon"] += list(CFG.centre_lon + np.degrees(
+            np.asarray(f["x"]) / (6371.0 * np.cos(np.radians(CFG.centre_lat)))))
+        cols["alt"] += list(f.get("alt", np.full(n, 20000.0)))
+        cols["og"] += list(f.get("og", np.zeros(n, np.int8)))
+    nan = np.full(len(cols["t"]), np.nan)
+    return Reports(
+        aircraft=np.array(cols["aircraft"], np.int32),
+        icao24_names=np.array([f"{i:06x}" for i in range(len(flights))]),
+        timestamp=np.array(cols["t"], float), latitude=np.array(cols["lat"]),
+        longitude=np.array(cols["lon"]), altitude=np.array(cols["alt"], float),
+        onground=np.array(cols["og"], np.int8), vertical_rate=nan, groundspeed=nan,
+        track=nan, callsign=np.full(nan.size, -1, np.int32), callsign_names=np.zeros(0, str))
+
+
+def line(t0: float, seconds: int, start: tuple, end: tuple, alt=(20000.0, 20000.0)) -> dict:
+    t = t0 + np.arange(seconds, dtype=float)
+    k = np.linspace(0, 1, seconds)
+    return {"t": t, "x": start[0] + k * (end[0] - start[0]),
+            "y": start[1] + k * (end[1] - start[1]), "alt": alt[0] + k * (alt[1] - alt[0])}
+
+
+# -- labels ------------------------------------------------------------------------------------
+
+def frac_path(points: list[tuple], n: int = 40) -> np.ndarray:
+    pts = np.array(points, float)
+    seg = np.linspace(0, len(pts) - 1, n)
+    return np.stack([np.interp(seg, np.arange(len(pts)), pts[:, j]) for j in (0, 1)], axis=1)
+
+
+@pytest.mark.parametrize("points,alt,pattern", [
+    ([(0.99, 0.5), (0.0, 0.55)], (20000, 20000), "straight"),           # south to north
+    ([(0.99, 0.2), (0.5, 0.5), (0.99, 0.8)], (9000, 8000), "fly_in"),    # in and back out
+    ([(0.0, 0.3), (0.4, 0.4)], (12000, 9000), "fly_in"),                 # ends in the air
+    ([(0.0, 0.5), (0.5, 0.5)], (9000, 300), "land"),                     # descends to CDG
+    ([(0.5, 0.5), (0.0, 0.9)], (200, 9000), "take_off"),                 # climbs out
+])
+def test_pattern_labels_on_hand_made_tracks(points, alt, pattern) -> None:
+    xy = frac_path(points)
+    z = np.linspace(*alt, len(xy))
+    assert PATTERNS[label_track(xy, z, CFG)] == pattern
+
+
+# -- processing --------------------------------------------------------------------------------
+
+def test_build_drops_glitches_splits_gaps_and_labels() -> None:
+    t0 = 1633608000.0 + 400  # inside the first training block, after the guard
+    # 250 kt is 0.129 km/s: 400 s crosses ~51 km, south edge to north edge.
+    through = line(t0, 400, (0.0, -26.0), (0.0, 26.0))
+    through["x"][150] = 20.0  # a one-report glitch, 20 km off
+    landing = line(t0, 300, (-26.0, 5.0), (0.0, 0.0), alt=(6000, 200))
+    landing["og"] = np.r_[np.zeros(290, np.int8), np.ones(10, np.int8)]
+    gappy = line(t0, 300, (26.0, -10.0), (-26.0, -10.0))
+    keep = (gappy["t"] < t0 + 100) | (gappy["t"] > t0 + 200)
+    gappy = {k: v[keep] for k, v in gappy.items()}
+    tracks = build_tracks(reports_of([through, landing, gappy]))
+    names = [PATTERNS[p] for p in tracks.flight_patterns()]
+    assert names[:2] == ["straight", "land"]
+    assert len(names) == 4  # the gap splits the third flight in two
+    off = tracks.offset
+    first = tracks.uv[off[0]:off[0] + tracks.length[0]]
+    assert np.abs(np.diff(first[:, 1])).max() < 0.01  # the glitch is gone
+    assert (tracks.uv >= 0).all() and (tracks.uv < 1).all()
+
+
+def test_train_and_test_time_windows_are_disjoint() -> None:
+    t0 = 1633608000.0
+    flights = [line(t0 + 90 * i, 600, (-26.0, -20.0 + i), (26.0, -20.0 + i)) for i in range(60)]
+    tracks = build_tracks(reports_of(flights))
+    assert set(np.unique(tracks.split)) == {0, 1}
+    cfg, step = tracks.config, tracks.config.step_s
+    times = [np.concatenate([tracks.epoch[m] [k] + step * np.arange(tracks.length[m][k])
+                             for k in range(m.sum())]) for m in (tracks.split == 0,
+                                                                 tracks.split == 1)]
+    gap = np.abs(times[0][:, None] - times[1][None]).min()
+    assert gap > cfg.guard_s
+    for s in (0, 1):  # time-line frames and real times agree, a track at a time
+        m = tracks.split == s
+        assert (tracks.start[m] + tracks.length[m] <= tracks.frames[s]).all()
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.tuples(st.floats(0, 0.999), st.floats(0, 0.999)), min_size=1, max_size=60),
+       st.sampled_from([8, 32, 64]), st.integers(1, 3))
+def test_to_cells_keeps_nodes_in_map_and_under_speed(points, grid, speed) -> None:
+    cells = to_cells(np.array(points, np.float32), grid, speed)
+    assert cells.min() >= 0 and cells.max() < grid
+    assert len(cells) < 2 or np.abs(np.diff(cells, axis=0)).max() <= speed
+
+
+# -- episodes ----------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def paris() -> ReplayMobility:
+    return ReplayMobility.paris()
+
+
+@pytest.mark.parametrize("n_nodes,n_steps,grid", [(49, 20, 32), (49, 500, 32), (5, 30, 16),
+                                                   (200, 40, 64)])
+@pytest.mark.parametrize("split", ["train", "test"])
+def test_shipped_episodes_honour_the_interface(paris, n_nodes, n_steps, grid, split) -> None:
+    for seed in range(5):
+        ep = paris.episode(np.random.default_rng(seed), n_nodes, n_steps, grid, split)
+        check_episode(ep, n_nodes, n_steps, grid, paris.max_speed)
+        assert ep.positions.dtype == np.int16 and not ep.handover[0].any()
+        assert set(np.unique(ep.patterns)) <= set(range(len(PATTERNS)))
+    if n_steps == 500:
+        assert ep.handover.sum() > n_nodes  # long episodes hand slots over
+
+
+def test_episodes_are_a_function_of_the_generator(paris) -> None:
+    a = paris.episode(np.random.default_rng(7), 49, 24, 32, "train")
+    b = ReplayMobility.paris().episode(np.random.default_rng(7), 49, 24, 32, "train")
+    c = paris.episode(np.random.default_rng(8), 49, 24, 32, "train")
+    np.testing.assert_array_equal(a.positions, b.positions)
+    np.testing.assert_array_equal(a.handover, b.handover)
+    assert not np.array_equal(a.positions, c.positions)
+
+
+def test_split_episodes_replay_only_their_split() -> None:
+    # Train tracks in the north half, test tracks in the south half.
+    n = 20
+    uv = np.concatenate([np.stack([np.full(n, 0.1 + 0.3 * (k % 2) + 0.5 * (k >= 4)),
+                                   np.linspace(0, 0.99, n)], axis=1) for k in range(8)])
+    tracks = ReplayTracks(
+        uv=uv.astype(np.float32), start=np.array([0, 10, 20, 30] * 2, np.int32),
+        length=np.full(8, n, np.int32), split=np.array([0] * 4 + [1] * 4, np.int8),
+        pattern=np.zeros(8, np.int8), flight=np.arange(8, dtype=np.int32),
+        epoch=np.zeros(8), frames=np.array([50, 50], np.int32),
+        airports=np.zeros((0, 2), np.float32), config=CFG)
+    mob = ReplayMobility(tracks)
+    for seed in range(20):
+        train = mob.episode(np.random.default_rng(seed), 10, 60, 32, "train")
+        test = mob.episode(np.random.default_rng(seed), 10, 60, 32, "test")
+        assert train.positions[..., 0].max() < 16 <= test.positions[..., 0].min()
+
+
+def test_resolve_mobility_accepts_names_paths_and_objects(tmp_path: Path, paris) -> None:
+    assert isinstance(resolve_mobility("paris"), ReplayMobility)
+    assert resolve_mobility(paris) is paris
+    paris.tracks.save(tmp_path / "t.npz")
+    again = resolve_mobility(tmp_path / "t.npz")
+    np.testing.assert_array_equal(again.tracks.uv, paris.tracks.uv)
+    flights = [line(1633608400.0, 400, (0.0, -26.0), (0.0, 26.0))]
+    rows = []
+    rep = reports_of(flights)
+    for i in range(len(rep)):
+        rows.append({"icao24": "abcdef", "timestamp": rep.timestamp[i],
+                     "latitude": rep.latitude[i], "longitude": rep.longitude[i],
+                     "altitude": 20000.0})
+    (tmp_path / "r.json").write_text(json.dumps(rows))
+    assert resolve_mobility(str(tmp_path / "r.json")).tracks.length.size == 1
+    with pytest.raises(ValueError, match="unknown mobility"):
+        resolve_mobility("nowhere")
+
+
+def test_fast_tracks_lag_instead_of_jumping() -> None:
+    assert 700 * KT_TO_KMS * CFG.step_s < 2 * CFG.side_km / 32  # glitch limit < 2 cells/step
+    uv = np.stack([np.zeros(10), np.linspace(0, 0.9, 10)], axis=1)  # 2.9 cells per step
+    cells = to_cells(uv, 32, 1)
+    assert np.abs(np.diff(cells, axis=0)).max() == 1 and cells[-1, 1] == 9
+
+
+def test_default_env_replays_paris_deterministically() -> None:
+    import uanet_swarm
+    from uanet_swarm.config import EnvConfig
+
+    if EnvConfig().mobility != "paris":
+        pytest.skip("the env's default mobility is not the Paris replay yet")
+    env = uanet_swarm.parallel_env()
+    assert isinstance(env.mobility, ReplayMobility)
+    obs_a, _ = env.reset(seed=11)
+    obs_b, _ = uanet_swarm.parallel_env().reset(seed=11)
+    obs_c, _ = env.reset(seed=12)
+    for agent, obs in obs_a.items():
+        for key, value in obs.items():
+            np.testing.assert_array_equal(value, obs_b[agent][key])
+    assert any(not np.array_equal(v, obs_c[a][k]) for a, o in obs_a.items() for k, v in o.items())
+    ep = env.episode.mobility
+    check_episode(ep, 49, env.config.max_steps, 32, 1)

@@ -1,0 +1,127 @@
+"""``uanet-swarm data build`` and ``uanet-swarm data stats``: the shipped ADS-B replay."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+RAW_PARIS = Path("../shared/data/adsb/paris_2021-10-07.json.gz")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    data = subparsers.add_parser("data", help="build or describe the replayed flight tracks")
+    sub = data.add_subparsers(dest="data_command", required=True, metavar="ACTION")
+    build = sub.add_parser("build", help="process ADS-B reports into a replay dataset (.npz)")
+    build.add_argument("--from", dest="source", type=Path, required=True,
+                       help="ADS-B reports: JSON list (.json/.json.gz), CSV or Parquet")
+    build.add_argument("--out", type=Path, default=None,
+                       help="output .npz (default: the shipped uanet_swarm/data/paris_tracks.npz)")
+    build.set_defaults(func=_build)
+    stats = sub.add_parser("stats", help="tracks per pattern, episodes per split, import cost")
+    stats.add_argument("--tracks", type=Path, default=None,
+                       help="a built .npz (default: the shipped Paris replay)")
+    stats.add_argument("--raw", type=Path, default=RAW_PARIS,
+                       help="ADS-B file to time the import of (skipped if it does not exist)")
+    stats.add_argument("--n-nodes", type=int, default=49, help="replayed nodes per episode")
+    stats.add_argument("--n-steps", type=int, default=20, help="steps per episode")
+    stats.add_argument("--solvable", type=int, default=0, metavar="N",
+                       help="also measure, over N env episodes per split at the env defaults, "
+                            "the share in which a cell the agent can reach in time gives "
+                            "FNC >= threshold")
+    stats.set_defaults(func=_stats)
+
+
+def _build(args: argparse.Namespace) -> int:
+    from uanet_swarm.mobility.adsb import load_reports
+    from uanet_swarm.mobility.replay import SHIPPED, build_tracks
+
+    reports = load_reports(args.source)
+    tracks = build_tracks(reports)
+    out = args.out or SHIPPED
+    tracks.save(out)
+    print(f"{len(reports)} reports of {len(reports.icao24_names)} aircraft "
+          f"({reports.dropped} dropped) -> {tracks.length.size} tracks, {tracks.uv.shape[0]} "
+          f"points: {out} ({out.stat().st_size / 1e3:.0f} kB)")
+    return 0
+
+
+def _stats(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from uanet_swarm.mobility.base import PATTERNS
+    from uanet_swarm.mobility.replay import SHIPPED, ReplayMobility, ReplayTracks
+    from uanet_swarm.mobility.replay import SPLIT_NAMES as splits
+
+    tracks = ReplayTracks.load(args.tracks or SHIPPED)
+    mob = ReplayMobility(tracks)
+    cfg = tracks.config
+    print(f"region: {cfg.side_km:g} km square around ({cfg.centre_lat}, {cfg.centre_lon}), "
+          f"step {cfg.step_s:g} s, blocks of {cfg.block_s:g} s, every {cfg.test_every}th test")
+    flights = tracks.flight_patterns()
+    print("tracks per pattern: " + ", ".join(
+        f"{name} {int((flights == i).sum())}" for i, name in enumerate(PATTERNS))
+        + f" (total {flights.size})")
+    for s, name in enumerate(splits):
+        real = np.minimum(tracks.flying(name), args.n_nodes)
+        print(f"{name}: {int(tracks.frames[s])} frames ({tracks.frames[s] * cfg.step_s / 60:.0f} "
+              f"min), {int((tracks.split == s).sum())} track pieces, "
+              f"{mob.windows(name, args.n_steps)} disjoint episodes of {args.n_steps} steps; "
+              f"nodes per episode {args.n_nodes}, of them at their real time: "
+              f"mean {real.mean():.1f}, min {real.min()}, max {real.max()}")
+    for name in splits if args.solvable > 0 else ():
+        share = _solvable_share(mob, name, args.solvable)
+        print(f"{name}: solvable by a single relay at the env defaults: {100 * share:.1f} % "
+              f"of {args.solvable} episodes")
+    if args.raw.exists():
+        seconds, peak = _import_cost(args.raw)
+        print(f"import {args.raw.name}: {seconds:.2f} s, peak {peak / 2**20:.0f} MiB "
+              "(Python allocations, tracemalloc)")
+    else:
+        print(f"import: {args.raw} not found, not timed")
+    return 0
+
+
+def _solvable_share(mob, split: str, n: int) -> float:
+    """Share of env episodes where some cell reachable by step t has FNC >= threshold.
+
+    Time-aware: at step t the agent can be on any obstacle-free cell within t king moves
+    of its start (a path around obstacles); the swarm is where it is at step t.
+    """
+    import numpy as np
+    from scipy.ndimage import binary_dilation
+
+    from uanet_swarm.config import EnvConfig
+    from uanet_swarm.connectivity import fnc_field
+    from uanet_swarm.scenario import generate_episode
+
+    cfg = EnvConfig(mobility=mob, split=split)
+    hits = 0
+    for seed in range(n):
+        ep = generate_episode(cfg, seed, mob)
+        field = fnc_field(ep.mobility.positions[1:], cfg.link_model, cfg.grid_size)
+        reach = np.zeros((cfg.grid_size, cfg.grid_size), bool)
+        reach[tuple(ep.agent_start[0])] = True
+        for t in range(cfg.max_steps):
+            reach = binary_dilation(reach, np.ones((3, 3), bool)) & ~ep.obstacles
+            if (field[t][reach] >= cfg.threshold - 1e-9).any():
+                hits += 1
+                break
+    return hits / n
+
+
+def _import_cost(path: Path) -> tuple[float, int]:
+    import time
+    import tracemalloc
+
+    from uanet_swarm.mobility.adsb import load_reports
+
+    t0 = time.perf_counter()
+    load_reports(path)
+    seconds = time.perf_counter() - t0
+    tracemalloc.start()
+    try:
+        load_reports(path)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    return seconds, peak

@@ -1,0 +1,419 @@
+"""Replay of real flight tracks as the swarm's motion (paper, Section 4).
+
+Processing, from position reports (``adsb.Reports``) to a ``ReplayTracks`` dataset:
+
+1. drop on-ground reports (a landed aircraft leaves the swarm) and altitude glitches;
+2. project latitude/longitude onto a local plane around the region's centre;
+3. per aircraft, drop position spikes (implied speed over ``max_speed_kt`` both into and
+   out of a report) and split the track at gaps longer than ``gap_s``;
+4. resample every flight at the env's step interval ``step_s`` on one shared time grid;
+5. keep the parts inside the square region (``side_km`` around the centre), each one a
+   *track*, labelled with one of the paper's four patterns (Fig. 4, ``label_track``);
+6. cut the time line into blocks of ``block_s``; every ``test_every``-th block is test
+   time, the others training time, and the first ``guard_s`` of every run of same-split
+   blocks is dropped, so no test frame is within ``guard_s`` of a training frame.
+
+``ReplayMobility`` turns a dataset into episodes on any grid: coordinates in the region
+scale onto the ``grid_size`` x ``grid_size`` map, and a node that would move more than
+``max_speed`` cells in a step lags behind its track until it catches up. An episode starts
+at a random frame of its split's time line: the slots replay the tracks flying at that
+frame; when there are fewer than ``n_nodes`` (there usually are: the data has 7-25
+aircraft at a time in the region), the other slots replay tracks of the same split
+time-shifted, from a random point of their flight (the paper "rescaled the number of
+nodes"). When a slot's flight leaves the region or lands, the slot is handed over to a
+real flight of that moment not yet replayed, or else to another track from its start.
+"""
+
+from __future__ import annotations
+
+import heapq
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from uanet_swarm.mobility.adsb import Reports
+from uanet_swarm.mobility.base import PATTERNS, MobilityEpisode, Split
+
+EARTH_RADIUS_KM = 6371.0
+KT_TO_KMS = 1.852 / 3600.0
+SPLIT_NAMES = ("train", "test")
+#: Airports drawn on the map (name, latitude, longitude).
+AIRPORTS = (("LFPG", 49.0097, 2.5479), ("LFPO", 48.7233, 2.3794), ("LFPB", 48.9694, 2.4414))
+SHIPPED = Path(__file__).resolve().parent.parent / "data" / "paris_tracks.npz"
+
+
+@dataclass(frozen=True)
+class ReplayConfig:
+    """How position reports become replayed tracks."""
+
+    centre_lat: float = 49.0097
+    """Region centre latitude (deg): Paris-Charles de Gaulle (LFPG), as in the paper."""
+    centre_lon: float = 2.5479
+    """Region centre longitude (deg)."""
+    side_km: float = 50.0
+    """Side of the square region mapped onto the grid (km; 32 cells of 1.56 km)."""
+    step_s: float = 6.0
+    """Seconds of real time per env step (the fastest 1 % of moves: 0.8-1 cell per step)."""
+    gap_s: float = 60.0
+    """A track is split where reports are further apart than this (s)."""
+    max_speed_kt: float = 700.0
+    """Reports implying a faster jump both in and out are glitches and dropped (kt)."""
+    max_altitude_ft: float = 60000.0
+    """Altitudes above this are glitches (set to unknown)."""
+    low_ft: float = 2500.0
+    """A track end below this altitude is at an airport (landing or take-off)."""
+    edge_frac: float = 0.06
+    """A track end within this fraction of the side from the border enters/leaves there."""
+    min_steps: int = 6
+    """Tracks shorter than this many steps are dropped."""
+    block_s: float = 300.0
+    """Length of the time blocks assigned to the train or test split (s)."""
+    test_every: int = 4
+    """Every ``test_every``-th block is test time (paper: 1615 test vs 4440 train)."""
+    guard_s: float = 60.0
+    """Dropped at the start of every run of same-split blocks (s)."""
+
+    def __post_init__(self) -> None:
+        for name in ("side_km", "step_s", "gap_s", "max_speed_kt", "block_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"invalid {name}={getattr(self, name)!r}: must be > 0")
+        if not -90 <= self.centre_lat <= 90 or not -180 <= self.centre_lon <= 180:
+            raise ValueError("region centre is not a latitude/longitude")
+        if self.test_every < 2 or self.min_steps < 2:
+            raise ValueError("test_every and min_steps must be >= 2")
+        if not 0 <= self.guard_s < self.block_s:
+            raise ValueError("guard_s must be in [0, block_s)")
+
+
+@dataclass(frozen=True)
+class ReplayTracks:
+    """Resampled tracks in region coordinates, ready to replay.
+
+    Attributes:
+        uv: float32 ``(n_points, 2)`` (row, col) position as a fraction of the region
+            side, row 0 at the north edge, in [0, 1).
+        start: int32 ``(n_tracks,)`` first frame of each track on its split's time line.
+        length: int32 ``(n_tracks,)`` frames of each track; track k's points are
+            ``uv[offset[k]:offset[k] + length[k]]``.
+        split: int8 ``(n_tracks,)`` 0 train, 1 test.
+        pattern: int8 ``(n_tracks,)`` index into ``PATTERNS``.
+        flight: int32 ``(n_tracks,)`` the region pass (before block cutting) it belongs to.
+        epoch: float64 ``(n_tracks,)`` real time (s since the epoch) of each first frame.
+        frames: int32 ``(2,)`` frames on the train and test time lines.
+        airports: float32 ``(n_airports, 2)`` airport (row, col) fractions in the region.
+        config: the ``ReplayConfig`` that built it.
+    """
+
+    uv: np.ndarray
+    start: np.ndarray
+    length: np.ndarray
+    split: np.ndarray
+    pattern: np.ndarray
+    flight: np.ndarray
+    epoch: np.ndarray
+    frames: np.ndarray
+    airports: np.ndarray
+    config: ReplayConfig
+
+    @property
+    def offset(self) -> np.ndarray:
+        return np.r_[0, np.cumsum(self.length)[:-1]].astype(np.int64)
+
+    def flight_patterns(self) -> np.ndarray:
+        """Pattern of every region pass (one per flight, before block cutting)."""
+        _, first = np.unique(self.flight, return_index=True)
+        return self.pattern[first]
+
+    def flying(self, split: Split) -> np.ndarray:
+        """Tracks flying at each frame of the split's time line (real concurrency)."""
+        m = self.split == SPLIT_NAMES.index(split)
+        frames = np.arange(self.frames[SPLIT_NAMES.index(split)])[:, None]
+        start = self.start[m][None]
+        return ((start <= frames) & (frames < start + self.length[m][None])).sum(axis=1)
+
+    def save(self, path: str | Path) -> None:
+        np.savez_compressed(
+            path, uv=self.uv, start=self.start, length=self.length, split=self.split,
+            pattern=self.pattern, flight=self.flight, epoch=self.epoch, frames=self.frames,
+            airports=self.airports, config=np.array(json.dumps(asdict(self.config))))
+
+    @classmethod
+    def load(cls, path: str | Path) -> ReplayTracks:
+        with np.load(path, allow_pickle=False) as z:
+            config = ReplayConfig(**json.loads(str(z["config"])))
+            return cls(uv=z["uv"], start=z["start"], length=z["length"], split=z["split"],
+                       pattern=z["pattern"], flight=z["flight"], epoch=z["epoch"],
+                       frames=z["frames"],
+                       airports=z["airports"], config=config)
+
+
+# -- processing --------------------------------------------------------------------------------
+
+def project(lat: np.ndarray, lon: np.ndarray, lat0: float, lon0: float) -> np.ndarray:
+    """Equirectangular projection to km east/north of (lat0, lon0); exact enough at 100 km."""
+    x = EARTH_RADIUS_KM * np.radians(lon - lon0) * np.cos(np.radians(lat0))
+    y = EARTH_RADIUS_KM * np.radians(lat - lat0)
+    return np.stack([x, y], axis=-1)
+
+
+def drop_glitches(t: np.ndarray, xy: np.ndarray, max_kms: float) -> np.ndarray:
+    """Mask of the reports to keep: drops spikes, reports too fast both in and out."""
+    keep = np.ones(t.size, bool)
+    for _ in range(3):  # a spike of two reports needs two passes
+        idx = np.flatnonzero(keep)
+        if idx.size < 3:
+            break
+        d = np.hypot(*np.diff(xy[idx], axis=0).T)
+        v = d / np.maximum(np.diff(t[idx]), 1e-3)
+        fast = v > max_kms
+        spike = np.r_[fast[0] & ~fast[1], fast[:-1] & fast[1:], fast[-1] & ~fast[-2]]
+        if not spike.any():
+            break
+        keep[idx[spike]] = False
+    return keep
+
+
+def label_track(xy_frac: np.ndarray, altitude: np.ndarray, cfg: ReplayConfig) -> int:
+    """One of the paper's four patterns (Fig. 4) for a track in the region.
+
+    ``xy_frac`` are (row, col) region fractions, ``altitude`` feet (NaN unknown). A track
+    that ends low inside the region lands; one that starts low inside it and climbs takes
+    off; one that enters and leaves at the border on a near-straight path goes straight
+    through; any other flies in without landing (holds, turns back, or ends in the air).
+    """
+    def near_edge(p: np.ndarray) -> bool:
+        return bool(min(p.min(), 1.0 - p.max()) < cfg.edge_frac)
+
+    alt = altitude[np.isfinite(altitude)]
+    start_alt = alt[0] if alt.size else np.nan
+    end_alt = alt[-1] if alt.size else np.nan
+    enters, leaves = near_edge(xy_frac[0]), near_edge(xy_frac[-1])
+    if not leaves and end_alt < cfg.low_ft and not end_alt > start_alt:
+        return PATTERNS.index("land")
+    if not enters and start_alt < cfg.low_ft and end_alt > start_alt:
+        return PATTERNS.index("take_off")
+    path = np.hypot(*np.diff(xy_frac, axis=0).T).sum()
+    chord = np.hypot(*(xy_frac[-1] - xy_frac[0]))
+    if enters and leaves and chord >= 0.85 * path:
+        return PATTERNS.index("straight")
+    return PATTERNS.index("fly_in")
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """(start, stop) of the runs of True in a 1-D mask."""
+    d = np.diff(np.r_[0, mask.astype(np.int8), 0])
+    return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1), strict=True))
+
+
+def build_tracks(reports: Reports, cfg: ReplayConfig | None = None) -> ReplayTracks:
+    """Process position reports into replayable tracks (steps 1-6 of the module doc)."""
+    cfg = cfg or ReplayConfig()
+    if len(reports) == 0:
+        raise ValueError("no position reports to build tracks from")
+    airborne = reports.onground != 1
+    t_all = reports.timestamp[airborne]
+    alt_all = np.where(reports.altitude[airborne] > cfg.max_altitude_ft, np.nan,
+                       reports.altitude[airborne])
+    xy_all = project(reports.latitude[airborne], reports.longitude[airborne],
+                     cfg.centre_lat, cfg.centre_lon)
+    ac = reports.aircraft[airborne]
+    t0 = np.floor(reports.timestamp.min() / cfg.step_s) * cfg.step_s
+    n_frames = int(np.floor((reports.timestamp.max() - t0) / cfg.step_s)) + 1
+    half = cfg.side_km / 2
+
+    # Block of every frame, its split, and the frame's place on its split's time line.
+    frame_t = t0 + cfg.step_s * np.arange(n_frames)
+    block = ((frame_t - t0) // cfg.block_s).astype(np.int64)
+    frame_split = (block % cfg.test_every == cfg.test_every - 1).astype(np.int8)
+    run_start = np.r_[True, frame_split[1:] != frame_split[:-1]]
+    run_t0 = frame_t[np.maximum.accumulate(np.where(run_start, np.arange(n_frames), 0))]
+    usable = frame_t - run_t0 >= cfg.guard_s
+    timeline = np.full(n_frames, -1, np.int64)
+    frames = np.zeros(2, np.int32)
+    for s in (0, 1):
+        m = usable & (frame_split == s)
+        timeline[m] = np.arange(m.sum())
+        frames[s] = m.sum()
+
+    uv_parts, start, length, split, pattern, flight, epoch = [], [], [], [], [], [], []
+    n_flight = 0
+    bounds = np.flatnonzero(np.r_[True, ac[1:] != ac[:-1], True])
+    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+        t, xy, alt = t_all[a:b], xy_all[a:b], alt_all[a:b]
+        keep = drop_glitches(t, xy, cfg.max_speed_kt * KT_TO_KMS)
+        t, xy, alt = t[keep], xy[keep], alt[keep]
+        cuts = np.flatnonzero(np.diff(t) > cfg.gap_s) + 1
+        for lo, hi in zip(np.r_[0, cuts], np.r_[cuts, t.size], strict=True):
+            if hi - lo < 2:
+                continue
+            k = np.arange(np.ceil((t[lo] - t0) / cfg.step_s), np.floor((t[hi - 1] - t0)
+                                                                       / cfg.step_s) + 1)
+            k = k.astype(np.int64)
+            if k.size < cfg.min_steps:
+                continue
+            tk = t0 + cfg.step_s * k
+            x = np.interp(tk, t[lo:hi], xy[lo:hi, 0])
+            y = np.interp(tk, t[lo:hi], xy[lo:hi, 1])
+            ok = np.isfinite(alt[lo:hi])
+            z = np.interp(tk, t[lo:hi][ok], alt[lo:hi][ok]) if ok.sum() >= 1 else \
+                np.full(k.size, np.nan)
+            rc = np.stack([(half - y) / cfg.side_km, (x + half) / cfg.side_km], axis=1)
+            inside = (rc >= 0).all(axis=1) & (rc < 1).all(axis=1)
+            for r0, r1 in _runs(inside):
+                if r1 - r0 < cfg.min_steps:
+                    continue
+                label = label_track(rc[r0:r1], z[r0:r1], cfg)
+                # Cut the pass where the split changes or the guard drops frames.
+                tl = timeline[k[r0:r1]]
+                sp = frame_split[k[r0:r1]]
+                piece = np.r_[True, (sp[1:] != sp[:-1]) | (np.diff(tl) != 1)]
+                ids = np.cumsum(piece)
+                for pid in np.unique(ids[tl >= 0]):
+                    m = (ids == pid) & (tl >= 0)
+                    if m.sum() < cfg.min_steps:
+                        continue
+                    uv_parts.append(rc[r0:r1][m].astype(np.float32))
+                    start.append(int(tl[m][0]))
+                    length.append(int(m.sum()))
+                    split.append(int(sp[m][0]))
+                    pattern.append(label)
+                    flight.append(n_flight)
+                    epoch.append(float(tk[r0:r1][m][0]))
+                n_flight += 1
+    if not uv_parts:
+        raise ValueError("no flight stays in the region long enough to make a track")
+    airports = []
+    for _, lat, lon in AIRPORTS:
+        x, y = project(np.array(lat), np.array(lon), cfg.centre_lat, cfg.centre_lon)
+        rc = ((half - y) / cfg.side_km, (x + half) / cfg.side_km)
+        if 0 <= rc[0] < 1 and 0 <= rc[1] < 1:
+            airports.append(rc)
+    return ReplayTracks(
+        uv=np.concatenate(uv_parts), start=np.array(start, np.int32),
+        length=np.array(length, np.int32), split=np.array(split, np.int8),
+        pattern=np.array(pattern, np.int8), flight=np.array(flight, np.int32),
+        epoch=np.array(epoch, np.float64),
+        frames=frames, airports=np.array(airports, np.float32).reshape(-1, 2), config=cfg)
+
+
+# -- replay ------------------------------------------------------------------------------------
+
+def to_cells(uv: np.ndarray, grid_size: int, max_speed: int) -> np.ndarray:
+    """Cells of a track on the grid, lagging where it would move over ``max_speed``."""
+    cells = np.clip(np.floor(uv * grid_size), 0, grid_size - 1).astype(np.int64)
+    if cells.shape[0] < 2 or np.abs(np.diff(cells, axis=0)).max() <= max_speed:
+        return cells
+    out = cells.copy()
+    for k in range(1, len(out)):
+        out[k] = out[k - 1] + np.clip(cells[k] - out[k - 1], -max_speed, max_speed)
+    return out
+
+
+@dataclass(frozen=True)
+class _Pool:
+    start: np.ndarray
+    end: np.ndarray
+    length: np.ndarray
+    pattern: np.ndarray
+    cells: list[np.ndarray]
+    frames: int
+
+
+@dataclass(frozen=True, eq=False)
+class ReplayMobility:
+    """Episodes replayed from real tracks (the ``Mobility`` interface).
+
+    Attributes:
+        tracks: the processed dataset (``ReplayTracks``).
+        max_speed: most cells a node moves per step.
+    """
+
+    tracks: ReplayTracks
+    max_speed: int = 1
+    _pools: dict = field(default_factory=dict, repr=False, compare=False)
+
+    @classmethod
+    def paris(cls) -> ReplayMobility:
+        """The shipped Paris replay (``uanet_swarm/data/paris_tracks.npz``)."""
+        return cls(ReplayTracks.load(SHIPPED))
+
+    @classmethod
+    def from_file(cls, path: str | Path, config: ReplayConfig | None = None) -> ReplayMobility:
+        """A built dataset (``.npz``) or a file of ADS-B reports, processed with ``config``."""
+        path = Path(path)
+        if path.suffix.lower() == ".npz":
+            return cls(ReplayTracks.load(path))
+        from uanet_swarm.mobility.adsb import load_reports
+        return cls(build_tracks(load_reports(path), config))
+
+    def _pool(self, split: Split, grid_size: int) -> _Pool:
+        key = (split, grid_size)
+        if key not in self._pools:
+            tr = self.tracks
+            s = SPLIT_NAMES.index(split)
+            idx = np.flatnonzero(tr.split == s)
+            if idx.size == 0:
+                raise ValueError(f"the replay has no {split} tracks")
+            off = tr.offset
+            cells = [to_cells(tr.uv[off[k]:off[k] + tr.length[k]], grid_size, self.max_speed)
+                     for k in idx]
+            self._pools[key] = _Pool(
+                start=tr.start[idx].astype(np.int64),
+                end=(tr.start[idx] + tr.length[idx]).astype(np.int64),
+                length=tr.length[idx].astype(np.int64), pattern=tr.pattern[idx],
+                cells=cells, frames=int(tr.frames[s]))
+        return self._pools[key]
+
+    def episode(self, rng: np.random.Generator, n_nodes: int, n_steps: int, grid_size: int,
+                split: Split) -> MobilityEpisode:
+        pool = self._pool(split, grid_size)
+        n_tracks = pool.length.size
+        steps = n_steps + 1
+        positions = np.empty((steps, n_nodes, 2), np.int16)
+        handover = np.zeros((steps, n_nodes), bool)
+        patterns = np.empty(n_nodes, np.int8)
+        in_use = np.zeros(n_tracks, bool)
+        current = np.zeros(n_nodes, np.int64)
+        events: list[tuple[int, int]] = []
+        tau = int(rng.integers(pool.frames))
+
+        def assign(slot: int, t: int, k: int, offset: int) -> None:
+            take = min(int(pool.length[k]) - offset, steps - t)
+            positions[t:t + take, slot] = pool.cells[k][offset:offset + take]
+            in_use[k] = True
+            current[slot] = k
+            if t + take < steps:
+                heapq.heappush(events, (t + take, slot))
+
+        def flying(frame: int) -> np.ndarray:
+            return np.flatnonzero((pool.start <= frame) & (frame < pool.end) & ~in_use)
+
+        by_length = pool.length / pool.length.sum()
+        real = flying(tau)
+        if real.size > n_nodes:
+            real = np.sort(rng.choice(real, n_nodes, replace=False))
+        for slot, k in enumerate(real):
+            assign(slot, 0, int(k), tau - int(pool.start[k]))
+        for slot in range(real.size, n_nodes):
+            k = int(rng.choice(n_tracks, p=by_length))  # uniform over all frames of all tracks
+            assign(slot, 0, k, int(rng.integers(pool.length[k])))
+        patterns[:] = pool.pattern[current]
+        while events:
+            t, slot = heapq.heappop(events)
+            in_use[current[slot]] = False
+            frame = (tau + t) % pool.frames
+            real = flying(frame)
+            if real.size:
+                k = int(real[rng.integers(real.size)])
+                assign(slot, t, k, frame - int(pool.start[k]))
+            else:
+                assign(slot, t, int(rng.integers(n_tracks)), 0)
+            handover[t, slot] = True
+        airports = np.clip(np.floor(self.tracks.airports * grid_size), 0, grid_size - 1)
+        return MobilityEpisode(positions, patterns, airports.astype(np.int16), handover)
+
+    def windows(self, split: Split, n_steps: int) -> int:
+        """Non-overlapping windows of ``n_steps`` steps on the split's time line."""
+        return int(self.tracks.frames[SPLIT_NAMES.index(split)]) // (n_steps + 1)
