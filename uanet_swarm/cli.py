@@ -1,7 +1,8 @@
 """The ``uanet-swarm`` command line.
 
 Each subcommand lives in its own module under ``uanet_swarm/commands/`` and exposes
-``register(subparsers)``; modules named ``plot_*`` register under ``uanet-swarm plot``.
+``register(subparsers)``; modules named ``plot_*`` register under ``uanet-swarm plot``;
+modules named ``_*`` are shared helpers.
 A subcommand's ``register`` sets ``func`` on its parser; ``func(args)`` returns an exit code.
 """
 
@@ -24,6 +25,8 @@ def build_parser() -> argparse.ArgumentParser:
     plot = sub.add_parser("plot", help="write the paper's figures and other pictures as PNG")
     plot_sub = plot.add_subparsers(dest="plot", required=True, metavar="FIGURE")
     for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
+        if info.name.startswith("_"):
+            continue  # shared helpers, not commands
         module = importlib.import_module(f"{commands.__name__}.{info.name}")
         module.register(plot_sub if info.name.startswith("plot_") else sub)
     return parser

@@ -1,4 +1,4 @@
-"""Constants of the grid world: the nine actions of the paper's ``poss`` set, and colours."""
+"""Constants of the grid world: the nine actions of the paper's ``poss`` set, and outcomes."""
 
 from __future__ import annotations
 

@@ -54,6 +54,8 @@ def generate_episode(config: EnvConfig, seed: int, mobility: Mobility | None = N
         used = np.zeros((g, g), bool)
         cells = mob.positions.reshape(-1, 2)
         used[cells[:, 0], cells[:, 1]] = True
+        if len(mob.airports):
+            used[mob.airports[:, 0], mob.airports[:, 1]] = True  # runways stay clear
         free = np.flatnonzero(~used)
         n_obst = int(round(config.obstacle_density * free.size))
         obstacles = np.zeros(g * g, bool)

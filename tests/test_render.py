@@ -1,0 +1,170 @@
+"""Rendering and video: PettingZoo's render_test, pixel colours, headless use, MP4/GIF, CLI."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+from pettingzoo.test import render_test
+
+import uanet_swarm
+from policies.base import FunctionPolicy, Policy
+from uanet_swarm import render
+from uanet_swarm.cli import main
+from uanet_swarm.commands._common import parse_env_overrides
+from uanet_swarm.commands.demo import best_available_policy
+from uanet_swarm.video import record_episode
+
+NORTH = 1
+
+
+def stay_policy(observations):
+    """Every live agent stays: a policy that needs no baseline module."""
+    return {agent: 0 for agent in observations}
+
+
+STAY = f"{__name__}:stay_policy"  # as a --policy spec
+
+
+def cell_pixels(renderer: render.Renderer, frame: np.ndarray, cell) -> np.ndarray:
+    rect = renderer.cell_rect(cell)
+    return frame[rect.top:rect.bottom, rect.left:rect.right].reshape(-1, 3)
+
+
+def share(pixels: np.ndarray, colour) -> float:
+    return float(np.all(pixels == colour, axis=1).mean())
+
+
+def test_pettingzoo_render_test(monkeypatch):
+    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")  # "human" mode without a screen ...
+    monkeypatch.setattr(render, "_set_dummy_driver", False)  # ... chosen here, so it stays
+    render_test(uanet_swarm.env)
+
+
+def test_frame_shows_nodes_and_obstacles_where_the_state_has_them():
+    env = uanet_swarm.parallel_env(split="test", render_mode="rgb_array")
+    env.reset(seed=3)
+    env.step({"uav_0": 0})
+    frame = env.render()
+    r = env._renderer
+    g = env.config.grid_size
+    assert frame.dtype == np.uint8 and frame.shape == (r.height, r.width, 3)
+    assert 512 <= r.width <= 640 and r.width % 2 == 0 and r.height % 2 == 0
+
+    world = env.world
+    node_cells = {tuple(map(int, p)) for p in world.node_positions()[0]}
+    blue_centres = {(row, col) for row in range(g) for col in range(g)
+                    if tuple(frame[r.centre((row, col))[::-1]]) == render.NODE}
+    assert blue_centres == node_cells
+
+    black = np.array([[share(cell_pixels(r, frame, (row, col)), render.OBSTACLE) >= 0.5
+                       for col in range(g)] for row in range(g)])
+    np.testing.assert_array_equal(black, world.obstacles[0])
+    assert world.obstacles[0].any()
+
+    start = r.cell_rect(world.agent_path[0, 0, 0], -2)  # the start square is one size up
+    around_start = frame[start.top:start.bottom, start.left:start.right].reshape(-1, 3)
+    assert np.all(around_start == render.START, axis=1).sum() >= 40
+    target = render.agent_target(world, 0, 0)
+    assert share(cell_pixels(r, frame, target), render.TARGET) > 0.1
+    env.close()
+
+
+def test_target_is_the_nearest_best_relay_cell():
+    env = uanet_swarm.parallel_env(split="test")
+    env.reset(seed=5)
+    world = env.world
+    target = render.agent_target(world, 0, 0)
+    field = world.relay_field(0)[0]
+    best = field[~world.obstacles[0]].max()
+    assert field[tuple(target)] == pytest.approx(best)
+    here = world.agent_pos[0, 0]
+    ties = np.argwhere((field >= best - 1e-9) & ~world.obstacles[0])
+    assert np.abs(target - here).max() == np.abs(ties - here).max(axis=1).min()
+
+
+def test_crashed_agent_is_drawn_with_a_cross():
+    env = uanet_swarm.parallel_env(render_mode="rgb_array", max_steps=40, continuous=True)
+    env.reset(seed=0)
+    while env.agents:  # fly north until the edge of the map or an obstacle
+        env.step({"uav_0": NORTH})
+    assert not env.world.alive[0, 0]
+    frame = env.render()
+    x, y = env._renderer.centre(env.world.agent_pos[0, 0])
+    assert tuple(frame[y, x]) == render.CRASH_MARK
+
+
+def test_headless_with_no_sdl_settings():
+    code = ("import uanet_swarm\n"
+            "e = uanet_swarm.parallel_env(render_mode='rgb_array')\n"
+            "e.reset(seed=1)\n"
+            "f = e.render()\n"
+            "print(f.shape, f.dtype)\n")
+    env = {k: v for k, v in os.environ.items()
+           if not k.startswith("SDL_") and k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "(644, 576, 3) uint8" in out.stdout
+
+
+@pytest.mark.parametrize("suffix", [".mp4", ".gif"])
+def test_video_of_a_default_episode_decodes(tmp_path, suffix):
+    path = tmp_path / f"episode{suffix}"
+    summary = record_episode(None, FunctionPolicy(stay_policy), path, seed=2)
+    frames = iio.imread(path)
+    assert summary["frames"] == summary["steps"] + 1 == len(frames)
+    assert frames.shape[1:] == (644, 576, 3)
+    assert len(summary["fnc_per_step"]) == summary["steps"] + 1
+    assert summary["outcome"] in ("success", "timeout", "crash")
+
+
+def test_video_rejects_an_unknown_format(tmp_path):
+    with pytest.raises(ValueError, match="episode.avi"):
+        record_episode(None, FunctionPolicy(stay_policy), tmp_path / "episode.avi")
+
+
+def test_parse_env_overrides():
+    got = parse_env_overrides(["n_nodes=30", "comm_range=5.5", "continuous=True",
+                               "links=none", "split=test"])
+    assert got == {"n_nodes": 30, "comm_range": 5.5, "continuous": True, "links": None,
+                   "split": "test"}
+    assert isinstance(got["n_nodes"], int)
+    with pytest.raises(ValueError, match="'n_nodes'"):
+        parse_env_overrides(["n_nodes"])
+    with pytest.raises(ValueError, match="'=3'"):
+        parse_env_overrides(["=3"])
+
+
+def test_record_command(tmp_path, capsys):
+    out = tmp_path / "ep.gif"
+    rc = main(["record", "--policy", STAY, "--seed", "4", "--split", "test", "--out", str(out),
+               "--env", "n_nodes=30", "--env", "comm_range=5.5"])
+    printed = capsys.readouterr().out
+    assert rc == 0 and out.is_file()
+    assert "outcome:" in printed and "FNC per step:" in printed
+    assert main(["record", "--policy", STAY, "--out", str(out), "--env", "n_nodes"]) == 2
+    assert "'n_nodes'" in capsys.readouterr().err
+
+
+def test_demo_command_with_a_given_policy(tmp_path, capsys):
+    out = tmp_path / "demo.mp4"
+    assert main(["demo", "--out", str(out), "--policy", STAY, "--seed", "1"]) == 0
+    printed = capsys.readouterr().out
+    assert out.is_file() and "test split" in printed and "decision time:" in printed
+
+
+def test_demo_command_with_the_best_available_policy(tmp_path, capsys):
+    try:
+        policy = best_available_policy()
+    except ValueError as err:
+        pytest.skip(f"no built-in policy here yet: {err}")
+    assert isinstance(policy, Policy)
+    out = tmp_path / "demo.mp4"
+    assert main(["demo", "--out", str(out)]) == 0
+    assert f"policy:        {policy.name}" in capsys.readouterr().out
+    assert len(iio.imread(out)) >= 2

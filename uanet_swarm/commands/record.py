@@ -1,0 +1,52 @@
+"""``uanet-swarm record``: run a policy for one episode and write it as MP4 or GIF."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from uanet_swarm.commands._common import add_env_option, parse_env_overrides
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "record", help="run a policy for one episode and write a video (.mp4 or .gif)")
+    parser.add_argument("--policy", default="random",
+                        help="registry name (random, fnc-bfs, dvin, ...) or module:Class "
+                             "(default: random)")
+    parser.add_argument("--seed", type=int, default=0, help="episode seed (default: 0)")
+    parser.add_argument("--split", choices=("train", "test"), default=None,
+                        help="episode split (default: test, or --env split=...)")
+    parser.add_argument("--out", type=Path, default=Path("episode.mp4"),
+                        help="output file, .mp4 or .gif (default: episode.mp4)")
+    parser.add_argument("--fps", type=int, default=4, help="frames per second (default: 4)")
+    parser.add_argument("--hold", type=int, default=0,
+                        help="keep the last frame on screen N more frame times (default: 0)")
+    parser.add_argument("--no-field", action="store_true",
+                        help="leave out the FNC-field heat overlay")
+    add_env_option(parser)
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from uanet_swarm.video import record_episode
+
+    env_settings = parse_env_overrides(args.env)
+    env_settings["split"] = args.split or env_settings.get("split", "test")
+    summary = record_episode(env_settings, args.policy, args.out, seed=args.seed,
+                             fps=args.fps, hold_last=args.hold, show_field=not args.no_field)
+    print_summary(summary)
+    return 0
+
+
+def print_summary(summary: dict) -> None:
+    """The episode in a few lines: policy, outcome, steps, FNC, decision time, file."""
+    fnc = " ".join(f"{value:.3f}" for value in summary["fnc_per_step"])
+    print(f"policy:        {summary['policy']}")
+    print(f"episode:       seed {summary['seed']} ({summary['split']} split)")
+    print(f"outcome:       {summary['outcome']} after {summary['steps']} steps")
+    print(f"FNC:           {summary['initial_fnc']:.3f} -> {summary['fnc']:.3f}")
+    print(f"FNC per step:  {fnc}")
+    print(f"decision time: {summary['decision_time_s'] * 1e3:.1f} ms in all, "
+          f"{summary['decision_time_per_step_s'] * 1e3:.2f} ms per step")
+    print(f"video:         {summary['path']} ({summary['frames']} frames)")

@@ -1,0 +1,183 @@
+"""Run a policy for one episode and write it as a video (MP4) or an animated GIF.
+
+MP4 goes through imageio-ffmpeg's bundled ffmpeg (libx264, yuv420p, so any player opens
+it), streamed frame by frame; GIF through Pillow, written at the end. The file type
+follows the extension of ``path``. One frame is drawn after ``reset`` and one after every
+step, so an episode of ``s`` steps makes ``s + 1`` frames. ``hold_last`` keeps the last
+frame on screen longer: ``hold_last`` more copies of it in an MP4; in a GIF (where Pillow
+merges identical frames) the last frame is shown ``1 + hold_last`` frame times instead.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from dataclasses import fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from policies.base import Policy, checked_actions
+from uanet_swarm.config import EnvConfig
+from uanet_swarm.env import UanetParallelEnv
+from uanet_swarm.render import Renderer
+
+VIDEO_SUFFIXES = (".mp4", ".gif")
+
+
+def record_episode(
+    env_or_config: UanetParallelEnv | EnvConfig | dict[str, Any] | None,
+    policy: Policy | str,
+    path: str | Path,
+    seed: int = 0,
+    fps: int = 4,
+    hold_last: int = 0,
+    show_field: bool = True,
+) -> dict[str, Any]:
+    """Run ``policy`` for the episode of ``seed`` and write its frames to ``path``.
+
+    Args:
+        env_or_config: an env (used as it is, not closed), an :class:`EnvConfig`, a dict
+            of env keywords, or None for the defaults.
+        policy: a :class:`~policies.base.Policy` or a registry name / ``module:Class``.
+        path: output file, ``.mp4`` or ``.gif``; parent folders are created.
+        seed: the episode (``env.reset(seed=seed)``).
+        fps: frames per second of the video.
+        hold_last: extra copies of the last frame, so the outcome stays on screen.
+        show_field: draw the FNC-field heat overlay.
+
+    Returns:
+        ``{"policy", "seed", "split", "outcome", "steps", "initial_fnc", "fnc",
+        "fnc_per_step", "frames", "decision_time_s", "decision_time_per_step_s", "path"}``;
+        ``fnc_per_step[t]`` is the FNC after ``t`` steps, ``decision_time_s`` the total
+        time spent in ``policy.act``.
+    """
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in VIDEO_SUFFIXES:
+        raise ValueError(f"video path {str(path)!r} must end in one of {VIDEO_SUFFIXES}")
+    if isinstance(fps, bool) or not isinstance(fps, int) or fps < 1:
+        raise ValueError(f"fps must be a positive int, got {fps!r}")
+    if isinstance(hold_last, bool) or not isinstance(hold_last, int) or hold_last < 0:
+        raise ValueError(f"hold_last must be a non-negative int, got {hold_last!r}")
+    if isinstance(policy, str):
+        from policies.registry import make_policy
+
+        policy = make_policy(policy)
+    env, own_env = _as_env(env_or_config)
+    renderer = Renderer(env.config, fps=fps, show_field=show_field)
+    name = getattr(policy, "name", type(policy).__name__)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    writer = _GifWriter(path, fps) if suffix == ".gif" else _Mp4Writer(path, fps)
+    frames, frame, decision_time, fnc_per_step = 0, None, 0.0, []
+    try:
+        for elapsed in play_episode(env, policy, seed):
+            decision_time = elapsed
+            fnc_per_step.append(float(env.world.fnc[0]))
+            frame = renderer.draw(env.world, 0, env.episode, caption=f"policy {name}")
+            writer.append_data(frame)
+            frames += 1
+        frames += writer.hold(frame, hold_last)
+    finally:
+        writer.close()
+        renderer.close()
+        if own_env:
+            env.close()
+    world = env.world
+    steps = world.t
+    return {
+        "policy": name,
+        "seed": int(seed),
+        "split": env.config.split,
+        "outcome": str(world.outcome()[0]),
+        "steps": steps,
+        "initial_fnc": fnc_per_step[0],
+        "fnc": fnc_per_step[-1],
+        "fnc_per_step": fnc_per_step,
+        "frames": frames,
+        "decision_time_s": decision_time,
+        "decision_time_per_step_s": decision_time / max(steps, 1),
+        "path": str(path),
+    }
+
+
+def play_episode(env: UanetParallelEnv, policy: Policy, seed: int) -> Iterator[float]:
+    """Reset ``env`` to the episode of ``seed`` and run ``policy`` until it ends.
+
+    Yields after the reset and after every step (the state is ``env.world``): the time
+    spent in ``policy.act`` so far, in seconds. Actions go through ``checked_actions``.
+    """
+    observations, infos = env.reset(seed=seed)
+    policy.reset(env)
+    decision_time = 0.0
+    yield decision_time
+    while env.agents:
+        live = env.agents
+        started = time.perf_counter()
+        actions = checked_actions(policy, {a: observations[a] for a in live},
+                                  {a: infos[a] for a in live})
+        decision_time += time.perf_counter() - started
+        observations, _, _, _, infos = env.step(actions)
+        yield decision_time
+
+
+def _as_env(spec) -> tuple[UanetParallelEnv, bool]:
+    if isinstance(spec, UanetParallelEnv):
+        return spec, False
+    if spec is None:
+        kwargs = {}
+    elif isinstance(spec, EnvConfig):
+        kwargs = {f.name: getattr(spec, f.name) for f in fields(spec)}
+    elif isinstance(spec, dict):
+        kwargs = dict(spec)
+    else:
+        raise ValueError(f"expected an env, an EnvConfig or a dict of env settings, got "
+                         f"{type(spec).__name__}")
+    kwargs["render_mode"] = None  # frames come from our own off-screen Renderer
+    return UanetParallelEnv(**kwargs), True
+
+
+class _Mp4Writer:
+    def __init__(self, path: Path, fps: int):
+        import imageio.v2 as imageio
+
+        # Frames already have even sides: macro_block_size=1 keeps them as they are.
+        self._writer = imageio.get_writer(path, format="FFMPEG", mode="I", fps=fps,
+                                          codec="libx264", pixelformat="yuv420p",
+                                          macro_block_size=1, quality=7,
+                                          ffmpeg_log_level="error")
+
+    def append_data(self, frame: np.ndarray) -> None:
+        self._writer.append_data(frame)
+
+    def hold(self, frame: np.ndarray, extra: int) -> int:
+        for _ in range(extra):
+            self._writer.append_data(frame)
+        return extra
+
+    def close(self) -> None:
+        self._writer.close()
+
+
+class _GifWriter:
+    def __init__(self, path: Path, fps: int):
+        self.path, self.frame_ms = path, 1000.0 / fps
+        self.frames: list[np.ndarray] = []
+        self.last_ms = self.frame_ms
+
+    def append_data(self, frame: np.ndarray) -> None:
+        self.frames.append(frame)
+
+    def hold(self, frame: np.ndarray, extra: int) -> int:
+        self.last_ms = self.frame_ms * (1 + extra)
+        return 0
+
+    def close(self) -> None:
+        if not self.frames:
+            return
+        import imageio.v3 as iio
+
+        durations = [self.frame_ms] * (len(self.frames) - 1) + [self.last_ms]
+        iio.imwrite(self.path, np.stack(self.frames), extension=".gif", duration=durations,
+                    loop=0)
