@@ -114,6 +114,11 @@ class LogDistanceLinks:
         return d2 <= r * r
 
 
+def _links(comm_range: float | LinkModel) -> LinkModel:
+    # duck typing: isinstance() on a runtime Protocol costs ~50 us, a step's whole budget
+    return comm_range if hasattr(comm_range, "linked") else DiskLinks(float(comm_range))
+
+
 def _as_batch(positions: np.ndarray) -> tuple[np.ndarray, bool]:
     pos = np.asarray(positions)
     if pos.ndim == 2 and pos.shape[-1] == 2:
@@ -199,7 +204,7 @@ def network_connectivity(
         world, a ``(B,)`` array for a batch.
     """
     pos, single = _as_batch(positions)
-    links = comm_range if isinstance(comm_range, LinkModel) else DiskLinks(float(comm_range))
+    links = _links(comm_range)
     act = None
     if active is not None:
         act = np.asarray(active, bool).reshape(pos.shape[:2])
@@ -231,7 +236,7 @@ def fnc_field(
         float64 ``(H, W)`` for ``(n, 2)`` input, ``(B, H, W)`` for a batch.
     """
     pos, single = _as_batch(positions)
-    links = comm_range if isinstance(comm_range, LinkModel) else DiskLinks(float(comm_range))
+    links = _links(comm_range)
     b, n, _ = pos.shape
     act = np.ones((b, n), bool) if active is None else np.asarray(active, bool).reshape(b, n)
     if labels is None:
