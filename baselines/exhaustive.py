@@ -1,0 +1,480 @@
+"""The exhaustive method (EM): the best the agents can do, knowing the replay's future.
+
+The paper uses EM as the upper bound of Table 1: the highest FNC an agent can reach in an
+episode. Here it is exact and takes milliseconds, because the replayed nodes move
+independently of the agents. With one agent, the FNC after step ``h`` with the agent at
+cell ``c`` is ``fnc_field(trajectories[h])[c]``, so the search is over (step, cell) states:
+
+* ``reach[h]``: cells the agent can be on after ``h`` crash-free king moves (stay
+  included), a dilation of ``reach[h - 1]`` masked by the obstacles;
+* success: the earliest ``h`` with a reachable cell of field >= threshold; the plan is a
+  shortest path there (move first, then wait), and no earlier step can succeed;
+* otherwise: the highest FNC reached on any step (the *peak*), and among the plans
+  reaching it, the one with the highest FNC after the last step (the *final* FNC).
+
+That is the optimum of all ``9 ** T`` action sequences under the order "success earlier,
+else higher peak, else higher final FNC"; :func:`brute_force_plan` enumerates them
+literally for small ``T`` and the tests check both agree.
+
+Several agents (``n_agents = 2`` with ``agent_collision="allow"``): an exact joint search.
+The agents' reachable sets are independent, so the joint states at step ``h`` are pairs
+of cells from ``reach_1[h] x reach_2[h]``; the FNC of every pair is computed from the
+replayed nodes' component sizes and coverage (two matrix products per step, no graph
+search). Up to ``G**4`` pairs per step: about 0.1-0.5 s per episode on the default 32x32
+grid. It also counts one agent *sacrificing* itself (a crash takes it out of the network,
+which can lift FNC over the threshold sooner); the environment scores that a success.
+Without success it maximises the peak FNC and then stays; the final FNC is not optimised.
+
+Three or more agents, or ``agent_collision="block"``: best-response rounds (each agent in
+turn gets the exact single-agent plan with the others' planned paths treated as replayed
+nodes, and, under "block", their cells as forbidden). Each round never makes the plan
+worse, but the joint optimum is not guaranteed: ``Plan.exact`` is False.
+
+Continuous mode (``continuous=True``) uses the same objective (first success), not the
+number of steps spent above the threshold.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+
+from policies.base import Policy
+from uanet_swarm.config import EnvConfig
+from uanet_swarm.connectivity import LinkModel, adjacency, components, fnc_field
+from uanet_swarm.core import ACTION_DELTAS, N_ACTIONS
+from uanet_swarm.scenario import Episode
+from uanet_swarm.world import World
+
+__all__ = ["ExhaustivePolicy", "Plan", "brute_force_plan", "optimal_plan", "optimal_plans"]
+
+_EPS = 1e-9  # the World's slack on the threshold
+_CHUNK = 1  # worlds per fnc_field call: its cost per world grows with the batch (cache)
+
+
+@dataclass(frozen=True)
+class Plan:
+    """An action sequence and what it achieves, counted from the world's current step.
+
+    Attributes:
+        actions: int64 ``(H, k)``, one row per step; rows after a success are not needed
+            (the episode ends there) and are absent.
+        success_step: steps until FNC >= threshold (1-based), or None.
+        peak_fnc: highest FNC after any step of the plan.
+        final_fnc: FNC after the plan's last step.
+        exact: True when the plan is provably optimal (see the module docstring).
+    """
+
+    actions: np.ndarray
+    success_step: int | None
+    peak_fnc: float
+    final_fnc: float
+    exact: bool = True
+
+    def key(self) -> tuple:
+        """Sort key, smaller is better: earlier success, else higher peak, else final.
+
+        FNC values are rounded to 9 decimals: the same network reached by different
+        paths can differ in the last bits of its mean.
+        """
+        if self.success_step is not None:
+            return (0, self.success_step, 0.0, 0.0)
+        return (1, 0, -round(self.peak_fnc, 9), -round(self.final_fnc, 9))
+
+
+# --- grid helpers -----------------------------------------------------------------------
+def _dilate(mask: np.ndarray) -> np.ndarray:
+    """King-move dilation (stay included) of bool ``(..., G, G)``, within the map."""
+    out = mask.copy()
+    out[..., 1:, :] |= mask[..., :-1, :]
+    out[..., :-1, :] |= mask[..., 1:, :]
+    rows = out.copy()
+    out[..., :, 1:] |= rows[..., :, :-1]
+    out[..., :, :-1] |= rows[..., :, 1:]
+    return out
+
+
+def _reach_layers(start: np.ndarray, free: np.ndarray, horizon: int,
+                  forbidden: np.ndarray | None = None) -> np.ndarray:
+    """bool ``(B, H + 1, G, G)``: cells reachable after ``h`` crash-free moves.
+
+    ``start`` int ``(B, 2)``; ``free`` bool ``(B, G, G)``; ``forbidden`` optional bool
+    ``(B, H + 1, G, G)`` of cells that may not be entered at step ``h``.
+    """
+    b, g, _ = free.shape
+    reach = np.zeros((b, horizon + 1, g, g), bool)
+    reach[np.arange(b), 0, start[:, 0], start[:, 1]] = True
+    for h in range(1, horizon + 1):
+        reach[:, h] = _dilate(reach[:, h - 1]) & free
+        if forbidden is not None:  # never share a cell, so no move of anyone is cancelled
+            reach[:, h] &= ~forbidden[:, h]
+    return reach
+
+
+def _backtrack(layers: np.ndarray, h: int, cell: tuple[int, int],
+               path: list[tuple[int, int]], actions: list[int], stop=None) -> int:
+    """Walk back from ``(h, cell)`` through ``layers`` (``(H + 1, G, G)``), stay first.
+
+    Prepends cells to ``path`` and actions to ``actions``; stops at step 0, or earlier
+    where ``stop(h, cell)`` is True. Returns the step it stopped at.
+    """
+    g = layers.shape[-1]
+    r, c = cell
+    while h > 0 and not (stop is not None and stop(h, (r, c))):
+        for a in range(N_ACTIONS):
+            pr, pc = r - int(ACTION_DELTAS[a, 0]), c - int(ACTION_DELTAS[a, 1])
+            if 0 <= pr < g and 0 <= pc < g and layers[h - 1, pr, pc]:
+                break
+        else:  # pragma: no cover - the layers are built so a predecessor exists
+            raise RuntimeError("no predecessor in the reachable set")
+        actions.insert(0, a)
+        path.insert(0, (pr, pc))
+        r, c, h = pr, pc, h - 1
+    return h
+
+
+# --- one agent --------------------------------------------------------------------------
+def _single_agent_plans(fields: np.ndarray, free: np.ndarray, start: np.ndarray,
+                        threshold: float, forbidden: np.ndarray | None = None) -> list[Plan]:
+    """Exact plans for B worlds; ``fields`` ``(B, H, G, G)`` is the FNC after steps 1..H."""
+    b, horizon, g, _ = fields.shape
+    if horizon == 0:
+        return [Plan(np.zeros((0, 1), np.int64), None, float("nan"), float("nan"))] * b
+    reach = _reach_layers(start, free, horizon, forbidden)
+    masked = np.where(reach[:, 1:], fields, -np.inf)  # (B, H, G, G)
+    ok = (masked >= threshold - _EPS).reshape(b, horizon, -1).any(axis=2)
+    plans = []
+    for w in range(b):
+        steps = np.flatnonzero(ok[w])
+        if steps.size:
+            h = int(steps[0]) + 1
+            cell = np.unravel_index(int(np.argmax(masked[w, h - 1])), (g, g))
+            path, actions = [cell], []
+            _backtrack(reach[w], h, cell, path, actions)
+            fnc = [fields[w, s, r, c] for s, (r, c) in enumerate(path[1:])]
+            plans.append(Plan(np.array(actions, np.int64)[:, None], h, float(max(fnc)),
+                              float(fnc[-1])))
+            continue
+        plans.append(_best_peak_plan(fields[w], masked[w], reach[w], free[w],
+                                     None if forbidden is None else forbidden[w]))
+    return plans
+
+
+def _best_peak_plan(field: np.ndarray, masked: np.ndarray, reach: np.ndarray,
+                    free: np.ndarray, forbidden: np.ndarray | None) -> Plan:
+    """No success: highest peak FNC, then highest final FNC among plans reaching it."""
+    horizon, g, _ = field.shape
+    peak = float(masked.max())
+    at_peak = masked >= peak - _EPS  # (H, G, G) reachable states at the peak
+    after = np.zeros((horizon + 1, g, g), bool)  # states reachable after a peak state
+    for h in range(1, horizon + 1):
+        after[h] = _dilate(after[h - 1]) & free | at_peak[h - 1]
+        if forbidden is not None:
+            after[h] &= ~forbidden[h] | at_peak[h - 1]
+    final_masked = np.where(after[horizon], field[horizon - 1], -np.inf)
+    cell = np.unravel_index(int(np.argmax(final_masked)), (g, g))
+    path, actions = [cell], []
+    h = _backtrack(after, horizon, cell, path, actions,
+                   stop=lambda s, rc: bool(at_peak[s - 1, rc[0], rc[1]]))
+    _backtrack(reach, h, path[0], path, actions)
+    fnc = [field[s, r, c] for s, (r, c) in enumerate(path[1:])]
+    return Plan(np.array(actions, np.int64)[:, None], None, float(max(fnc)), float(fnc[-1]))
+
+
+def _fields(others: np.ndarray, links: LinkModel, grid_size: int,
+            active: np.ndarray | None = None) -> np.ndarray:
+    """FNC field after each step: ``others`` ``(B, H, m, 2)`` -> ``(B, H, G, G)``."""
+    b, horizon, m, _ = others.shape
+    if horizon == 0:
+        return np.zeros((b, 0, grid_size, grid_size))
+    act = None if active is None else active.reshape(b * horizon, m)
+    flat = fnc_field(others.reshape(b * horizon, m, 2), links, grid_size, active=act)
+    return flat.reshape(b, horizon, grid_size, grid_size)
+
+
+# --- two agents, exact ------------------------------------------------------------------
+def _coverage(positions: np.ndarray, links: LinkModel, grid_size: int):
+    """Component sizes ``s`` ``(n_comp,)`` of the nodes and coverage ``(n_comp, G*G)``."""
+    m = positions.shape[0]
+    cells = np.stack(np.divmod(np.arange(grid_size * grid_size), grid_size), axis=1)
+    if m == 0:
+        return np.zeros(0), np.zeros((0, cells.shape[0])), cells
+    labels = components(adjacency(positions[None].astype(np.int32), links))[0]
+    _, comp = np.unique(labels, return_inverse=True)
+    sizes = np.bincount(comp).astype(np.float64)
+    d = positions[:, None, :].astype(np.int32) - cells[None]
+    in_range = links.linked((d * d).sum(axis=-1))  # (m, G*G)
+    cover = np.zeros((sizes.size, cells.shape[0]), bool)
+    np.logical_or.at(cover, comp, in_range)
+    return sizes, cover.astype(np.float64), cells
+
+
+def _pair_fnc(positions: np.ndarray, links: LinkModel, grid_size: int,
+              cells1: np.ndarray, cells2: np.ndarray) -> np.ndarray:
+    """FNC ``(|cells1|, |cells2|)`` with two relays at every pair of flat cells.
+
+    Relay 1 joins the components it covers (set A), relay 2 those of set B. If the relays
+    are linked, or A and B share a component, everything becomes one component of size
+    ``2 + sum(A | B)``; otherwise two, of sizes ``1 + sum(A)`` and ``1 + sum(B)``.
+    """
+    m = positions.shape[0]
+    s, cover, cells = _coverage(positions, links, grid_size)
+    q = s * (s - 1)
+    base = q.sum()
+    a, bm = cover[:, cells1].T, cover[:, cells2].T  # (n1, nc), (n2, nc)
+    sum1, sum2 = a @ s, bm @ s
+    pair1, pair2 = a @ q, bm @ q
+    inter_s = (a * s) @ bm.T
+    inter_q = (a * q) @ bm.T
+    d = cells[cells1][:, None, :] - cells[cells2][None, :, :]
+    joint = links.linked((d * d).sum(axis=-1)) | (inter_s > 0)
+    size = 2 + sum1[:, None] + sum2[None, :] - inter_s
+    merged = base - (pair1[:, None] + pair2[None, :] - inter_q) + size * (size - 1)
+    s1, s2 = 1 + sum1[:, None], 1 + sum2[None, :]
+    apart = base - pair1[:, None] - pair2[None, :] + s1 * (s1 - 1) + s2 * (s2 - 1)
+    return np.where(joint, merged, apart) / ((m + 2) * (m + 1))
+
+
+def _crash_step(reach: np.ndarray, free: np.ndarray) -> tuple[int, tuple[int, int], int]:
+    """Earliest step an agent can crash: (step, cell it leaves from, action), or (0, ...)."""
+    horizon_plus, g, _ = reach.shape
+    padded = np.zeros((g + 2, g + 2), bool)
+    padded[1:-1, 1:-1] = free
+    for h in range(1, horizon_plus):
+        for r, c in zip(*np.nonzero(reach[h - 1])):
+            for a in range(1, N_ACTIONS):
+                if not padded[r + 1 + ACTION_DELTAS[a, 0], c + 1 + ACTION_DELTAS[a, 1]]:
+                    return h, (int(r), int(c)), a
+    return 0, (0, 0), 0
+
+
+def _two_agent_plan(world: World, w: int) -> Plan:
+    cfg, t0 = world.config, world.t
+    horizon = cfg.max_steps - t0
+    g, links, thr = cfg.grid_size, cfg.link_model, cfg.threshold
+    replay = world.trajectories[w, t0 + 1:]  # (H, m, 2)
+    free = ~world.obstacles[w]
+    starts = world.agent_pos[w].astype(np.int64)
+    reach = _reach_layers(starts, np.broadcast_to(free, (2, g, g)), horizon)
+    solo = _fields(replay[None], links, g)[0]  # (H, G, G) with the other agent crashed
+    crash = [_crash_step(reach[j], free) for j in range(2)]
+
+    best = None  # (key, builder)
+    peak_best = None
+    for h in range(1, horizon + 1):
+        c1, c2 = np.flatnonzero(reach[0, h]), np.flatnonzero(reach[1, h])
+        pair = _pair_fnc(replay[h - 1], links, g, c1, c2)
+        i1, i2 = np.unravel_index(int(np.argmax(pair)), pair.shape)
+        value = float(pair[i1, i2])
+        if peak_best is None or value > peak_best[0] + _EPS:
+            peak_best = (value, h, [(int(c1[i1]), None), (int(c2[i2]), None)])
+        if value >= thr - _EPS:
+            best = (h, [(int(c1[i1]), None), (int(c2[i2]), None)])
+            break
+        for j in range(2):  # agent j crashed at or before step h; agent 1 - j survives
+            step, _, _ = crash[j]
+            if step == 0 or step > h:
+                continue
+            i = 1 - j
+            masked = np.where(reach[i, h], solo[h - 1], -np.inf)
+            cell = int(np.argmax(masked))
+            if peak_best is None or masked.flat[cell] > peak_best[0] + _EPS:
+                peak_best = (float(masked.flat[cell]), h, _survivor(i, j, cell))
+            if masked.flat[cell] >= thr - _EPS:
+                best = (h, _survivor(i, j, cell))
+                break
+        if best is not None:
+            break
+    if best is not None:
+        h, targets = best
+        success = h
+    else:
+        _, h, targets = peak_best
+        success = None
+    actions = np.zeros((h if success else horizon, 2), np.int64)
+    for j, (cell, _) in enumerate(targets):
+        if cell is None:  # agent j is sacrificed: go to its crash cell, then crash
+            step, leave, a = crash[j]
+            path, acts = [leave], [a]
+            _backtrack(reach[j], step - 1, leave, path, acts)
+            actions[:step, j] = acts
+        else:
+            path, acts = [tuple(np.unravel_index(cell, (g, g)))], []
+            _backtrack(reach[j], h, path[0], path, acts)
+            actions[:h, j] = acts
+    return _evaluate(world, w, actions, exact=True)
+
+
+def _survivor(i: int, j: int, cell: int) -> list:
+    targets = [None, None]
+    targets[i] = (cell, None)
+    targets[j] = (None, None)
+    return targets
+
+
+# --- many agents: best-response rounds --------------------------------------------------
+def _best_response_plan(world: World, w: int, rounds: int = 3) -> Plan:
+    cfg, t0 = world.config, world.t
+    horizon = cfg.max_steps - t0
+    g, k = cfg.grid_size, cfg.n_agents
+    alive = world.alive[w]
+    free = ~world.obstacles[w]
+    replay = world.trajectories[w, t0:]  # (H + 1, m, 2)
+    paths = np.repeat(world.agent_pos[w][None], horizon + 1, axis=0).astype(np.int64)
+    actions = np.zeros((horizon, k), np.int64)
+    best = _evaluate(world, w, actions, exact=False)
+    for _ in range(rounds):
+        improved = False
+        for i in np.flatnonzero(alive):
+            others = [j for j in np.flatnonzero(alive) if j != i]
+            nodes = np.concatenate([paths[:, others], replay], axis=1)  # (H + 1, n', 2)
+            forbidden = None
+            if cfg.agent_collision == "block" and others:
+                forbidden = np.zeros((1, horizon + 1, g, g), bool)
+                for j in others:
+                    forbidden[0, np.arange(horizon + 1), paths[:, j, 0], paths[:, j, 1]] = True
+            field = _fields(nodes[None, 1:], cfg.link_model, g)
+            plan = _single_agent_plans(field, free[None], paths[0, i][None], cfg.threshold,
+                                       forbidden)[0]
+            trial = actions.copy()
+            trial[:, i] = 0
+            trial[:len(plan.actions), i] = plan.actions[:, 0]
+            result = _evaluate(world, w, trial, exact=False)
+            if result.key() < best.key():
+                best, actions, improved = result, trial, True
+                paths[:, i] = paths[0, i] + np.cumsum(
+                    np.concatenate([[[0, 0]], ACTION_DELTAS[trial[:, i]]]), axis=0)
+        if not improved:
+            break
+    return best
+
+
+# --- checking a plan by simulation ------------------------------------------------------
+def _evaluate(world: World, w: int, actions: np.ndarray, exact: bool) -> Plan:
+    """Replay ``actions`` in a copy of world ``w`` and report what they achieve."""
+    sim = world.clone()
+    peak, final, success = -np.inf, float(sim.fnc[w]), None
+    used = 0
+    for row in actions:
+        if sim.done[w]:
+            break
+        full = np.zeros((sim.batch_size, sim.config.n_agents), np.int64)
+        full[w] = row
+        sim.step(full)
+        used += 1
+        if sim.alive[w].any():
+            peak = max(peak, float(sim.fnc[w]))
+            final = float(sim.fnc[w])
+        if sim.success[w] and success is None:
+            success = used
+    if success is not None:
+        actions = actions[:success]
+    return Plan(np.asarray(actions, np.int64), success, float(peak), final, exact)
+
+
+# --- public entry points ----------------------------------------------------------------
+def optimal_plans(world: World) -> list[Plan]:
+    """The EM plan of every world of ``world`` from its current step (worlds batched).
+
+    One agent: exact, all worlds in one batched field computation. Two agents with
+    ``agent_collision="allow"``: exact joint search, world by world. Otherwise:
+    best-response rounds (``exact=False``). Ended worlds get an empty plan.
+    """
+    cfg = world.config
+    b, k, t0 = world.batch_size, cfg.n_agents, world.t
+    horizon = cfg.max_steps - t0
+    empty = Plan(np.zeros((0, k), np.int64), None, float("nan"), float("nan"))
+    plans: list[Plan] = [empty] * b
+    running = np.flatnonzero(~world.done & world.alive.any(axis=1))
+    if running.size == 0 or horizon <= 0:
+        return plans
+    if k == 1:
+        for part in np.array_split(running, -(-running.size // _CHUNK)):
+            fields = _fields(world.trajectories[part, t0 + 1:], cfg.link_model, cfg.grid_size)
+            found = _single_agent_plans(fields, ~world.obstacles[part],
+                                        world.agent_pos[part, 0].astype(np.int64),
+                                        cfg.threshold)
+            for w, plan in zip(part, found):
+                plans[w] = plan
+        return plans
+    for w in running:
+        if k == 2 and cfg.agent_collision == "allow" and world.alive[w].all():
+            plans[w] = _two_agent_plan(world, w)
+        else:
+            plans[w] = _best_response_plan(world, w)
+    return plans
+
+
+def optimal_plan(config: EnvConfig, episode: Episode) -> Plan:
+    """The EM plan of one episode from its start."""
+    return optimal_plans(World(config, [episode]))[0]
+
+
+def brute_force_plan(config: EnvConfig, episode: Episode, max_sequences: int = 600_000,
+                     chunk: int = 8192) -> Plan:
+    """The best of all ``9 ** (max_steps * n_agents)`` action sequences, simulated literally.
+
+    Same order as :meth:`Plan.key`. Sequences that lose every agent are discarded. For
+    checking :func:`optimal_plan` on small episodes only.
+    """
+    k, horizon = config.n_agents, config.max_steps
+    n_var = k * horizon
+    total = N_ACTIONS ** n_var
+    if total > max_sequences:
+        raise ValueError(f"{total} sequences exceed max_sequences={max_sequences}")
+    best: Plan | None = None
+    codes = itertools.product(range(N_ACTIONS), repeat=n_var)
+    while True:
+        batch = np.array(list(itertools.islice(codes, chunk)), np.int64)
+        if batch.size == 0:
+            break
+        seqs = batch.reshape(-1, horizon, k)
+        sim = World(config, [episode] * len(seqs))
+        peak = np.full(len(seqs), -np.inf)
+        final = np.zeros(len(seqs))
+        first = np.zeros(len(seqs), np.int64)
+        for h in range(horizon):
+            running = ~sim.done
+            sim.step(seqs[:, h])
+            counted = running & sim.alive.any(axis=1)
+            peak = np.where(counted, np.maximum(peak, sim.fnc), peak)
+            final = np.where(counted, sim.fnc, final)
+            first = np.where((first == 0) & sim.success, h + 1, first)
+        keep = sim.alive.any(axis=1)
+        for i in np.flatnonzero(keep):
+            plan = Plan(seqs[i, :first[i] or horizon], int(first[i]) or None,
+                        float(peak[i]), float(final[i]))
+            if best is None or plan.key() < best.key():
+                best = plan
+    if best is None:
+        raise ValueError("every action sequence crashes")
+    return best
+
+
+class ExhaustivePolicy(Policy):
+    """Plays the EM plan, computed at ``reset`` from the replay's future (privileged)."""
+
+    name = "exhaustive"
+    privileged = True
+
+    def __init__(self) -> None:
+        self._env = None
+        self._plan: Plan | None = None
+        self._t0 = 0
+
+    def reset(self, env) -> None:
+        self._env = env
+        self._t0 = env.world.t
+        self._plan = optimal_plans(env.world)[0]
+
+    @property
+    def plan(self) -> Plan | None:
+        return self._plan
+
+    def act(self, observations, infos):
+        index = {name: i for i, name in enumerate(self._env.possible_agents)}
+        h = self._env.world.t - self._t0
+        row = self._plan.actions[h] if h < len(self._plan.actions) else None
+        return {a: 0 if row is None else int(row[index[a]]) for a in observations}

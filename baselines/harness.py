@@ -1,0 +1,333 @@
+"""Run planners on the same episodes and tabulate them as the paper's Table 1.
+
+``compare(planners, episodes=N, seed=S)`` plays every planner on episodes ``S .. S+N-1``
+(episode ``i`` is what ``env.reset(seed=S + i)`` gives; each is generated once and
+replayed to every planner). A planner is anything :func:`policies.registry.make_policy`
+accepts (a registry name, ``"module:Class"``) or a :class:`policies.base.Policy`. When a
+planner raises or answers badly (:class:`PolicyError`), that episode is recorded as its
+``"error"``, with the message, and the comparison goes on.
+
+Timing: ``planner_s`` is the planner's own time in an episode (``reset`` plus every
+``act``), ``wall_s`` the whole episode including the simulator. Table 1's "time per
+episode" is the mean ``planner_s``; "time per decision" is the planner time over the
+decisions taken.
+
+JSON written by :func:`write_json` (``schema`` = ``"uanet-swarm/compare/1"``)::
+
+    {
+      "schema": "uanet-swarm/compare/1",
+      "created": ISO-8601 time, "seed": S, "n_episodes": N, "split": "test",
+      "env": {overrides given}, "config": {every EnvConfig field, JSON-able},
+      "planners": [planner names, in order],
+      "summary": [            # one row per planner, see SUMMARY_FIELDS
+        {"planner", "privileged", "episodes", "successes", "success_rate" (%),
+         "em_share" (% of the exhaustive method's successes, null without it),
+         "mean_episode_s", "mean_decision_ms", "mean_steps", "mean_final_fnc",
+         "mean_peak_fnc", "crashes", "timeouts", "errors"}
+      ],
+      "episodes": [           # one record per (planner, episode), see EPISODE_FIELDS
+        {"planner", "index", "seed", "outcome" ("success"|"crash"|"timeout"|"error"),
+         "steps", "success_step" (null unless success), "final_fnc", "peak_fnc",
+         "initial_fnc", "planner_s", "wall_s", "decisions", "error" (null or message)}
+      ]
+    }
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field, fields
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from policies.base import Policy, PolicyError, checked_actions
+from policies.registry import make_policy
+from uanet_swarm.config import EnvConfig
+from uanet_swarm.env import UanetParallelEnv
+from uanet_swarm.scenario import generate_episode
+
+__all__ = [
+    "EPISODE_FIELDS",
+    "SCHEMA",
+    "SUMMARY_FIELDS",
+    "ComparisonResults",
+    "EpisodeResult",
+    "check_writable",
+    "compare",
+    "format_table",
+    "make_planners",
+    "write_json",
+]
+
+SCHEMA = "uanet-swarm/compare/1"
+EM_NAME = "exhaustive"
+
+
+@dataclass
+class EpisodeResult:
+    """One planner on one episode."""
+
+    planner: str
+    index: int
+    seed: int
+    outcome: str
+    steps: int
+    success_step: int | None
+    final_fnc: float
+    peak_fnc: float
+    initial_fnc: float
+    planner_s: float
+    wall_s: float
+    decisions: int
+    error: str | None = None
+
+
+EPISODE_FIELDS = tuple(f.name for f in fields(EpisodeResult))
+SUMMARY_FIELDS = ("planner", "privileged", "episodes", "successes", "success_rate",
+                  "em_share", "mean_episode_s", "mean_decision_ms", "mean_steps",
+                  "mean_final_fnc", "mean_peak_fnc", "crashes", "timeouts", "errors")
+
+
+@dataclass
+class ComparisonResults:
+    """Everything :func:`compare` measured; ``summary`` rows follow ``SUMMARY_FIELDS``."""
+
+    seed: int
+    n_episodes: int
+    split: str
+    env: dict[str, Any]
+    config: EnvConfig
+    planners: list[str]
+    privileged: dict[str, bool]
+    episodes: list[EpisodeResult] = field(default_factory=list)
+
+    def by_planner(self, name: str) -> list[EpisodeResult]:
+        return [e for e in self.episodes if e.planner == name]
+
+    @property
+    def summary(self) -> list[dict[str, Any]]:
+        counts = {p: sum(e.outcome == "success" for e in self.by_planner(p))
+                  for p in self.planners}
+        em = counts.get(EM_NAME)
+        rows = []
+        for name in self.planners:
+            runs = self.by_planner(name)
+            played = [e for e in runs if e.outcome != "error"]
+            decisions = sum(e.decisions for e in played)
+            rows.append({
+                "planner": name,
+                "privileged": self.privileged[name],
+                "episodes": len(runs),
+                "successes": counts[name],
+                "success_rate": 100.0 * counts[name] / max(len(runs), 1),
+                "em_share": None if em is None else (100.0 * counts[name] / em if em else
+                                                     None),
+                "mean_episode_s": _mean([e.planner_s for e in played]),
+                "mean_decision_ms": (1e3 * sum(e.planner_s for e in played) / decisions
+                                     if decisions else None),
+                "mean_steps": _mean([e.steps for e in played]),
+                "mean_final_fnc": _mean([e.final_fnc for e in played]),
+                "mean_peak_fnc": _mean([e.peak_fnc for e in played]),
+                "crashes": sum(e.outcome == "crash" for e in runs),
+                "timeouts": sum(e.outcome == "timeout" for e in runs),
+                "errors": sum(e.outcome == "error" for e in runs),
+            })
+        return rows
+
+    def to_json(self) -> dict[str, Any]:
+        """The JSON document of the module docstring."""
+        return {
+            "schema": SCHEMA,
+            "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "seed": self.seed,
+            "n_episodes": self.n_episodes,
+            "split": self.split,
+            "env": _jsonable(self.env),
+            "config": _jsonable({f.name: getattr(self.config, f.name)
+                                 for f in fields(self.config)}),
+            "planners": list(self.planners),
+            "summary": _jsonable(self.summary),
+            "episodes": [_jsonable(asdict(e)) for e in self.episodes],
+        }
+
+
+def _mean(values: Sequence[float]) -> float | None:
+    return float(np.mean(values)) if len(values) else None
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, (np.integer,)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return None if not math.isfinite(float(value)) else float(value)
+    if isinstance(value, (str, int, bool)) or value is None:
+        return value
+    return repr(value)
+
+
+# --- validation before any work ---------------------------------------------------------
+def check_writable(path: str | Path) -> Path:
+    """Raise a clear error unless ``path`` can be written (checked by opening it)."""
+    path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(f"output path {str(path)!r} is a directory")
+    if not path.parent.is_dir():
+        raise FileNotFoundError(f"output directory {str(path.parent)!r} does not exist")
+    existed = path.exists()
+    try:
+        with open(path, "a"):
+            pass
+    except OSError as err:
+        raise PermissionError(f"cannot write output path {str(path)!r}: {err}") from err
+    if not existed:
+        os.remove(path)
+    return path
+
+
+def make_planners(specs: Sequence[str | Policy]) -> list[Policy]:
+    """Policies from registry names, ``module:Class`` specs or Policy objects.
+
+    Raises ``ValueError`` for an unknown name, an empty list or two planners of one name.
+    """
+    if isinstance(specs, str):
+        specs = [s.strip() for s in specs.split(",") if s.strip()]
+    if not specs:
+        raise ValueError("no planners given")
+    planners = [s if isinstance(s, Policy) else make_policy(s) for s in specs]
+    names = [p.name for p in planners]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise ValueError(f"planner name(s) {twice} given more than once")
+    return planners
+
+
+# --- the comparison ---------------------------------------------------------------------
+def compare(planners: Sequence[str | Policy] | str, episodes: int, seed: int = 0,
+            split: str = "test", env_overrides: dict[str, Any] | None = None,
+            progress: Callable[[int], None] | None = None,
+            json_path: str | Path | None = None) -> ComparisonResults:
+    """Play every planner on episodes ``seed .. seed + episodes - 1`` of ``split``.
+
+    Args:
+        planners: names / specs / Policy objects (or one comma-separated string).
+        episodes: how many episodes (> 0).
+        seed: seed of the first episode (>= 0).
+        split: "train" or "test".
+        env_overrides: EnvConfig fields to change (``{"max_steps": 4}``).
+        progress: called with 1 after each (planner, episode) run (a tqdm ``update``).
+        json_path: if given, checked writable before any work and written at the end.
+
+    Everything is validated before the first episode runs.
+    """
+    if isinstance(episodes, bool) or not isinstance(episodes, (int, np.integer)) or \
+            episodes <= 0:
+        raise ValueError(f"episodes must be a positive int, got {episodes!r}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative int, got {seed!r}")
+    overrides = dict(env_overrides or {})
+    if "split" in overrides and overrides["split"] != split:
+        raise ValueError(f"split given twice: {split!r} and env split={overrides['split']!r}")
+    overrides["split"] = split
+    env = UanetParallelEnv(**overrides)  # validates every setting
+    policies = make_planners(planners)
+    if json_path is not None:
+        check_writable(json_path)
+
+    results = ComparisonResults(int(seed), int(episodes), split,
+                                {k: v for k, v in overrides.items() if k != "split"},
+                                env.config, [p.name for p in policies],
+                                {p.name: bool(getattr(p, "privileged", False))
+                                 for p in policies})
+    for index in range(int(episodes)):
+        episode = generate_episode(env.config, int(seed) + index, env.mobility)
+        for policy in policies:
+            results.episodes.append(_play(env, policy, episode, index))
+            if progress is not None:
+                progress(1)
+    if json_path is not None:
+        write_json(results, json_path)
+    return results
+
+
+def _play(env: UanetParallelEnv, policy: Policy, episode, index: int) -> EpisodeResult:
+    start = time.perf_counter()
+    observations, infos = env.reset(options={"episode": episode})
+    world = env.world
+    planner_s, decisions, peak, first = 0.0, 0, -math.inf, None
+    error = None
+    try:
+        tic = time.perf_counter()
+        try:
+            policy.reset(env)
+        except Exception as err:  # a user's planner may raise anything
+            raise PolicyError(f"policy {policy.name!r} raised {type(err).__name__} in "
+                              f"reset: {err}") from err
+        planner_s += time.perf_counter() - tic
+        while env.agents:
+            tic = time.perf_counter()
+            actions = checked_actions(policy, observations, infos)
+            planner_s += time.perf_counter() - tic
+            decisions += 1
+            observations, _, _, _, infos = env.step(actions)
+            if world.alive[0].any():
+                peak = max(peak, float(world.fnc[0]))
+            if first is None and world.success[0]:
+                first = world.t
+    except PolicyError as err:
+        error = str(err)
+    outcome = "error" if error else str(world.outcome()[0])
+    return EpisodeResult(
+        planner=policy.name, index=index, seed=int(episode.seed), outcome=outcome,
+        steps=int(world.t), success_step=first, final_fnc=float(world.fnc[0]),
+        peak_fnc=peak if math.isfinite(peak) else float(episode.initial_fnc),
+        initial_fnc=float(episode.initial_fnc), planner_s=planner_s,
+        wall_s=time.perf_counter() - start, decisions=decisions, error=error)
+
+
+# --- output -----------------------------------------------------------------------------
+def write_json(results: ComparisonResults, path: str | Path) -> Path:
+    """Write the documented JSON (module docstring) to ``path``."""
+    path = Path(path)
+    path.write_text(json.dumps(results.to_json(), indent=2) + "\n")
+    return path
+
+
+def format_table(results: ComparisonResults) -> str:
+    """The Table 1 columns as aligned text, one row per planner."""
+    head = ("planner", "success %", "s/episode", "ms/decision", "steps", "final FNC",
+            "% of EM", "errors")
+    rows = [head]
+    for r in results.summary:
+        rows.append((
+            r["planner"] + (" *" if r["privileged"] else ""),
+            f"{r['success_rate']:.2f}",
+            _fmt(r["mean_episode_s"], "{:.4f}"),
+            _fmt(r["mean_decision_ms"], "{:.3f}"),
+            _fmt(r["mean_steps"], "{:.2f}"),
+            _fmt(r["mean_final_fnc"], "{:.3f}"),
+            _fmt(r["em_share"], "{:.1f}"),
+            str(r["errors"]),
+        ))
+    widths = [max(len(row[i]) for row in rows) for i in range(len(head))]
+    lines = ["  ".join(cell.ljust(w) if i == 0 else cell.rjust(w)
+                       for i, (cell, w) in enumerate(zip(row, widths))) for row in rows]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    lines.append(f"{results.n_episodes} episodes, seeds {results.seed}.."
+                 f"{results.seed + results.n_episodes - 1} ({results.split} split); "
+                 f"* = privileged (knows the replay's future)")
+    return "\n".join(lines)
+
+
+def _fmt(value: float | None, pattern: str) -> str:
+    return "-" if value is None else pattern.format(value)

@@ -1,0 +1,146 @@
+"""Heuristic planners that see only the present: random, greedy and FNC-BFS.
+
+None of them knows where the replayed nodes will be; each step they read the current
+positions (what the observation shows) through ``env.world``. ``fnc-bfs`` is the bar a
+learned planner must clear to be worth its training.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from policies.base import Policy
+from uanet_swarm.core import ACTION_DELTAS, N_ACTIONS, STAY
+
+__all__ = ["FncBfsPolicy", "GreedyPolicy", "RandomPolicy", "grid_distances"]
+
+_EPS = 1e-9
+
+
+def _agent_index(env) -> dict[str, int]:
+    return {name: i for i, name in enumerate(env.possible_agents)}
+
+
+class RandomPolicy(Policy):
+    """Uniform over the moves the action mask allows (it never crashes).
+
+    Seeded per episode from ``(seed, episode seed)``, so a comparison gives the same
+    moves whatever order the episodes run in.
+    """
+
+    name = "random"
+
+    def __init__(self, seed: int = 0):
+        self.seed = int(seed)
+        self._rng = np.random.default_rng(self.seed)
+
+    def reset(self, env) -> None:
+        self._rng = np.random.default_rng([self.seed, int(env.episode.seed)])
+
+    def act(self, observations, infos):
+        return {a: int(self._rng.choice(np.flatnonzero(obs["action_mask"])))
+                for a, obs in observations.items()}
+
+
+class GreedyPolicy(Policy):
+    """One-step look-ahead: the allowed move whose cell has the highest FNC right now.
+
+    FNC of each neighbouring cell comes from the relay field of the current positions (the
+    other nodes where they are now). Ties go to staying, then to the lowest action number.
+    """
+
+    name = "greedy"
+
+    def reset(self, env) -> None:
+        self._env = env
+        self._index = _agent_index(env)
+
+    def act(self, observations, infos):
+        world = self._env.world
+        g = world.config.grid_size
+        out = {}
+        for agent, obs in observations.items():
+            i = self._index[agent]
+            field = world.relay_field(i)[0]
+            target = world.agent_pos[0, i] + ACTION_DELTAS
+            inside = np.all((target >= 0) & (target < g), axis=1)
+            value = np.full(N_ACTIONS, -np.inf)
+            ok = inside & (obs["action_mask"] > 0)
+            value[ok] = field[target[ok, 0], target[ok, 1]]
+            best = np.flatnonzero(value >= value.max() - _EPS)
+            out[agent] = STAY if STAY in best else int(best[0])
+        return out
+
+
+def grid_distances(free: np.ndarray, start: tuple[int, int]) -> np.ndarray:
+    """King-move BFS distances from ``start`` over ``free`` cells (-1: unreachable)."""
+    dist = np.full(free.shape, -1, np.int64)
+    frontier = np.zeros(free.shape, bool)
+    frontier[start] = True
+    dist[start] = 0
+    d = 0
+    while frontier.any():
+        d += 1
+        grown = frontier.copy()
+        grown[1:, :] |= frontier[:-1, :]
+        grown[:-1, :] |= frontier[1:, :]
+        rows = grown.copy()
+        grown[:, 1:] |= rows[:, :-1]
+        grown[:, :-1] |= rows[:, 1:]
+        frontier = grown & free & (dist < 0)
+        dist[frontier] = d
+    return dist
+
+
+class FncBfsPolicy(Policy):
+    """Each step: the relay field of the current positions, then a shortest path.
+
+    Target: the nearest reachable cell (king moves, no obstacles) with FNC >= threshold,
+    highest FNC first among equally near ones; where there is none, the cell of highest
+    FNC, nearest first. The agent takes the first move of a shortest path to it. No
+    knowledge of the future: the field is recomputed from where the nodes are now.
+    """
+
+    name = "fnc-bfs"
+
+    def reset(self, env) -> None:
+        self._env = env
+        self._index = _agent_index(env)
+
+    def act(self, observations, infos):
+        world = self._env.world
+        cfg = world.config
+        free = ~world.obstacles[0]
+        out = {}
+        for agent in observations:
+            i = self._index[agent]
+            pos = tuple(int(x) for x in world.agent_pos[0, i])
+            field = world.relay_field(i)[0]
+            dist = grid_distances(free, pos)
+            reachable = dist >= 0
+            good = reachable & (field >= cfg.threshold - _EPS)
+            if good.any():
+                d = np.where(good, dist, np.iinfo(np.int64).max)
+                near = good & (d == d.min())
+                score = np.where(near, field, -np.inf)
+            else:
+                best = np.where(reachable, field, -np.inf)
+                top = reachable & (best >= best.max() - _EPS)
+                d = np.where(top, dist, np.iinfo(np.int64).max)
+                score = np.where(top & (d == d.min()), 1.0, -np.inf)
+            target = np.unravel_index(int(np.argmax(score)), field.shape)
+            out[agent] = _first_move(free, pos, target)
+        return out
+
+
+def _first_move(free: np.ndarray, pos: tuple[int, int], target: tuple[int, int]) -> int:
+    """First action of a shortest king-move path from ``pos`` to ``target``."""
+    if pos == target:
+        return STAY
+    back = grid_distances(free, target)
+    g = free.shape[0]
+    for a in range(1, N_ACTIONS):
+        r, c = pos[0] + int(ACTION_DELTAS[a, 0]), pos[1] + int(ACTION_DELTAS[a, 1])
+        if 0 <= r < g and 0 <= c < g and back[r, c] == back[pos] - 1:
+            return a
+    return STAY  # pragma: no cover - target is reachable, so a step towards it exists

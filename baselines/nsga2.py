@@ -1,0 +1,200 @@
+"""NSGA-II (Deb et al., 2002) over action sequences, with pymoo doing the optimisation.
+
+:class:`ConnectivityProblem` is a thin pymoo ``Problem`` over the simulator:
+
+* variables: every agent's action at every step, integers 0-8 (``x[h * k + i]``);
+* objectives (minimised): ``-max_h discount**(h-1) * FNC_h`` (the best FNC reached) and
+  the steps to reach the threshold (``H + 1`` when it is never reached);
+* constraint: the number of agents that crash must be 0 (pymoo's ``G <= 0``).
+
+The whole population is evaluated at once: one batched :class:`World` holding
+``pop_size`` copies of the episode, stepped ``H`` times. The chosen plan is the best
+feasible member of the final population: earliest success, else highest FNC reached.
+
+Two modes:
+
+* open loop (default, ``privileged``): one optimisation at ``reset`` over the whole
+  episode with the replay's future known, as the paper's NSGA-II baseline must have had
+  (it optimises a path offline). Defaults ``pop_size=48``, ``n_gen=30``: about 1 s per
+  default episode on one core of our 2-core machine (docs/baselines.md).
+* receding horizon (``receding=True``): re-plans every step over ``horizon`` steps with
+  only what is known then: the nodes' current cells and their last move, extrapolated at
+  constant velocity. Defaults ``pop_size=12``, ``n_gen=8``, ``horizon=6``.
+
+The initial population is random plus one "always stay" member (always crash-free), so
+the feasible set is never empty. Seeds are derived from ``(seed, episode seed, step)``:
+the same seed gives the same plan whatever order the episodes run in.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pymoo.algorithms.moo.nsga2 import NSGA2
+from pymoo.core.problem import Problem
+from pymoo.operators.crossover.sbx import SBX
+from pymoo.operators.mutation.pm import PM
+from pymoo.operators.repair.rounding import RoundingRepair
+from pymoo.optimize import minimize
+
+from policies.base import Policy
+from uanet_swarm.config import EnvConfig
+from uanet_swarm.core import N_ACTIONS, STAY
+from uanet_swarm.mobility import MobilityEpisode
+from uanet_swarm.scenario import Episode
+from uanet_swarm.world import World
+
+__all__ = ["ConnectivityProblem", "NSGA2Policy", "Rollouts", "nsga2_plan", "rollout"]
+
+
+@dataclass(frozen=True)
+class Rollouts:
+    """What each of P action sequences achieves (arrays ``(P,)``)."""
+
+    peak: np.ndarray  # best (discounted) FNC after any step with an agent alive
+    steps: np.ndarray  # steps to reach the threshold; H + 1 if never
+    crashes: np.ndarray  # agents lost
+
+
+def rollout(config: EnvConfig, episode: Episode, actions: np.ndarray,
+            discount: float = 1.0) -> Rollouts:
+    """Play ``actions`` int ``(P, H, k)`` in P copies of ``episode``, all at once."""
+    pop, horizon, k = actions.shape
+    world = World(config, [episode] * pop)
+    peak = np.zeros(pop)
+    steps = np.full(pop, horizon + 1)
+    for h in range(horizon):
+        running = ~world.done
+        world.step(actions[:, h])
+        counted = running & world.alive.any(axis=1)
+        peak = np.where(counted, np.maximum(peak, discount ** h * world.fnc), peak)
+        steps = np.where((steps > horizon) & world.success, h + 1, steps)
+        if world.done.all():
+            break
+    return Rollouts(peak, steps, (~world.alive).sum(axis=1))
+
+
+class ConnectivityProblem(Problem):
+    """Maximise the FNC reached, minimise the steps to the threshold, never crash."""
+
+    def __init__(self, config: EnvConfig, episode: Episode, discount: float = 1.0):
+        self.config, self.episode, self.discount = config, episode, discount
+        self.horizon, self.k = config.max_steps, config.n_agents
+        super().__init__(n_var=self.horizon * self.k, n_obj=2, n_ieq_constr=1, xl=0,
+                         xu=N_ACTIONS - 1, vtype=int)
+
+    def _evaluate(self, x, out, *args, **kwargs):
+        actions = np.rint(x).astype(np.int64).reshape(-1, self.horizon, self.k)
+        result = rollout(self.config, self.episode, actions, self.discount)
+        out["F"] = np.column_stack([-result.peak, result.steps.astype(np.float64)])
+        out["G"] = result.crashes[:, None].astype(np.float64)
+
+
+def nsga2_plan(config: EnvConfig, episode: Episode, pop_size: int = 48, n_gen: int = 30,
+               seed: int = 0, discount: float = 1.0) -> np.ndarray:
+    """The best action sequence ``(H, k)`` NSGA-II finds for ``episode`` from its start."""
+    problem = ConnectivityProblem(config, episode, discount)
+    rng = np.random.default_rng(seed)
+    initial = rng.integers(0, N_ACTIONS, (pop_size, problem.n_var)).astype(np.float64)
+    initial[0] = STAY
+    algorithm = NSGA2(
+        pop_size=pop_size,
+        sampling=initial,
+        crossover=SBX(prob=0.9, eta=15, vtype=float, repair=RoundingRepair()),
+        mutation=PM(eta=20, vtype=float, repair=RoundingRepair()),
+        eliminate_duplicates=True,
+    )
+    result = minimize(problem, algorithm, ("n_gen", n_gen), seed=int(seed), verbose=False)
+    x, f, g = (result.pop.get(key) for key in ("X", "F", "G"))
+    feasible = g[:, 0] <= 0
+    if not feasible.any():  # pragma: no cover - the "stay" member is feasible and elitism keeps it
+        return np.zeros((problem.horizon, problem.k), np.int64)
+    # Earliest success first, then highest FNC reached; lexsort's last key is primary.
+    order = np.lexsort((f[:, 0], f[:, 1], ~feasible))
+    return np.rint(x[order[0]]).astype(np.int64).reshape(problem.horizon, problem.k)
+
+
+def _sub_episode(world: World, positions: np.ndarray) -> tuple[EnvConfig, Episode]:
+    """The rest of world 0 as a fresh episode: replay ``positions`` ``(H + 1, m, 2)``.
+
+    Crashed agents are dropped (they are out of the network), so the live agents are the
+    new episode's agents, in order.
+    """
+    cfg = world.config
+    alive = world.alive[0]
+    sub = cfg.replace(max_steps=positions.shape[0] - 1, n_agents=int(alive.sum()),
+                      n_nodes=cfg.n_nodes - int((~alive).sum()))
+    mobility = MobilityEpisode(positions.astype(np.int16),
+                               np.zeros(positions.shape[1], np.int8))
+    episode = Episode(world.episodes[0].seed, mobility, world.obstacles[0],
+                      world.agent_pos[0, alive].astype(np.int16), float(world.fnc[0]))
+    return sub, episode
+
+
+def _predict(world: World, horizon: int, max_speed: int, handover: np.ndarray) -> np.ndarray:
+    """Constant-velocity guess ``(horizon + 1, m, 2)`` from rows ``t - 1`` and ``t`` only."""
+    t, g = world.t, world.config.grid_size
+    now = world.trajectories[0, t].astype(np.int64)
+    before = world.trajectories[0, max(t - 1, 0)].astype(np.int64)
+    velocity = np.clip(now - before, -max_speed, max_speed)
+    velocity[handover[t]] = 0  # a slot handed to a new flight jumped; it did not move
+    steps = np.arange(horizon + 1)[:, None, None]
+    return np.clip(now[None] + steps * velocity[None], 0, g - 1)
+
+
+class NSGA2Policy(Policy):
+    """NSGA-II planner; see the module docstring for the two modes and their defaults."""
+
+    name = "nsga2"
+
+    def __init__(self, pop_size: int | None = None, n_gen: int | None = None,
+                 receding: bool = False, horizon: int = 6, seed: int = 0,
+                 discount: float = 1.0):
+        self.receding = bool(receding)
+        self.pop_size = int(pop_size if pop_size is not None else (12 if receding else 48))
+        self.n_gen = int(n_gen if n_gen is not None else (8 if receding else 30))
+        self.horizon, self.seed, self.discount = int(horizon), int(seed), float(discount)
+        if self.pop_size < 2 or self.n_gen < 1 or self.horizon < 1:
+            raise ValueError("NSGA2Policy needs pop_size >= 2, n_gen >= 1, horizon >= 1")
+        self.privileged = not self.receding
+        if self.receding:
+            self.name = "nsga2-rh"
+        self._plan = np.zeros((0, 1), np.int64)
+
+    def _seed(self, env, t: int) -> int:
+        seq = np.random.SeedSequence([self.seed, int(env.episode.seed), t])
+        return int(seq.generate_state(1)[0])
+
+    def reset(self, env) -> None:
+        self._env = env
+        self._index = {name: i for i, name in enumerate(env.possible_agents)}
+        self._t0 = env.world.t
+        if not self.receding:
+            world = env.world
+            config, episode = _sub_episode(world, world.trajectories[0, world.t:])
+            plan = nsga2_plan(config, episode, self.pop_size, self.n_gen,
+                              self._seed(env, world.t), self.discount)
+            self._plan = self._full_rows(plan)
+
+    def _full_rows(self, plan: np.ndarray) -> np.ndarray:
+        """Map a plan over the live agents back to one column per agent."""
+        world = self._env.world
+        rows = np.zeros((plan.shape[0], world.config.n_agents), np.int64)
+        rows[:, world.alive[0]] = plan
+        return rows
+
+    def act(self, observations, infos):
+        world = self._env.world
+        if self.receding:
+            horizon = min(self.horizon, world.config.max_steps - world.t)
+            guess = _predict(world, horizon, int(getattr(self._env.mobility, "max_speed", 1)),
+                             self._env.episode.mobility.handover)
+            config, episode = _sub_episode(world, guess)
+            plan = nsga2_plan(config, episode, self.pop_size, self.n_gen,
+                              self._seed(self._env, world.t), self.discount)
+            row = self._full_rows(plan)[0]
+        else:
+            h = world.t - self._t0
+            row = self._plan[h] if h < len(self._plan) else np.zeros(world.config.n_agents)
+        return {a: int(row[self._index[a]]) for a in observations}

@@ -1,0 +1,233 @@
+"""The baselines: EM equals brute force and is never beaten; NSGA-II is reproducible."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from baselines.exhaustive import ExhaustivePolicy, Plan, brute_force_plan, optimal_plan
+from baselines.harness import compare
+from baselines.heuristics import FncBfsPolicy, GreedyPolicy, RandomPolicy, grid_distances
+from baselines.nsga2 import NSGA2Policy, nsga2_plan, rollout
+from policies.base import checked_actions
+from uanet_swarm.config import EnvConfig
+from uanet_swarm.env import UanetParallelEnv
+from uanet_swarm.scenario import generate_episode
+from uanet_swarm.world import World
+
+SMALL = [  # (n_nodes, grid_size, max_steps, comm_range, seeds)
+    (12, 8, 3, 3.0, range(0, 14)),
+    (15, 10, 3, 3.0, range(100, 114)),
+    (10, 8, 4, 2.5, range(200, 206)),
+    (14, 9, 4, 3.0, range(300, 306)),
+]
+
+
+def _small_cases():
+    for n, g, t, r, seeds in SMALL:
+        cfg = EnvConfig(n_nodes=n, grid_size=g, max_steps=t, comm_range=r, split="test",
+                        obstacle_density=0.1)
+        for s in seeds:
+            yield pytest.param(cfg, s, id=f"n{n}-g{g}-T{t}-s{s}")
+
+
+def _play(cfg: EnvConfig, episode, actions: np.ndarray) -> Plan:
+    """What ``actions`` achieve in the real environment."""
+    env = UanetParallelEnv(**{f: getattr(cfg, f) for f in ("n_nodes", "n_agents",
+                                                           "grid_size", "max_steps",
+                                                           "comm_range", "split",
+                                                           "obstacle_density")})
+    env.reset(options={"episode": episode})
+    peak, final, success = -np.inf, np.nan, None
+    for h, row in enumerate(actions):
+        if not env.agents:
+            break
+        env.step({a: int(row[int(a.split("_")[1])]) for a in env.agents})
+        if env.world.alive[0].any():
+            peak, final = max(peak, float(env.world.fnc[0])), float(env.world.fnc[0])
+        if success is None and env.world.success[0]:
+            success = h + 1
+    return Plan(actions, success, peak, final)
+
+
+@pytest.mark.parametrize(("cfg", "seed"), list(_small_cases()))
+def test_exhaustive_equals_brute_force(cfg, seed):
+    episode = generate_episode(cfg, seed)
+    plan = optimal_plan(cfg, episode)
+    brute = brute_force_plan(cfg, episode)
+    assert plan.key() == brute.key()
+    assert plan.exact
+    # ... and the plan really achieves what it claims, played in the env.
+    assert _play(cfg, episode, plan.actions).key() == plan.key()
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_two_agent_joint_search_equals_brute_force(seed):
+    cfg = EnvConfig(n_nodes=10, n_agents=2, grid_size=8, max_steps=2, comm_range=2.5,
+                    obstacle_density=0.1, split="test")
+    episode = generate_episode(cfg, seed)
+    plan, brute = optimal_plan(cfg, episode), brute_force_plan(cfg, episode)
+    assert plan.exact
+    assert plan.key()[:3] == brute.key()[:3]  # success step, or peak FNC
+    assert _play(cfg, episode, plan.actions).key()[:3] == plan.key()[:3]
+
+
+def test_many_agents_best_response_is_valid_and_not_worse_than_staying():
+    cfg = EnvConfig(n_nodes=20, n_agents=3, grid_size=12, max_steps=6, comm_range=3.0,
+                    split="test")
+    for seed in range(3):
+        episode = generate_episode(cfg, seed)
+        plan = optimal_plan(cfg, episode)
+        assert not plan.exact
+        stay = _play(cfg, episode, np.zeros((cfg.max_steps, 3), np.int64))
+        assert plan.key() <= stay.key()
+        assert _play(cfg, episode, plan.actions).key() == plan.key()
+
+
+def test_exhaustive_is_fast_and_batched_equals_single():
+    from baselines.exhaustive import optimal_plans
+
+    cfg = EnvConfig(split="test")
+    episodes = [generate_episode(cfg, s) for s in range(6)]
+    batched = optimal_plans(World(cfg, episodes))
+    assert [p.key() for p in batched] == [optimal_plan(cfg, e).key() for e in episodes]
+
+
+def test_exhaustive_never_beaten():
+    planners = ["exhaustive", NSGA2Policy(pop_size=16, n_gen=6), "fnc-bfs", "greedy",
+                "random", NSGA2Policy(receding=True, pop_size=8, n_gen=3, horizon=3)]
+    res = compare(planners, episodes=12, seed=7,
+                  env_overrides={"grid_size": 14, "n_nodes": 20, "max_steps": 8,
+                                 "comm_range": 4.0})
+    em = {e.index: e for e in res.by_planner("exhaustive")}
+    assert all(e.outcome != "crash" for e in em.values())
+    for name in res.planners[1:]:
+        for e in res.by_planner(name):
+            best = em[e.index]
+            assert e.outcome != "error", e.error
+            if e.outcome == "success":
+                assert best.outcome == "success" and best.steps <= e.steps, (name, e)
+            elif best.outcome != "success":
+                assert e.peak_fnc <= best.peak_fnc + 1e-9, (name, e)
+
+
+def test_exhaustive_policy_plays_its_plan():
+    env = UanetParallelEnv(split="test")
+    policy = ExhaustivePolicy()
+    obs, infos = env.reset(seed=3)
+    policy.reset(env)
+    while env.agents:
+        obs, _, _, _, infos = env.step(checked_actions(policy, obs, infos))
+    plan = policy.plan
+    assert (env.world.outcome()[0] == "success") == (plan.success_step is not None)
+    if plan.success_step is not None:
+        assert env.world.t == plan.success_step
+
+
+# --- NSGA-II ----------------------------------------------------------------------------
+NSGA_CFG = EnvConfig(n_nodes=20, grid_size=14, max_steps=8, comm_range=4.0, split="test")
+
+
+def test_nsga2_reproducible_with_fixed_seed():
+    episode = generate_episode(NSGA_CFG, 5)
+    a = nsga2_plan(NSGA_CFG, episode, pop_size=12, n_gen=5, seed=11)
+    b = nsga2_plan(NSGA_CFG, episode, pop_size=12, n_gen=5, seed=11)
+    assert a.shape == (NSGA_CFG.max_steps, 1) and a.dtype.kind == "i"
+    np.testing.assert_array_equal(a, b)
+    assert ((a >= 0) & (a < 9)).all()
+
+
+def test_nsga2_policy_reproducible_and_crash_free():
+    kwargs = {k: getattr(NSGA_CFG, k) for k in ("n_nodes", "grid_size", "max_steps",
+                                                "comm_range", "split")}
+    runs = []
+    for _ in range(2):
+        env = UanetParallelEnv(**kwargs)
+        policy = NSGA2Policy(pop_size=12, n_gen=4, seed=2)
+        actions = []
+        for seed in (1, 2):
+            obs, infos = env.reset(seed=seed)
+            policy.reset(env)
+            while env.agents:
+                act = checked_actions(policy, obs, infos)
+                actions.append(act["uav_0"])
+                obs, _, _, _, infos = env.step(act)
+            assert env.world.outcome()[0] != "crash"
+        runs.append(actions)
+    assert runs[0] == runs[1]
+
+
+def test_nsga2_receding_mode_is_not_privileged_and_runs():
+    policy = NSGA2Policy(receding=True, pop_size=6, n_gen=2, horizon=3)
+    assert not policy.privileged and policy.name == "nsga2-rh"
+    assert NSGA2Policy().privileged
+    res = compare([policy], episodes=2, seed=0,
+                  env_overrides={"grid_size": 12, "n_nodes": 15, "max_steps": 5})
+    assert all(e.outcome in ("success", "timeout") for e in res.episodes)
+
+
+def test_rollout_counts_crashes_and_success():
+    episode = generate_episode(NSGA_CFG, 0)
+    world = World(NSGA_CFG, [episode])
+    mask = world.action_mask()[0, 0]
+    plan = optimal_plan(NSGA_CFG, episode)
+    acts = np.zeros((2, NSGA_CFG.max_steps, 1), np.int64)
+    acts[0, :len(plan.actions)] = plan.actions
+    bad = np.flatnonzero(mask == 0)
+    if bad.size:
+        acts[1, 0] = bad[0]
+    out = rollout(NSGA_CFG, episode, acts)
+    assert out.crashes[0] == 0
+    assert (out.steps[0] == plan.success_step) if plan.success_step else out.steps[0] == 9
+    assert out.crashes[1] == (1 if bad.size else 0)
+
+
+def test_nsga2_bad_settings():
+    with pytest.raises(ValueError):
+        NSGA2Policy(pop_size=1)
+
+
+# --- heuristics -------------------------------------------------------------------------
+def test_grid_distances_match_a_plain_bfs():
+    rng = np.random.default_rng(0)
+    free = rng.random((9, 9)) > 0.3
+    free[4, 4] = True
+    dist = grid_distances(free, (4, 4))
+    expect = np.full((9, 9), -1)
+    expect[4, 4] = 0
+    queue = [(4, 4)]
+    while queue:
+        r, c = queue.pop(0)
+        for dr in (-1, 0, 1):
+            for dc in (-1, 0, 1):
+                rr, cc = r + dr, c + dc
+                if 0 <= rr < 9 and 0 <= cc < 9 and free[rr, cc] and expect[rr, cc] < 0:
+                    expect[rr, cc] = expect[r, c] + 1
+                    queue.append((rr, cc))
+    np.testing.assert_array_equal(dist, expect)
+
+
+@pytest.mark.parametrize("policy_cls", [RandomPolicy, GreedyPolicy, FncBfsPolicy])
+def test_heuristics_never_crash_and_are_deterministic(policy_cls):
+    runs = []
+    for _ in range(2):
+        res = compare([policy_cls()], episodes=4, seed=20,
+                      env_overrides={"grid_size": 16, "n_nodes": 25, "max_steps": 10})
+        assert all(e.outcome in ("success", "timeout") for e in res.episodes)
+        runs.append([(e.outcome, e.steps, e.final_fnc) for e in res.episodes])
+    assert runs[0] == runs[1]
+
+
+def test_greedy_takes_the_best_neighbouring_cell():
+    env = UanetParallelEnv(split="test")
+    obs, infos = env.reset(seed=4)
+    policy = GreedyPolicy()
+    policy.reset(env)
+    action = policy.act(obs, infos)["uav_0"]
+    field = env.world.relay_field(0)[0]
+    from uanet_swarm.core import ACTION_DELTAS
+
+    pos = env.world.agent_pos[0, 0]
+    mask = obs["uav_0"]["action_mask"]
+    values = [field[tuple(pos + ACTION_DELTAS[a])] for a in range(9) if mask[a]]
+    assert mask[action] and field[tuple(pos + ACTION_DELTAS[action])] == max(values)

@@ -1,0 +1,183 @@
+"""The comparison harness and ``uanet-swarm compare``: schema, errors, failing planners."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from baselines.harness import (
+    EPISODE_FIELDS,
+    SCHEMA,
+    SUMMARY_FIELDS,
+    compare,
+    format_table,
+    write_json,
+)
+from policies.base import Policy
+from uanet_swarm.cli import main
+from uanet_swarm.env import UanetParallelEnv
+
+SMALL = {"grid_size": 12, "n_nodes": 15, "max_steps": 5, "comm_range": 3.5}
+
+
+class Counting(Policy):
+    """Stays put; counts resets, so tests can see whether any work started."""
+
+    name = "counting"
+
+    def __init__(self):
+        self.resets = 0
+
+    def reset(self, env):
+        self.resets += 1
+
+    def act(self, observations, infos):
+        return {a: 0 for a in observations}
+
+
+class Raising(Policy):
+    name = "raising"
+
+    def act(self, observations, infos):
+        raise RuntimeError("planner exploded")
+
+
+class BadAction(Policy):
+    name = "bad-action"
+
+    def act(self, observations, infos):
+        return {a: 42 for a in observations}
+
+
+class WrongAgent(Policy):
+    name = "wrong-agent"
+
+    def act(self, observations, infos):
+        return {"uav_99": 0}
+
+
+class RaisingReset(Policy):
+    name = "raising-reset"
+
+    def reset(self, env):
+        raise KeyError("no map")
+
+    def act(self, observations, infos):  # pragma: no cover - never reached
+        return {a: 0 for a in observations}
+
+
+def test_json_has_the_documented_schema(tmp_path):
+    out = tmp_path / "out.json"
+    res = compare(["exhaustive", "greedy"], episodes=3, seed=5, env_overrides=SMALL,
+                  json_path=out)
+    data = json.loads(out.read_text())
+    assert data["schema"] == SCHEMA
+    assert {"created", "seed", "n_episodes", "split", "env", "config", "planners", "summary",
+            "episodes"} <= set(data)
+    assert data["seed"] == 5 and data["n_episodes"] == 3 and data["split"] == "test"
+    assert data["env"] == SMALL and data["config"]["grid_size"] == 12
+    assert data["planners"] == ["exhaustive", "greedy"]
+    assert [row["planner"] for row in data["summary"]] == ["exhaustive", "greedy"]
+    for row in data["summary"]:
+        assert tuple(row) == SUMMARY_FIELDS
+        assert 0 <= row["success_rate"] <= 100 and row["episodes"] == 3
+    assert data["summary"][0]["em_share"] == (100.0 if data["summary"][0]["successes"]
+                                              else None)
+    assert len(data["episodes"]) == 6
+    for ep in data["episodes"]:
+        assert tuple(ep) == EPISODE_FIELDS
+        assert ep["outcome"] in ("success", "crash", "timeout", "error")
+        assert isinstance(ep["wall_s"], float) and ep["wall_s"] >= ep["planner_s"] >= 0
+        assert 0 <= ep["final_fnc"] <= 1 and ep["steps"] <= SMALL["max_steps"]
+    assert "exhaustive" in format_table(res)
+
+
+def test_episode_i_is_reset_seed_s_plus_i():
+    res = compare([Counting()], episodes=3, seed=10, split="train", env_overrides=SMALL)
+    env = UanetParallelEnv(**SMALL, split="train")
+    for e in res.episodes:
+        assert e.seed == 10 + e.index
+        env.reset(seed=e.seed)
+        assert e.initial_fnc == pytest.approx(env.episode.initial_fnc)
+
+
+def test_failing_planners_are_recorded_and_comparison_continues():
+    res = compare([Raising(), BadAction(), WrongAgent(), RaisingReset(), "greedy"],
+                  episodes=2, seed=0, env_overrides=SMALL)
+    for name, needle in [("raising", "planner exploded"), ("bad-action", "invalid action"),
+                         ("wrong-agent", "wrong agents"), ("raising-reset", "no map")]:
+        runs = res.by_planner(name)
+        assert [e.outcome for e in runs] == ["error", "error"]
+        assert all(needle in e.error and name in e.error for e in runs)
+    assert all(e.outcome != "error" for e in res.by_planner("greedy"))
+    rows = {r["planner"]: r for r in res.summary}
+    assert rows["raising"]["errors"] == 2 and rows["raising"]["success_rate"] == 0
+    assert rows["greedy"]["errors"] == 0
+
+
+@pytest.mark.parametrize(("kwargs", "error", "match"), [
+    ({"planners": ["greedy", "no-such-planner"]}, ValueError, "unknown planner"),
+    ({"planners": ["greedy"], "episodes": 0}, ValueError, "positive"),
+    ({"planners": ["greedy"], "episodes": -3}, ValueError, "positive"),
+    ({"planners": ["greedy"], "seed": -1}, ValueError, "seed"),
+    ({"planners": []}, ValueError, "no planners"),
+    ({"planners": ["greedy", "greedy"]}, ValueError, "more than once"),
+    ({"planners": ["greedy"], "env_overrides": {"grid_size": 2}}, ValueError, "grid_size"),
+    ({"planners": ["greedy"], "env_overrides": {"nope": 1}}, ValueError, "unknown env"),
+])
+def test_bad_input_fails_before_any_work(kwargs, error, match):
+    counter = Counting()
+    args = {"episodes": 2, **kwargs}
+    args["planners"] = [counter, *args["planners"]] if args["planners"] else []
+    with pytest.raises(error, match=match):
+        compare(**args)
+    assert counter.resets == 0
+
+
+def test_unwritable_output_fails_before_any_work(tmp_path):
+    counter = Counting()
+    with pytest.raises(FileNotFoundError):
+        compare([counter], 2, json_path=tmp_path / "missing" / "out.json")
+    with pytest.raises(IsADirectoryError):
+        compare([counter], 2, json_path=tmp_path)
+    assert counter.resets == 0
+    target = tmp_path / "fine.json"
+    compare([counter], 1, env_overrides=SMALL, json_path=target)
+    assert target.exists()
+
+
+def test_user_planner_by_module_class():
+    res = compare(["baselines.heuristics:GreedyPolicy"], episodes=1, env_overrides=SMALL)
+    assert res.planners == ["greedy"]
+
+
+def test_write_json_roundtrip(tmp_path):
+    res = compare([Counting()], episodes=2, env_overrides=SMALL)
+    data = json.loads(write_json(res, tmp_path / "r.json").read_text())
+    assert data["summary"][0]["em_share"] is None  # no exhaustive planner in the run
+
+
+def test_cli_compare(tmp_path, capsys):
+    out = tmp_path / "c.json"
+    code = main(["compare", "--planners", "exhaustive,fnc-bfs", "--episodes", "2",
+                 "--seed", "3", "--json", str(out), "--no-progress",
+                 "--env", "max_steps=4", "--env", "grid_size=12", "--env", "n_nodes=15"])
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "success %" in printed and "fnc-bfs" in printed
+    data = json.loads(out.read_text())
+    assert data["config"]["max_steps"] == 4 and data["env"]["grid_size"] == 12
+
+
+@pytest.mark.parametrize("argv", [
+    ["--planners", "exhaustive,bogus"],
+    ["--episodes", "0"],
+    ["--json", "/nonexistent-dir/x.json"],
+    ["--env", "bogus=1"],
+    ["--env", "max_steps"],
+    ["--split", "train", "--env", "split=test"],
+])
+def test_cli_bad_input_exit_code_2(argv, capsys):
+    assert main(["compare", "--no-progress", "--episodes", "1", *argv]) == 2
+    assert "error" in capsys.readouterr().err

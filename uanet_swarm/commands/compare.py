@@ -1,0 +1,62 @@
+"""``uanet-swarm compare``: every planner on the same episodes, as the paper's Table 1."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from uanet_swarm.commands._common import add_env_option, parse_env_overrides
+
+DEFAULT_PLANNERS = "exhaustive,nsga2,fnc-bfs,greedy,random"
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "compare", help="run planners on the same episodes and print Table 1 "
+                        "(success rate, time per episode and decision, steps, FNC)")
+    parser.add_argument("--planners", default=DEFAULT_PLANNERS,
+                        help="comma-separated registry names (exhaustive, nsga2, fnc-bfs, "
+                             "greedy, random, dvin) or module:Class "
+                             f"(default: {DEFAULT_PLANNERS})")
+    parser.add_argument("--episodes", type=int, default=100,
+                        help="episodes per planner (default: 100)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="seed of the first episode; episode i is reset(seed=S+i) "
+                             "(default: 0)")
+    parser.add_argument("--split", choices=("train", "test"), default=None,
+                        help="episode split (default: test, or --env split=...)")
+    parser.add_argument("--json", type=Path, default=None, metavar="PATH",
+                        help="also write every episode and the summary as JSON "
+                             "(schema in baselines/harness.py)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_env_option(parser)
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from baselines.harness import check_writable, compare, format_table, make_planners
+    from uanet_swarm.config import EnvConfig
+
+    env_settings = parse_env_overrides(args.env)
+    split = args.split or env_settings.pop("split", "test")
+    if args.split and env_settings.get("split", args.split) != args.split:
+        raise ValueError(f"--split {args.split} contradicts --env split={env_settings['split']}")
+    env_settings.pop("split", None)
+    if args.episodes <= 0:
+        raise ValueError(f"--episodes must be positive, got {args.episodes}")
+    if args.seed < 0:
+        raise ValueError(f"--seed must be >= 0, got {args.seed}")
+    EnvConfig.from_kwargs(**env_settings, split=split)  # bad settings fail before any work
+    planners = make_planners(args.planners)  # so do unknown planner names
+    if args.json is not None:
+        check_writable(args.json)
+    with tqdm(total=args.episodes * len(planners), desc="compare", unit="run",
+              disable=args.no_progress) as bar:
+        results = compare(planners, args.episodes, args.seed, split, env_settings,
+                          progress=bar.update, json_path=args.json)
+    print(format_table(results))
+    if args.json is not None:
+        print(f"wrote {args.json}")
+    return 0
