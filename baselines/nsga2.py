@@ -198,3 +198,10 @@ class NSGA2Policy(Policy):
             h = world.t - self._t0
             row = self._plan[h] if h < len(self._plan) else np.zeros(world.config.n_agents)
         return {a: int(row[self._index[a]]) for a in observations}
+
+
+class RecedingNSGA2Policy(NSGA2Policy):
+    """``nsga2-rh``: NSGA-II re-planning every step from current positions only."""
+
+    def __init__(self, **options):
+        super().__init__(receding=True, **options)

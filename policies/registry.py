@@ -18,6 +18,7 @@ _BUILTINS: dict[str, str] = {
     "fnc-bfs": "baselines.heuristics:FncBfsPolicy",
     "exhaustive": "baselines.exhaustive:ExhaustivePolicy",
     "nsga2": "baselines.nsga2:NSGA2Policy",
+    "nsga2-rh": "baselines.nsga2:RecedingNSGA2Policy",
     "dvin": "policies.dvin:DVINPolicy",
 }
 
