@@ -8,6 +8,7 @@ from uanet_swarm.config import EnvConfig
 from uanet_swarm.connectivity import DiskLinks, LogDistanceLinks, fnc_field, network_connectivity
 from uanet_swarm.core import ACTION_DELTAS, ACTION_NAMES, N_ACTIONS
 from uanet_swarm.env import UanetParallelEnv, env, parallel_env, raw_env
+from uanet_swarm.gym_env import GYM_ENV_ID, UanetGymEnv  # registers "UanetSwarm-v0"
 from uanet_swarm.scenario import Episode, generate_episode
 from uanet_swarm.world import World
 
@@ -17,10 +18,12 @@ __all__ = [
     "ACTION_DELTAS",
     "ACTION_NAMES",
     "N_ACTIONS",
+    "GYM_ENV_ID",
     "DiskLinks",
     "EnvConfig",
     "Episode",
     "LogDistanceLinks",
+    "UanetGymEnv",
     "UanetParallelEnv",
     "World",
     "env",

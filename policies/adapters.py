@@ -1,0 +1,198 @@
+"""Thin adapters that turn other people's policies into a :class:`~policies.base.Policy`.
+
+- :class:`AgentwisePolicy`: a callable ``f(observation, info) -> action`` for one agent,
+  applied to every live agent (``FunctionPolicy`` wraps callables over all agents).
+- :class:`SB3Policy`: a Stable-Baselines3 model, batched over the live agents, with invalid
+  moves masked out (``action_mask``) at decision time.
+- :class:`TorchRLPolicy`: a TorchRL policy module that reads the TensorDict layout of
+  ``torchrl.envs.PettingZooWrapper`` (one group, dead agents masked).
+- :func:`as_policy`: any of the above (or a ``Policy``) from the object itself.
+
+The libraries are imported only when an adapter is used, so ``policies`` works without
+the ``marl`` extra.
+"""
+
+from __future__ import annotations
+
+import inspect
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from policies.base import Actions, FunctionPolicy, Infos, Observations, Policy
+
+
+class AgentwisePolicy(Policy):
+    """Apply ``fn(observation, info) -> action`` (or ``fn(observation)``) to each live agent."""
+
+    def __init__(self, fn: Callable[..., Any], name: str | None = None):
+        self.fn = fn
+        self.name = name or getattr(fn, "__name__", "agentwise")
+        self._with_info = _n_positional(fn) >= 2
+
+    def act(self, observations: Observations, infos: Infos) -> Actions:
+        actions = {}
+        for agent, obs in observations.items():
+            try:
+                actions[agent] = (self.fn(obs, infos.get(agent, {})) if self._with_info
+                                  else self.fn(obs))
+            except Exception as err:  # say which agent's decision failed
+                raise RuntimeError(f"for agent {agent!r}: {type(err).__name__}: {err}") from err
+        return actions
+
+
+class SB3Policy(Policy):
+    """A Stable-Baselines3 model as a planner: one batched forward pass over the live agents.
+
+    Args:
+        model: a trained ``BaseAlgorithm`` (PPO, A2C, DQN, or sb3-contrib's MaskablePPO).
+        obs_key: the observation entry the model was trained on (``"observation"``, the
+            (C, G, G) map, as in ``examples/train_sb3_ppo.py``); ``None`` if it was trained on
+            the whole Dict (``MultiInputPolicy``).
+        deterministic: the most probable action (True) or a sample.
+        use_mask: drop moves that ``action_mask`` forbids (off the map, onto an obstacle)
+            before choosing. A model trained without masks then never crashes by a blunder.
+    """
+
+    def __init__(self, model: Any, name: str = "sb3", obs_key: str | None = "observation",
+                 deterministic: bool = True, use_mask: bool = True):
+        self.model = model
+        self.name = name
+        self.obs_key = obs_key
+        self.deterministic = deterministic
+        self.use_mask = use_mask
+
+    @classmethod
+    def load(cls, path: str | Path, algorithm: str = "PPO", **options: Any) -> SB3Policy:
+        """Load a saved model (``model.save(path)``); ``algorithm`` names its SB3 class."""
+        import stable_baselines3
+
+        algo = getattr(stable_baselines3, algorithm, None)
+        if algo is None:
+            import sb3_contrib
+
+            algo = getattr(sb3_contrib, algorithm)
+        return cls(algo.load(str(path), device="cpu"), **options)
+
+    def act(self, observations: Observations, infos: Infos) -> Actions:
+        agents = list(observations)
+        if not agents:
+            return {}
+        if self.obs_key is None:
+            obs = {key: np.stack([observations[a][key] for a in agents])
+                   for key in observations[agents[0]]}
+        else:
+            obs = np.stack([observations[a][self.obs_key] for a in agents])
+        mask = np.stack([observations[a]["action_mask"] for a in agents]).astype(bool)
+        return dict(zip(agents, (int(x) for x in self._choose(obs, mask))))
+
+    def _choose(self, obs: Any, mask: np.ndarray) -> np.ndarray:
+        model = self.model
+        if not self.use_mask:
+            return model.predict(obs, deterministic=self.deterministic)[0]
+        if "action_masks" in inspect.signature(model.predict).parameters:  # MaskablePPO
+            return model.predict(obs, deterministic=self.deterministic, action_masks=mask)[0]
+        import torch
+
+        policy = model.policy
+        policy.set_training_mode(False)
+        with torch.no_grad():
+            obs_t, _ = policy.obs_to_tensor(obs)
+            if hasattr(policy, "get_distribution"):  # actor-critic: PPO, A2C
+                scores = policy.get_distribution(obs_t).distribution.logits
+            else:  # value-based: DQN's Q-values
+                scores = policy.q_net(obs_t)
+            scores = scores.masked_fill(~torch.as_tensor(mask, device=scores.device),
+                                        -torch.inf)
+            if self.deterministic or not hasattr(policy, "get_distribution"):
+                return scores.argmax(dim=-1).cpu().numpy()
+            return torch.distributions.Categorical(logits=scores).sample().cpu().numpy()
+
+
+class TorchRLPolicy(Policy):
+    """A TorchRL policy module (``TensorDictModule``, ``ProbabilisticActor``...) as a planner.
+
+    The module sees what ``PettingZooWrapper(env, use_mask=True)`` gives it: a TensorDict
+    with ``(group, "observation", "observation")`` float ``(k, C, G, G)``,
+    ``(group, "action_mask")`` bool ``(k, 9)`` and ``(group, "mask")`` bool ``(k,)`` (False
+    for crashed agents, whose observation is zeros and whose action mask is all True), and
+    must write ``(group, "action")``: indices ``(k,)`` or one-hot ``(k, 9)``. ``k`` is the
+    number of ``possible_agents``, so modules that mix agents (``MultiAgentMLP``) work.
+
+    Args:
+        module: the policy module; called under ``torch.no_grad()``.
+        group: the agent group's name (``PettingZooWrapper`` calls ``uav_0 ...`` ``"uav"``).
+        agents: the group's agents in order; by default the env's ``possible_agents``.
+        exploration: TorchRL exploration type, ``"deterministic"`` (mode) or ``"random"``.
+    """
+
+    def __init__(self, module: Any, name: str = "torchrl", group: str = "uav",
+                 agents: Sequence[str] | None = None, exploration: str = "deterministic"):
+        self.module = module
+        self.name = name
+        self.group = group
+        self.agents = list(agents) if agents is not None else None
+        self.exploration = exploration
+
+    def reset(self, env: Any) -> None:
+        self.agents = list(env.possible_agents)
+
+    def act(self, observations: Observations, infos: Infos) -> Actions:
+        import torch
+        from tensordict import TensorDict
+        from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+        if self.agents is None:
+            raise RuntimeError(f"{self.name}: call reset(env) first, or pass agents=")
+        live = [a for a in self.agents if a in observations]
+        if not live:
+            return {}
+        first = observations[live[0]]
+        k = len(self.agents)
+        obs = np.zeros((k, *first["observation"].shape), np.float32)
+        action_mask = np.ones((k, *first["action_mask"].shape), bool)
+        alive = np.zeros(k, bool)
+        for i, agent in enumerate(self.agents):
+            if agent in observations:
+                obs[i] = observations[agent]["observation"]
+                action_mask[i] = observations[agent]["action_mask"]
+                alive[i] = True
+        td = TensorDict({self.group: TensorDict({
+            "observation": {"observation": torch.from_numpy(obs)},
+            "action_mask": torch.from_numpy(action_mask),
+            "mask": torch.from_numpy(alive),
+        }, batch_size=[k])}, batch_size=[])
+        kind = getattr(ExplorationType, self.exploration.upper())
+        with torch.no_grad(), set_exploration_type(kind):
+            action = self.module(td).get((self.group, "action"))
+        if action.ndim == 2:  # one-hot
+            action = action.argmax(dim=-1)
+        return {a: int(action[self.agents.index(a)]) for a in live}
+
+
+def as_policy(obj: Any, name: str | None = None) -> Policy:
+    """A :class:`Policy` from a Policy, an SB3 model, a TorchRL module, or a callable."""
+    if isinstance(obj, Policy):
+        return obj
+    kind = {c.__module__.split(".")[0] for c in type(obj).__mro__}
+    if "stable_baselines3" in kind or "sb3_contrib" in kind:
+        return SB3Policy(obj, name=name or "sb3")
+    if "tensordict" in kind or "torchrl" in kind:
+        return TorchRLPolicy(obj, name=name or "torchrl")
+    if callable(obj):
+        return FunctionPolicy(obj, name=name)
+    raise TypeError(f"cannot make a policy from {type(obj).__name__}: expected a Policy, an "
+                    f"SB3 model, a TorchRL module or a callable")
+
+
+def _n_positional(fn: Callable[..., Any]) -> int:
+    try:
+        params = inspect.signature(fn).parameters.values()
+    except (TypeError, ValueError):
+        return 2
+    kinds = (inspect.Parameter.POSITIONAL_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)
+    if any(p.kind is inspect.Parameter.VAR_POSITIONAL for p in params):
+        return 2
+    return sum(p.kind in kinds for p in params)

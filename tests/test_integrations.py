@@ -1,0 +1,334 @@
+"""Bring your own policy: the Gymnasium view, SB3 + SuperSuit, TorchRL, Tianshou, and user
+planners in ``compare``. Real libraries, no mocks; the ``marl`` extra's tests skip without it.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import sys
+import textwrap
+from pathlib import Path
+
+import gymnasium
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import uanet_swarm
+from baselines.harness import compare
+from policies import registry
+from policies.adapters import AgentwisePolicy, as_policy
+from policies.base import FunctionPolicy, PolicyError, checked_actions
+from uanet_swarm.cli import main as cli
+from uanet_swarm.gym_env import GYM_ENV_ID, UanetGymEnv
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+SMALL = {"n_nodes": 16, "grid_size": 16, "comm_range": 4.0, "max_steps": 16}
+SMALL_FLAGS = [f"--env={k}={v}" for k, v in SMALL.items()]
+
+
+@pytest.fixture
+def user_path(tmp_path, monkeypatch):
+    """``tmp_path`` and ``examples/`` importable; sys.path and the registry restored after."""
+    monkeypatch.setattr(sys, "path", [str(tmp_path), str(EXAMPLES), *sys.path])
+    monkeypatch.setattr(registry, "_BUILTINS", dict(registry._BUILTINS))
+    return tmp_path
+
+
+@pytest.fixture
+def torch_threads():
+    """The SB3 example runs torch on one thread; give the rest of the suite its own back."""
+    torch = pytest.importorskip("torch")
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)
+
+
+def example(name: str):
+    return importlib.import_module(name)  # examples/ is on sys.path via ``user_path``
+
+
+def write_module(path: Path, name: str, source: str) -> str:
+    (path / f"{name}.py").write_text(textwrap.dedent(source))
+    importlib.invalidate_caches()
+    return name
+
+
+def run_compare(tmp_path, planners: str, episodes: int, *flags: str) -> dict:
+    out = tmp_path / "compare.json"
+    rc = cli(["compare", "--planners", planners, "--episodes", str(episodes), "--no-progress",
+              "--json", str(out), *flags])
+    assert rc == 0
+    return json.loads(out.read_text())
+
+
+def rows(report: dict) -> dict[str, dict]:
+    return {r["planner"]: r for r in report["summary"]}
+
+
+# --- Gymnasium ---------------------------------------------------------------------------
+def test_gymnasium_view_passes_the_checker():
+    env = gymnasium.make(GYM_ENV_ID, **SMALL)
+    assert isinstance(env.unwrapped, UanetGymEnv)
+    check_env(env.unwrapped)
+    obs, info = env.reset(seed=3)
+    assert obs in env.observation_space and info["outcome"] == "running"
+    obs, reward, terminated, truncated, info = env.step(0)
+    assert isinstance(reward, float) and isinstance(terminated, bool)
+
+
+def test_gymnasium_view_plays_the_parallel_envs_episodes():
+    gym_env, swarm = UanetGymEnv(**SMALL), uanet_swarm.parallel_env(**SMALL)
+    for seed in (7, None, None):  # a seed, then the stream it starts
+        obs, info = gym_env.reset(seed=seed)
+        swarm_obs, swarm_infos = swarm.reset(seed=seed)
+        assert info["seed"] == swarm_infos["uav_0"]["seed"]
+        np.testing.assert_array_equal(obs["observation"], swarm_obs["uav_0"]["observation"])
+
+
+def test_gymnasium_view_is_single_agent():
+    with pytest.raises(ValueError, match="n_agents"):
+        UanetGymEnv(n_agents=2)
+
+
+# --- user planners in compare ------------------------------------------------------------
+def test_custom_policy_example_runs_in_compare(user_path, capsys):
+    custom = example("custom_policy")
+    assert custom.main(["--episodes", "3", "--planners", "seek-disconnected,random",
+                        "--no-progress", *SMALL_FLAGS]) == 0
+    table = capsys.readouterr().out
+    assert "seek-disconnected" in table and "random" in table
+
+
+def test_module_class_planner_runs_in_compare(user_path):
+    report = run_compare(user_path, "custom_policy:SeekDisconnected,random", 4,
+                         "--env=n_agents=2", *SMALL_FLAGS)
+    seek = rows(report)["seek-disconnected"]
+    assert seek["episodes"] == 4 and seek["errors"] == 0
+    assert seek["crashes"] == 0  # it only takes moves the action mask allows
+
+
+BAD_PLANNERS = """
+    from policies import Policy
+    from policies.adapters import AgentwisePolicy
+
+
+    class OffTheGrid(Policy):
+        name = "off-the-grid"
+
+        def act(self, observations, infos):
+            return {a: 9 for a in observations}
+
+
+    class Raises(Policy):
+        name = "raises"
+
+        def act(self, observations, infos):
+            raise RuntimeError("my model is not loaded")
+
+
+    class LosesAnAgent(Policy):
+        name = "loses-an-agent"
+
+        def act(self, observations, infos):
+            return {a: 0 for a in sorted(observations)[1:]}
+
+
+    class InventsAnAgent(Policy):
+        name = "invents-an-agent"
+
+        def act(self, observations, infos):
+            return {**{a: 0 for a in observations}, "uav_7": 0}
+
+
+    def _lookup(observation, info):
+        raise KeyError("no such cell")
+
+
+    agentwise_raises = AgentwisePolicy(_lookup, name="agentwise-raises")
+"""
+
+
+def test_bad_planners_are_recorded_as_their_failures(user_path):
+    write_module(user_path, "bad_planners", BAD_PLANNERS)
+    planners = ["bad_planners:OffTheGrid", "bad_planners:Raises", "bad_planners:LosesAnAgent",
+                "bad_planners:InventsAnAgent", "bad_planners:agentwise_raises", "random"]
+    report = run_compare(user_path, ",".join(planners), 2, "--env=n_agents=2", *SMALL_FLAGS)
+    summary = rows(report)
+    assert summary["random"]["errors"] == 0
+    errors = {}
+    for record in report["episodes"]:
+        if record["planner"] != "random":
+            assert record["outcome"] == "error", record
+            errors.setdefault(record["planner"], record["error"])
+    assert "'off-the-grid'" in errors["off-the-grid"]
+    assert "invalid action 9 for agent 'uav_0'" in errors["off-the-grid"]
+    assert "'raises'" in errors["raises"] and "my model is not loaded" in errors["raises"]
+    assert "'loses-an-agent'" in errors["loses-an-agent"] and "uav_0" in errors["loses-an-agent"]
+    assert "uav_7" in errors["invents-an-agent"]
+    assert "'agentwise-raises'" in errors["agentwise-raises"]
+    assert "agent 'uav_0'" in errors["agentwise-raises"]
+
+
+def test_callables_plug_in():
+    env = uanet_swarm.parallel_env(n_agents=2, **SMALL)
+    observations, infos = env.reset(seed=1)
+    stay = AgentwisePolicy(lambda obs: 0, name="stay")
+    assert checked_actions(stay, observations, infos) == {"uav_0": 0, "uav_1": 0}
+    assert isinstance(as_policy(lambda obs, infos: {a: 0 for a in obs}), FunctionPolicy)
+    assert as_policy(stay) is stay
+    with pytest.raises(TypeError):
+        as_policy(42)
+    with pytest.raises(PolicyError, match="'stay'.*'uav_0'"):
+        checked_actions(AgentwisePolicy(lambda obs, info: "N", name="stay"), observations,
+                        infos)
+
+
+# --- Stable-Baselines3 through SuperSuit ---------------------------------------------------
+def test_sb3_view_keeps_crashed_agents_until_the_episode_ends(user_path):
+    pytest.importorskip("supersuit")
+    sb3_example = example("train_sb3_ppo")
+    env = sb3_example.SB3View(uanet_swarm.parallel_env(n_agents=3, **SMALL))
+    for seed in range(50):  # an episode in which uav_0 can blunder off the map/onto an obstacle
+        observations, _ = env.reset(seed=seed)
+        mask = env.unwrapped.world.action_mask()[0, 0]
+        if not mask.all():
+            break
+    assert observations["uav_0"].shape == env.observation_space("uav_0").shape
+    blunder = int(np.flatnonzero(mask == 0)[0])
+    obs, rew, term, trunc, info = env.step({"uav_0": blunder, "uav_1": 0, "uav_2": 0})
+    assert rew["uav_0"] == -1.0 and "uav_0" not in env.unwrapped.agents
+    while env.agents:  # the episode goes on: every slot is there, uav_0's black
+        assert set(obs) == set(env.possible_agents)
+        assert not any(term.values()) and not any(trunc.values())
+        obs, rew, term, trunc, info = env.step(dict.fromkeys(env.possible_agents, 0))
+        assert rew["uav_0"] == 0.0 and not obs["uav_0"].any()
+    assert all(term[a] or trunc[a] for a in env.possible_agents)  # one end for all slots
+
+
+def test_sb3_ppo_trains_through_supersuit_and_plays_in_compare(user_path, torch_threads):
+    pytest.importorskip("stable_baselines3")
+    pytest.importorskip("supersuit")
+    from policies.adapters import SB3Policy
+
+    model_path = user_path / "ppo.zip"
+    args = example("train_sb3_ppo").main(["--steps", "3000", "--out", str(model_path)])
+    assert model_path.exists()
+    assert isinstance(as_policy(SB3Policy.load(model_path).model), SB3Policy)
+    write_module(user_path, "my_ppo", f"""
+        from policies.adapters import SB3Policy
+        policy = SB3Policy.load({str(model_path)!r}, name="ppo")
+    """)
+    flags = [f"--env=n_agents={args.n_agents}", *SMALL_FLAGS]
+    ppo = rows(run_compare(user_path, "my_ppo:policy,random", 4, *flags))["ppo"]
+    assert ppo["episodes"] == 4 and ppo["errors"] == 0
+    assert ppo["crashes"] == 0  # SB3Policy masks the moves that would crash
+
+    # the model on a map it was not trained for: a clear failure per episode, no crash
+    other = [f"--env=n_agents={args.n_agents}", "--env=grid_size=12", "--env=n_nodes=16"]
+    report = run_compare(user_path, "my_ppo:policy", 2, *other)
+    assert rows(report)["ppo"]["errors"] == 2
+    assert "'ppo'" in report["episodes"][0]["error"]
+
+
+def test_maskable_ppo_on_the_gymnasium_view_plays_as_a_planner(torch_threads):
+    pytest.importorskip("sb3_contrib")
+    import torch
+    from sb3_contrib import MaskablePPO
+
+    from policies.adapters import SB3Policy
+
+    torch.set_num_threads(1)
+    env = gymnasium.make(GYM_ENV_ID, **SMALL)  # MaskablePPO reads env.action_masks()
+    model = MaskablePPO("MultiInputPolicy", env, n_steps=128, batch_size=64, n_epochs=2,
+                        seed=0, device="cpu")
+    model.learn(256)
+    policy = SB3Policy(model, name="maskable-ppo", obs_key=None)  # trained on the whole Dict
+    results = compare([policy], episodes=3, seed=0, env_overrides=SMALL)
+    assert [e.outcome for e in results.episodes if e.outcome in ("error", "crash")] == []
+
+
+# --- TorchRL -------------------------------------------------------------------------------
+@pytest.mark.filterwarnings("ignore:PettingZoo in TorchRL is tested:UserWarning")
+def test_torchrl_rollout_through_pettingzoo_wrapper(user_path):
+    pytest.importorskip("torchrl")
+    torchrl_example = example("torchrl_rollout")
+    k, steps, group = 3, 30, torchrl_example.GROUP
+    data, actor = torchrl_example.rollout(steps, seed=0, n_agents=k, **SMALL)
+    g, c = SMALL["grid_size"], 4
+    assert data.batch_size == (steps,)
+    expected = {
+        (group, "observation", "observation"): (steps, k, c, g, g),
+        (group, "action_mask"): (steps, k, 9),
+        (group, "mask"): (steps, k),
+        (group, "action"): (steps, k),
+        ("next", group, "reward"): (steps, k, 1),
+        ("next", group, "done"): (steps, k, 1),
+        ("next", group, "info", "fnc"): (steps, k),
+        ("next", group, "info", "outcome"): (steps, k),
+        ("next", group, "info", "nc"): (steps, k, SMALL["n_nodes"]),
+        ("next", "done"): (steps, 1),
+    }
+    for key, shape in expected.items():
+        assert tuple(data[key].shape) == shape, key
+    chosen = data[group, "action_mask"].gather(-1, data[group, "action"].unsqueeze(-1))
+    assert chosen.all()  # the masked head never picks a forbidden move
+    assert data["next", "done"].any()  # episodes end and the wrapper resets
+
+    # the same actor as a planner, on the bare ParallelEnv, in the harness
+    from policies.adapters import TorchRLPolicy
+
+    assert isinstance(as_policy(actor), TorchRLPolicy)
+
+    results = compare([TorchRLPolicy(actor, name="torchrl-mlp")], episodes=3, seed=0,
+                      env_overrides={"n_agents": k, **SMALL})
+    assert [e.outcome for e in results.episodes if e.outcome in ("error", "crash")] == []
+
+
+@pytest.mark.filterwarnings("ignore:PettingZoo in TorchRL is tested:UserWarning")
+def test_torchrl_policy_sees_what_the_wrapper_gives(user_path):
+    pytest.importorskip("torchrl")
+    import torch
+    from torchrl.envs import PettingZooWrapper
+
+    from policies.adapters import TorchRLPolicy
+
+    torchrl_example = example("torchrl_rollout")
+    group = torchrl_example.GROUP
+    swarm = torchrl_example.NumericInfos(uanet_swarm.parallel_env(n_agents=2, **SMALL))
+    wrapped = PettingZooWrapper(swarm, use_mask=True, done_on_any=False, seed=4)
+    td = wrapped.reset()
+    seen = {}
+
+    def spy(tensordict):
+        seen.update({key: tensordict[key].clone() for key in tensordict.keys(True, True)})
+        tensordict[group, "action"] = torch.zeros(2, dtype=torch.int64)
+        return tensordict
+
+    bare = uanet_swarm.parallel_env(n_agents=2, **SMALL)
+    observations, infos = bare.reset(options={"episode": swarm.unwrapped.episode})
+    policy = TorchRLPolicy(spy)
+    policy.reset(bare)
+    assert policy.act(observations, infos) == {"uav_0": 0, "uav_1": 0}
+    for key in [(group, "observation", "observation"), (group, "action_mask"), (group, "mask")]:
+        assert torch.equal(seen[key], td[key]), key
+
+
+# --- Tianshou --------------------------------------------------------------------------------
+def test_tianshou_pettingzoo_env_through_the_aec_env():
+    pytest.importorskip("tianshou")
+    from tianshou.env import PettingZooEnv
+
+    env = PettingZooEnv(uanet_swarm.env(n_agents=2, **SMALL))
+    obs, info = env.reset(seed=2)
+    assert obs["agent_id"] == "uav_0" and len(obs["mask"]) == 9
+    assert np.shape(obs["obs"]) == (4, SMALL["grid_size"], SMALL["grid_size"])
+    rng = np.random.default_rng(0)
+    for _ in range(2 * SMALL["max_steps"]):
+        obs, rewards, terminated, truncated, info = env.step(
+            int(rng.choice(np.flatnonzero(obs["mask"]))))
+        assert len(rewards) == 2
+        if terminated or truncated:
+            break
+    assert terminated or truncated

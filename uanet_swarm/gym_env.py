@@ -1,0 +1,76 @@
+"""A Gymnasium single-agent view of the swarm (``n_agents=1``): ``gymnasium.make(GYM_ENV_ID)``.
+
+The view is a thin shell over :class:`UanetParallelEnv`: the same observation
+``{"observation": float32 (C, G, G), "action_mask": int8 (9,)}``, the same ``Discrete(9)``
+actions, rewards and infos, and the same episodes for the same seeds (``reset(seed=s)``
+plays episode ``s``; later seedless resets draw from a stream seeded by ``s``, exactly as
+the ParallelEnv does). Keywords are the fields of :class:`EnvConfig`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium
+import numpy as np
+
+from uanet_swarm.env import UanetParallelEnv
+
+GYM_ENV_ID = "UanetSwarm-v0"
+_AGENT = "uav_0"
+
+
+class UanetGymEnv(gymnasium.Env):
+    """One learning UAV among ``n_nodes - 1`` replayed nodes, as a ``gymnasium.Env``."""
+
+    metadata = {
+        "render_modes": UanetParallelEnv.metadata["render_modes"],
+        "render_fps": UanetParallelEnv.metadata["render_fps"],
+    }
+
+    def __init__(self, **kwargs: Any):
+        if kwargs.setdefault("n_agents", 1) != 1:
+            raise ValueError(f"the Gymnasium view has one agent; got n_agents="
+                             f"{kwargs['n_agents']!r} (use uanet_swarm.parallel_env for more)")
+        self.swarm = UanetParallelEnv(**kwargs)
+        self.config = self.swarm.config
+        self.render_mode = self.config.render_mode
+        self.observation_space = self.swarm.observation_space(_AGENT)
+        self.action_space = self.swarm.action_space(_AGENT)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        # One RNG: a seedless reset draws the episode seed from np_random, which Gymnasium
+        # seeds like the ParallelEnv's stream (default_rng(seed)), so both play the same list.
+        episode_seed = seed if seed is not None else int(self.np_random.integers(2**31 - 1))
+        observations, infos = self.swarm.reset(seed=episode_seed, options=options)
+        return observations[_AGENT], infos[_AGENT]
+
+    def step(self, action: Any):
+        if not self.swarm.agents:
+            raise RuntimeError("the episode has ended; call reset()")
+        observations, rewards, terminations, truncations, infos = self.swarm.step(
+            {_AGENT: action})
+        return (observations[_AGENT], rewards[_AGENT], terminations[_AGENT],
+                truncations[_AGENT], infos[_AGENT])
+
+    def action_masks(self) -> np.ndarray:
+        """bool ``(9,)``: the moves allowed now (sb3-contrib's ``MaskablePPO`` asks for this)."""
+        if self.swarm.world is None:
+            raise RuntimeError("call reset() before action_masks()")
+        return self.swarm.world.action_mask()[0, 0].astype(bool)
+
+    def render(self):
+        return self.swarm.render()
+
+    def close(self) -> None:
+        self.swarm.close()
+
+
+def register() -> None:
+    """Register :data:`GYM_ENV_ID` with Gymnasium (done once, when this module is imported)."""
+    if GYM_ENV_ID not in gymnasium.registry:
+        gymnasium.register(id=GYM_ENV_ID, entry_point=f"{__name__}:UanetGymEnv")
+
+
+register()
