@@ -59,6 +59,15 @@ class LinkModel(Protocol):
         ...
 
 
+def _limit(radius: float, d2: np.ndarray) -> float | int:
+    """``radius²`` as the bound for ``d2 <= bound``; an int for integer ``d2`` (same result,
+    and comparing int16 with an int skips a float conversion of the whole array)."""
+    bound = radius * radius
+    if d2.dtype.kind in "iu":
+        return min(math.floor(bound), int(np.iinfo(d2.dtype).max))
+    return bound
+
+
 @dataclass(frozen=True)
 class DiskLinks:
     """Unit-disk links: linked when Euclidean distance <= ``comm_range`` cells (paper: 6)."""
@@ -70,7 +79,7 @@ class DiskLinks:
             raise ValueError(f"comm_range must be a positive number, got {self.comm_range!r}")
 
     def linked(self, d2: np.ndarray) -> np.ndarray:
-        return d2 <= self.comm_range * self.comm_range
+        return d2 <= _limit(self.comm_range, d2)
 
     @property
     def max_range(self) -> float:
@@ -110,8 +119,7 @@ class LogDistanceLinks:
         return 10.0 ** (budget / (10.0 * self.exponent)) / self.cell_size_m
 
     def linked(self, d2: np.ndarray) -> np.ndarray:
-        r = self.max_range
-        return d2 <= r * r
+        return d2 <= _limit(self.max_range, d2)
 
 
 def _links(comm_range: float | LinkModel) -> LinkModel:
@@ -131,17 +139,21 @@ def _as_batch(positions: np.ndarray) -> tuple[np.ndarray, bool]:
 def adjacency(positions: np.ndarray, links: LinkModel,
               active: np.ndarray | None = None) -> np.ndarray:
     """Boolean ``(B, n, n)`` link matrix, no self-loops; inactive nodes have no links."""
-    dtype = np.float64 if positions.dtype.kind == "f" else np.int32
+    if positions.dtype.kind == "f":
+        dtype = np.float64
+    else:  # int16 when 2 * span^2 fits: the (B, n, n) temporaries dominate the cost
+        span = int(np.abs(positions).max(initial=0))
+        dtype = np.int16 if span < 127 else np.int64
     x, y = positions[..., 0].astype(dtype), positions[..., 1].astype(dtype)
     dx = x[:, :, None] - x[:, None, :]
     dy = y[:, :, None] - y[:, None, :]
-    dx *= dx  # in place: the (B, n, n) temporaries dominate the cost for big batches
-    dy *= dy
+    np.multiply(dx, dx, out=dx)
+    np.multiply(dy, dy, out=dy)
     dx += dy
     adj = links.linked(dx)
     n = positions.shape[1]
     adj[:, np.arange(n), np.arange(n)] = False
-    if active is not None:
+    if active is not None and not active.all():
         adj &= active[:, :, None]
         adj &= active[:, None, :]
     return adj
@@ -154,12 +166,15 @@ def components(adj: np.ndarray) -> np.ndarray:
     order) and labels all worlds in one csgraph call.
     """
     b, n, _ = adj.shape
-    flat = np.flatnonzero(adj)  # index (w*n + i)*n + j, sorted by row w*n + i
-    rows = flat // n
-    cols = (flat % n + (rows // n) * n).astype(np.int32)
-    indptr = np.zeros(b * n + 1, np.int32)
-    np.cumsum(np.bincount(rows, minlength=b * n), out=indptr[1:])
-    if _cc_undirected is not None:
+    itype = np.int32 if b * n * n < 2**31 else np.int64
+    flat = np.flatnonzero(adj).astype(itype)  # (w*n + i)*n + j, sorted by row w*n + i
+    rows, cols = np.divmod(flat, itype(n))  # global row, local column j
+    counts = np.bincount(rows, minlength=b * n)
+    world_edges = counts.reshape(b, n).sum(axis=1)
+    cols += np.repeat(np.arange(0, b * n, n, dtype=itype), world_edges)  # node w*n + j
+    indptr = np.zeros(b * n + 1, itype)
+    np.cumsum(counts, out=indptr[1:])
+    if _cc_undirected is not None and itype is np.int32:
         # csgraph's own kernel, given the graph as its own transpose (it is symmetric):
         # skips the three CSR constructions of the public call, ~4x faster for one world.
         labels = np.empty(b * n, np.int32)

@@ -396,9 +396,10 @@ class ReplayMobility:
             real = np.sort(rng.choice(real, n_nodes, replace=False))
         for slot, k in enumerate(real):
             assign(slot, 0, int(k), tau - int(pool.start[k]))
-        for slot in range(real.size, n_nodes):
-            k = int(rng.choice(n_tracks, p=by_length))  # uniform over all frames of all tracks
-            assign(slot, 0, k, int(rng.integers(pool.length[k])))
+        fill = rng.choice(n_tracks, n_nodes - real.size, p=by_length)  # uniform over frames
+        offsets = rng.integers(pool.length[fill])
+        for slot, k, offset in zip(range(real.size, n_nodes), fill, offsets):
+            assign(slot, 0, int(k), int(offset))
         patterns[:] = pool.pattern[current]
         while events:
             t, slot = heapq.heappop(events)
