@@ -190,11 +190,11 @@ def connectivity_from_labels(labels: np.ndarray,
     """NC ``(B, n)`` and FNC ``(B,)`` from component labels (Eqs. 6-7, n - 1 convention)."""
     b, n = labels.shape
     sizes = np.bincount(labels.ravel(), minlength=b * n)[labels]
-    if active is None:
-        n_active = np.full(b, n)
-    else:
-        n_active = active.sum(axis=1)
-        sizes = np.where(active, sizes, 1)
+    if active is None or active.all():
+        nc = (sizes - 1) / max(n - 1, 1)
+        return nc, nc.mean(axis=1) if n > 1 else np.ones(b)
+    n_active = active.sum(axis=1)
+    sizes = np.where(active, sizes, 1)
     denom = np.maximum(n_active - 1, 1)[:, None]
     nc = (sizes - 1) / denom
     fnc = nc.sum(axis=1) / np.maximum(n_active, 1)

@@ -110,7 +110,7 @@ class UanetParallelEnv(ParallelEnv, EzPickle):
         terminations = {a: bool(term_b[0, i]) for a, i in zip(acting, idx)}
         truncations = {a: bool(trunc_b[0, i]) for a, i in zip(acting, idx)}
         observations = self._observations(acting)
-        world_outcome = self.world.outcome()[0]
+        world_outcome = self.world.outcome(0)
         outcomes = {}
         for a, i in zip(acting, idx):
             if not self.world.alive[0, i]:

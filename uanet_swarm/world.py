@@ -182,8 +182,16 @@ class World:
         self.done |= ended
         return rewards, terminated, truncated
 
-    def outcome(self) -> np.ndarray:
-        """Per-world outcome: "success", "crash" (no agent left), "timeout" or "running"."""
+    def outcome(self, index: int | None = None):
+        """Outcome "success", "crash" (no agent left), "timeout" or "running": an object
+        array over worlds, or the string of world ``index``."""
+        if index is not None:
+            done, success = bool(self.done[index]), bool(self.success[index])
+            if success and (done or not self.config.continuous):
+                return "success"
+            if not done:
+                return "running"
+            return "timeout" if self.alive[index].any() else "crash"
         out = np.full(self.batch_size, "running", dtype=object)
         out[self.done & ~self.success] = "timeout"
         out[self.done & ~self.success & ~self.alive.any(axis=1)] = "crash"

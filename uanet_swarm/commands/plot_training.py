@@ -1,0 +1,65 @@
+"""``uanet-swarm plot loss | reward | value-map``: the paper's Figs. 6, 7 and 3."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    for name, column, eval_column, fig in (("loss", "loss", None, "Fig. 6"),
+                                           ("reward", "mean_reward", "eval_mean_reward",
+                                            "Fig. 7")):
+        p = subparsers.add_parser(name, help=f"{fig}: DVIN training {name} per epoch",
+                                  description=f"{fig}: {column} per epoch from a run's log.csv.")
+        p.add_argument("--log", default="runs/dvin/log.csv", help="training log.csv")
+        p.add_argument("--out", default=f"figures/fig{fig[-1]}_{name}.png", help="PNG path")
+        p.set_defaults(func=_plot_curve, column=column, eval_column=eval_column, fig=fig)
+
+    p = subparsers.add_parser("value-map", help="Fig. 3: DVIN value map of an episode",
+                              description="Fig. 3: the value map V at the episode's start as "
+                                          "a heat map, with the nodes and the agent's path "
+                                          "under the shipped (or given) DVIN.")
+    p.add_argument("--weights", default=None, help="DVIN weights (default: shipped)")
+    p.add_argument("--seed", type=int, default=0, help="episode seed")
+    p.add_argument("--split", default="test", choices=("train", "test"))
+    p.add_argument("--step", type=int, default=0, help="show V as seen at this step")
+    p.add_argument("--out", default="figures/fig3_value_map.png", help="PNG path")
+    p.set_defaults(func=_plot_value_map)
+
+
+def _plot_curve(args: argparse.Namespace) -> int:
+    from policies.figures import plot_training_curve
+    from policies.train import read_log
+
+    ylabel = "average loss (Eq. 10)" if args.column == "loss" else "average episode reward"
+    out = plot_training_curve(read_log(args.log), args.column, ylabel,
+                              f"{args.fig}: DVIN training {args.plot}", args.out,
+                              eval_column=args.eval_column)
+    print(f"wrote {out}")
+    return 0
+
+
+def _plot_value_map(args: argparse.Namespace) -> int:
+    from policies.dvin import DVINPolicy, observe_for
+    from policies.figures import plot_value_map
+    from uanet_swarm.config import EnvConfig
+    from uanet_swarm.world import World
+
+    policy = DVINPolicy(args.weights)
+    world = World.from_seeds(EnvConfig(split=args.split), [args.seed])
+    snapshot = None
+    while True:
+        if world.t == args.step or (snapshot is None and world.done.all()):
+            obs = observe_for(world, policy.config)[0, :1]
+            snapshot = (policy.value_maps(obs, world.config.threshold)[0],
+                        world.trajectories[0, world.t].copy())
+        if world.done.all():
+            break
+        world.step(policy.act_world(world))
+    value, nodes = snapshot
+    path = world.agent_path[0, :world.t + 1, 0]
+    title = (f"Fig. 3: V at step {min(args.step, world.t)}, {args.split} seed {args.seed}: "
+             f"{world.outcome()[0]} in {world.t} steps, FNC {world.fnc[0]:.2f}")
+    out = plot_value_map(value, world.obstacles[0], nodes, path, args.out, title)
+    print(f"wrote {out} ({world.outcome()[0]}, {world.t} steps)")
+    return 0

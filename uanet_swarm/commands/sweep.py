@@ -1,0 +1,69 @@
+"""``uanet-swarm sweep``: DVIN success rate against FNC threshold and communication range
+(the paper's Fig. 8), on held-out test episodes, as CSV and PNG."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def _floats(text: str) -> list[float]:
+    try:
+        values = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated numbers, got {text!r}") from None
+    if not values:
+        raise argparse.ArgumentTypeError("expected at least one number")
+    return values
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "sweep", help="Fig. 8: DVIN success rate vs threshold and communication range",
+        description="Evaluate the DVIN (run-time policy) on the same held-out test episodes "
+                    "for every threshold x communication range; write a CSV and Fig. 8.")
+    p.add_argument("--weights", default=None, help="DVIN weights (default: shipped)")
+    p.add_argument("--thresholds", type=_floats, default=_floats("0.6,0.7,0.8,0.9,1.0"))
+    p.add_argument("--comm-ranges", type=_floats, default=_floats("4,5,6,7,8"))
+    p.add_argument("--episodes", type=int, default=200, help="test episodes per setting")
+    p.add_argument("--first-seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--csv", default="figures/fig8_sweep.csv")
+    p.add_argument("--out", default="figures/fig8_sweep.png", help="PNG path")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import csv
+    from pathlib import Path
+
+    import torch
+
+    from policies.dvin import DVINPolicy
+    from policies.figures import plot_sweep
+    from policies.train import evaluate
+    from uanet_swarm.config import EnvConfig
+
+    if args.episodes < 1:
+        raise ValueError("--episodes must be >= 1")
+    torch.set_num_threads(args.threads)
+    policy = DVINPolicy(args.weights)
+    seeds = range(args.first_seed, args.first_seed + args.episodes)
+    results = []
+    for comm in args.comm_ranges:
+        for threshold in args.thresholds:
+            config = EnvConfig(split="test", comm_range=comm, threshold=threshold)
+            ev = evaluate(policy, config, seeds)
+            results.append({"comm_range": comm, "threshold": threshold,
+                            "success_rate": ev.success_rate, "mean_steps": ev.mean_steps,
+                            "episodes": args.episodes})
+            print(f"comm_range={comm:g} threshold={threshold:g} "
+                  f"success={100 * ev.success_rate:.1f}% steps={ev.mean_steps:.1f}")
+    path = Path(args.csv)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(results[0]))
+        writer.writeheader()
+        writer.writerows(results)
+    print(f"wrote {path} and {plot_sweep(results, args.out)}")
+    return 0

@@ -1,0 +1,71 @@
+"""``uanet-swarm train``: episodic Q-learning of the DVIN (policies/train.py)."""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+
+_DEFAULT_OUT = "runs/dvin"
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "train", help="train the DVIN by episodic Q-learning (paper Section 3.2.3)",
+        description="Train the DVIN by episodic Q-learning. Defaults are the paper's values "
+                    "(32 epochs of 4440 episodes, gamma 0.99, epsilon 0.2, Adam lr 0.01, "
+                    "K = 40). Writes OUT/log.csv, OUT/checkpoint.safetensors (resumable) and "
+                    "OUT/best.safetensors (best held-out success).")
+    p.add_argument("--out", default=_DEFAULT_OUT, help=f"run folder (default {_DEFAULT_OUT})")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in --out from its last checkpoint (same settings)")
+    p.add_argument("--epochs", type=int, default=32)
+    p.add_argument("--episodes-per-epoch", type=int, default=4440)
+    p.add_argument("--batch-worlds", type=int, default=16,
+                   help="episodes rolled out together per Adam step")
+    p.add_argument("--lr", type=float, default=0.01)
+    p.add_argument("--gamma", type=float, default=0.99)
+    p.add_argument("--epsilon", type=float, default=0.2)
+    p.add_argument("--max-grad-norm", type=float, default=10.0)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--train-episodes", type=int, default=0,
+                   help="reuse train seeds 0..N-1 (0: fresh episodes every batch)")
+    p.add_argument("--eval-episodes", type=int, default=200,
+                   help="held-out test episodes evaluated after each epoch")
+    p.add_argument("--n-agents", type=int, default=1)
+    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--vi-iterations", type=int, default=40, help="K (paper: 40)")
+    p.add_argument("--hidden-channels", type=int, default=64)
+    p.add_argument("--history", type=int, default=0,
+                   help="past node-position channels in the input (paper: 0)")
+    p.add_argument("--fnc-field", action=argparse.BooleanOptionalAction, default=False,
+                   help="feed the FNC field (relay cells) to the model (paper: no)")
+    p.add_argument("--export", metavar="WEIGHTS",
+                   help="after training, write OUT/best.safetensors to WEIGHTS (+ .json)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from policies.dvin import DVINConfig
+    from policies.train import TrainConfig, export_weights, train
+
+    config = TrainConfig(
+        dvin=DVINConfig(vi_iterations=args.vi_iterations, hidden_channels=args.hidden_channels,
+                        history=args.history, fnc_field=args.fnc_field),
+        epochs=args.epochs, episodes_per_epoch=args.episodes_per_epoch,
+        batch_worlds=args.batch_worlds, gamma=args.gamma, epsilon=args.epsilon, lr=args.lr,
+        max_grad_norm=args.max_grad_norm, seed=args.seed, train_episodes=args.train_episodes,
+        eval_episodes=args.eval_episodes, n_agents=args.n_agents, threads=args.threads,
+    )
+    train(config, args.out, resume=args.resume, progress=not args.no_progress)
+    print(f"run written to {args.out}/ (log.csv, checkpoint.safetensors, best.safetensors)")
+    if args.export:
+        from pathlib import Path
+
+        source = Path(args.out) / "best.safetensors"
+        if not source.exists():
+            source = Path(args.out) / "checkpoint.safetensors"
+        command = "uanet-swarm " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+        print(f"weights exported to {export_weights(source, args.export, command)}")
+    return 0
