@@ -16,6 +16,7 @@ _BUILTINS: dict[str, str] = {
     "random": "baselines.heuristics:RandomPolicy",
     "greedy": "baselines.heuristics:GreedyPolicy",
     "fnc-bfs": "baselines.heuristics:FncBfsPolicy",
+    "fnc-predict": "baselines.predictive:PredictivePolicy",
     "exhaustive": "baselines.exhaustive:ExhaustivePolicy",
     "nsga2": "baselines.nsga2:NSGA2Policy",
     "nsga2-rh": "baselines.nsga2:RecedingNSGA2Policy",

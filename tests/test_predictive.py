@@ -1,0 +1,49 @@
+"""The constant-velocity forecast and the fnc-predict planner."""
+
+from __future__ import annotations
+
+import numpy as np
+
+import uanet_swarm
+from baselines.exhaustive import ExhaustivePolicy
+from baselines.predictive import PredictivePolicy, forecast
+from policies.base import checked_actions
+
+
+def test_forecast_extrapolates_straight_tracks_and_ignores_handovers():
+    t = np.arange(5)
+    moving = np.stack([10 - t, 3 + 0 * t], axis=1)  # north, one cell a step
+    parked = np.stack([5 + 0 * t, 5 + 0 * t], axis=1)
+    jumped = np.array([[0, 0], [0, 1], [20, 20], [20, 20], [20, 20]])  # handover at t=2
+    history = np.stack([moving, parked, jumped], axis=1)  # (5, 3, 2)
+    guess = forecast(history, horizon=3, grid_size=32, window=4)
+    assert guess.shape == (3, 3, 2)
+    np.testing.assert_array_equal(guess[:, 0], [[5, 3], [4, 3], [3, 3]])
+    np.testing.assert_array_equal(guess[:, 1], [[5, 5]] * 3)
+    np.testing.assert_array_equal(guess[:, 2], [[20, 20]] * 3)  # no velocity from the jump
+    edge = forecast(np.array([[[1, 0]], [[0, 0]]]), horizon=3, grid_size=32)
+    assert edge.min() >= 0  # clipped to the map
+    only_now = forecast(history[:1], horizon=2, grid_size=32)
+    np.testing.assert_array_equal(only_now, np.repeat(history[:1], 2, axis=0))
+
+
+def play(policy, env, seed):
+    obs, infos = env.reset(seed=seed)
+    policy.reset(env)
+    while env.agents:
+        obs, _, _, _, infos = env.step(checked_actions(policy, obs, infos))
+    return next(iter(infos.values()))
+
+
+def test_predictive_never_crashes_and_never_beats_the_oracle():
+    env = uanet_swarm.parallel_env(split="test")
+    pred, oracle = PredictivePolicy(), ExhaustivePolicy()
+    wins = 0
+    for seed in range(12):
+        mine = play(pred, env, seed)
+        best = play(oracle, env, seed)
+        assert mine["outcome"] != "crash"
+        if mine["outcome"] == "success":
+            wins += 1
+            assert best["outcome"] == "success" and best["step"] <= mine["step"]
+    assert wins >= 1
