@@ -1,10 +1,11 @@
 """Env steps per second with random actions, side by side with MPE2 simple_spread.
 
-    python benchmarks/bench_env.py [--seconds 5] [--batch 1024]
+    python benchmarks/bench_env.py [--seconds 5] [--batch 64 256 1024]
 
 Prints steps/s for: the default swarm (50 nodes, 1 agent), all 50 nodes as agents, MPE's
 simple_spread with 3 and 50 agents (package ``mpe2``, the ``[bench]`` extra), and the
-batched ``World`` (world-steps/s, no observations). Resets are included in the env
+batched ``World`` at several batch sizes (world-steps/s, no observations; mid-sized
+batches fit the cache best). Resets are included in the env
 figures: an episode that ends is reset and the clock keeps running. Issue 2's targets:
 >= 5,000 steps/s (default), >= 1,000 (50 agents), >= 100,000 batched world-steps/s.
 """
@@ -59,7 +60,8 @@ def world_steps_per_second(batch: int, seconds: float) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=5.0)
-    parser.add_argument("--batch", type=int, default=1024)
+    parser.add_argument("--batch", type=int, nargs="+", default=[64, 256, 1024],
+                        help="batch sizes of the World figure (default: 64 256 1024)")
     args = parser.parse_args()
     rows = [
         ("uanet-swarm default (50 nodes, 1 agent)",
@@ -83,8 +85,9 @@ def main() -> None:
         print("(mpe2 not installed: pip install -e '.[bench]' for the MPE peer)")
     for name, run in rows:
         print(f"{name:45s} {run():>12,.0f} steps/s")
-    rate = world_steps_per_second(args.batch, args.seconds)
-    print(f"{f'batched World, B={args.batch} (1 agent)':45s} {rate:>12,.0f} world-steps/s")
+    for batch in args.batch:
+        rate = world_steps_per_second(batch, args.seconds)
+        print(f"{f'batched World, B={batch} (1 agent)':45s} {rate:>12,.0f} world-steps/s")
 
 
 if __name__ == "__main__":
