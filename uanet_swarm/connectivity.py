@@ -170,8 +170,9 @@ def components(adj: np.ndarray) -> np.ndarray:
     flat = np.flatnonzero(adj).astype(itype)  # (w*n + i)*n + j, sorted by row w*n + i
     rows, cols = np.divmod(flat, itype(n))  # global row, local column j
     counts = np.bincount(rows, minlength=b * n)
-    world_edges = counts.reshape(b, n).sum(axis=1)
-    cols += np.repeat(np.arange(0, b * n, n, dtype=itype), world_edges)  # node w*n + j
+    if b > 1:
+        world_edges = counts.reshape(b, n).sum(axis=1)
+        cols += np.repeat(np.arange(0, b * n, n, dtype=itype), world_edges)  # node w*n + j
     indptr = np.zeros(b * n + 1, itype)
     np.cumsum(counts, out=indptr[1:])
     if _cc_undirected is not None and itype is np.int32:
