@@ -44,13 +44,12 @@ import numpy as np
 from policies.base import Policy
 from uanet_swarm.config import EnvConfig
 from uanet_swarm.connectivity import LinkModel, adjacency, components, fnc_field
-from uanet_swarm.core import ACTION_DELTAS, N_ACTIONS
+from uanet_swarm.core import ACTION_DELTAS, FNC_EPS, N_ACTIONS
 from uanet_swarm.scenario import Episode
 from uanet_swarm.world import World
 
 __all__ = ["ExhaustivePolicy", "Plan", "brute_force_plan", "optimal_plan", "optimal_plans"]
 
-_EPS = 1e-9  # the World's slack on the threshold
 _CHUNK = 1  # worlds per fnc_field call: its cost per world grows with the batch (cache)
 
 
@@ -144,7 +143,7 @@ def _single_agent_plans(fields: np.ndarray, free: np.ndarray, start: np.ndarray,
         return [Plan(np.zeros((0, 1), np.int64), None, float("nan"), float("nan"))] * b
     reach = _reach_layers(start, free, horizon, forbidden)
     masked = np.where(reach[:, 1:], fields, -np.inf)  # (B, H, G, G)
-    ok = (masked >= threshold - _EPS).reshape(b, horizon, -1).any(axis=2)
+    ok = (masked >= threshold - FNC_EPS).reshape(b, horizon, -1).any(axis=2)
     plans = []
     for w in range(b):
         steps = np.flatnonzero(ok[w])
@@ -167,7 +166,7 @@ def _best_peak_plan(field: np.ndarray, masked: np.ndarray, reach: np.ndarray,
     """No success: highest peak FNC, then highest final FNC among plans reaching it."""
     horizon, g, _ = field.shape
     peak = float(masked.max())
-    at_peak = masked >= peak - _EPS  # (H, G, G) reachable states at the peak
+    at_peak = masked >= peak - FNC_EPS  # (H, G, G) reachable states at the peak
     after = np.zeros((horizon + 1, g, g), bool)  # states reachable after a peak state
     for h in range(1, horizon + 1):
         after[h] = _dilate(after[h - 1]) & free | at_peak[h - 1]
@@ -268,9 +267,9 @@ def _two_agent_plan(world: World, w: int) -> Plan:
         pair = _pair_fnc(replay[h - 1], links, g, c1, c2)
         i1, i2 = np.unravel_index(int(np.argmax(pair)), pair.shape)
         value = float(pair[i1, i2])
-        if peak_best is None or value > peak_best[0] + _EPS:
+        if peak_best is None or value > peak_best[0] + FNC_EPS:
             peak_best = (value, h, [(int(c1[i1]), None), (int(c2[i2]), None)])
-        if value >= thr - _EPS:
+        if value >= thr - FNC_EPS:
             best = (h, [(int(c1[i1]), None), (int(c2[i2]), None)])
             break
         for j in range(2):  # agent j crashed at or before step h; agent 1 - j survives
@@ -280,9 +279,9 @@ def _two_agent_plan(world: World, w: int) -> Plan:
             i = 1 - j
             masked = np.where(reach[i, h], solo[h - 1], -np.inf)
             cell = int(np.argmax(masked))
-            if peak_best is None or masked.flat[cell] > peak_best[0] + _EPS:
+            if peak_best is None or masked.flat[cell] > peak_best[0] + FNC_EPS:
                 peak_best = (float(masked.flat[cell]), h, _survivor(i, j, cell))
-            if masked.flat[cell] >= thr - _EPS:
+            if masked.flat[cell] >= thr - FNC_EPS:
                 best = (h, _survivor(i, j, cell))
                 break
         if best is not None:

@@ -47,7 +47,7 @@ from typing import Any
 
 import numpy as np
 
-from policies.base import Policy, PolicyError, checked_actions
+from policies.base import Policy, PolicyError, decide
 from policies.registry import make_policy
 from uanet_swarm.config import EnvConfig
 from uanet_swarm.env import UanetParallelEnv
@@ -276,7 +276,7 @@ def _play(env: UanetParallelEnv, policy: Policy, episode, index: int) -> Episode
         planner_s += time.perf_counter() - tic
         while env.agents:
             tic = time.perf_counter()
-            actions = checked_actions(policy, observations, infos)
+            actions = decide(policy, env, observations, infos)
             planner_s += time.perf_counter() - tic
             decisions += 1
             observations, _, _, _, infos = env.step(actions)

@@ -10,11 +10,10 @@ from __future__ import annotations
 import numpy as np
 
 from policies.base import Policy
-from uanet_swarm.core import ACTION_DELTAS, N_ACTIONS, STAY
+from uanet_swarm.core import ACTION_DELTAS, FNC_EPS, N_ACTIONS, STAY
 
 __all__ = ["FncBfsPolicy", "GreedyPolicy", "RandomPolicy", "grid_distances"]
 
-_EPS = 1e-9
 
 
 def _agent_index(env) -> dict[str, int]:
@@ -67,7 +66,7 @@ class GreedyPolicy(Policy):
             value = np.full(N_ACTIONS, -np.inf)
             ok = inside & (obs["action_mask"] > 0)
             value[ok] = field[target[ok, 0], target[ok, 1]]
-            best = np.flatnonzero(value >= value.max() - _EPS)
+            best = np.flatnonzero(value >= value.max() - FNC_EPS)
             out[agent] = STAY if STAY in best else int(best[0])
         return out
 
@@ -118,14 +117,14 @@ class FncBfsPolicy(Policy):
             field = world.relay_field(i)[0]
             dist = grid_distances(free, pos)
             reachable = dist >= 0
-            good = reachable & (field >= cfg.threshold - _EPS)
+            good = reachable & (field >= cfg.threshold - FNC_EPS)
             if good.any():
                 d = np.where(good, dist, np.iinfo(np.int64).max)
                 near = good & (d == d.min())
                 score = np.where(near, field, -np.inf)
             else:
                 best = np.where(reachable, field, -np.inf)
-                top = reachable & (best >= best.max() - _EPS)
+                top = reachable & (best >= best.max() - FNC_EPS)
                 d = np.where(top, dist, np.iinfo(np.int64).max)
                 score = np.where(top & (d == d.min()), 1.0, -np.inf)
             target = np.unravel_index(int(np.argmax(score)), field.shape)

@@ -130,7 +130,7 @@ def train(args: Args):
 def evaluate(model, args: Args, episodes: int = 10) -> float:
     """Share of ``episodes`` (seeds ``10_000 ...``) that reach full connectivity."""
     from policies.adapters import SB3Policy
-    from policies.base import checked_actions
+    from policies.base import decide
 
     policy = SB3Policy(model, name="ppo")
     env = uanet_swarm.parallel_env(**args.env_config())
@@ -139,7 +139,7 @@ def evaluate(model, args: Args, episodes: int = 10) -> float:
         observations, infos = env.reset(seed=seed)
         policy.reset(env)
         while env.agents:
-            actions = checked_actions(policy, observations, infos)
+            actions = decide(policy, env, observations, infos)
             observations, _, _, _, infos = env.step(actions)
         wins += any(info["outcome"] == "success" for info in infos.values())
     return wins / episodes

@@ -80,3 +80,14 @@ def checked_actions(policy: Policy, observations: Observations, infos: Infos,
                               f"{agent!r} (expected an int in [0, {n_actions}))")
         out[agent] = int(value)
     return out
+
+
+def decide(policy: Policy, env: Any, observations: Observations, infos: Infos) -> Actions:
+    """The live agents' actions: ``policy`` sees only agents still in ``env.agents``.
+
+    ``env.step`` returns observations for every agent that acted, including those it just
+    terminated; a policy is asked only about the agents that act next.
+    """
+    live = env.agents
+    return checked_actions(policy, {a: observations[a] for a in live},
+                           {a: infos[a] for a in live})

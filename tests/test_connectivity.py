@@ -42,6 +42,9 @@ def reference_connectivity(pos: np.ndarray, comm_range: float,
 
 positions = st.integers(2, 40).flatmap(
     lambda n: arrays(np.int16, (n, 2), elements=st.integers(0, 31)))
+# beyond the map: negative and wide coordinates take the int64 path of the distances
+wide_positions = st.integers(2, 30).flatmap(
+    lambda n: arrays(np.int32, (n, 2), elements=st.integers(-300, 300)))
 
 
 @settings(max_examples=1500, deadline=None)
@@ -54,6 +57,16 @@ def test_network_connectivity_matches_networkx(pos, comm_range):
     assert 0.0 <= fnc <= 1.0
     graph_connected = np.allclose(ref_nc, 1.0)
     assert (fnc == 1.0) == graph_connected
+
+
+@settings(max_examples=300, deadline=None)
+@given(pos=wide_positions, comm_range=st.sampled_from([6.0, 60.0, 250.0]))
+def test_wide_and_negative_coordinates(pos, comm_range):
+    nc, fnc = network_connectivity(pos, comm_range)
+    ref_nc, ref_fnc = reference_connectivity(pos, comm_range)
+    np.testing.assert_allclose(nc, ref_nc, atol=1e-12)
+    assert fnc == pytest.approx(ref_fnc, abs=1e-12)
+    assert network_connectivity(np.array([[-100, 0], [100, 0]]), 6.0)[1] == 0.0
 
 
 @settings(max_examples=300, deadline=None)

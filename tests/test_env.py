@@ -91,10 +91,11 @@ def test_reset_with_same_seed_replays_the_same_episode():
     assert np.array_equal(traj1, env.world.trajectories)
 
 
-def test_pickle_copy_keeps_config():
+def test_pickle_copy_keeps_config_and_behaviour():
     env = uanet_swarm.parallel_env(n_agents=2, grid_size=20)
     clone = pickle.loads(pickle.dumps(env))
     assert clone.config == env.config
+    assert_same(rollout(env, seed=4, steps=30), rollout(clone, seed=4, steps=30))
 
 
 def test_scenarios_are_well_formed():
@@ -270,11 +271,13 @@ def test_fnc_field_channel_is_the_relay_field():
 def test_bad_actions_rejected_before_any_state_change(bad, match):
     env = uanet_swarm.parallel_env()
     env.reset(seed=0)
-    before = (env.world.t, env.world.agent_path.copy(), env.world.fnc.copy())
+    w = env.world
+    before = (w.t, w.agent_path.copy(), w.fnc.copy(), w.alive.copy(), w.done.copy(),
+              w.steps_above.copy(), list(env.agents))
     with pytest.raises(ValueError, match=match):
         env.step(bad)
-    assert env.world.t == before[0]
-    assert np.array_equal(env.world.agent_path, before[1])
+    after = (w.t, w.agent_path, w.fnc, w.alive, w.done, w.steps_above, env.agents)
+    assert_same(before, after)
     env.step({"uav_0": np.int64(0)})  # still usable, numpy ints accepted
 
 
@@ -303,3 +306,59 @@ def test_bad_seed_rejected():
     env = uanet_swarm.parallel_env()
     with pytest.raises(ValueError, match="seed"):
         env.reset(seed=-1)
+
+
+def test_step_after_the_end_is_refused():
+    nodes = np.tile(np.array([[[5, 1], [5, 5]]]), (5, 1, 1))
+    env = small_env()
+    env.reset(options={"episode": hand_episode(nodes, (6, 3))})
+    env.step({"uav_0": 1})  # success
+    assert env.agents == []
+    fnc = env.world.fnc.copy()
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step({})
+    assert np.array_equal(env.world.fnc, fnc) and env.world.t == 1
+
+
+def test_episode_that_does_not_fit_the_config_is_refused():
+    nodes = np.tile(np.array([[[5, 1], [5, 5]]]), (3, 1, 1))  # 2 steps, config has 4
+    env = small_env()
+    with pytest.raises(ValueError, match="episode positions"):
+        env.reset(options={"episode": hand_episode(nodes, (6, 3))})
+    nodes = np.tile(np.array([[[5, 1], [5, 5]]]), (5, 1, 1))
+    with pytest.raises(ValueError, match="obstacle"):
+        env.reset(options={"episode": hand_episode(nodes, (6, 3), obstacles=[(6, 3)])})
+    with pytest.raises(ValueError, match="obstacles"):
+        env.reset(options={"episode": hand_episode(nodes, (6, 3), g=12)})
+
+
+def test_crashed_agents_do_not_block_cells():
+    env = uanet_swarm.parallel_env(n_nodes=4, n_agents=2, grid_size=10, comm_range=1.0,
+                                   max_steps=4, agent_collision="block")
+    nodes = np.tile(np.array([[[0, 9], [9, 9]]]), (5, 1, 1))
+    ep = Episode(0, MobilityEpisode(nodes.astype(np.int16), np.zeros(2, np.int8)),
+                 np.zeros((10, 10), bool), np.array([[5, 0], [5, 1]], np.int16), 0.0)
+    env.reset(options={"episode": ep})
+    env.step({"uav_0": 7, "uav_1": 0})  # uav_0 flies off the west edge, stays on (5, 0)
+    assert not env.world.alive[0, 0]
+    env.step({"uav_1": 7})  # into (5, 0), where only the crashed uav_0 lies
+    assert env.world.agent_pos[0, 1].tolist() == [5, 0]
+
+
+def test_ended_worlds_are_frozen():
+    cfg = EnvConfig(max_steps=12)
+    world = World.from_seeds(cfg, range(16))
+    actions = np.full((16, 1), 5)  # south, until each agent leaves the map or times out
+    final = {}
+    for _ in range(cfg.max_steps):
+        running = ~world.done
+        world.step(actions)
+        for b in np.flatnonzero(running & world.done):
+            final[b] = (world.fnc[b], world.node_positions()[b].copy(), world.labels[b].copy())
+    assert len(final) == 16
+    early = [b for b in final if world.end_step[b] < cfg.max_steps]
+    assert early  # some episodes ended before the last step
+    for b, (fnc, pos, labels) in final.items():
+        assert world.fnc[b] == fnc
+        assert np.array_equal(world.node_positions()[b], pos)
+        assert np.array_equal(world.labels[b], labels)

@@ -181,3 +181,25 @@ def test_cli_compare(tmp_path, capsys):
 def test_cli_bad_input_exit_code_2(argv, capsys):
     assert main(["compare", "--no-progress", "--episodes", "1", *argv]) == 2
     assert "error" in capsys.readouterr().err
+
+
+class _CrashFirst(Policy):
+    """uav_0 flies north until it leaves the map; the others stay. Answers only for the
+    agents it is asked about, which must be the live ones."""
+
+    name = "crash-first"
+
+    def reset(self, env):
+        self.env = env
+
+    def act(self, observations, infos):
+        assert set(observations) == set(self.env.agents)
+        return {a: (1 if a == "uav_0" else 0) for a in observations}
+
+
+def test_policies_are_asked_only_about_live_agents():
+    from baselines.harness import compare
+
+    results = compare([_CrashFirst()], episodes=3, env_overrides={"n_agents": 2})
+    assert all(e.error is None for e in results.episodes)
+    assert all(e.outcome != "error" for e in results.episodes)

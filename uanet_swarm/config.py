@@ -36,7 +36,8 @@ class EnvConfig:
     """``"paris"`` (replayed real flight tracks), ``"synthetic"`` (the four patterns), a
     file of tracks or ADS-B reports, or a ``Mobility`` object."""
     split: str = "train"
-    """``"train"`` or ``"test"``: test episodes never reuse training scenarios."""
+    """``"train"`` or ``"test"``: independent random streams; the real replay also keeps
+    their time windows disjoint, so a test episode never shows a training configuration."""
     reward_success: float = 1.0
     """Reward to every live agent when FNC >= threshold (paper: +1)."""
     reward_crash: float = -1.0

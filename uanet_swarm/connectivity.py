@@ -142,8 +142,8 @@ def adjacency(positions: np.ndarray, links: LinkModel,
     if positions.dtype.kind == "f":
         dtype = np.float64
     else:  # int16 when 2 * span^2 fits: the (B, n, n) temporaries dominate the cost
-        span = int(np.abs(positions).max(initial=0))
-        dtype = np.int16 if span < 127 else np.int64
+        span = int(positions.max(initial=0)) - int(positions.min(initial=0))
+        dtype = np.int16 if 2 * span * span <= np.iinfo(np.int16).max else np.int64
     x, y = positions[..., 0].astype(dtype), positions[..., 1].astype(dtype)
     dx = x[:, :, None] - x[:, None, :]
     dy = y[:, :, None] - y[:, None, :]

@@ -16,3 +16,11 @@ STAY = 0
 
 #: Episode outcomes reported in ``infos[agent]["outcome"]``.
 OUTCOMES = ("running", "success", "crash", "timeout")
+
+#: FNC is a mean of fractions: thresholds are met with this much slack, everywhere.
+FNC_EPS = 1e-9
+
+
+def reaches_threshold(fnc, threshold: float):
+    """``fnc >= threshold`` up to :data:`FNC_EPS` (array or float)."""
+    return fnc >= threshold - FNC_EPS

@@ -21,7 +21,7 @@ from uanet_swarm.config import EnvConfig
 from uanet_swarm.core import N_ACTIONS
 from uanet_swarm.mobility import resolve_mobility
 from uanet_swarm.observation import channel_names, observe
-from uanet_swarm.scenario import Episode, generate_episode
+from uanet_swarm.scenario import Episode, check_episode_fits, generate_episode
 from uanet_swarm.world import World
 
 
@@ -78,6 +78,7 @@ class UanetParallelEnv(ParallelEnv, EzPickle):
         if episode is not None:
             if not isinstance(episode, Episode):
                 raise ValueError(f"options['episode'] must be an Episode, got {episode!r}")
+            check_episode_fits(episode, self.config, self.mobility)
         else:
             if seed is not None:
                 if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
@@ -102,6 +103,8 @@ class UanetParallelEnv(ParallelEnv, EzPickle):
         """Move every live agent; see :meth:`World.step` for the dynamics and rewards."""
         if self.world is None:
             raise RuntimeError("call reset() before step()")
+        if not self.agents:
+            raise RuntimeError("the episode has ended (no live agents); call reset()")
         chosen = self._validate(actions)
         acting = list(self.agents)
         rewards_b, term_b, trunc_b = self.world.step(chosen[None])

@@ -31,6 +31,7 @@ import warnings
 import numpy as np
 
 from uanet_swarm.config import EnvConfig
+from uanet_swarm.core import FNC_EPS
 
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 import pygame  # noqa: E402  (after the variable that silences its banner)
@@ -380,7 +381,7 @@ def agent_target(world, b: int, agent: int) -> np.ndarray | None:
     if world.done[b] and world.success[b]:
         return here
     field = np.where(world.obstacles[b], -np.inf, world.relay_field(agent)[b])
-    best = np.argwhere(field >= field.max() - 1e-9)
+    best = np.argwhere(field >= field.max() - FNC_EPS)
     steps = np.abs(best - here).max(axis=1)
     dist2 = ((best - here) ** 2).sum(axis=1)
     return best[np.lexsort((dist2, steps))[0]]

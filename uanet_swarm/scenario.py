@@ -14,6 +14,7 @@ import numpy as np
 
 from uanet_swarm.config import SPLITS, EnvConfig
 from uanet_swarm.connectivity import network_connectivity
+from uanet_swarm.core import reaches_threshold
 from uanet_swarm.mobility import Mobility, MobilityEpisode, check_episode, resolve_mobility
 
 
@@ -43,6 +44,20 @@ def episode_rng(seed: int, split: str) -> np.random.Generator:
                                                         spawn_key=(SPLITS.index(split),)))
 
 
+def check_episode_fits(episode: Episode, config: EnvConfig, mobility: Mobility) -> None:
+    """Raise ``ValueError`` unless ``episode`` can be replayed under ``config``."""
+    g, k = config.grid_size, config.n_agents
+    check_episode(episode.mobility, config.n_nodes - k, config.max_steps, g,
+                  getattr(mobility, "max_speed", 1))
+    if episode.obstacles.shape != (g, g):
+        raise ValueError(f"episode obstacles {episode.obstacles.shape} != {(g, g)}")
+    start = np.asarray(episode.agent_start)
+    if start.shape != (k, 2) or start.min() < 0 or start.max() >= g:
+        raise ValueError(f"episode agent_start {start.tolist()} is not {k} cells in the map")
+    if episode.obstacles[start[:, 0], start[:, 1]].any():
+        raise ValueError(f"an agent starts on an obstacle: {start.tolist()}")
+
+
 def generate_episode(config: EnvConfig, seed: int, mobility: Mobility | None = None) -> Episode:
     """Draw the episode of ``seed`` (Section 4: obstacles "set in proper positions")."""
     rng = episode_rng(seed, config.split)
@@ -65,6 +80,6 @@ def generate_episode(config: EnvConfig, seed: int, mobility: Mobility | None = N
         agent_start = np.stack(np.divmod(starts, g), axis=1).astype(np.int16)
         nodes = np.concatenate([agent_start, mob.positions[0]])
         _, fnc = network_connectivity(nodes, config.link_model)
-        if fnc < config.threshold - 1e-9:
+        if not reaches_threshold(fnc, config.threshold):
             break
     return Episode(int(seed), mob, obstacles.reshape(g, g), agent_start, float(fnc))

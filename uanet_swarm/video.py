@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from policies.base import Policy, checked_actions
+from policies.base import Policy, decide
 from uanet_swarm.config import EnvConfig
 from uanet_swarm.env import UanetParallelEnv
 from uanet_swarm.render import Renderer
@@ -106,17 +106,15 @@ def play_episode(env: UanetParallelEnv, policy: Policy, seed: int) -> Iterator[f
     """Reset ``env`` to the episode of ``seed`` and run ``policy`` until it ends.
 
     Yields after the reset and after every step (the state is ``env.world``): the time
-    spent in ``policy.act`` so far, in seconds. Actions go through ``checked_actions``.
+    spent in ``policy.act`` so far, in seconds. Actions go through ``policies.base.decide``.
     """
     observations, infos = env.reset(seed=seed)
     policy.reset(env)
     decision_time = 0.0
     yield decision_time
     while env.agents:
-        live = env.agents
         started = time.perf_counter()
-        actions = checked_actions(policy, {a: observations[a] for a in live},
-                                  {a: infos[a] for a in live})
+        actions = decide(policy, env, observations, infos)
         decision_time += time.perf_counter() - started
         observations, _, _, _, infos = env.step(actions)
         yield decision_time

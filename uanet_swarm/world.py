@@ -4,7 +4,8 @@ A ``World`` holds B episodes of the same config. Node order in every world is th
 ``n_agents`` learning agents first (``uav_0 ...``), then the replayed nodes. One step:
 agents move (or crash), replayed nodes advance one row of their trajectory, connectivity
 is recomputed (Eqs. 6-7) and the paper's rewards are paid (Section 4). Worlds whose
-episode has ended are frozen; ``step`` ignores their actions.
+episode has ended are frozen: ``step`` ignores their actions, and their positions and
+connectivity stay as they were at their last step (``end_step``).
 """
 
 from __future__ import annotations
@@ -20,11 +21,10 @@ from uanet_swarm.connectivity import (
     connectivity_from_labels,
     fnc_field,
 )
-from uanet_swarm.core import ACTION_DELTAS, N_ACTIONS
+from uanet_swarm.core import ACTION_DELTAS, N_ACTIONS, reaches_threshold
 from uanet_swarm.scenario import Episode, generate_episode
 
 _PADDED_DELTAS = ACTION_DELTAS + 1  # index into the padded obstacle map
-_EPS = 1e-9  # FNC is a mean of fractions; compare thresholds with a hair of slack
 
 
 class World:
@@ -60,6 +60,7 @@ class World:
         self.t = 0
         self._set_alive(np.ones((b, k), bool))
         self.done = np.zeros(b, bool)
+        self.end_step = np.full(b, t_max)  # the step each episode ended at (once done)
         self.success = np.zeros(b, bool)
         self.crashed_at = np.full((b, k), -1)
         self.steps_above = np.zeros(b, np.int64)
@@ -84,9 +85,20 @@ class World:
         return self.agent_path[:, self.t]
 
     def node_positions(self, t: int | None = None) -> np.ndarray:
-        """int16 ``(B, n, 2)`` cells of all nodes (agents first) after ``t`` steps."""
+        """int16 ``(B, n, 2)`` cells of all nodes (agents first) after ``t`` steps.
+
+        A world whose episode has ended stays as it was at its last step.
+        """
         t = self.t if t is None else min(max(t, 0), self.t)
-        return np.concatenate([self.agent_path[:, t], self.trajectories[:, t]], axis=1)
+        if not self._ended_early.any():
+            return np.concatenate([self.agent_path[:, t], self.trajectories[:, t]], axis=1)
+        rows = np.minimum(t, self.end_step)
+        w = np.arange(self.batch_size)
+        return np.concatenate([self.agent_path[w, rows], self.trajectories[w, rows]], axis=1)
+
+    @property
+    def _ended_early(self) -> np.ndarray:
+        return self.end_step < self.t
 
     @property
     def active(self) -> np.ndarray:
@@ -98,11 +110,19 @@ class World:
         m = self.trajectories.shape[2]
         self._active = np.concatenate([alive, np.ones((self.batch_size, m), bool)], axis=1)
 
-    def _update_connectivity(self) -> None:
+    def _update_connectivity(self, frozen: np.ndarray | None = None) -> None:
+        """Connectivity of the current positions; ``frozen`` worlds keep their values.
+
+        Labels are comparable within a world only.
+        """
         active = self.active
         pos = np.concatenate([self.agent_path[:, self.t], self.trajectories[:, self.t]], axis=1)
-        self.labels = components(adjacency(pos, self.links, active))
-        self.nc, self.fnc = connectivity_from_labels(self.labels, active)
+        labels = components(adjacency(pos, self.links, active))
+        nc, fnc = connectivity_from_labels(labels, active)
+        if frozen is not None and frozen.any():
+            labels[frozen], nc[frozen], fnc[frozen] = (self.labels[frozen], self.nc[frozen],
+                                                        self.fnc[frozen])
+        self.labels, self.nc, self.fnc = labels, nc, fnc
 
     def action_mask(self) -> np.ndarray:
         """int8 ``(B, k, 9)``: 1 for moves that stay on the map and off obstacles."""
@@ -153,17 +173,19 @@ class World:
         crash &= moving
         crash |= off_map
         if k > 1 and cfg.agent_collision == "block":
-            new = _cancel_collisions(old, new, moving & ~crash)
+            # only agents still in the air block a cell: crashed ones have left
+            new = _cancel_collisions(old, new, moving & ~crash, self.alive & ~crash)
 
         self.t += 1
         self.agent_path[:, self.t] = new
         if crash.any():
             self._set_alive(self.alive & ~crash)
             self.crashed_at[crash] = self.t
-        self._update_connectivity()
+        was_done = self.done.copy()
+        self._update_connectivity(frozen=was_done)
 
-        reached = self.fnc >= cfg.threshold - _EPS
-        reached &= ~self.done
+        reached = reaches_threshold(self.fnc, cfg.threshold)
+        reached &= ~was_done
         reached &= self.alive.any(axis=1)
         self.steps_above += reached
         self.success |= reached
@@ -179,6 +201,7 @@ class World:
             ended[:] = True
         if not cfg.continuous:
             ended |= reached
+        self.end_step[ended & ~was_done] = self.t
         self.done |= ended
         return rewards, terminated, truncated
 
@@ -208,16 +231,18 @@ class World:
         return other
 
 
-def _cancel_collisions(old: np.ndarray, new: np.ndarray, movable: np.ndarray) -> np.ndarray:
+def _cancel_collisions(old: np.ndarray, new: np.ndarray, movable: np.ndarray,
+                       present: np.ndarray) -> np.ndarray:
     """Anti-collision: agents that would end in a cell shared with another agent stay put.
 
-    Repeats until no two movable agents share a cell (a reverted agent may now block
-    another); at most k rounds.
+    Only ``present`` agents (alive after this step) occupy cells. Repeats until no two
+    share a cell (a reverted agent may now block another); at most k rounds.
     """
     new = new.copy()
     k = new.shape[1]
     for _ in range(k):
         same = np.all(new[:, :, None] == new[:, None, :], axis=-1)
+        same &= present[:, :, None] & present[:, None, :]
         same[:, np.arange(k), np.arange(k)] = False
         clash = same.any(axis=2) & movable & np.any(new != old, axis=-1)
         if not clash.any():

@@ -92,6 +92,7 @@ def _solvable_share(mob, split: str, n: int) -> float:
 
     from uanet_swarm.config import EnvConfig
     from uanet_swarm.connectivity import fnc_field
+    from uanet_swarm.core import reaches_threshold
     from uanet_swarm.scenario import generate_episode
 
     cfg = EnvConfig(mobility=mob, split=split)
@@ -103,7 +104,7 @@ def _solvable_share(mob, split: str, n: int) -> float:
         reach[tuple(ep.agent_start[0])] = True
         for t in range(cfg.max_steps):
             reach = binary_dilation(reach, np.ones((3, 3), bool)) & ~ep.obstacles
-            if (field[t][reach] >= cfg.threshold - 1e-9).any():
+            if reaches_threshold(field[t][reach], cfg.threshold).any():
                 hits += 1
                 break
     return hits / n

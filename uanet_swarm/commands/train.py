@@ -40,6 +40,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="past node-position channels in the input (paper: 0)")
     p.add_argument("--fnc-field", action=argparse.BooleanOptionalAction, default=False,
                    help="feed the FNC field (relay cells) to the model (paper: no)")
+    p.add_argument("--init", choices=("random", "relay"), default="random",
+                   help="initial weights: random, or the relay-seeking prior (needs "
+                        "--fnc-field); see docs/dvin.md")
     p.add_argument("--export", metavar="WEIGHTS",
                    help="after training, write OUT/best.safetensors to WEIGHTS (+ .json)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -52,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
 
     config = TrainConfig(
         dvin=DVINConfig(vi_iterations=args.vi_iterations, hidden_channels=args.hidden_channels,
-                        history=args.history, fnc_field=args.fnc_field),
+                        history=args.history, fnc_field=args.fnc_field, init=args.init),
         epochs=args.epochs, episodes_per_epoch=args.episodes_per_epoch,
         batch_worlds=args.batch_worlds, gamma=args.gamma, epsilon=args.epsilon, lr=args.lr,
         max_grad_norm=args.max_grad_norm, seed=args.seed, train_episodes=args.train_episodes,
