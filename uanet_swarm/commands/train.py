@@ -27,6 +27,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--gamma", type=float, default=0.99)
     p.add_argument("--epsilon", type=float, default=0.2)
     p.add_argument("--max-grad-norm", type=float, default=10.0)
+    p.add_argument("--fnc-shaping", type=float, default=0.0,
+                   help="potential-based reward shaping c (gamma FNC' - FNC) (not in the "
+                        "paper; 0: off)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--train-episodes", type=int, default=0,
                    help="reuse train seeds 0..N-1 (0: fresh episodes every batch)")
@@ -58,7 +61,8 @@ def run(args: argparse.Namespace) -> int:
                         history=args.history, fnc_field=args.fnc_field, init=args.init),
         epochs=args.epochs, episodes_per_epoch=args.episodes_per_epoch,
         batch_worlds=args.batch_worlds, gamma=args.gamma, epsilon=args.epsilon, lr=args.lr,
-        max_grad_norm=args.max_grad_norm, seed=args.seed, train_episodes=args.train_episodes,
+        max_grad_norm=args.max_grad_norm, fnc_shaping=args.fnc_shaping, seed=args.seed,
+        train_episodes=args.train_episodes,
         eval_episodes=args.eval_episodes, n_agents=args.n_agents, threads=args.threads,
     )
     train(config, args.out, resume=args.resume, progress=not args.no_progress)

@@ -1,0 +1,73 @@
+"""DVIN decision time per agent-step (batched) and success rate on held-out episodes.
+
+    python benchmarks/bench_dvin.py [--weights W] [--episodes 500] [--threads 2]
+
+Decision time is the run-time Algorithm 1 (model input, K = 40 value iterations, reading
+``poss``, the masked softmax of Eq. 8) for a batch of agent observations; building the
+observation (the env's job, including the FNC field when the model reads it) is timed
+separately. Success is over test-split seeds ``0..episodes-1``, the episodes
+``uanet-swarm compare`` uses.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+from policies.dvin import DVINPolicy, observe_for
+from policies.train import evaluate
+from uanet_swarm.config import EnvConfig
+from uanet_swarm.world import World
+
+
+def decision_ms(policy: DVINPolicy, world: World, batch: int, repeats: int) -> float:
+    obs = observe_for(world, policy.config)[:batch, 0]
+    fnc = world.fnc[:batch]
+    mask = world.action_mask()[:batch, 0]
+    threshold = world.config.threshold
+    policy.decide(obs, fnc, threshold, mask)  # warm-up
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        policy.decide(obs, fnc, threshold, mask)
+        best = min(best, time.perf_counter() - start)
+    return 1e3 * best / len(obs)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--weights", default=None, help="DVIN weights (default: shipped)")
+    parser.add_argument("--episodes", type=int, default=500)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=5)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+
+    policy = DVINPolicy(args.weights)
+    config = EnvConfig(split="test")
+    print(f"DVIN {policy.config}")
+    print(f"scenario: grid {config.grid_size}, {config.n_nodes} nodes, mobility "
+          f"{config.mobility!r}, threshold {config.threshold}, torch threads {args.threads}")
+
+    world = World.from_seeds(config, range(256))
+    start = time.perf_counter()
+    observe_for(world, policy.config)
+    obs_ms = 1e3 * (time.perf_counter() - start) / world.batch_size
+    for batch in (1, 16, 64, 256):
+        ms = decision_ms(policy, world, batch, args.repeats)
+        print(f"decision, batch {batch:4d} agent-steps: {ms:7.3f} ms per agent-step")
+    print(f"observation building (env side):  {obs_ms:7.3f} ms per agent-step")
+
+    start = time.perf_counter()
+    ev = evaluate(policy, config, range(args.episodes))
+    seconds = time.perf_counter() - start
+    print(f"held-out test episodes 0..{args.episodes - 1}: success {100 * ev.success_rate:.1f}% "
+          f"mean steps {ev.mean_steps:.2f} mean reward {ev.mean_reward:.3f} outcomes "
+          f"{dict(sorted(ev.outcomes.items()))} ({seconds:.1f} s, "
+          f"{1e3 * seconds / args.episodes / max(ev.mean_steps, 1):.2f} ms per step incl. env)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,549 @@
+"""The dynamic value iteration network (paper Section 3.2, Fig. 2) and its planner.
+
+Data flow of one decision, for every agent of every world at once::
+
+    observation (obstacles, nodes, goal map, self, [history], [relay cells])
+      -> conv 3x3 -> ReLU -> conv 1x1                       = reward map R   (Fig. 2)
+      -> VI module: V_0 = 0; K times Q = conv3x3([R, V]),
+         one output channel per action; V = max over them    (Eqs. 1-2)
+      -> V read at the 9 cells of ``poss`` (own cell + 8 neighbours, out-of-map
+         neighbours valued ``out_of_map_value``)            = pseudo action values
+      -> Algorithm 1: FNC >= threshold -> stay; training: epsilon-greedy (Eq. 9);
+         run time: softmax with temperature tau (Eq. 8), its most probable action.
+
+The "concatenate the observation map with the connectivity goal map" step of Fig. 2 is
+the channel stack of :func:`uanet_swarm.observation.observe`, whose channel 2 is the goal
+map. With ``fnc_field=True`` the env's FNC-field channel is fed as two channels relative
+to the threshold: ``relay`` (1 where a relay would reach the threshold now: the exact
+one-step look-ahead of the success reward) and ``fnc_gap`` (field minus threshold).
+Because both are relative to the threshold, one trained model serves every threshold.
+
+Checkpoints are safetensors files (no code runs on load); the header's metadata carries
+the model config as JSON. :func:`load_checkpoint` checks format, config and every tensor
+name and shape before anything is built or changed.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from policies.base import Actions, Infos, Observations, Policy
+from uanet_swarm.core import ACTION_DELTAS, N_ACTIONS, STAY, reaches_threshold
+
+#: ``format`` key of every DVIN checkpoint's safetensors metadata.
+CHECKPOINT_FORMAT = "uanet-swarm-dvin"
+CHECKPOINT_VERSION = "1"
+#: The weights shipped with the package (trained by the command in docs/dvin.md).
+DEFAULT_WEIGHTS = Path(__file__).with_name("weights") / "dvin_default.safetensors"
+
+_VI_CHUNK = 16  # samples per pass: small tensors stay in cache (about 2x faster on CPU)
+INITS = ("random", "relay")
+
+
+class CheckpointError(ValueError):
+    """A file is not a readable DVIN checkpoint (corrupted, foreign or mismatched)."""
+
+
+@dataclass(frozen=True)
+class DVINConfig:
+    """The DVIN model and its action selection. Defaults: the paper's values where given."""
+
+    vi_iterations: int = 40
+    """K, value iterations in the VI module (paper: 40)."""
+    hidden_channels: int = 64
+    """Channels of the first convolution (the paper does not say; VIN used 150)."""
+    hidden_kernel: int = 3
+    """Kernel size of the first convolution (odd)."""
+    history: int = 0
+    """Past node-position channels read from the observation (paper: 0, current nodes only)."""
+    fnc_field: bool = False
+    """Read the env's FNC-field channel as relay / fnc_gap channels (paper: not used)."""
+    out_of_map_value: float = -1.0
+    """Reward (in the VI module) and value (in ``poss``) of a cell outside the map: the
+    crash reward an off-map move earns; the value beyond it is 0 (the episode ends)."""
+    init: str = "random"
+    """Initial weights: ``"random"`` (PyTorch's default), or ``"relay"`` (needs
+    ``fnc_field``): the VI kernels are the grid's deterministic moves (``move_kernels``,
+    discount ``prior_discount``) and the reward map is the one-step look-ahead
+    ``R = relay + (fnc_field - threshold) - 0.05``; the other hidden channels start random
+    with zero reward weight. Training then starts from a relay-seeking planner."""
+    prior_discount: float = 0.7
+    """Discount of the ``"relay"`` initial VI kernels."""
+    temperature: float = 1.0
+    """tau of the run-time softmax (Eq. 8); the most probable action does not depend on it."""
+    respect_action_mask: bool = True
+    """At run time never pick a move onto an obstacle or off the map (the paper's agent
+    can crash; training follows the paper and explores every action)."""
+
+    def __post_init__(self) -> None:
+        def fail(name: str, why: str) -> None:
+            raise ValueError(f"invalid DVINConfig.{name}={getattr(self, name)!r}: {why}")
+
+        for name in ("vi_iterations", "hidden_channels", "hidden_kernel", "history"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int):
+                fail(name, "must be an int")
+        if self.vi_iterations < 1:
+            fail("vi_iterations", "must be >= 1")
+        if self.hidden_channels < 1:
+            fail("hidden_channels", "must be >= 1")
+        if self.hidden_kernel < 1 or self.hidden_kernel % 2 == 0:
+            fail("hidden_kernel", "must be a positive odd int")
+        if self.history < 0:
+            fail("history", "must be >= 0")
+        if not isinstance(self.fnc_field, bool):
+            fail("fnc_field", "must be a bool")
+        if self.init not in INITS:
+            fail("init", f"must be one of {INITS}")
+        if self.init == "relay" and not self.fnc_field:
+            fail("init", "the relay prior reads the FNC field: set fnc_field=True")
+        if self.init == "relay" and self.hidden_channels < 2:
+            fail("hidden_channels", "the relay prior needs at least 2 hidden channels")
+        if not self.temperature > 0:
+            fail("temperature", "must be > 0")
+
+    @property
+    def env_channels(self) -> int:
+        """Channels of the env observation this model reads (see ``observation.py``)."""
+        return 4 + self.history + int(self.fnc_field)
+
+    @property
+    def in_channels(self) -> int:
+        """Channels entering the first convolution."""
+        return 4 + self.history + 2 * int(self.fnc_field)
+
+    def env_settings(self) -> dict[str, Any]:
+        """The :class:`EnvConfig` fields that must match for the observation to fit."""
+        return {"history": self.history, "fnc_field_channel": self.fnc_field}
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> DVINConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"unknown DVINConfig field(s) {unknown}")
+        return cls(**values)
+
+
+class DVIN(nn.Module):
+    """Fig. 2: observation -> reward map R -> K value iterations -> value map V."""
+
+    def __init__(self, config: DVINConfig):
+        super().__init__()
+        self.config = config
+        pad = config.hidden_kernel // 2
+        self.hidden = nn.Conv2d(config.in_channels, config.hidden_channels,
+                                config.hidden_kernel, padding=pad)
+        self.reward = nn.Conv2d(config.hidden_channels, 1, 1)
+        # Q = conv over the stack [R, V]: input channel 0 sees R, channel 1 sees V (Eq. 1);
+        # no bias, so a backup is a weighted sum of neighbour rewards and values.
+        self.vi = nn.Conv2d(2, N_ACTIONS, 3, padding=1, bias=False)
+        if config.init == "relay":
+            self._relay_prior()
+
+    @torch.no_grad()
+    def _relay_prior(self) -> None:
+        """``config.init == "relay"``: start as a planner towards cells where a relay
+        succeeds now (and towards higher FNC where there is none)."""
+        relay = self.config.in_channels - 2  # model_input's relay and fnc_gap channels
+        centre = self.config.hidden_kernel // 2
+        for ch in (0, 1):
+            self.hidden.weight[ch].zero_()
+            self.hidden.weight[ch, relay + ch, centre, centre] = 1.0
+        self.hidden.bias[:2] = torch.tensor([0.0, 1.0])  # relu(relay), relu(gap + 1)
+        self.reward.weight.zero_()
+        self.reward.weight[0, :2, 0, 0] = 1.0
+        self.reward.bias.fill_(-1.05)  # R = relay + gap - 0.05 (the step reward)
+        self.vi.weight.copy_(move_kernels(self.config.prior_discount))
+
+    def reward_map(self, x: torch.Tensor) -> torch.Tensor:
+        """``(N, C, G, G)`` model input -> ``(N, 1, G, G)`` reward map R."""
+        return self.reward(F.relu(self.hidden(x)))
+
+    def value_iteration(self, reward: torch.Tensor) -> torch.Tensor:
+        """The VI module: ``K`` backups from ``V_0 = 0`` with shared weights (Eqs. 1-2).
+
+        Off the map, R is ``out_of_map_value`` (the crash reward) and V is 0 (the episode
+        ends), so a backup towards the edge values a move off the map as a crash. Two
+        implementations of the same recursion: conv + max without gradients (fast
+        inference), :class:`_ValueIteration` with its hand-written backward when training
+        (about 2x faster than autograd through 40 conv/max layers on CPU).
+        """
+        if reward.shape[0] > _VI_CHUNK:
+            return torch.cat([self.value_iteration(part) for part in reward.split(_VI_CHUNK)])
+        k, outside = self.config.vi_iterations, self.config.out_of_map_value
+        if torch.is_grad_enabled() and (reward.requires_grad or self.vi.weight.requires_grad):
+            return _ValueIteration.apply(reward, self.vi.weight, k, outside)
+        w_reward, w_value = self.vi.weight[:, :1], self.vi.weight[:, 1:]
+        # the R half is the same every iteration; off the map R is the crash reward
+        q_reward = F.conv2d(F.pad(reward, (1, 1, 1, 1), value=outside), w_reward)
+        value = torch.zeros_like(reward)
+        for _ in range(k):
+            q = q_reward + F.conv2d(value, w_value, padding=1)  # Eq. 1
+            value = torch.amax(q, dim=1, keepdim=True)  # Eq. 2
+        return value
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(N, C, G, G)`` -> value map V ``(N, G, G)`` (inference: in cache-sized chunks)."""
+        if x.shape[0] > _VI_CHUNK and not torch.is_grad_enabled():
+            return torch.cat([self(part) for part in x.split(_VI_CHUNK)])
+        return self.value_iteration(self.reward_map(x))[:, 0]
+
+    def action_values(self, value: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
+        """V at the 9 cells of ``poss`` around each agent: ``(N, G, G)``, ``(N, 2)`` -> ``(N, 9)``.
+
+        Action ``a`` is valued by V at ``cell + ACTION_DELTAS[a]``; a neighbour off the map
+        is valued ``out_of_map_value`` (a constant, so it carries no gradient).
+        """
+        padded = F.pad(value, (1, 1, 1, 1), value=self.config.out_of_map_value)
+        deltas = torch.as_tensor(ACTION_DELTAS, dtype=torch.long, device=value.device)
+        target = cells.long()[:, None, :] + deltas + 1  # (N, 9, 2) in padded coordinates
+        n = torch.arange(value.shape[0], device=value.device)[:, None]
+        return padded[n, target[..., 0], target[..., 1]]
+
+    def q_values(self, x: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
+        """The pseudo action values Q(s, .) ``(N, 9)`` of the paper (Section 3.2.2)."""
+        return self.action_values(self(x), cells)
+
+
+def _shifts(x: torch.Tensor, outside: float = 0.0) -> torch.Tensor:
+    """``(N, G, G)`` -> ``(9, N*G*G)``: tap ``3 i + j`` holds ``x[r + i - 1, c + j - 1]``
+    (``outside`` off the map), so a 3x3 convolution is a ``(9, 9)`` matrix times this."""
+    g = x.shape[-1]
+    p = F.pad(x, (1, 1, 1, 1), value=outside)
+    return torch.stack([p[:, i:i + g, j:j + g] for i in range(3) for j in range(3)]).view(9, -1)
+
+
+def _unshift_sum(taps: torch.Tensor, n: int, g: int) -> torch.Tensor:
+    """The adjoint of :func:`_shifts`: ``(9, N*G*G)`` -> ``(N, G, G)``."""
+    taps = taps.view(9, n, g, g)
+    out = taps.new_zeros(n, g + 2, g + 2)
+    for k in range(9):
+        i, j = divmod(k, 3)
+        out[:, i:i + g, j:j + g] += taps[k]
+    return out[:, 1:-1, 1:-1]
+
+
+class _ValueIteration(torch.autograd.Function):
+    """``K`` VI backups ``V <- max_a (W_R[a] * R + W_V[a] * V)`` with an explicit backward:
+    each step's argmax action is kept (uint8), and the gradient flows back through it."""
+
+    @staticmethod
+    def forward(ctx, reward: torch.Tensor, weight: torch.Tensor, k: int,
+                outside: float) -> torch.Tensor:
+        n, g = reward.shape[0], reward.shape[-1]
+        w_reward, w_value = weight[:, 0].reshape(9, 9), weight[:, 1].reshape(9, 9)
+        reward_taps = _shifts(reward[:, 0], outside)
+        q_reward = w_reward @ reward_taps
+        value = reward.new_zeros(n * g * g)
+        values, picks = [], []
+        for _ in range(k):
+            values.append(value)
+            q = torch.addmm(q_reward, w_value, _shifts(value.view(n, g, g)))  # Eq. 1
+            value, pick = q.max(dim=0)  # Eq. 2
+            picks.append(pick.to(torch.uint8))
+        ctx.save_for_backward(reward, weight, reward_taps, torch.stack(values),
+                              torch.stack(picks))
+        return value.view(n, 1, g, g)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        reward, weight, reward_taps, values, picks = ctx.saved_tensors
+        n, g = reward.shape[0], reward.shape[-1]
+        w_reward, w_value = weight[:, 0].reshape(9, 9), weight[:, 1].reshape(9, 9)
+        grad_value = grad.reshape(-1)
+        grad_q_reward = torch.zeros_like(reward_taps)
+        grad_w_value = weight.new_zeros(9, 9)
+        for it in range(len(picks) - 1, -1, -1):
+            grad_q = torch.zeros_like(reward_taps).scatter_(0, picks[it].long()[None],
+                                                            grad_value[None])
+            grad_q_reward += grad_q
+            grad_w_value += grad_q @ _shifts(values[it].view(n, g, g)).t()
+            grad_value = _unshift_sum(w_value.t() @ grad_q, n, g).reshape(-1)
+        grad_w_reward = grad_q_reward @ reward_taps.t()
+        grad_reward = _unshift_sum(w_reward.t() @ grad_q_reward, n, g)[:, None]
+        grad_weight = torch.stack([grad_w_reward.view(9, 3, 3), grad_w_value.view(9, 3, 3)], 1)
+        return grad_reward, grad_weight, None, None
+
+
+def move_kernels(gamma: float) -> torch.Tensor:
+    """VI kernels ``(9, 2, 3, 3)`` of the grid's deterministic moves: for action ``a`` with
+    ``(dr, dc) = ACTION_DELTAS[a]``, ``Q(s, a) = R(s') + gamma * V(s')``, ``s' = s + (dr, dc)``.
+
+    (``conv2d`` is a cross-correlation: output ``(i, j)`` reads input ``(i + u - 1, j + v - 1)``
+    at kernel tap ``(u, v)``, so the move's tap is ``(1 + dr, 1 + dc)``.)
+    """
+    w = torch.zeros(N_ACTIONS, 2, 3, 3)
+    for a, (dr, dc) in enumerate(ACTION_DELTAS):
+        w[a, 0, 1 + dr, 1 + dc] = 1.0
+        w[a, 1, 1 + dr, 1 + dc] = gamma
+    return w
+
+
+# --- observations --------------------------------------------------------------------
+def model_input(obs: np.ndarray | torch.Tensor, config: DVINConfig,
+                threshold: float) -> torch.Tensor:
+    """Env observations ``(N, env_channels, G, G)`` -> model input ``(N, in_channels, G, G)``."""
+    x = torch.as_tensor(obs, dtype=torch.float32)
+    if x.shape[1] != config.env_channels:
+        raise ValueError(f"DVIN expects {config.env_channels} observation channels "
+                         f"(history={config.history}, fnc_field={config.fnc_field}), "
+                         f"got {x.shape[1]}")
+    if not config.fnc_field:
+        return x
+    field = x[:, -1:]
+    relay = reaches_threshold(field, threshold).float()  # cells where a relay succeeds right now
+    return torch.cat([x[:, :-1], relay, field - threshold], dim=1)
+
+
+def agent_cells(obs: np.ndarray | torch.Tensor) -> torch.Tensor:
+    """``(N, 2)`` (row, col) of each observation's own cell (channel 3, ``self``)."""
+    own = torch.as_tensor(obs)[:, 3]
+    flat = own.flatten(1).argmax(dim=1)
+    g = own.shape[-1]
+    return torch.stack([flat // g, flat % g], dim=1)
+
+
+def observe_for(world: Any, config: DVINConfig) -> np.ndarray:
+    """``observe(world)`` with the channels ``config`` reads, whatever the env shows.
+
+    The policy only changes which of the env's own observation channels are built (past
+    node positions, the FNC field); everything comes from the current world state.
+    """
+    from uanet_swarm.observation import observe
+
+    settings = config.env_settings()
+    if all(getattr(world.config, k) == v for k, v in settings.items()):
+        return observe(world)
+    view = copy.copy(world)
+    view.config = world.config.replace(**settings)
+    return observe(view)
+
+
+# --- Algorithm 1 ---------------------------------------------------------------------
+def select_actions(q: torch.Tensor, reached: np.ndarray, config: DVINConfig, *,
+                   epsilon: float | None = None, rng: np.random.Generator | None = None,
+                   mask: np.ndarray | None = None) -> np.ndarray:
+    """Algorithm 1 for ``N`` agents: pseudo action values ``(N, 9)`` -> actions ``(N,)``.
+
+    ``reached``: bool ``(N,)``, FNC >= threshold (line 2): those agents stay (line 12).
+    Training, when ``epsilon`` is given (lines 3-6): epsilon-greedy over all nine actions
+    (Eq. 9; paper: epsilon = 0.2). Run time (lines
+    8-9): the most probable action of the softmax of Eq. 8, over the moves ``mask``
+    allows when ``config.respect_action_mask``.
+    """
+    if epsilon is not None:
+        if rng is None:
+            raise ValueError("training-phase action selection needs an rng")
+        greedy = q.argmax(dim=1).cpu().numpy()
+        explore = rng.random(len(greedy)) < epsilon
+        actions = np.where(explore, rng.integers(0, N_ACTIONS, len(greedy)), greedy)
+    else:
+        probs = action_probabilities(q, config, mask)
+        actions = probs.argmax(dim=1).cpu().numpy()
+    return np.where(reached, STAY, actions).astype(np.int64)
+
+
+def action_probabilities(q: torch.Tensor, config: DVINConfig,
+                         mask: np.ndarray | None = None) -> torch.Tensor:
+    """Eq. 8: ``softmax(V_poss / tau)``, masked moves given probability 0."""
+    logits = q / config.temperature
+    if mask is not None and config.respect_action_mask:
+        allowed = torch.as_tensor(np.asarray(mask) > 0)
+        allowed[~allowed.any(dim=1), STAY] = True  # a boxed-in agent may still stay
+        logits = logits.masked_fill(~allowed, float("-inf"))
+    return torch.softmax(logits, dim=1)
+
+
+# --- checkpoints ---------------------------------------------------------------------
+def save_checkpoint(path: str | Path, model: DVIN, extra_tensors: dict[str, torch.Tensor]
+                    | None = None, metadata: dict[str, Any] | None = None) -> None:
+    """Write ``model`` (and e.g. optimizer state) atomically: temp file + ``os.replace``.
+
+    A crash mid-write leaves the previous file at ``path`` untouched.
+    """
+    from safetensors.torch import save_file
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in
+               model.state_dict().items()}
+    for key, value in (extra_tensors or {}).items():
+        tensors[key] = value.detach().cpu().contiguous()
+    header = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
+              "dvin_config": json.dumps(asdict(model.config))}
+    header.update({k: v if isinstance(v, str) else json.dumps(v)
+                   for k, v in (metadata or {}).items()})
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        save_file(tensors, str(tmp), metadata=header)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    """All tensors and the metadata of a DVIN checkpoint, or :class:`CheckpointError`."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no DVIN checkpoint at {path}")
+    try:
+        from safetensors import safe_open
+
+        with safe_open(str(path), framework="pt") as f:
+            metadata = f.metadata() or {}
+        tensors = load_file(str(path))
+    except (SafetensorError, OSError, ValueError, RuntimeError) as err:
+        raise CheckpointError(f"{path} is not a readable safetensors file (corrupted or "
+                              f"truncated?): {err}") from err
+    if metadata.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path} is not a DVIN checkpoint (metadata format="
+                              f"{metadata.get('format')!r}, expected {CHECKPOINT_FORMAT!r})")
+    if metadata.get("version") != CHECKPOINT_VERSION:
+        raise CheckpointError(f"{path}: unsupported DVIN checkpoint version "
+                              f"{metadata.get('version')!r} (expected {CHECKPOINT_VERSION})")
+    return tensors, metadata
+
+
+def load_checkpoint(path: str | Path) -> tuple[DVIN, dict[str, str]]:
+    """A :class:`DVIN` with the checkpoint's weights, and the checkpoint metadata.
+
+    Everything is checked (format, config, tensor names, shapes, finiteness) before the
+    model is returned; a bad file raises :class:`CheckpointError` and builds nothing.
+    """
+    tensors, metadata = read_checkpoint(path)
+    try:
+        config = DVINConfig.from_dict(json.loads(metadata["dvin_config"]))
+    except (KeyError, TypeError, ValueError) as err:
+        raise CheckpointError(f"{path}: bad or missing dvin_config metadata: {err}") from err
+    model = DVIN(config)
+    found = {k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")}
+    check_model_tensors(path, model, found)
+    model.load_state_dict(found)
+    model.eval()
+    return model, metadata
+
+
+def check_model_tensors(path: str | Path, model: DVIN, found: dict[str, torch.Tensor]) -> None:
+    """Raise :class:`CheckpointError` unless ``found`` is a full, finite state of ``model``."""
+    expected = {k: v.shape for k, v in model.state_dict().items()}
+    if set(found) != set(expected):
+        raise CheckpointError(f"{path}: model tensors {sorted(found)} do not match a DVIN "
+                              f"with this config ({sorted(expected)})")
+    for key, shape in expected.items():
+        if found[key].shape != shape:
+            raise CheckpointError(f"{path}: tensor {key} has shape {tuple(found[key].shape)}, "
+                                  f"expected {tuple(shape)}")
+        if not torch.isfinite(found[key]).all():
+            raise CheckpointError(f"{path}: tensor {key} has non-finite values")
+
+
+# --- the planner ---------------------------------------------------------------------
+class DVINPolicy(Policy):
+    """The running phase (Section 3.2.4): the trained DVIN picks every agent's next move.
+
+    ``DVINPolicy()`` loads the shipped weights. One forward pass serves all live agents of
+    an env (:meth:`act`) or all agents of all worlds of a :class:`World` (:meth:`act_world`).
+    If the env's observation lacks channels the model reads (history, FNC field), they are
+    built from the env's current world state (:func:`observe_for`).
+    """
+
+    name = "dvin"
+
+    def __init__(self, weights: str | Path | None = None, *, model: DVIN | None = None,
+                 temperature: float | None = None, respect_action_mask: bool | None = None,
+                 threads: int | None = None):
+        if model is None:
+            model, self.metadata = load_checkpoint(weights or DEFAULT_WEIGHTS)
+        else:
+            self.metadata = {}
+        changes = {k: v for k, v in (("temperature", temperature),
+                                     ("respect_action_mask", respect_action_mask))
+                   if v is not None}
+        self.config = DVINConfig.from_dict({**asdict(model.config), **changes})
+        self.model = model.eval()
+        if threads is not None:
+            torch.set_num_threads(threads)
+        self.env = None
+        self.last_decision_s = 0.0
+        self._warm: set[int] = set()
+
+    def reset(self, env: Any) -> None:
+        self.env = env
+        g = getattr(getattr(env, "config", None), "grid_size", None)
+        if g is not None and g not in self._warm:
+            # the first forward at a new shape sets up CPU kernels (~0.3 s): do it here,
+            # not in the first timed decision
+            self._warm.add(g)
+            with torch.no_grad():
+                self.model(torch.zeros(1, self.config.in_channels, g, g))
+
+    @torch.no_grad()
+    def decide(self, obs: np.ndarray, fnc: np.ndarray, threshold: float,
+               mask: np.ndarray | None = None) -> np.ndarray:
+        """Run-time Algorithm 1 for ``N`` agents: obs ``(N, C, G, G)``, fnc ``(N,)``."""
+        start = time.perf_counter()
+        if len(obs) == 0:
+            return np.zeros(0, np.int64)
+        x = model_input(obs, self.config, threshold)
+        q = self.model.q_values(x, agent_cells(obs))
+        reached = reaches_threshold(np.asarray(fnc), threshold)
+        actions = select_actions(q, reached, self.config, mask=mask)
+        self.last_decision_s = time.perf_counter() - start
+        return actions
+
+    @torch.no_grad()
+    def value_maps(self, obs: np.ndarray, threshold: float) -> np.ndarray:
+        """The state value maps V ``(N, G, G)`` (Fig. 3) of observations ``(N, C, G, G)``."""
+        return self.model(model_input(obs, self.config, threshold)).numpy()
+
+    def act_world(self, world: Any) -> np.ndarray:
+        """Actions ``(B, k)`` for every agent of every world (one forward pass)."""
+        obs = observe_for(world, self.config)
+        b, k = obs.shape[:2]
+        fnc = np.repeat(world.fnc, k)
+        mask = world.action_mask().reshape(b * k, N_ACTIONS)
+        return self.decide(obs.reshape(b * k, *obs.shape[2:]), fnc, world.config.threshold,
+                           mask).reshape(b, k)
+
+    def act(self, observations: Observations, infos: Infos) -> Actions:
+        agents = list(observations)
+        if not agents:
+            return {}
+        obs = np.stack([observations[a]["observation"] for a in agents])
+        if obs.shape[1] != self.config.env_channels:
+            obs = self._observe_from_env(agents)
+        mask = np.stack([observations[a]["action_mask"] for a in agents])
+        fnc = np.array([infos[a]["fnc"] for a in agents])
+        threshold = self._threshold()
+        actions = self.decide(obs, fnc, threshold, mask)
+        return {a: int(x) for a, x in zip(agents, actions)}
+
+    def _threshold(self) -> float:
+        config = getattr(self.env, "config", None)
+        return float(config.threshold) if config is not None else 1.0
+
+    def _observe_from_env(self, agents: list[str]) -> np.ndarray:
+        world = getattr(self.env, "world", None)
+        if world is None:
+            raise ValueError(f"the observations have the wrong channels for this DVIN "
+                             f"(needs {self.config.env_settings()}); build the env with these "
+                             f"settings or call reset(env) first")
+        index = {name: i for i, name in enumerate(self.env.possible_agents)}
+        return observe_for(world, self.config)[0, [index[a] for a in agents]]

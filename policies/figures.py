@@ -1,0 +1,88 @@
+"""The paper's DVIN figures with matplotlib: Fig. 6 (loss), Fig. 7 (reward), Fig. 3
+(value map), Fig. 8 (success rate against threshold and communication range)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+
+def _figure(figsize=(5.0, 3.6)):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt, *plt.subplots(figsize=figsize, constrained_layout=True)
+
+
+def _save(plt, fig, out: str | Path) -> Path:
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=150)
+    plt.close(fig)
+    return out
+
+
+def plot_training_curve(rows: Sequence[dict[str, float]], column: str, ylabel: str,
+                        title: str, out: str | Path, eval_column: str | None = None) -> Path:
+    """One metric of ``log.csv`` per epoch (Fig. 6: ``loss``; Fig. 7: ``mean_reward``)."""
+    if not rows:
+        raise ValueError("the training log has no epochs yet")
+    plt, fig, ax = _figure()
+    epochs = [r["epoch"] for r in rows]
+    ax.plot(epochs, [r[column] for r in rows], marker="o", ms=3, label="training episodes")
+    if eval_column and not all(np.isnan(r[eval_column]) for r in rows):
+        ax.plot(epochs, [r[eval_column] for r in rows], marker="s", ms=3,
+                label="held-out episodes (run-time policy)")
+        ax.legend(frameon=False)
+    ax.set_xlabel("epoch")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    return _save(plt, fig, out)
+
+
+def plot_value_map(value: np.ndarray, obstacles: np.ndarray, nodes: np.ndarray,
+                   path: np.ndarray, out: str | Path, title: str = "") -> Path:
+    """Fig. 3: the value map V ``(G, G)`` as a heat map, obstacles, other nodes ``(m, 2)``
+    and the agent's path ``(T + 1, 2)`` (start green, end red)."""
+    plt, fig, ax = _figure((5.4, 4.6))
+    masked = np.ma.masked_where(obstacles, value)
+    im = ax.imshow(masked, cmap="viridis", origin="upper")
+    fig.colorbar(im, ax=ax, label="state value V")
+    oy, ox = np.nonzero(obstacles)
+    ax.scatter(ox, oy, marker="s", s=18, c="black", label="obstacle")
+    ax.scatter(nodes[:, 1], nodes[:, 0], s=14, c="#3b82f6", edgecolors="white",
+               linewidths=0.5, label="nodes")
+    ax.plot(path[:, 1], path[:, 0], c="white", lw=1.8)
+    ax.scatter(path[0, 1], path[0, 0], s=50, c="#22c55e", edgecolors="black", label="start",
+               zorder=3)
+    ax.scatter(path[-1, 1], path[-1, 0], s=50, c="#ef4444", edgecolors="black", label="end",
+               zorder=3)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.set_title(title, fontsize=8)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.02), ncol=5, fontsize=7,
+              frameon=False)
+    return _save(plt, fig, out)
+
+
+def plot_sweep(results: Sequence[dict[str, float]], out: str | Path) -> Path:
+    """Fig. 8: success rate against threshold, one line per communication range."""
+    if not results:
+        raise ValueError("no sweep results to plot")
+    plt, fig, ax = _figure()
+    for comm in sorted({r["comm_range"] for r in results}):
+        pts = sorted((r["threshold"], r["success_rate"]) for r in results
+                     if r["comm_range"] == comm)
+        ax.plot([p[0] for p in pts], [100 * p[1] for p in pts], marker="o", ms=3,
+                label=f"range {comm:g}")
+    ax.set_xlabel("FNC threshold")
+    ax.set_ylabel("success rate (%)")
+    ax.set_title("Fig. 8: DVIN success rate by threshold and range", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(frameon=False, fontsize=8)
+    return _save(plt, fig, out)

@@ -1,0 +1,446 @@
+"""Episodic Q-learning of the DVIN (paper Section 3.2.3 and 4), CleanRL style.
+
+Read top to bottom, one update is the paper's loop:
+
+1. roll out whole episodes on ``batch_worlds`` worlds at once, every agent choosing with
+   Algorithm 1's training branch (epsilon-greedy on the pseudo action values, Eq. 9);
+2. after the episodes end, episodic returns ``R_t = r_t + gamma R_{t+1}`` (Eq. 12);
+3. loss ``sum_t (R_t - Q(s_t, a_t))^2`` per episode (Eqs. 10-11), averaged over episodes;
+4. one Adam step (paper: lr 0.01), gradient norm clipped at ``max_grad_norm``.
+
+The policy is fixed while its episodes run (weights change "after the entire episode"),
+so the rollout runs without gradients and the loss re-evaluates Q on the stored states.
+
+An epoch is ``episodes_per_epoch`` training episodes, then an evaluation of the run-time
+policy on held-out ``split="test"`` episodes, one CSV row, and an atomic checkpoint (model,
+Adam state, configs, epoch) from which :func:`train` resumes bit for bit: every random
+draw of epoch ``e`` comes from ``numpy.random.default_rng([seed, e])``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from policies.dvin import (
+    DVIN,
+    CheckpointError,
+    DVINConfig,
+    DVINPolicy,
+    agent_cells,
+    check_model_tensors,
+    model_input,
+    observe_for,
+    read_checkpoint,
+    save_checkpoint,
+    select_actions,
+)
+from uanet_swarm.config import EnvConfig
+from uanet_swarm.core import reaches_threshold
+from uanet_swarm.world import World
+
+CSV_FIELDS = ("epoch", "episodes", "updates", "loss", "mean_reward", "success_rate",
+              "eval_mean_reward", "eval_success_rate", "seconds")
+#: Held-out episodes for the per-epoch evaluation: test-split seeds from here on, so the
+#: benchmark's test seeds 0..9999 are never used to pick a checkpoint.
+EVAL_SEED_OFFSET = 100_000
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Every knob of a training run. Defaults: the paper's values where it gives them."""
+
+    dvin: DVINConfig = field(default_factory=DVINConfig)
+    """The model (K = 40 value iterations, observation channels)."""
+    epochs: int = 32
+    """Training epochs (paper: 32)."""
+    episodes_per_epoch: int = 4440
+    """Training episodes per epoch (paper: 4440)."""
+    batch_worlds: int = 16
+    """Episodes rolled out together; one Adam step per batch (paper: one per episode;
+    16 keeps enough updates per CPU-minute while batching the rollout)."""
+    gamma: float = 0.99
+    """Discount of the episodic returns, Eq. 12 (paper: 0.99)."""
+    epsilon: float = 0.2
+    """Exploration of the training phase's epsilon-greedy policy, Eq. 9 (paper: 0.2)."""
+    lr: float = 0.01
+    """Adam's learning rate (paper: 0.01)."""
+    fnc_shaping: float = 0.0
+    """Potential-based shaping (not in the paper; 0 = off): each step's reward gets
+    ``c (gamma FNC_{t+1} - FNC_t)`` in the returns, which leaves the optimal policy as it is."""
+    max_grad_norm: float = 10.0
+    """Gradient norm clip (not in the paper; keeps lr 0.01 stable through K = 40 backups)."""
+    seed: int = 0
+    """Seeds the initial weights and every random draw (exploration, episode choice)."""
+    train_episodes: int = 0
+    """Draw training episodes from train-split seeds ``0..train_episodes-1`` (0: fresh
+    seeds every batch, never reused)."""
+    eval_episodes: int = 200
+    """Held-out test-split episodes evaluated after every epoch (0: no evaluation)."""
+    n_agents: int = 1
+    """Learning agents per world, all driven by the one shared DVIN."""
+    env: dict[str, Any] = field(default_factory=dict)
+    """Other :class:`EnvConfig` settings (empty: the default scenario)."""
+    threads: int = 2
+    """``torch.set_num_threads``; results are exactly reproducible at a fixed value."""
+
+    def __post_init__(self) -> None:
+        def fail(name: str, why: str) -> None:
+            raise ValueError(f"invalid TrainConfig.{name}={getattr(self, name)!r}: {why}")
+
+        for name in ("epochs", "episodes_per_epoch", "batch_worlds", "seed", "train_episodes",
+                     "eval_episodes", "n_agents", "threads"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int):
+                fail(name, "must be an int")
+        for name in ("epochs", "episodes_per_epoch", "batch_worlds", "n_agents", "threads"):
+            if getattr(self, name) < 1:
+                fail(name, "must be >= 1")
+        for name in ("seed", "train_episodes", "eval_episodes"):
+            if getattr(self, name) < 0:
+                fail(name, "must be >= 0")
+        if not 0.0 <= self.gamma <= 1.0:
+            fail("gamma", "must be in [0, 1]")
+        if not 0.0 <= self.epsilon <= 1.0:
+            fail("epsilon", "must be in [0, 1]")
+        if not self.lr > 0:
+            fail("lr", "must be > 0")
+        if not self.fnc_shaping >= 0:
+            fail("fnc_shaping", "must be >= 0")
+        if not self.max_grad_norm > 0:
+            fail("max_grad_norm", "must be > 0 (use math.inf for no clipping)")
+        if not isinstance(self.dvin, DVINConfig):
+            fail("dvin", "must be a DVINConfig")
+        if not isinstance(self.env, dict):
+            fail("env", "must be a dict of EnvConfig settings")
+        self.env_config()  # validates the env settings now, not mid-run
+
+    def env_config(self, split: str = "train") -> EnvConfig:
+        """The default scenario with the observation channels the model reads."""
+        return EnvConfig.from_kwargs(**{**self.env, "n_agents": self.n_agents, "split": split,
+                                        **self.dvin.env_settings()})
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> TrainConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"unknown TrainConfig field(s) {unknown}")
+        values = dict(values)
+        values["dvin"] = DVINConfig.from_dict(values.get("dvin", {}))
+        return cls(**values)
+
+
+# --- 1. rollout ------------------------------------------------------------------------
+@dataclass
+class Rollout:
+    """The transitions of whole episodes of B worlds x k agents, step by step.
+
+    ``inputs`` ``(N, C, G, G)``, ``cells`` ``(N, 2)``, ``actions`` ``(N,)`` and
+    ``returns`` ``(N,)`` (Eq. 12) for the N steps taken by live agents;
+    ``episode_rewards`` ``(B * k,)`` summed rewards; ``success`` ``(B,)``.
+    """
+
+    inputs: torch.Tensor
+    cells: torch.Tensor
+    actions: torch.Tensor
+    returns: torch.Tensor
+    episode_rewards: np.ndarray
+    success: np.ndarray
+
+
+@torch.no_grad()
+def rollout(model: DVIN, world: World, epsilon: float, gamma: float,
+            rng: np.random.Generator, fnc_shaping: float = 0.0) -> Rollout:
+    """Play every world of ``world`` to its end with Algorithm 1's training branch.
+
+    ``returns`` use the env's rewards, plus ``fnc_shaping * (gamma FNC' - FNC)`` per step
+    if given; ``episode_rewards`` are the env's rewards only.
+    """
+    cfg = world.config
+    b, k = world.batch_size, cfg.n_agents
+    steps: list[tuple[np.ndarray, torch.Tensor, torch.Tensor, np.ndarray]] = []
+    rewards = np.zeros((cfg.max_steps, b, k))
+    shaped = np.zeros((cfg.max_steps, b, k))
+    t = 0
+    while not world.done.all():
+        acting = world.alive & ~world.done[:, None]  # (B, k)
+        obs = observe_for(world, model.config)[acting]  # (N_t, C, G, G)
+        x = model_input(obs, model.config, cfg.threshold)
+        cells = agent_cells(obs)
+        q = model.q_values(x, cells)
+        reached = reaches_threshold(np.repeat(world.fnc[:, None], k, axis=1)[acting],
+                                    cfg.threshold)
+        chosen = select_actions(q, reached, model.config, epsilon=epsilon, rng=rng)
+        actions = np.zeros((b, k), np.int64)
+        actions[acting] = chosen
+        fnc_before = world.fnc.copy()
+        step_rewards, _, _ = world.step(actions)
+        rewards[t] = step_rewards
+        shaped[t] = step_rewards + acting * fnc_shaping * (gamma * world.fnc - fnc_before)[:, None]
+        steps.append((acting, x, cells, chosen))
+        t += 1
+    returns = episodic_returns(shaped[:t], gamma)  # (T, B, k), Eq. 12
+    return Rollout(
+        inputs=torch.cat([s[1] for s in steps]),
+        cells=torch.cat([s[2] for s in steps]),
+        actions=torch.as_tensor(np.concatenate([s[3] for s in steps])),
+        returns=torch.as_tensor(np.concatenate([returns[i][s[0]] for i, s in
+                                                enumerate(steps)]), dtype=torch.float32),
+        episode_rewards=rewards[:t].sum(axis=0).reshape(-1),
+        success=world.success.copy(),
+    )
+
+
+# --- 2. returns ------------------------------------------------------------------------
+def episodic_returns(rewards: np.ndarray, gamma: float) -> np.ndarray:
+    """Eq. 12, ``R_t = r_t + gamma R_{t+1}`` backwards from ``R_{T+1} = 0``, along axis 0.
+
+    Steps after an agent's episode ended hold reward 0, so they add nothing to earlier
+    returns (an episode ends at success, crash or the step limit; no bootstrapping).
+    """
+    returns = np.zeros_like(rewards, dtype=np.float64)
+    future = np.zeros(rewards.shape[1:])
+    for t in range(len(rewards) - 1, -1, -1):
+        future = rewards[t] + gamma * future
+        returns[t] = future
+    return returns
+
+
+# --- 3. loss ---------------------------------------------------------------------------
+def q_learning_loss(model: DVIN, batch: Rollout, n_episodes: int, chunk: int = 64) -> float:
+    """Eqs. 10-11 averaged over episodes; backpropagates chunk by chunk, returns the loss.
+
+    ``L = (1 / n_episodes) sum_episodes sum_t (R_t - Q(s_t, a_t; theta))^2`` with
+    ``Q(s_t, a_t)`` the value map V at the cell action ``a_t`` leads to.
+    """
+    total = 0.0
+    for i in range(0, len(batch.actions), chunk):
+        sl = slice(i, i + chunk)
+        q = model.q_values(batch.inputs[sl], batch.cells[sl])
+        q_taken = q.gather(1, batch.actions[sl, None])[:, 0]  # Eq. 11
+        loss = ((batch.returns[sl] - q_taken) ** 2).sum() / n_episodes  # Eq. 10
+        loss.backward()
+        total += loss.item()
+    return total
+
+
+# --- evaluation ------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Evaluation:
+    success_rate: float
+    mean_reward: float
+    mean_steps: float
+    outcomes: dict[str, int]
+
+
+def evaluate(policy: DVINPolicy, config: EnvConfig, seeds: list[int] | range,
+             batch_worlds: int = 100) -> Evaluation:
+    """The run-time policy (Algorithm 1 lines 8-9) on the episodes of ``seeds``."""
+    success, rewards, steps, outcomes = [], [], [], {}
+    seeds = list(seeds)
+    for i in range(0, len(seeds), batch_worlds):
+        world = World.from_seeds(config, seeds[i:i + batch_worlds])
+        total = np.zeros(world.batch_size)
+        ended_at = np.zeros(world.batch_size, int)
+        while not world.done.all():
+            running = ~world.done
+            r, _, _ = world.step(policy.act_world(world))
+            total += r.sum(axis=1)
+            ended_at[running & world.done] = world.t
+        success.append(world.success)
+        rewards.append(total)
+        steps.append(ended_at)
+        for name in world.outcome():
+            outcomes[name] = outcomes.get(name, 0) + 1
+    return Evaluation(float(np.concatenate(success).mean()), float(np.concatenate(rewards).mean()),
+                      float(np.concatenate(steps).mean()), outcomes)
+
+
+# --- checkpoints -----------------------------------------------------------------------
+def optimizer_tensors(optimizer: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor],
+                                                                  list[dict]]:
+    state = optimizer.state_dict()
+    tensors = {f"optim.{idx}.{name}": torch.as_tensor(value)
+               for idx, slots in state["state"].items() for name, value in slots.items()}
+    return tensors, state["param_groups"]
+
+
+def save_training_checkpoint(path: Path, model: DVIN, optimizer: torch.optim.Optimizer,
+                             config: TrainConfig, epoch: int, extra: dict | None = None) -> None:
+    tensors, groups = optimizer_tensors(optimizer)
+    save_checkpoint(path, model, tensors, {"train_config": config.to_dict(), "epoch": epoch,
+                                           "param_groups": groups, **(extra or {})})
+
+
+def load_training_checkpoint(path: Path, model: DVIN,
+                             optimizer: torch.optim.Optimizer) -> dict[str, Any]:
+    """Restore model and Adam state in place from ``path``; returns its metadata (parsed)."""
+    tensors, metadata = read_checkpoint(path)
+    try:
+        groups = json.loads(metadata["param_groups"])
+        epoch = int(json.loads(metadata["epoch"]))
+        train_config = json.loads(metadata["train_config"])
+    except (KeyError, TypeError, ValueError) as err:
+        raise CheckpointError(f"{path} is a DVIN weights file, not a training checkpoint "
+                              f"(missing {err})") from err
+    model_state = {k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")}
+    state: dict[int, dict[str, torch.Tensor]] = {}
+    for key, value in tensors.items():
+        if key.startswith("optim."):
+            _, idx, name = key.split(".", 2)
+            state.setdefault(int(idx), {})[name] = value
+    check_model_tensors(path, model, model_state)
+    try:  # the optimizer checks its groups before it changes anything
+        optimizer.load_state_dict({"state": state, "param_groups": groups})
+    except (RuntimeError, ValueError, KeyError) as err:
+        raise CheckpointError(f"{path} does not fit this optimizer: {err}") from err
+    model.load_state_dict(model_state)
+    return {"epoch": epoch, "train_config": train_config}
+
+
+# --- the run ---------------------------------------------------------------------------
+def _episode_seeds(config: TrainConfig, epoch: int, batch: int, n: int,
+                   rng: np.random.Generator) -> np.ndarray:
+    if config.train_episodes:
+        return rng.integers(0, config.train_episodes, n)
+    start = (epoch * math.ceil(config.episodes_per_epoch / config.batch_worlds) + batch) * \
+        config.batch_worlds
+    return np.arange(start, start + n)
+
+
+def train(config: TrainConfig, out_dir: str | Path, *, resume: bool = False,
+          progress: bool = True) -> DVIN:
+    """Train (or resume) a run in ``out_dir``: ``checkpoint.safetensors``, ``best.safetensors``
+    (best held-out success so far), ``log.csv``. Returns the final model."""
+    from tqdm import tqdm
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt, best_path, log_path = out / "checkpoint.safetensors", out / "best.safetensors", \
+        out / "log.csv"
+    torch.set_num_threads(config.threads)
+    torch.manual_seed(config.seed)
+    model = DVIN(config.dvin)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    start_epoch, best = 0, -1.0
+    if resume and ckpt.exists():
+        meta = load_training_checkpoint(ckpt, model, optimizer)
+        saved = TrainConfig.from_dict(meta["train_config"])
+        if {**saved.to_dict(), "epochs": 0} != {**config.to_dict(), "epochs": 0}:
+            raise ValueError(f"{ckpt} was written by a run with another config; resume with "
+                             f"the same settings (only --epochs may change): {saved}")
+        start_epoch = meta["epoch"] + 1
+        rows = _read_log(log_path)[:start_epoch]
+        best = max((float(r["eval_success_rate"]) for r in rows), default=-1.0)
+        _write_log(log_path, rows)
+    elif resume:
+        raise FileNotFoundError(f"nothing to resume: no {ckpt}")
+    else:
+        _write_log(log_path, [])
+
+    env_train, env_eval = config.env_config("train"), config.env_config("test")
+    eval_seeds = range(EVAL_SEED_OFFSET, EVAL_SEED_OFFSET + config.eval_episodes)
+    n_batches = math.ceil(config.episodes_per_epoch / config.batch_worlds)
+    for epoch in range(start_epoch, config.epochs):
+        started = time.perf_counter()
+        rng = np.random.default_rng([config.seed, epoch])
+        losses, rewards, successes, done = [], [], [], 0
+        bar = tqdm(range(n_batches), desc=f"epoch {epoch + 1}/{config.epochs}",
+                   disable=not progress, leave=False)
+        for batch in bar:
+            n = min(config.batch_worlds, config.episodes_per_epoch - done)
+            world = World.from_seeds(env_train, _episode_seeds(config, epoch, batch, n, rng))
+            model.eval()
+            data = rollout(model, world, config.epsilon, config.gamma, rng,
+                           config.fnc_shaping)  # 1.
+            model.train()
+            optimizer.zero_grad()
+            loss = q_learning_loss(model, data, n_episodes=n * config.n_agents)  # 2.-3.
+            torch.nn.utils.clip_grad_norm_(model.parameters(), config.max_grad_norm)
+            optimizer.step()  # 4.
+            done += n
+            losses.append(loss)
+            rewards.append(data.episode_rewards.mean())
+            successes.append(data.success.mean())
+            bar.set_postfix(loss=f"{loss:.3f}", reward=f"{rewards[-1]:.3f}",
+                            success=f"{successes[-1]:.2f}")
+        model.eval()
+        ev = evaluate(DVINPolicy(model=model), env_eval, eval_seeds) if config.eval_episodes \
+            else None
+        row = {
+            "epoch": epoch + 1, "episodes": done * (epoch + 1), "updates": n_batches * (epoch + 1),
+            "loss": float(np.mean(losses)), "mean_reward": float(np.mean(rewards)),
+            "success_rate": float(np.mean(successes)),
+            "eval_mean_reward": ev.mean_reward if ev else float("nan"),
+            "eval_success_rate": ev.success_rate if ev else float("nan"),
+            "seconds": time.perf_counter() - started,
+        }
+        _write_log(log_path, _read_log(log_path) + [row])
+        if ev is not None and ev.success_rate > best:
+            best = ev.success_rate
+            save_checkpoint(best_path, model, metadata={"train_config": config.to_dict(),
+                                                        "epoch": epoch, "log": row})
+        save_training_checkpoint(ckpt, model, optimizer, config, epoch, {"log": row})
+        if progress:
+            tqdm.write(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
+                                for k, v in row.items()))
+    return model
+
+
+def export_weights(checkpoint: str | Path, weights: str | Path, command: str = "") -> Path:
+    """Ship a run's model: ``weights`` (safetensors, model only) and a JSON sidecar.
+
+    The sidecar ``weights.with_suffix(".json")`` holds the model and training configs, the
+    epoch and its log row, and the command that trained it.
+    """
+    from policies.dvin import load_checkpoint
+
+    model, metadata = load_checkpoint(checkpoint)
+    info = {"dvin_config": asdict(model.config), "command": command}
+    for key in ("train_config", "epoch", "log"):
+        if key in metadata:
+            info[key] = json.loads(metadata[key])
+    weights = Path(weights)
+    save_checkpoint(weights, model, metadata={k: v for k, v in info.items()
+                                              if k != "dvin_config"})
+    sidecar = weights.with_suffix(".json")
+    tmp = sidecar.with_name(sidecar.name + ".tmp")
+    tmp.write_text(json.dumps(info, indent=2) + "\n")
+    tmp.replace(sidecar)
+    return weights
+
+
+def read_log(path: str | Path) -> list[dict[str, float]]:
+    """``log.csv`` of a run as floats per column."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no training log at {path}")
+    return [{k: float(v) for k, v in row.items()} for row in _read_log(path)]
+
+
+def _read_log(path: Path) -> list[dict[str, str]]:
+    if not path.exists():
+        return []
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _write_log(path: Path, rows: list[dict]) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=CSV_FIELDS)
+        writer.writeheader()
+        writer.writerows(rows)
+    tmp.replace(path)

@@ -1,0 +1,209 @@
+"""DVIN: the VI module is value iteration, gradients, learning, reproducibility, checkpoints."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from policies.dvin import (
+    DVIN,
+    CheckpointError,
+    DVINConfig,
+    DVINPolicy,
+    load_checkpoint,
+    move_kernels,
+    save_checkpoint,
+)
+from policies.train import TrainConfig, evaluate, load_training_checkpoint, train
+from uanet_swarm.core import ACTION_DELTAS
+
+torch.set_num_threads(2)
+
+GAMMA = 0.9
+CRASH = -1.0  # DVINConfig.out_of_map_value
+#: A small scenario so that training tests run in seconds.
+TINY_ENV = {"grid_size": 10, "n_nodes": 8, "comm_range": 3.0, "max_steps": 8}
+
+
+def classical_value_iteration(reward: np.ndarray, gamma: float, k: int) -> np.ndarray:
+    """Eqs. 1-3 on the grid MDP, independently of torch: 9 deterministic moves, reward
+    R(s') of the cell reached; a move off the map earns the crash reward and ends."""
+    g = reward.shape[0]
+    value = np.zeros_like(reward)
+    for _ in range(k):
+        q = np.empty((len(ACTION_DELTAS), g, g))
+        for a, (dr, dc) in enumerate(ACTION_DELTAS):
+            for r in range(g):
+                for c in range(g):
+                    nr, nc = r + dr, c + dc
+                    inside = 0 <= nr < g and 0 <= nc < g
+                    # Eq. 1 with P(s'|s,a) = 1 for the move's cell
+                    q[a, r, c] = reward[nr, nc] + gamma * value[nr, nc] if inside else CRASH
+        value = q.max(axis=0)  # Eq. 2
+    return value
+
+
+def hand_set_model(k: int) -> DVIN:
+    model = DVIN(DVINConfig(vi_iterations=k))
+    with torch.no_grad():
+        model.vi.weight.copy_(move_kernels(GAMMA))
+    return model
+
+
+@pytest.mark.parametrize("grad", [False, True], ids=["inference", "training"])
+def test_vi_module_equals_classical_value_iteration(grad):
+    rng = np.random.default_rng(0)
+    g, k = 9, 12
+    reward = rng.normal(-0.2, 0.5, (g, g))
+    reward[2, 6] = 3.0  # a known goal
+    model = hand_set_model(k)
+    r = torch.tensor(reward[None, None], dtype=torch.float32, requires_grad=grad)
+    with torch.set_grad_enabled(grad):
+        v = model.value_iteration(r)[0, 0].detach().numpy()
+    np.testing.assert_allclose(v, classical_value_iteration(reward, GAMMA, k), atol=1e-4)
+
+
+def test_action_values_read_poss_and_value_off_map_cells():
+    model = DVIN(DVINConfig(out_of_map_value=-7.0))
+    value = torch.arange(16.0).view(1, 4, 4)
+    q = model.action_values(value, torch.tensor([[0, 3]]))[0]  # north-east corner
+    for a, (dr, dc) in enumerate(ACTION_DELTAS):
+        r, c = dr, 3 + dc
+        expected = value[0, r, c] if 0 <= r < 4 and 0 <= c < 4 else -7.0
+        assert q[a] == expected
+
+
+def test_hand_written_backward_matches_autograd():
+    torch.manual_seed(0)
+    model = DVIN(DVINConfig(vi_iterations=6)).double()
+    reward = torch.randn(3, 1, 7, 7, dtype=torch.float64, requires_grad=True)
+    out = model.value_iteration(reward)
+    go = torch.randn_like(out)
+    got = torch.autograd.grad(out, (reward, model.vi.weight), go)
+
+    w = model.vi.weight
+    q_reward = F.conv2d(F.pad(reward, (1, 1, 1, 1), value=CRASH), w[:, :1])
+    value = torch.zeros_like(reward)
+    for _ in range(6):
+        value = torch.amax(q_reward + F.conv2d(value, w[:, 1:], padding=1), 1, keepdim=True)
+    want = torch.autograd.grad(value, (reward, w), go)
+    torch.testing.assert_close(out, value)
+    for a, b in zip(got, want):
+        torch.testing.assert_close(a, b)
+
+
+def test_gradients_reach_every_parameter():
+    torch.manual_seed(0)
+    config = DVINConfig(vi_iterations=5, hidden_channels=8, history=2, fnc_field=True)
+    model = DVIN(config)
+    x = torch.rand(4, config.in_channels, 10, 10)
+    q = model.q_values(x, torch.tensor([[0, 0], [5, 5], [9, 2], [3, 9]]))
+    (q ** 2).sum().backward()
+    for name, p in model.named_parameters():
+        assert p.grad is not None and p.grad.abs().sum() > 0, name
+
+
+def tiny_config(**changes) -> TrainConfig:
+    values = dict(dvin=DVINConfig(vi_iterations=10, hidden_channels=16, fnc_field=True),
+                  epochs=1, episodes_per_epoch=32, batch_worlds=16, train_episodes=32,
+                  eval_episodes=0, env=TINY_ENV, threads=2, seed=1)
+    values.update(changes)
+    return TrainConfig(**values)
+
+
+def test_short_training_on_tiny_episode_set_improves_success(tmp_path):
+    config = tiny_config(epochs=6, episodes_per_epoch=64)
+    env = config.env_config("train")
+    torch.manual_seed(config.seed)
+    episodes = range(config.train_episodes)
+    before = evaluate(DVINPolicy(model=DVIN(config.dvin)), env, episodes).success_rate
+    model = train(config, tmp_path, progress=False)
+    after = evaluate(DVINPolicy(model=model), env, episodes).success_rate
+    assert after >= before + 0.15, (before, after)
+
+
+def _weights(model: DVIN) -> dict[str, torch.Tensor]:
+    return {k: v.clone() for k, v in model.state_dict().items()}
+
+
+def test_seeded_run_is_reproducible_and_resumes_exactly(tmp_path):
+    one = _weights(train(tiny_config(epochs=2), tmp_path / "a", progress=False))
+    two = _weights(train(tiny_config(epochs=2), tmp_path / "b", progress=False))
+    train(tiny_config(epochs=1), tmp_path / "c", progress=False)
+    resumed = _weights(train(tiny_config(epochs=2), tmp_path / "c", resume=True,
+                             progress=False))
+    for key in one:
+        assert torch.equal(one[key], two[key]), key
+        assert torch.equal(one[key], resumed[key]), key
+    rows = (tmp_path / "c" / "log.csv").read_text().strip().splitlines()
+    assert len(rows) == 3  # header + 2 epochs, no duplicate after resume
+
+
+def test_saved_weights_round_trip(tmp_path):
+    model = DVIN(DVINConfig(hidden_channels=8, history=1))
+    save_checkpoint(tmp_path / "w.safetensors", model)
+    loaded, meta = load_checkpoint(tmp_path / "w.safetensors")
+    assert loaded.config == model.config and json.loads(meta["dvin_config"])["history"] == 1
+    for key, value in model.state_dict().items():
+        assert torch.equal(loaded.state_dict()[key], value)
+
+
+def test_corrupted_or_foreign_checkpoints_are_refused(tmp_path):
+    from safetensors.torch import save_file
+
+    good = tmp_path / "good.safetensors"
+    model = DVIN(DVINConfig(hidden_channels=8))
+    save_checkpoint(good, model)
+    data = good.read_bytes()
+
+    truncated = tmp_path / "truncated.safetensors"
+    truncated.write_bytes(data[: len(data) // 2])
+    garbage = tmp_path / "garbage.safetensors"
+    garbage.write_bytes(b"\x00not a checkpoint" * 10)
+    foreign = tmp_path / "foreign.safetensors"
+    save_file({"weight": torch.zeros(3)}, str(foreign), metadata={"format": "pt"})
+    wrong_shape = tmp_path / "shape.safetensors"
+    tensors = {f"model.{k}": v for k, v in model.state_dict().items()}
+    tensors["model.reward.weight"] = torch.zeros(2, 8, 1, 1)
+    save_file(tensors, str(wrong_shape), metadata={"format": "uanet-swarm-dvin", "version": "1",
+                                                   "dvin_config": json.dumps({"hidden_channels":
+                                                                              8})})
+    for bad, match in ((truncated, "corrupted"), (garbage, "corrupted"),
+                       (foreign, "not a DVIN checkpoint"), (wrong_shape, "shape")):
+        with pytest.raises(CheckpointError, match=match):
+            DVINPolicy(bad)
+
+    # a training resume from a bad file leaves the model and optimizer untouched
+    target = DVIN(DVINConfig(hidden_channels=8))
+    optimizer = torch.optim.Adam(target.parameters())
+    before = _weights(target)
+    for bad in (truncated, foreign, wrong_shape, good):  # good: weights only, no Adam state
+        with pytest.raises(CheckpointError):
+            load_training_checkpoint(bad, target, optimizer)
+    assert all(torch.equal(before[k], v) for k, v in target.state_dict().items())
+    assert not optimizer.state
+
+
+def test_policy_acts_in_the_pettingzoo_env_with_any_observation_channels():
+    import uanet_swarm
+
+    model = DVIN(DVINConfig(vi_iterations=4, hidden_channels=8, history=1, fnc_field=True))
+    policy = DVINPolicy(model=model)
+    env = uanet_swarm.parallel_env(n_agents=2, **TINY_ENV)  # the env shows 4 channels only
+    observations, infos = env.reset(seed=5)
+    policy.reset(env)
+    while env.agents:
+        actions = policy.act(observations, infos)
+        assert set(actions) == set(env.agents)
+        for agent, action in actions.items():
+            assert observations[agent]["action_mask"][action] == 1  # never crashes
+        observations, _, _, _, infos = env.step(actions)
+
+
+def test_shipped_weights_load():
+    policy = DVINPolicy()
+    assert policy.config.vi_iterations == 40
