@@ -45,7 +45,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
-    policy = DVINPolicy(args.weights)
+    policy = DVINPolicy(args.weights, threads=None)
     config = EnvConfig(split="test")
     print(f"DVIN {policy.config}")
     print(f"scenario: grid {config.grid_size}, {config.n_nodes} nodes, mobility "

@@ -468,7 +468,11 @@ class DVINPolicy(Policy):
 
     def __init__(self, weights: str | Path | None = None, *, model: DVIN | None = None,
                  temperature: float | None = None, respect_action_mask: bool | None = None,
-                 threads: int | None = None):
+                 threads: int | None = 1):
+        """``threads``: torch's intra-op threads for the process (``None`` leaves them).
+        One thread by default: a decision for a few agents is small, and two threads
+        contending with the simulator on a 2-core machine were 20x slower on average
+        (83 vs 3.8 ms per decision, measured on this project's VM)."""
         if model is None:
             model, self.metadata = load_checkpoint(weights or DEFAULT_WEIGHTS)
         else:

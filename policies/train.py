@@ -377,8 +377,9 @@ def train(config: TrainConfig, out_dir: str | Path, *, resume: bool = False,
             bar.set_postfix(loss=f"{loss:.3f}", reward=f"{rewards[-1]:.3f}",
                             success=f"{successes[-1]:.2f}")
         model.eval()
-        ev = evaluate(DVINPolicy(model=model), env_eval, eval_seeds) if config.eval_episodes \
-            else None
+        ev = None
+        if config.eval_episodes:
+            ev = evaluate(DVINPolicy(model=model, threads=None), env_eval, eval_seeds)
         row = {
             "epoch": epoch + 1, "episodes": done * (epoch + 1), "updates": n_batches * (epoch + 1),
             "loss": float(np.mean(losses)), "mean_reward": float(np.mean(rewards)),

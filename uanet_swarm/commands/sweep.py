@@ -47,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
     if args.episodes < 1:
         raise ValueError("--episodes must be >= 1")
     torch.set_num_threads(args.threads)
-    policy = DVINPolicy(args.weights)
+    policy = DVINPolicy(args.weights, threads=None)
     seeds = range(args.first_seed, args.first_seed + args.episodes)
     results = []
     for comm in args.comm_ranges:
