@@ -44,7 +44,7 @@ import numpy as np
 from policies.base import Policy
 from uanet_swarm.config import EnvConfig
 from uanet_swarm.connectivity import LinkModel, adjacency, components, fnc_field
-from uanet_swarm.core import ACTION_DELTAS, FNC_EPS, N_ACTIONS
+from uanet_swarm.core import ACTION_DELTAS, FNC_EPS, N_ACTIONS, king_dilate
 from uanet_swarm.scenario import Episode
 from uanet_swarm.world import World
 
@@ -84,17 +84,6 @@ class Plan:
 
 
 # --- grid helpers -----------------------------------------------------------------------
-def _dilate(mask: np.ndarray) -> np.ndarray:
-    """King-move dilation (stay included) of bool ``(..., G, G)``, within the map."""
-    out = mask.copy()
-    out[..., 1:, :] |= mask[..., :-1, :]
-    out[..., :-1, :] |= mask[..., 1:, :]
-    rows = out.copy()
-    out[..., :, 1:] |= rows[..., :, :-1]
-    out[..., :, :-1] |= rows[..., :, 1:]
-    return out
-
-
 def _reach_layers(start: np.ndarray, free: np.ndarray, horizon: int,
                   forbidden: np.ndarray | None = None) -> np.ndarray:
     """bool ``(B, H + 1, G, G)``: cells reachable after ``h`` crash-free moves.
@@ -106,7 +95,7 @@ def _reach_layers(start: np.ndarray, free: np.ndarray, horizon: int,
     reach = np.zeros((b, horizon + 1, g, g), bool)
     reach[np.arange(b), 0, start[:, 0], start[:, 1]] = True
     for h in range(1, horizon + 1):
-        reach[:, h] = _dilate(reach[:, h - 1]) & free
+        reach[:, h] = king_dilate(reach[:, h - 1]) & free
         if forbidden is not None:  # never share a cell, so no move of anyone is cancelled
             reach[:, h] &= ~forbidden[:, h]
     return reach
@@ -169,7 +158,7 @@ def _best_peak_plan(field: np.ndarray, masked: np.ndarray, reach: np.ndarray,
     at_peak = masked >= peak - FNC_EPS  # (H, G, G) reachable states at the peak
     after = np.zeros((horizon + 1, g, g), bool)  # states reachable after a peak state
     for h in range(1, horizon + 1):
-        after[h] = _dilate(after[h - 1]) & free | at_peak[h - 1]
+        after[h] = king_dilate(after[h - 1]) & free | at_peak[h - 1]
         if forbidden is not None:
             after[h] &= ~forbidden[h] | at_peak[h - 1]
     final_masked = np.where(after[horizon], field[horizon - 1], -np.inf)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from policies.base import Policy
-from uanet_swarm.core import ACTION_DELTAS, FNC_EPS, N_ACTIONS, STAY
+from uanet_swarm.core import ACTION_DELTAS, FNC_EPS, N_ACTIONS, STAY, king_dilate
 
 __all__ = ["FncBfsPolicy", "GreedyPolicy", "RandomPolicy", "grid_distances"]
 
@@ -80,13 +80,7 @@ def grid_distances(free: np.ndarray, start: tuple[int, int]) -> np.ndarray:
     d = 0
     while frontier.any():
         d += 1
-        grown = frontier.copy()
-        grown[1:, :] |= frontier[:-1, :]
-        grown[:-1, :] |= frontier[1:, :]
-        rows = grown.copy()
-        grown[:, 1:] |= rows[:, :-1]
-        grown[:, :-1] |= rows[:, 1:]
-        frontier = grown & free & (dist < 0)
+        frontier = king_dilate(frontier) & free & (dist < 0)
         dist[frontier] = d
     return dist
 

@@ -13,6 +13,8 @@ from typing import Any
 
 import numpy as np
 
+from uanet_swarm.core import as_action
+
 Observations = dict[str, dict[str, np.ndarray]]
 Infos = dict[str, dict[str, Any]]
 Actions = dict[str, int]
@@ -56,8 +58,7 @@ class FunctionPolicy(Policy):
         return self.fn(observations, infos) if self._with_infos else self.fn(observations)
 
 
-def checked_actions(policy: Policy, observations: Observations, infos: Infos,
-                    n_actions: int = 9) -> Actions:
+def checked_actions(policy: Policy, observations: Observations, infos: Infos) -> Actions:
     """Call ``policy`` and validate its answer, raising :class:`PolicyError` naming it."""
     name = getattr(policy, "name", type(policy).__name__)
     try:
@@ -73,12 +74,11 @@ def checked_actions(policy: Policy, observations: Observations, infos: Infos,
                           f"(live agents: {sorted(observations)})")
     out = {}
     for agent, action in actions.items():
-        value = action.item() if isinstance(action, np.ndarray) and action.size == 1 else action
-        if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or \
-                not 0 <= int(value) < n_actions:
+        try:
+            out[agent] = as_action(action)
+        except ValueError as err:
             raise PolicyError(f"policy {name!r} returned invalid action {action!r} for agent "
-                              f"{agent!r} (expected an int in [0, {n_actions}))")
-        out[agent] = int(value)
+                              f"{agent!r}: {err}") from None
     return out
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 #: Action ``a`` moves an agent by ``ACTION_DELTAS[a]`` = (d_row, d_col); row 0 is north.
@@ -24,3 +26,26 @@ FNC_EPS = 1e-9
 def reaches_threshold(fnc, threshold: float):
     """``fnc >= threshold`` up to :data:`FNC_EPS` (array or float)."""
     return fnc >= threshold - FNC_EPS
+
+
+def as_action(value: Any) -> int:
+    """``value`` as an action index, or ``ValueError`` naming it (ints only, no bools)."""
+    if isinstance(value, np.ndarray) and value.size == 1 and value.dtype.kind in "iu":
+        value = value.reshape(()).item()
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        raise ValueError(f"must be an int in [0, {N_ACTIONS}), got {value!r} "
+                         f"({type(value).__name__})")
+    if not 0 <= int(value) < N_ACTIONS:
+        raise ValueError(f"action {int(value)} is outside Discrete({N_ACTIONS})")
+    return int(value)
+
+
+def king_dilate(mask: np.ndarray) -> np.ndarray:
+    """Cells one king move (or stay) from ``mask``: bool ``(..., G, G)``, within the map."""
+    out = mask.copy()
+    out[..., 1:, :] |= mask[..., :-1, :]
+    out[..., :-1, :] |= mask[..., 1:, :]
+    rows = out.copy()
+    out[..., :, 1:] |= rows[..., :, :-1]
+    out[..., :, :-1] |= rows[..., :, 1:]
+    return out

@@ -18,7 +18,7 @@ from pettingzoo.utils import wrappers
 from pettingzoo.utils.conversions import parallel_to_aec
 
 from uanet_swarm.config import EnvConfig
-from uanet_swarm.core import N_ACTIONS
+from uanet_swarm.core import N_ACTIONS, as_action
 from uanet_swarm.mobility import resolve_mobility
 from uanet_swarm.observation import channel_names, observe
 from uanet_swarm.scenario import Episode, check_episode_fits, generate_episode
@@ -181,14 +181,10 @@ class UanetParallelEnv(ParallelEnv, EzPickle):
 
 
 def _as_action(agent: str, value: Any) -> int:
-    if isinstance(value, np.ndarray) and value.shape in ((), (1,)):
-        value = value.reshape(()).item() if value.dtype.kind in "iu" else value
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
-        raise ValueError(f"action for {agent!r} must be an int in [0, {N_ACTIONS}), got "
-                         f"{value!r} ({type(value).__name__})")
-    if not 0 <= int(value) < N_ACTIONS:
-        raise ValueError(f"action {int(value)} for {agent!r} is outside Discrete({N_ACTIONS})")
-    return int(value)
+    try:
+        return as_action(value)
+    except ValueError as err:
+        raise ValueError(f"action for {agent!r}: {err}") from None
 
 
 def parallel_env(**kwargs: Any) -> UanetParallelEnv:
