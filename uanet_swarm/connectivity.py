@@ -59,12 +59,16 @@ class LinkModel(Protocol):
         ...
 
 
+_INT16_MAX = int(np.iinfo(np.int16).max)
+_INT_MAX = {np.dtype(t): int(np.iinfo(t).max) for t in (np.int16, np.int32, np.int64)}
+
+
 def _limit(radius: float, d2: np.ndarray) -> float | int:
     """``radius²`` as the bound for ``d2 <= bound``; an int for integer ``d2`` (same result,
     and comparing int16 with an int skips a float conversion of the whole array)."""
     bound = radius * radius
     if d2.dtype.kind in "iu":
-        return min(math.floor(bound), int(np.iinfo(d2.dtype).max))
+        return min(math.floor(bound), _INT_MAX.get(d2.dtype, _INT16_MAX))
     return bound
 
 
@@ -137,22 +141,27 @@ def _as_batch(positions: np.ndarray) -> tuple[np.ndarray, bool]:
 
 
 def adjacency(positions: np.ndarray, links: LinkModel,
-              active: np.ndarray | None = None) -> np.ndarray:
-    """Boolean ``(B, n, n)`` link matrix, no self-loops; inactive nodes have no links."""
+              active: np.ndarray | None = None, span: int | None = None) -> np.ndarray:
+    """Boolean ``(B, n, n)`` link matrix, no self-loops; inactive nodes have no links.
+
+    ``span``: the caller's bound on ``max - min`` of integer coordinates (the grid side),
+    which saves a pass over them.
+    """
     if positions.dtype.kind == "f":
         dtype = np.float64
     else:  # int16 when 2 * span^2 fits: the (B, n, n) temporaries dominate the cost
-        span = int(positions.max(initial=0)) - int(positions.min(initial=0))
-        dtype = np.int16 if 2 * span * span <= np.iinfo(np.int16).max else np.int64
+        if span is None:
+            span = int(positions.max(initial=0)) - int(positions.min(initial=0))
+        dtype = np.int16 if 2 * span * span <= _INT16_MAX else np.int64
     x, y = positions[..., 0].astype(dtype), positions[..., 1].astype(dtype)
     dx = x[:, :, None] - x[:, None, :]
     dy = y[:, :, None] - y[:, None, :]
     np.multiply(dx, dx, out=dx)
     np.multiply(dy, dy, out=dy)
     dx += dy
-    adj = links.linked(dx)
+    adj = np.ascontiguousarray(links.linked(dx))  # the diagonal below is written via a view
     n = positions.shape[1]
-    adj[:, np.arange(n), np.arange(n)] = False
+    adj.reshape(adj.shape[0], n * n)[:, ::n + 1] = False  # the diagonal, as a strided view
     if active is not None and not active.all():
         adj &= active[:, :, None]
         adj &= active[:, None, :]
@@ -174,7 +183,7 @@ def components(adj: np.ndarray) -> np.ndarray:
         world_edges = counts.reshape(b, n).sum(axis=1)
         cols += np.repeat(np.arange(0, b * n, n, dtype=itype), world_edges)  # node w*n + j
     indptr = np.zeros(b * n + 1, itype)
-    np.cumsum(counts, out=indptr[1:])
+    indptr[1:] = counts.cumsum()
     if _cc_undirected is not None and itype is np.int32:
         # csgraph's own kernel, given the graph as its own transpose (it is symmetric):
         # skips the three CSR constructions of the public call, ~4x faster for one world.
@@ -193,7 +202,7 @@ def connectivity_from_labels(labels: np.ndarray,
     sizes = np.bincount(labels.ravel(), minlength=b * n)[labels]
     if active is None or active.all():
         nc = (sizes - 1) / max(n - 1, 1)
-        return nc, nc.mean(axis=1) if n > 1 else np.ones(b)
+        return nc, nc.sum(axis=1) / n if n > 1 else np.ones(b)
     n_active = active.sum(axis=1)
     sizes = np.where(active, sizes, 1)
     denom = np.maximum(n_active - 1, 1)[:, None]

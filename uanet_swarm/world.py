@@ -117,7 +117,7 @@ class World:
         """
         active = self.active
         pos = np.concatenate([self.agent_path[:, self.t], self.trajectories[:, self.t]], axis=1)
-        labels = components(adjacency(pos, self.links, active))
+        labels = components(adjacency(pos, self.links, active, span=self.config.grid_size - 1))
         nc, fnc = connectivity_from_labels(labels, active)
         if frozen is not None and frozen.any():
             labels[frozen], nc[frozen], fnc[frozen] = (self.labels[frozen], self.nc[frozen],
