@@ -163,8 +163,9 @@ def adjacency(positions: np.ndarray, links: LinkModel,
     n = positions.shape[1]
     adj.reshape(adj.shape[0], n * n)[:, ::n + 1] = False  # the diagonal, as a strided view
     if active is not None and not active.all():
-        adj &= active[:, :, None]
-        adj &= active[:, None, :]
+        wb, wi = np.nonzero(~active)  # few nodes: clear their rows and columns only
+        adj[wb, wi, :] = False
+        adj[wb, :, wi] = False
     return adj
 
 
