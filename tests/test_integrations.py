@@ -49,6 +49,12 @@ def example(name: str):
     return importlib.import_module(name)  # examples/ is on sys.path via ``user_path``
 
 
+@pytest.fixture(autouse=True)
+def _sb3_logs_in_tmp(tmp_path, monkeypatch):
+    """SB3 makes a log folder per model (default: the system temp dir): keep it in tmp_path."""
+    monkeypatch.setenv("SB3_LOGDIR", str(tmp_path / "sb3"))
+
+
 def write_module(path: Path, name: str, source: str) -> str:
     (path / f"{name}.py").write_text(textwrap.dedent(source))
     importlib.invalidate_caches()
