@@ -29,7 +29,7 @@ import copy
 import json
 import os
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +39,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from policies.base import Actions, Infos, Observations, Policy
+from uanet_swarm.config import reject_unknown_fields
 from uanet_swarm.core import ACTION_DELTAS, N_ACTIONS, STAY, reaches_threshold
 
 #: ``format`` key of every DVIN checkpoint's safetensors metadata.
@@ -129,10 +130,7 @@ class DVINConfig:
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> DVINConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"unknown DVINConfig field(s) {unknown}")
+        reject_unknown_fields(cls, values, "DVINConfig field")
         return cls(**values)
 
 

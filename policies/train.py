@@ -23,7 +23,7 @@ import csv
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -43,7 +43,7 @@ from policies.dvin import (
     save_checkpoint,
     select_actions,
 )
-from uanet_swarm.config import EnvConfig
+from uanet_swarm.config import EnvConfig, reject_unknown_fields
 from uanet_swarm.core import reaches_threshold
 from uanet_swarm.world import World
 
@@ -133,10 +133,7 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> TrainConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"unknown TrainConfig field(s) {unknown}")
+        reject_unknown_fields(cls, values, "TrainConfig field")
         values = dict(values)
         values["dvin"] = DVINConfig.from_dict(values.get("dvin", {}))
         return cls(**values)

@@ -14,6 +14,14 @@ SPLITS = ("train", "test")
 RENDER_MODES = ("human", "rgb_array")
 
 
+def reject_unknown_fields(cls: type, values: dict[str, Any], what: str) -> None:
+    """Raise ``ValueError`` naming the keys of ``values`` that are not fields of ``cls``."""
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ValueError(f"unknown {what}(s) {unknown}; known: {sorted(known)}")
+
+
 @dataclass(frozen=True)
 class EnvConfig:
     """Settings of a UANET swarm episode. Every field is validated in ``__post_init__``."""
@@ -114,10 +122,7 @@ class EnvConfig:
     @classmethod
     def from_kwargs(cls, **kwargs: Any) -> EnvConfig:
         """Build from keywords, naming any unknown key."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(kwargs) - known)
-        if unknown:
-            raise ValueError(f"unknown env setting(s) {unknown}; known: {sorted(known)}")
+        reject_unknown_fields(cls, kwargs, "env setting")
         return cls(**kwargs)
 
     def replace(self, **changes: Any) -> EnvConfig:
