@@ -31,6 +31,7 @@ import warnings
 import numpy as np
 
 from uanet_swarm.config import EnvConfig
+from uanet_swarm.connectivity import adjacency
 from uanet_swarm.core import FNC_EPS
 
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
@@ -227,9 +228,7 @@ class Renderer:
     def _draw_links(self, links, positions: np.ndarray, active: np.ndarray,
                     colours: list[tuple[int, int, int]]) -> None:
         pos = positions.astype(np.int32)
-        d = pos[:, None, :] - pos[None, :, :]
-        d2 = (d ** 2).sum(axis=-1)
-        linked = links.linked(d2) & active[:, None] & active[None, :] & (d2 > 0)
+        linked = adjacency(pos[None], links, active[None])[0]  # the simulator's own links
         layer = pygame.Surface((self.width, self.height), pygame.SRCALPHA)
         for i, j in zip(*np.nonzero(np.triu(linked, 1))):
             pygame.draw.aaline(layer, (*colours[i], 150), self.centre(pos[i]),
