@@ -1,4 +1,4 @@
-"""Heuristic planners that see only the present: random, greedy and FNC-BFS.
+"""Heuristic planners that see only the present: stay, random, greedy and FNC-BFS.
 
 None of them knows where the replayed nodes will be; each step they read the current
 positions (what the observation shows) through ``env.world``. ``fnc-bfs`` is the bar a
@@ -12,12 +12,22 @@ import numpy as np
 from policies.base import Policy
 from uanet_swarm.core import ACTION_DELTAS, FNC_EPS, N_ACTIONS, STAY, king_dilate
 
-__all__ = ["FncBfsPolicy", "GreedyPolicy", "RandomPolicy", "grid_distances"]
+__all__ = ["FncBfsPolicy", "GreedyPolicy", "RandomPolicy", "StayPolicy", "grid_distances"]
 
 
 
 def _agent_index(env) -> dict[str, int]:
     return {name: i for i, name in enumerate(env.possible_agents)}
+
+
+class StayPolicy(Policy):
+    """Never moves: the floor every planner must clear (the swarm's own motion may connect
+    it)."""
+
+    name = "stay"
+
+    def act(self, observations, infos):
+        return {agent: STAY for agent in observations}
 
 
 class RandomPolicy(Policy):

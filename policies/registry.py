@@ -14,6 +14,7 @@ from policies.base import FunctionPolicy, Policy
 
 _BUILTINS: dict[str, str] = {
     "random": "baselines.heuristics:RandomPolicy",
+    "stay": "baselines.heuristics:StayPolicy",
     "greedy": "baselines.heuristics:GreedyPolicy",
     "fnc-bfs": "baselines.heuristics:FncBfsPolicy",
     "fnc-predict": "baselines.predictive:PredictivePolicy",
