@@ -47,3 +47,16 @@ def test_predictive_never_crashes_and_never_beats_the_oracle():
             wins += 1
             assert best["outcome"] == "success" and best["step"] <= mine["step"]
     assert wins >= 1
+
+
+def test_stay_never_moves():
+    from policies import make_policy
+
+    env = uanet_swarm.parallel_env(split="test")
+    policy = make_policy("stay")
+    obs, infos = env.reset(seed=2)
+    start = env.world.agent_pos.copy()
+    policy.reset(env)
+    while env.agents:
+        obs, _, _, _, infos = env.step(checked_actions(policy, obs, infos))
+    assert np.array_equal(env.world.agent_pos, start)
