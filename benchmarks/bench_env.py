@@ -42,18 +42,20 @@ def parallel_steps_per_second(env, seconds: float, masked: bool) -> float:
 
 
 def world_steps_per_second(batch: int, seconds: float) -> float:
+    """Steps of running episodes per second: random legal actions drawn each step (timed),
+    episodes that have ended are not counted."""
     cfg = EnvConfig()
     world = World.from_seeds(cfg, range(batch))
     rng = np.random.default_rng(0)
-    actions = rng.integers(0, 9, (cfg.max_steps, batch, cfg.n_agents))
     steps, elapsed = 0, 0.0
     while elapsed < seconds:
         w = world.clone()
         start = time.perf_counter()
-        for t in range(cfg.max_steps):
-            w.step(actions[t])
+        for _ in range(cfg.max_steps):
+            steps += int((~w.done).sum())
+            legal = rng.random((batch, cfg.n_agents, 9)) * w.action_mask()
+            w.step(legal.argmax(axis=2))
         elapsed += time.perf_counter() - start
-        steps += cfg.max_steps * batch
     return steps / elapsed
 
 

@@ -111,18 +111,25 @@ class World:
         self._active = np.concatenate([alive, np.ones((self.batch_size, m), bool)], axis=1)
 
     def _update_connectivity(self, frozen: np.ndarray | None = None) -> None:
-        """Connectivity of the current positions; ``frozen`` worlds keep their values.
+        """Connectivity of the current positions; ``frozen`` worlds keep their values and
+        cost nothing.
 
         Labels are comparable within a world only.
         """
         active = self.active
         pos = np.concatenate([self.agent_path[:, self.t], self.trajectories[:, self.t]], axis=1)
-        labels = components(adjacency(pos, self.links, active, span=self.config.grid_size - 1))
-        nc, fnc = connectivity_from_labels(labels, active)
-        if frozen is not None and frozen.any():
-            labels[frozen], nc[frozen], fnc[frozen] = (self.labels[frozen], self.nc[frozen],
-                                                        self.fnc[frozen])
-        self.labels, self.nc, self.fnc = labels, nc, fnc
+        span = self.config.grid_size - 1
+        if frozen is None or not frozen.any():
+            self.labels = components(adjacency(pos, self.links, active, span=span))
+            self.nc, self.fnc = connectivity_from_labels(self.labels, active)
+            return
+        run = ~frozen
+        if not run.any():
+            return
+        labels = components(adjacency(pos[run], self.links, active[run], span=span))
+        nc, fnc = connectivity_from_labels(labels, active[run])
+        self.labels, self.nc, self.fnc = self.labels.copy(), self.nc.copy(), self.fnc.copy()
+        self.labels[run], self.nc[run], self.fnc[run] = labels, nc, fnc
 
     def action_mask(self) -> np.ndarray:
         """int8 ``(B, k, 9)``: 1 for moves that stay on the map and off obstacles."""
