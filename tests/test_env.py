@@ -132,13 +132,13 @@ def test_nodes_stay_in_the_map_every_step():
             assert pos.min() >= 0 and pos.max() < 32
 
 
-def hand_episode(nodes_t: np.ndarray, start, obstacles=(), g=10, seed=0) -> Episode:
-    """An episode whose replayed nodes follow ``nodes_t`` (T+1, m, 2)."""
+def hand_episode(nodes_t: np.ndarray, *starts, obstacles=(), g=10, seed=0) -> Episode:
+    """An episode whose replayed nodes follow ``nodes_t`` (T+1, m, 2); one agent per start."""
     obst = np.zeros((g, g), bool)
     for r, c in obstacles:
         obst[r, c] = True
     mob = MobilityEpisode(np.asarray(nodes_t, np.int16), np.zeros(nodes_t.shape[1], np.int8))
-    return Episode(seed, mob, obst, np.array([start], np.int16), 0.0)
+    return Episode(seed, mob, obst, np.array(starts, np.int16), 0.0)
 
 
 def small_env(**config):
@@ -165,7 +165,6 @@ def test_rewards_success_step_and_crash():
     assert rew["uav_0"] == -1.0 and term["uav_0"] and info["uav_0"]["outcome"] == "crash"
     assert env.world.agent_pos[0, 0].tolist() == [9, 3]  # a node never leaves the map
 
-    env.reset(options={"episode": hand_episode(nodes, (8, 3), obstacles=[(7, 3)])})
     obs, _ = env.reset(options={"episode": hand_episode(nodes, (8, 3), obstacles=[(7, 3)])})
     assert obs["uav_0"]["action_mask"][1] == 0  # the mask forbids moving onto it
     _, rew, term, _, info = env.step({"uav_0": 1})
@@ -201,8 +200,7 @@ def test_crashed_agent_leaves_the_network():
     env = uanet_swarm.parallel_env(n_nodes=4, n_agents=2, grid_size=10, comm_range=2.0,
                                    max_steps=4)
     nodes = np.tile(np.array([[[5, 1], [5, 5]]]), (5, 1, 1))
-    ep = Episode(0, MobilityEpisode(nodes.astype(np.int16), np.zeros(2, np.int8)),
-                 np.zeros((10, 10), bool), np.array([[9, 9], [6, 3]], np.int16), 0.0)
+    ep = hand_episode(nodes, (9, 9), (6, 3))
     env.reset(options={"episode": ep})
     _, rew, term, _, info = env.step({"uav_0": 4, "uav_1": 1})  # uav_0 off map, uav_1 joins
     assert term["uav_0"] and rew["uav_0"] == -1.0
@@ -215,8 +213,7 @@ def test_agent_collision_block():
     env = uanet_swarm.parallel_env(n_nodes=4, n_agents=2, grid_size=10, comm_range=1.0,
                                    max_steps=4, agent_collision="block")
     nodes = np.tile(np.array([[[0, 0], [9, 9]]]), (5, 1, 1))
-    ep = Episode(0, MobilityEpisode(nodes.astype(np.int16), np.zeros(2, np.int8)),
-                 np.zeros((10, 10), bool), np.array([[5, 3], [5, 5]], np.int16), 0.0)
+    ep = hand_episode(nodes, (5, 3), (5, 5))
     env.reset(options={"episode": ep})
     env.step({"uav_0": 3, "uav_1": 7})  # both into (5, 4): both stay
     assert env.world.agent_pos[0].tolist() == [[5, 3], [5, 5]]
@@ -336,8 +333,7 @@ def test_crashed_agents_do_not_block_cells():
     env = uanet_swarm.parallel_env(n_nodes=4, n_agents=2, grid_size=10, comm_range=1.0,
                                    max_steps=4, agent_collision="block")
     nodes = np.tile(np.array([[[0, 9], [9, 9]]]), (5, 1, 1))
-    ep = Episode(0, MobilityEpisode(nodes.astype(np.int16), np.zeros(2, np.int8)),
-                 np.zeros((10, 10), bool), np.array([[5, 0], [5, 1]], np.int16), 0.0)
+    ep = hand_episode(nodes, (5, 0), (5, 1))
     env.reset(options={"episode": ep})
     env.step({"uav_0": 7, "uav_1": 0})  # uav_0 flies off the west edge, stays on (5, 0)
     assert not env.world.alive[0, 0]
