@@ -9,15 +9,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from policies.base import Policy
+from policies.base import Policy, WorldPolicy
 from uanet_swarm.core import ACTION_DELTAS, FNC_EPS, N_ACTIONS, STAY, king_dilate
 
 __all__ = ["FncBfsPolicy", "GreedyPolicy", "RandomPolicy", "StayPolicy", "grid_distances"]
 
-
-
-def _agent_index(env) -> dict[str, int]:
-    return {name: i for i, name in enumerate(env.possible_agents)}
 
 
 class StayPolicy(Policy):
@@ -51,7 +47,7 @@ class RandomPolicy(Policy):
                 for a, obs in observations.items()}
 
 
-class GreedyPolicy(Policy):
+class GreedyPolicy(WorldPolicy):
     """One-step look-ahead: the allowed move whose cell has the highest FNC right now.
 
     FNC of each neighbouring cell comes from the relay field of the current positions (the
@@ -59,10 +55,6 @@ class GreedyPolicy(Policy):
     """
 
     name = "greedy"
-
-    def reset(self, env) -> None:
-        self._env = env
-        self._index = _agent_index(env)
 
     def act(self, observations, infos):
         world = self._env.world
@@ -95,7 +87,7 @@ def grid_distances(free: np.ndarray, start: tuple[int, int]) -> np.ndarray:
     return dist
 
 
-class FncBfsPolicy(Policy):
+class FncBfsPolicy(WorldPolicy):
     """Each step: the relay field of the current positions, then a shortest path.
 
     Target: the nearest reachable cell (king moves, no obstacles) with FNC >= threshold,
@@ -105,10 +97,6 @@ class FncBfsPolicy(Policy):
     """
 
     name = "fnc-bfs"
-
-    def reset(self, env) -> None:
-        self._env = env
-        self._index = _agent_index(env)
 
     def act(self, observations, infos):
         world = self._env.world

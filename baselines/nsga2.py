@@ -38,7 +38,7 @@ from pymoo.operators.mutation.pm import PM
 from pymoo.operators.repair.rounding import RoundingRepair
 from pymoo.optimize import minimize
 
-from policies.base import Policy
+from policies.base import WorldPolicy
 from uanet_swarm.config import EnvConfig
 from uanet_swarm.core import N_ACTIONS, STAY
 from uanet_swarm.mobility import MobilityEpisode
@@ -143,7 +143,7 @@ def _predict(world: World, horizon: int, max_speed: int, handover: np.ndarray) -
     return np.clip(now[None] + steps * velocity[None], 0, g - 1)
 
 
-class NSGA2Policy(Policy):
+class NSGA2Policy(WorldPolicy):
     """NSGA-II planner; see the module docstring for the two modes and their defaults."""
 
     name = "nsga2"
@@ -167,8 +167,7 @@ class NSGA2Policy(Policy):
         return int(seq.generate_state(1)[0])
 
     def reset(self, env) -> None:
-        self._env = env
-        self._index = {name: i for i, name in enumerate(env.possible_agents)}
+        super().reset(env)
         self._t0 = env.world.t
         if not self.receding:
             world = env.world

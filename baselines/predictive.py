@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from baselines.exhaustive import _fields, _single_agent_plans
-from policies.base import Policy
+from policies.base import WorldPolicy
 from uanet_swarm.core import STAY
 
 
@@ -45,7 +45,7 @@ def forecast(history: np.ndarray, horizon: int, grid_size: int, max_speed: int =
     return np.clip(guess, 0, grid_size - 1).astype(np.int16)
 
 
-class PredictivePolicy(Policy):
+class PredictivePolicy(WorldPolicy):
     """Receding-horizon exact search on a constant-velocity forecast (present + past only).
 
     Args:
@@ -59,10 +59,6 @@ class PredictivePolicy(Policy):
         if horizon < 1 or window < 1:
             raise ValueError(f"horizon and window must be >= 1, got {horizon}, {window}")
         self.horizon, self.window = int(horizon), int(window)
-
-    def reset(self, env) -> None:
-        self._env = env
-        self._index = {name: i for i, name in enumerate(env.possible_agents)}
 
     def act(self, observations, infos):
         world = self._env.world

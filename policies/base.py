@@ -41,6 +41,15 @@ class Policy:
         return self.act(observations, infos)
 
 
+class WorldPolicy(Policy):
+    """A planner that reads the env's simulator state (``env.world``) rather than the
+    observations: ``reset`` keeps the env and each agent's node index."""
+
+    def reset(self, env: Any) -> None:
+        self._env = env
+        self._index = {name: i for i, name in enumerate(env.possible_agents)}
+
+
 class FunctionPolicy(Policy):
     """Wrap any callable ``f(observations, infos) -> actions`` (or ``f(observations)``)."""
 
