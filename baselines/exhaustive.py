@@ -43,7 +43,7 @@ import numpy as np
 
 from policies.base import Policy
 from uanet_swarm.config import EnvConfig
-from uanet_swarm.connectivity import LinkModel, adjacency, components, fnc_field
+from uanet_swarm.connectivity import LinkModel, fnc_field, labels
 from uanet_swarm.core import ACTION_DELTAS, FNC_EPS, N_ACTIONS, king_dilate
 from uanet_swarm.scenario import Episode
 from uanet_swarm.world import World
@@ -189,8 +189,8 @@ def _coverage(positions: np.ndarray, links: LinkModel, grid_size: int):
     cells = np.stack(np.divmod(np.arange(grid_size * grid_size), grid_size), axis=1)
     if m == 0:
         return np.zeros(0), np.zeros((0, cells.shape[0])), cells
-    labels = components(adjacency(positions[None].astype(np.int32), links))[0]
-    _, comp = np.unique(labels, return_inverse=True)
+    lab = labels(positions[None].astype(np.int32), links)[0]
+    _, comp = np.unique(lab, return_inverse=True)
     sizes = np.bincount(comp).astype(np.float64)
     d = positions[:, None, :].astype(np.int32) - cells[None]
     in_range = links.linked((d * d).sum(axis=-1))  # (m, G*G)

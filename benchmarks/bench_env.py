@@ -25,17 +25,20 @@ from uanet_swarm import EnvConfig, World  # noqa: E402
 
 
 def parallel_steps_per_second(env, seconds: float, masked: bool) -> float:
+    """Env steps per second under uniform random actions, drawn inside the timed loop for
+    all agents at once (legal moves only when ``masked``), resets included."""
     rng = np.random.default_rng(0)
     obs, _ = env.reset(seed=0)
+    n_actions = env.action_space(env.possible_agents[0]).n
     steps, start = 0, time.perf_counter()
     while time.perf_counter() - start < seconds:
         if not env.agents:
             obs, _ = env.reset()
+        agents = env.agents
+        draw = rng.random((len(agents), n_actions))
         if masked:
-            actions = {a: int(rng.choice(np.flatnonzero(obs[a]["action_mask"])))
-                       for a in env.agents}
-        else:
-            actions = {a: env.action_space(a).sample() for a in env.agents}
+            draw *= np.stack([obs[a]["action_mask"] for a in agents])
+        actions = dict(zip(agents, draw.argmax(axis=1).tolist()))
         obs, *_ = env.step(actions)
         steps += 1
     return steps / (time.perf_counter() - start)

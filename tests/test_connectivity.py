@@ -9,12 +9,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
+from uanet_swarm import connectivity
 from uanet_swarm.connectivity import (
     DiskLinks,
     LogDistanceLinks,
     adjacency,
     components,
     fnc_field,
+    labels,
     network_connectivity,
 )
 
@@ -89,6 +91,41 @@ def test_batch_equals_one_world_at_a_time():
         nc_b, fnc_b = network_connectivity(batch[b], 6.0)
         np.testing.assert_array_equal(nc[b], nc_b)
         assert fnc[b] == fnc_b
+
+
+batches = st.tuples(st.integers(1, 6), st.integers(1, 40)).flatmap(
+    lambda bn: st.tuples(
+        st.one_of(arrays(np.int16, (*bn, 2), elements=st.integers(0, 31)),
+                  arrays(np.int64, (*bn, 2), elements=st.integers(-30000, 30000)),
+                  arrays(np.float64, (*bn, 2), elements=st.floats(-50, 50))),
+        arrays(bool, bn)))
+
+
+@settings(max_examples=500, deadline=None)
+@given(batch=batches, links=st.sampled_from([DiskLinks(1.0), DiskLinks(6.0), DiskLinks(2.5),
+                                              DiskLinks(9000.0), LogDistanceLinks()]))
+def test_compiled_labels_equal_the_dense_path(batch, links):
+    """The numba CSR pass and the dense link matrix give csgraph the same graph."""
+    pos, active = batch
+    want = components(adjacency(pos, links, active))
+    np.testing.assert_array_equal(labels(pos, links, active), want)
+    np.testing.assert_array_equal(labels(pos, links), components(adjacency(pos, links)))
+
+
+def test_compiled_path_is_in_use():
+    assert connectivity.numba is not None, "numba is a dependency: the fast path must load"
+    assert connectivity._disk_radius(DiskLinks(6.0)) == 6.0
+    assert connectivity._disk_radius(LogDistanceLinks()) == LogDistanceLinks().max_range
+
+
+def test_without_numba_the_dense_path_gives_the_same_connectivity(monkeypatch):
+    rng = np.random.default_rng(3)
+    batch = rng.integers(0, 32, (16, 50, 2)).astype(np.int16)
+    want = network_connectivity(batch, 6.0)
+    monkeypatch.setattr(connectivity, "numba", None)
+    got = network_connectivity(batch, 6.0)
+    np.testing.assert_array_equal(got[0], want[0])
+    np.testing.assert_array_equal(got[1], want[1])
 
 
 def test_labels_are_world_local_components():

@@ -2,7 +2,9 @@
 
 Everything here takes a leading batch dimension: positions ``(B, n, 2)`` (or ``(n, 2)``
 for one world). One ``scipy.sparse.csgraph.connected_components`` call labels the
-components of all B worlds at once, on their block-diagonal graph.
+components of all B worlds at once, on their block-diagonal graph. For disk links the
+CSR arrays of that graph come straight from the positions in one compiled pass (numba);
+without numba, or for other link models, from a dense ``(B, n, n)`` link matrix.
 
 NC and FNC (our reading of Eqs. 6-7; see docs/connectivity.md). The paper writes
 ``NC = con_count / n`` with con_count the nodes a node reaches, itself excluded; that can
@@ -31,12 +33,18 @@ try:  # the kernel behind connected_components; the public call is the fallback
 except ImportError:  # pragma: no cover - depends on the scipy version
     _cc_undirected = None
 
+try:
+    import numba
+except ImportError:  # pragma: no cover - numba is a dependency; this keeps a bare numpy path
+    numba = None
+
 __all__ = [
     "DiskLinks",
     "LinkModel",
     "LogDistanceLinks",
     "components",
     "fnc_field",
+    "labels",
     "network_connectivity",
 ]
 
@@ -196,6 +204,82 @@ def components(adj: np.ndarray) -> np.ndarray:
     return labels.reshape(b, n)
 
 
+def _csr_disk(x, y, active, bound, indices, indptr):  # pragma: no cover - compiled
+    """CSR arrays of B disk graphs, block-diagonal: node ``w*n + j`` is j of world w.
+
+    Row by row: a vectorisable pass marks the nodes in range, a branch-free pass appends
+    them (a branch per pair costs more in mispredictions than the whole distance test).
+    """
+    b, n = x.shape
+    e = 0
+    indptr[0] = 0
+    near = np.empty(n, np.int32)
+    for w in range(b):
+        off = w * n
+        for i in range(n):
+            if active[w, i]:
+                xi = x[w, i]
+                yi = y[w, i]
+                for j in range(n):
+                    dx = x[w, j] - xi
+                    dy = y[w, j] - yi
+                    near[j] = (dx * dx + dy * dy <= bound) & active[w, j]
+                near[i] = 0
+                for j in range(n):
+                    indices[e] = off + j
+                    e += near[j]
+            indptr[off + i + 1] = e
+    return e
+
+
+if numba is not None:
+    _csr_disk = numba.njit(cache=True, nogil=True, boundscheck=False)(_csr_disk)
+
+
+def _disk_radius(links: LinkModel) -> float | None:
+    """The radius of a disk link model (ours), else None: the fast path needs a disk."""
+    if type(links) is DiskLinks:
+        return links.comm_range
+    if type(links) is LogDistanceLinks:
+        return links.max_range
+    return None
+
+
+def labels(positions: np.ndarray, links: LinkModel, active: np.ndarray | None = None,
+           span: int | None = None) -> np.ndarray:
+    """Component labels ``(B, n)`` of the link graphs of ``positions`` ``(B, n, 2)``.
+
+    The same labels as ``components(adjacency(...))``: numbered ``0..B*n-1`` globally, in
+    csgraph's order. Disk links with numba build the CSR arrays in one compiled pass,
+    with no ``(B, n, n)`` temporaries (3-5x faster for a batch); anything else goes
+    through ``adjacency``.
+    """
+    radius = _disk_radius(links)
+    if numba is None or _cc_undirected is None or radius is None:
+        return components(adjacency(positions, links, active, span))
+    b, n, _ = positions.shape
+    if b * n * n >= 2**31:
+        return components(adjacency(positions, links, active, span))
+    if positions.dtype.kind == "f":
+        x = positions[..., 0].astype(np.float64)
+        y = positions[..., 1].astype(np.float64)
+        bound: float | int = radius * radius
+    else:
+        if span is None:
+            span = int(positions.max(initial=0)) - int(positions.min(initial=0))
+        dtype = np.int32 if 2 * span * span < 2**31 else np.int64
+        x, y = positions[..., 0].astype(dtype), positions[..., 1].astype(dtype)
+        bound = _limit(radius, np.empty(0, dtype))
+    act = np.ones((b, n), np.int32) if active is None else active.astype(np.int32)
+    indices = np.empty(b * n * n, np.int32)
+    indptr = np.empty(b * n + 1, np.int32)
+    edges = _csr_disk(x, y, act, bound, indices, indptr)
+    out = np.empty(b * n, np.int32)
+    cols = indices[:edges]
+    _cc_undirected(cols, indptr, cols, indptr, out)
+    return out.reshape(b, n)
+
+
 def connectivity_from_labels(labels: np.ndarray,
                              active: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """NC ``(B, n)`` and FNC ``(B,)`` from component labels (Eqs. 6-7, n - 1 convention)."""
@@ -234,7 +318,7 @@ def network_connectivity(
     act = None
     if active is not None:
         act = np.asarray(active, bool).reshape(pos.shape[:2])
-    nc, fnc = connectivity_from_labels(components(adjacency(pos, links, act)), act)
+    nc, fnc = connectivity_from_labels(labels(pos, links, act), act)
     if single:
         return nc[0], float(fnc[0])
     return nc, fnc
@@ -245,7 +329,7 @@ def fnc_field(
     comm_range: float | LinkModel,
     grid_size: int,
     active: np.ndarray | None = None,
-    labels: np.ndarray | None = None,
+    component_labels: np.ndarray | None = None,
 ) -> np.ndarray:
     """FNC the swarm would have with one more node (a relay) at each cell.
 
@@ -265,12 +349,12 @@ def fnc_field(
     links = _links(comm_range)
     b, n, _ = pos.shape
     act = np.ones((b, n), bool) if active is None else np.asarray(active, bool).reshape(b, n)
-    if labels is None:
-        labels = components(adjacency(pos, links, act))
+    if component_labels is None:
+        component_labels = labels(pos, links, act)
     else:
-        labels = np.asarray(labels).reshape(b, n)
+        component_labels = np.asarray(component_labels).reshape(b, n)
     # Group nodes by component (sorted by world, then label) and OR their coverage disks.
-    key = (np.arange(b)[:, None] * (b * n) + labels).ravel()
+    key = (np.arange(b)[:, None] * (b * n) + component_labels).ravel()
     order = np.argsort(key, kind="stable")
     key = key[order]
     starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])

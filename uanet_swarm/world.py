@@ -16,10 +16,9 @@ import numpy as np
 
 from uanet_swarm.config import EnvConfig
 from uanet_swarm.connectivity import (
-    adjacency,
-    components,
     connectivity_from_labels,
     fnc_field,
+    labels,
 )
 from uanet_swarm.core import ACTION_DELTAS, N_ACTIONS, reaches_threshold
 from uanet_swarm.scenario import Episode, generate_episode
@@ -120,16 +119,16 @@ class World:
         pos = np.concatenate([self.agent_path[:, self.t], self.trajectories[:, self.t]], axis=1)
         span = self.config.grid_size - 1
         if frozen is None or not frozen.any():
-            self.labels = components(adjacency(pos, self.links, active, span=span))
+            self.labels = labels(pos, self.links, active, span=span)
             self.nc, self.fnc = connectivity_from_labels(self.labels, active)
             return
         run = ~frozen
         if not run.any():
             return
-        labels = components(adjacency(pos[run], self.links, active[run], span=span))
-        nc, fnc = connectivity_from_labels(labels, active[run])
+        lab = labels(pos[run], self.links, active[run], span=span)
+        nc, fnc = connectivity_from_labels(lab, active[run])
         self.labels, self.nc, self.fnc = self.labels.copy(), self.nc.copy(), self.fnc.copy()
-        self.labels[run], self.nc[run], self.fnc[run] = labels, nc, fnc
+        self.labels[run], self.nc[run], self.fnc[run] = lab, nc, fnc
 
     def action_mask(self) -> np.ndarray:
         """int8 ``(B, k, 9)``: 1 for moves that stay on the map and off obstacles."""
