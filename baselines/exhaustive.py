@@ -48,7 +48,8 @@ from uanet_swarm.core import ACTION_DELTAS, FNC_EPS, N_ACTIONS, king_dilate
 from uanet_swarm.scenario import Episode
 from uanet_swarm.world import World
 
-__all__ = ["ExhaustivePolicy", "Plan", "brute_force_plan", "optimal_plan", "optimal_plans"]
+__all__ = ["ExhaustivePolicy", "Plan", "brute_force_plan", "optimal_action_values",
+           "optimal_plan", "optimal_plans"]
 
 _CHUNK = 1  # worlds per fnc_field call: its cost per world grows with the batch (cache)
 
@@ -393,6 +394,40 @@ def optimal_plans(world: World) -> list[Plan]:
         else:
             plans[w] = _best_response_plan(world, w)
     return plans
+
+
+def optimal_action_values(world: World, gamma: float) -> np.ndarray:
+    """The EM's search as backward induction: ``Q*_h(c, a)`` float32 ``(B, H, 9, G, G)``.
+
+    The return (Eq. 12's ``R_t``, the env's rewards, discount ``gamma``) of taking action
+    ``a`` at cell ``c`` after ``world.t + h`` steps and playing optimally from then on,
+    knowing the replay's future: the one-agent EM, written as time-expanded value
+    iteration (``V_H = 0``; a move onto an obstacle or off the map earns the crash reward
+    and ends the episode; arriving where the field reaches the threshold earns the
+    success reward and ends it; otherwise the step reward and ``gamma V_{h+1}``).
+    ``max_a Q*_0(start, a)`` is the optimal return, and the EM's plan attains it. One
+    agent only: with more, the others' future cells depend on their policy.
+    """
+    cfg = world.config
+    if cfg.n_agents != 1:
+        raise ValueError(f"optimal_action_values needs n_agents=1, got {cfg.n_agents}")
+    b, g, t0 = world.batch_size, cfg.grid_size, world.t
+    horizon = cfg.max_steps - t0
+    future = world.trajectories[:, t0 + 1:]
+    success = np.concatenate([  # (B, H, G, G), a world at a time (see _CHUNK)
+        _fields(future[w:w + _CHUNK], cfg.link_model, g) >= cfg.threshold - FNC_EPS
+        for w in range(0, b, _CHUNK)])
+    free = ~world.obstacles
+    q = np.empty((b, horizon, N_ACTIONS, g, g), np.float32)
+    value = np.zeros((b, g, g))
+    padded = np.full((b, g + 2, g + 2), cfg.reward_crash)  # off the map: a crash
+    for h in range(horizon - 1, -1, -1):
+        arrive = np.where(success[:, h], cfg.reward_success, cfg.reward_step + gamma * value)
+        padded[:, 1:-1, 1:-1] = np.where(free, arrive, cfg.reward_crash)
+        for a, (dr, dc) in enumerate(ACTION_DELTAS):
+            q[:, h, a] = padded[:, 1 + dr:1 + dr + g, 1 + dc:1 + dc + g]
+        value = q[:, h].max(axis=1)
+    return q
 
 
 def optimal_plan(config: EnvConfig, episode: Episode) -> Plan:

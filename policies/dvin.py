@@ -70,6 +70,11 @@ class DVINConfig:
     """Past node-position channels read from the observation (paper: 0, current nodes only)."""
     fnc_field: bool = False
     """Read the env's FNC-field channel as relay / fnc_gap channels (paper: not used)."""
+    coords: bool = False
+    """Append two channels of cell coordinates (row, column scaled to [0, 1]) to the
+    input (not in the paper). Convolutions are translation invariant; with coordinates
+    the reward map can learn where on a fixed map (the Paris replay's airports and
+    corridors) relays tend to be needed."""
     out_of_map_value: float = -1.0
     """Reward (in the VI module) and value (in ``poss``) of a cell outside the map: the
     crash reward an off-map move earns; the value beyond it is 0 (the episode ends)."""
@@ -103,8 +108,9 @@ class DVINConfig:
             fail("hidden_kernel", "must be a positive odd int")
         if self.history < 0:
             fail("history", "must be >= 0")
-        if not isinstance(self.fnc_field, bool):
-            fail("fnc_field", "must be a bool")
+        for name in ("fnc_field", "coords"):
+            if not isinstance(getattr(self, name), bool):
+                fail(name, "must be a bool")
         if self.init not in INITS:
             fail("init", f"must be one of {INITS}")
         if self.init == "relay" and not self.fnc_field:
@@ -122,7 +128,7 @@ class DVINConfig:
     @property
     def in_channels(self) -> int:
         """Channels entering the first convolution."""
-        return 4 + self.history + 2 * int(self.fnc_field)
+        return 4 + self.history + 2 * int(self.fnc_field) + 2 * int(self.coords)
 
     def env_settings(self) -> dict[str, Any]:
         """The :class:`EnvConfig` fields that must match for the observation to fit."""
@@ -154,7 +160,8 @@ class DVIN(nn.Module):
     def _relay_prior(self) -> None:
         """``config.init == "relay"``: start as a planner towards cells where a relay
         succeeds now (and towards higher FNC where there is none)."""
-        relay = self.config.in_channels - 2  # model_input's relay and fnc_gap channels
+        # model_input's relay and fnc_gap channels (before the coordinates, if any)
+        relay = self.config.in_channels - 2 - 2 * int(self.config.coords)
         centre = self.config.hidden_kernel // 2
         for ch in (0, 1):
             self.hidden.weight[ch].zero_()
@@ -298,11 +305,16 @@ def model_input(obs: np.ndarray | torch.Tensor, config: DVINConfig,
         raise ValueError(f"DVIN expects {config.env_channels} observation channels "
                          f"(history={config.history}, fnc_field={config.fnc_field}), "
                          f"got {x.shape[1]}")
-    if not config.fnc_field:
-        return x
-    field = x[:, -1:]
-    relay = reaches_threshold(field, threshold).float()  # cells where a relay succeeds right now
-    return torch.cat([x[:, :-1], relay, field - threshold], dim=1)
+    if config.fnc_field:
+        field = x[:, -1:]
+        relay = reaches_threshold(field, threshold).float()  # a relay succeeds here now
+        x = torch.cat([x[:, :-1], relay, field - threshold], dim=1)
+    if config.coords:
+        g = x.shape[-1]
+        ramp = torch.linspace(0.0, 1.0, g)
+        grid = torch.stack([ramp[:, None].expand(g, g), ramp[None, :].expand(g, g)])
+        x = torch.cat([x, grid.expand(x.shape[0], 2, g, g)], dim=1)
+    return x
 
 
 def agent_cells(obs: np.ndarray | torch.Tensor) -> torch.Tensor:

@@ -52,6 +52,7 @@ CSV_FIELDS = ("epoch", "episodes", "updates", "loss", "mean_reward", "success_ra
 #: Held-out episodes for the per-epoch evaluation: test-split seeds from here on, so the
 #: benchmark's test seeds 0..9999 are never used to pick a checkpoint.
 EVAL_SEED_OFFSET = 100_000
+TARGETS = ("returns", "oracle")
 
 
 @dataclass(frozen=True)
@@ -73,6 +74,13 @@ class TrainConfig:
     """Exploration of the training phase's epsilon-greedy policy, Eq. 9 (paper: 0.2)."""
     lr: float = 0.01
     """Adam's learning rate (paper: 0.01)."""
+    targets: str = "returns"
+    """What Q(s, a) is regressed on: ``"returns"``, the paper's episodic returns of the
+    action taken (Eqs. 10-12); or ``"oracle"`` (not in the paper; one agent only): the
+    exhaustive method's exact ``Q*(s, a)`` for all 9 actions
+    (``baselines.exhaustive.optimal_action_values``), computed from the replay's future
+    for training only. The policy still sees only its observation, so it learns
+    ``E[Q* | observation]``: a dense, low-variance target in place of one sampled return."""
     fnc_shaping: float = 0.0
     """Potential-based shaping (not in the paper; 0 = off): each step's reward gets
     ``c (gamma FNC_{t+1} - FNC_t)`` in the returns, which leaves the optimal policy as it is."""
@@ -113,6 +121,10 @@ class TrainConfig:
             fail("epsilon", "must be in [0, 1]")
         if not self.lr > 0:
             fail("lr", "must be > 0")
+        if self.targets not in TARGETS:
+            fail("targets", f"must be one of {TARGETS}")
+        if self.targets == "oracle" and self.n_agents != 1:
+            fail("targets", "oracle targets need n_agents=1")
         if not self.fnc_shaping >= 0:
             fail("fnc_shaping", "must be >= 0")
         if not self.max_grad_norm > 0:
@@ -146,7 +158,8 @@ class Rollout:
 
     ``inputs`` ``(N, C, G, G)``, ``cells`` ``(N, 2)``, ``actions`` ``(N,)`` and
     ``returns`` ``(N,)`` (Eq. 12) for the N steps taken by live agents;
-    ``episode_rewards`` ``(B * k,)`` summed rewards; ``success`` ``(B,)``.
+    ``episode_rewards`` ``(B * k,)`` summed rewards; ``success`` ``(B,)``;
+    ``targets`` ``(N, 9)``: the oracle's ``Q*(s_t, .)`` when asked for, else None.
     """
 
     inputs: torch.Tensor
@@ -155,18 +168,27 @@ class Rollout:
     returns: torch.Tensor
     episode_rewards: np.ndarray
     success: np.ndarray
+    targets: torch.Tensor | None = None
 
 
 @torch.no_grad()
 def rollout(model: DVIN, world: World, epsilon: float, gamma: float,
-            rng: np.random.Generator, fnc_shaping: float = 0.0) -> Rollout:
+            rng: np.random.Generator, fnc_shaping: float = 0.0,
+            oracle: bool = False) -> Rollout:
     """Play every world of ``world`` to its end with Algorithm 1's training branch.
 
     ``returns`` use the env's rewards, plus ``fnc_shaping * (gamma FNC' - FNC)`` per step
-    if given; ``episode_rewards`` are the env's rewards only.
+    if given; ``episode_rewards`` are the env's rewards only. ``oracle``: also record
+    the exhaustive method's ``Q*(s_t, .)`` of every step taken (one agent).
     """
     cfg = world.config
     b, k = world.batch_size, cfg.n_agents
+    table = None
+    if oracle:
+        from baselines.exhaustive import optimal_action_values
+
+        table, t0 = optimal_action_values(world, gamma), world.t  # (B, H, 9, G, G)
+    targets: list[np.ndarray] = []
     steps: list[tuple[np.ndarray, torch.Tensor, torch.Tensor, np.ndarray]] = []
     rewards = np.zeros((cfg.max_steps, b, k))
     shaped = np.zeros((cfg.max_steps, b, k))
@@ -176,6 +198,10 @@ def rollout(model: DVIN, world: World, epsilon: float, gamma: float,
         obs = observe_for(world, model.config)[acting]  # (N_t, C, G, G)
         x = model_input(obs, model.config, cfg.threshold)
         cells = agent_cells(obs)
+        if table is not None:
+            w, _ = np.nonzero(acting)
+            r, c = cells[:, 0].numpy(), cells[:, 1].numpy()
+            targets.append(table[w, world.t - t0, :, r, c])
         q = model.q_values(x, cells)
         reached = reaches_threshold(np.repeat(world.fnc[:, None], k, axis=1)[acting],
                                     cfg.threshold)
@@ -197,6 +223,7 @@ def rollout(model: DVIN, world: World, epsilon: float, gamma: float,
                                                 enumerate(steps)]), dtype=torch.float32),
         episode_rewards=rewards[:t].sum(axis=0).reshape(-1),
         success=world.success.copy(),
+        targets=None if table is None else torch.as_tensor(np.concatenate(targets)),
     )
 
 
@@ -221,13 +248,18 @@ def q_learning_loss(model: DVIN, batch: Rollout, n_episodes: int, chunk: int = 6
 
     ``L = (1 / n_episodes) sum_episodes sum_t (R_t - Q(s_t, a_t; theta))^2`` with
     ``Q(s_t, a_t)`` the value map V at the cell action ``a_t`` leads to.
+    With oracle targets (``batch.targets``) the squared error is summed over all 9 actions
+    of every step instead: ``sum_t sum_a (Q*(s_t, a) - Q(s_t, a))^2``.
     """
     total = 0.0
     for i in range(0, len(batch.actions), chunk):
         sl = slice(i, i + chunk)
         q = model.q_values(batch.inputs[sl], batch.cells[sl])
-        q_taken = q.gather(1, batch.actions[sl, None])[:, 0]  # Eq. 11
-        loss = ((batch.returns[sl] - q_taken) ** 2).sum() / n_episodes  # Eq. 10
+        if batch.targets is not None:
+            loss = ((batch.targets[sl] - q) ** 2).sum() / n_episodes
+        else:
+            q_taken = q.gather(1, batch.actions[sl, None])[:, 0]  # Eq. 11
+            loss = ((batch.returns[sl] - q_taken) ** 2).sum() / n_episodes  # Eq. 10
         loss.backward()
         total += loss.item()
     return total
@@ -361,7 +393,7 @@ def train(config: TrainConfig, out_dir: str | Path, *, resume: bool = False,
             world = World.from_seeds(env_train, _episode_seeds(config, epoch, batch, n, rng))
             model.eval()
             data = rollout(model, world, config.epsilon, config.gamma, rng,
-                           config.fnc_shaping)  # 1.
+                           config.fnc_shaping, oracle=config.targets == "oracle")  # 1.
             model.train()
             optimizer.zero_grad()
             loss = q_learning_loss(model, data, n_episodes=n * config.n_agents)  # 2.-3.

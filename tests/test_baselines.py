@@ -5,7 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from baselines.exhaustive import ExhaustivePolicy, Plan, brute_force_plan, optimal_plan
+from baselines.exhaustive import (
+    ExhaustivePolicy,
+    Plan,
+    brute_force_plan,
+    optimal_action_values,
+    optimal_plan,
+)
 from baselines.harness import compare
 from baselines.heuristics import FncBfsPolicy, GreedyPolicy, RandomPolicy, grid_distances
 from baselines.nsga2 import NSGA2Policy, nsga2_plan, rollout
@@ -59,6 +65,67 @@ def test_exhaustive_equals_brute_force(cfg, seed):
     assert plan.exact
     # ... and the plan really achieves what it claims, played in the env.
     assert _play(cfg, episode, plan.actions).key() == plan.key()
+
+
+def _brute_force_returns(cfg: EnvConfig, episode, prefix: list[int], gamma: float):
+    """Q*(s_t, a) by enumeration: after the moves ``prefix``, the best discounted return
+    (Eq. 12) of each action ``a`` over every continuation, simulated in a batched World."""
+    import itertools
+
+    t = len(prefix)
+    rest = list(itertools.product(range(9), repeat=cfg.max_steps - t - 1))
+    best = np.zeros(9)
+    for a in range(9):
+        seqs = np.array([[*prefix, a, *tail] for tail in rest], np.int64)[:, :, None]
+        sim = World(cfg, [episode] * len(seqs))
+        total = np.zeros(len(seqs))
+        for h in range(cfg.max_steps):
+            running = ~sim.done
+            r, _, _ = sim.step(seqs[:, h])
+            if h >= t:
+                total += np.where(running, gamma ** (h - t) * r[:, 0], 0.0)
+        best[a] = total.max()
+    return best
+
+
+@pytest.mark.parametrize(("cfg", "seed"), list(_small_cases())[::3])
+def test_optimal_action_values_equal_brute_force_returns(cfg, seed):
+    """Q*_0(start, a) and Q*_1 after a first move: the best return over all sequences."""
+    gamma = 0.9
+    episode = generate_episode(cfg, seed)
+    world = World(cfg, [episode])
+    q = optimal_action_values(world, gamma)
+    assert q.shape == (1, cfg.max_steps, 9, cfg.grid_size, cfg.grid_size)
+    r, c = world.agent_pos[0, 0]
+    np.testing.assert_allclose(q[0, 0, :, r, c], _brute_force_returns(cfg, episode, [], gamma),
+                               atol=1e-6)
+    first = int(np.flatnonzero(world.action_mask()[0, 0])[-1])
+    world.step(np.array([[first]]))
+    if world.done[0]:
+        return
+    r, c = world.agent_pos[0, 0]
+    later = optimal_action_values(world, gamma)
+    np.testing.assert_allclose(later[0, 0], q[0, 1], atol=1e-6)  # the same table, shifted
+    np.testing.assert_allclose(q[0, 1, :, r, c],
+                               _brute_force_returns(cfg, episode, [first], gamma), atol=1e-6)
+
+
+def test_optimal_action_values_agree_with_the_em_plan():
+    cfg = EnvConfig(split="test")
+    world = World.from_seeds(cfg, range(40))
+    q = optimal_action_values(world, 0.99)
+    pos = world.agent_pos[:, 0]
+    best = q[np.arange(40), 0, :, pos[:, 0], pos[:, 1]].max(axis=1)
+    never = sum(cfg.reward_step * 0.99 ** i for i in range(cfg.max_steps))
+    for plan, value in zip([optimal_plan(cfg, e) for e in world.episodes], best):
+        if plan.success_step is None:
+            assert value == pytest.approx(never, abs=1e-5)
+        else:
+            h = plan.success_step
+            want = sum(cfg.reward_step * 0.99 ** i for i in range(h - 1)) + 0.99 ** (h - 1)
+            assert value == pytest.approx(want, abs=1e-5)
+    with pytest.raises(ValueError, match="n_agents=1"):
+        optimal_action_values(World.from_seeds(EnvConfig(n_agents=2), [0]), 0.99)
 
 
 @pytest.mark.parametrize("seed", range(12))

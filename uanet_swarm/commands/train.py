@@ -27,6 +27,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--gamma", type=float, default=0.99)
     p.add_argument("--epsilon", type=float, default=0.2)
     p.add_argument("--max-grad-norm", type=float, default=10.0)
+    p.add_argument("--targets", choices=("returns", "oracle"), default="returns",
+                   help="regress Q on the episodic returns (paper) or on the exhaustive "
+                        "method's Q* of all 9 actions (one agent; docs/dvin.md)")
     p.add_argument("--fnc-shaping", type=float, default=0.0,
                    help="potential-based reward shaping c (gamma FNC' - FNC) (not in the "
                         "paper; 0: off)")
@@ -43,6 +46,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="past node-position channels in the input (paper: 0)")
     p.add_argument("--fnc-field", action=argparse.BooleanOptionalAction, default=False,
                    help="feed the FNC field (relay cells) to the model (paper: no)")
+    p.add_argument("--coords", action=argparse.BooleanOptionalAction, default=False,
+                   help="append cell-coordinate channels to the model input (not in the "
+                        "paper; docs/dvin.md)")
     p.add_argument("--init", choices=("random", "relay"), default="random",
                    help="initial weights: random, or the relay-seeking prior (needs "
                         "--fnc-field); see docs/dvin.md")
@@ -58,10 +64,12 @@ def run(args: argparse.Namespace) -> int:
 
     config = TrainConfig(
         dvin=DVINConfig(vi_iterations=args.vi_iterations, hidden_channels=args.hidden_channels,
-                        history=args.history, fnc_field=args.fnc_field, init=args.init),
+                        history=args.history, fnc_field=args.fnc_field, init=args.init,
+                        coords=args.coords),
         epochs=args.epochs, episodes_per_epoch=args.episodes_per_epoch,
         batch_worlds=args.batch_worlds, gamma=args.gamma, epsilon=args.epsilon, lr=args.lr,
         max_grad_norm=args.max_grad_norm, fnc_shaping=args.fnc_shaping, seed=args.seed,
+        targets=args.targets,
         train_episodes=args.train_episodes,
         eval_episodes=args.eval_episodes, n_agents=args.n_agents, threads=args.threads,
     )
