@@ -15,6 +15,7 @@ from policies.dvin import (
     DVINConfig,
     DVINPolicy,
     load_checkpoint,
+    model_input,
     move_kernels,
     save_checkpoint,
 )
@@ -98,7 +99,8 @@ def test_hand_written_backward_matches_autograd():
 
 def test_gradients_reach_every_parameter():
     torch.manual_seed(0)
-    config = DVINConfig(vi_iterations=5, hidden_channels=8, history=2, fnc_field=True)
+    config = DVINConfig(vi_iterations=5, hidden_channels=8, history=2, fnc_field=True,
+                        coords=True)
     model = DVIN(config)
     x = torch.rand(4, config.in_channels, 10, 10)
     q = model.q_values(x, torch.tensor([[0, 0], [5, 5], [9, 2], [3, 9]]))
@@ -115,8 +117,10 @@ def tiny_config(**changes) -> TrainConfig:
     return TrainConfig(**values)
 
 
-def test_short_training_on_tiny_episode_set_improves_success(tmp_path):
-    config = tiny_config(epochs=6, episodes_per_epoch=64)
+@pytest.mark.parametrize("targets", ["returns", "oracle"])
+def test_short_training_on_tiny_episode_set_improves_success(tmp_path, targets):
+    """The paper's episodic returns, and Q regressed on the EM's Q* of all 9 actions."""
+    config = tiny_config(epochs=6, episodes_per_epoch=64, targets=targets)
     env = config.env_config("train")
     torch.manual_seed(config.seed)
     episodes = range(config.train_episodes)
@@ -207,3 +211,25 @@ def test_policy_acts_in_the_pettingzoo_env_with_any_observation_channels():
 def test_shipped_weights_load():
     policy = DVINPolicy()
     assert policy.config.vi_iterations == 40
+
+
+def test_bad_training_targets_are_refused():
+    with pytest.raises(ValueError, match="targets='bogus'"):
+        tiny_config(targets="bogus")
+    with pytest.raises(ValueError, match="n_agents=1"):
+        tiny_config(targets="oracle", n_agents=2)
+
+
+def test_coordinate_channels():
+    config = DVINConfig(vi_iterations=3, hidden_channels=4, fnc_field=True, coords=True)
+    assert config.in_channels == 4 + 2 + 2 and config.env_channels == 5
+    obs = np.random.default_rng(0).random((3, config.env_channels, 6, 6)).astype(np.float32)
+    x = model_input(obs, config, threshold=1.0)
+    assert x.shape == (3, 8, 6, 6)
+    np.testing.assert_allclose(x[1, -2, :, 0].numpy(), np.linspace(0, 1, 6))  # row
+    np.testing.assert_allclose(x[2, -1, 5, :].numpy(), np.linspace(0, 1, 6))  # column
+    relay = DVIN(DVINConfig(vi_iterations=3, hidden_channels=4, fnc_field=True, coords=True,
+                            init="relay"))
+    assert relay.hidden.weight[0, 4, 1, 1] == 1.0  # the relay channel, before coordinates
+    with pytest.raises(ValueError, match="coords=1"):
+        DVINConfig(coords=1)
