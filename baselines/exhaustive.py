@@ -43,7 +43,7 @@ import numpy as np
 
 from policies.base import Policy
 from uanet_swarm.config import EnvConfig
-from uanet_swarm.connectivity import LinkModel, fnc_field, labels
+from uanet_swarm.connectivity import LinkModel, component_labels, fnc_field
 from uanet_swarm.core import ACTION_DELTAS, FNC_EPS, N_ACTIONS, king_dilate
 from uanet_swarm.scenario import Episode
 from uanet_swarm.world import World
@@ -190,7 +190,7 @@ def _coverage(positions: np.ndarray, links: LinkModel, grid_size: int):
     cells = np.stack(np.divmod(np.arange(grid_size * grid_size), grid_size), axis=1)
     if m == 0:
         return np.zeros(0), np.zeros((0, cells.shape[0])), cells
-    lab = labels(positions[None].astype(np.int32), links)[0]
+    lab = component_labels(positions[None].astype(np.int32), links)[0]
     _, comp = np.unique(lab, return_inverse=True)
     sizes = np.bincount(comp).astype(np.float64)
     d = positions[:, None, :].astype(np.int32) - cells[None]
@@ -401,12 +401,18 @@ def optimal_action_values(world: World, gamma: float) -> np.ndarray:
 
     The return (Eq. 12's ``R_t``, the env's rewards, discount ``gamma``) of taking action
     ``a`` at cell ``c`` after ``world.t + h`` steps and playing optimally from then on,
-    knowing the replay's future: the one-agent EM, written as time-expanded value
-    iteration (``V_H = 0``; a move onto an obstacle or off the map earns the crash reward
-    and ends the episode; arriving where the field reaches the threshold earns the
-    success reward and ends it; otherwise the step reward and ``gamma V_{h+1}``).
-    ``max_a Q*_0(start, a)`` is the optimal return, and the EM's plan attains it. One
-    agent only: with more, the others' future cells depend on their policy.
+    knowing the replay's future: time-expanded value iteration from ``V_H = 0``. A move
+    onto an obstacle or off the map earns the crash reward and ends the episode; arriving
+    where the field reaches the threshold earns the success reward and ends it (in
+    continuous mode it goes on: ``reward_success + gamma V_{h+1}``); otherwise the step
+    reward and ``gamma V_{h+1}``.
+
+    One agent only: with more, the others' future cells depend on their policy. Unlike
+    the EM's plan (earliest success, else highest peak FNC), this maximises the return,
+    so where the step rewards of a whole failed episode add up to less than the crash
+    reward (the default rewards with ``gamma = 0.99`` and ``max_steps >= 23``), crashing
+    is the optimum of a hopeless episode. With the defaults (20 steps: -0.91 against -1)
+    it never is, and ``max_a Q*_0(start, a)`` is the return of the EM's plan.
     """
     cfg = world.config
     if cfg.n_agents != 1:
@@ -422,7 +428,12 @@ def optimal_action_values(world: World, gamma: float) -> np.ndarray:
     value = np.zeros((b, g, g))
     padded = np.full((b, g + 2, g + 2), cfg.reward_crash)  # off the map: a crash
     for h in range(horizon - 1, -1, -1):
-        arrive = np.where(success[:, h], cfg.reward_success, cfg.reward_step + gamma * value)
+        if cfg.continuous:  # success pays every step above the threshold, nothing ends
+            arrive = np.where(success[:, h], cfg.reward_success, cfg.reward_step)
+            arrive += gamma * value
+        else:
+            arrive = np.where(success[:, h], cfg.reward_success,
+                              cfg.reward_step + gamma * value)
         padded[:, 1:-1, 1:-1] = np.where(free, arrive, cfg.reward_crash)
         for a, (dr, dc) in enumerate(ACTION_DELTAS):
             q[:, h, a] = padded[:, 1 + dr:1 + dr + g, 1 + dc:1 + dc + g]

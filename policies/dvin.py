@@ -311,7 +311,7 @@ def model_input(obs: np.ndarray | torch.Tensor, config: DVINConfig,
         x = torch.cat([x[:, :-1], relay, field - threshold], dim=1)
     if config.coords:
         g = x.shape[-1]
-        ramp = torch.linspace(0.0, 1.0, g)
+        ramp = torch.linspace(0.0, 1.0, g, dtype=x.dtype, device=x.device)
         grid = torch.stack([ramp[:, None].expand(g, g), ramp[None, :].expand(g, g)])
         x = torch.cat([x, grid.expand(x.shape[0], 2, g, g)], dim=1)
     return x

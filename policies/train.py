@@ -125,6 +125,9 @@ class TrainConfig:
             fail("targets", f"must be one of {TARGETS}")
         if self.targets == "oracle" and self.n_agents != 1:
             fail("targets", "oracle targets need n_agents=1")
+        if self.targets == "oracle" and self.fnc_shaping:
+            fail("fnc_shaping", "shaping changes the returns; oracle targets use the env's "
+                 "own rewards (set fnc_shaping=0)")
         if not self.fnc_shaping >= 0:
             fail("fnc_shaping", "must be >= 0")
         if not self.max_grad_norm > 0:

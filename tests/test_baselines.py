@@ -88,10 +88,12 @@ def _brute_force_returns(cfg: EnvConfig, episode, prefix: list[int], gamma: floa
     return best
 
 
+@pytest.mark.parametrize("continuous", [False, True], ids=["episodic", "continuous"])
 @pytest.mark.parametrize(("cfg", "seed"), list(_small_cases())[::3])
-def test_optimal_action_values_equal_brute_force_returns(cfg, seed):
+def test_optimal_action_values_equal_brute_force_returns(cfg, seed, continuous):
     """Q*_0(start, a) and Q*_1 after a first move: the best return over all sequences."""
     gamma = 0.9
+    cfg = cfg.replace(continuous=continuous)
     episode = generate_episode(cfg, seed)
     world = World(cfg, [episode])
     q = optimal_action_values(world, gamma)

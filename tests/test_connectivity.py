@@ -14,9 +14,9 @@ from uanet_swarm.connectivity import (
     DiskLinks,
     LogDistanceLinks,
     adjacency,
+    component_labels,
     components,
     fnc_field,
-    labels,
     network_connectivity,
 )
 
@@ -108,8 +108,9 @@ def test_compiled_labels_equal_the_dense_path(batch, links):
     """The numba CSR pass and the dense link matrix give csgraph the same graph."""
     pos, active = batch
     want = components(adjacency(pos, links, active))
-    np.testing.assert_array_equal(labels(pos, links, active), want)
-    np.testing.assert_array_equal(labels(pos, links), components(adjacency(pos, links)))
+    np.testing.assert_array_equal(component_labels(pos, links, active), want)
+    np.testing.assert_array_equal(component_labels(pos, links),
+                                  components(adjacency(pos, links)))
 
 
 def test_compiled_path_is_in_use():

@@ -218,6 +218,8 @@ def test_bad_training_targets_are_refused():
         tiny_config(targets="bogus")
     with pytest.raises(ValueError, match="n_agents=1"):
         tiny_config(targets="oracle", n_agents=2)
+    with pytest.raises(ValueError, match="fnc_shaping=1.0"):
+        tiny_config(targets="oracle", fnc_shaping=1.0)
 
 
 def test_coordinate_channels():

@@ -44,7 +44,7 @@ __all__ = [
     "LogDistanceLinks",
     "components",
     "fnc_field",
-    "labels",
+    "component_labels",
     "network_connectivity",
 ]
 
@@ -245,13 +245,14 @@ def _disk_radius(links: LinkModel) -> float | None:
     return None
 
 
-def labels(positions: np.ndarray, links: LinkModel, active: np.ndarray | None = None,
-           span: int | None = None) -> np.ndarray:
+def component_labels(positions: np.ndarray, links: LinkModel,
+                     active: np.ndarray | None = None,
+                     span: int | None = None) -> np.ndarray:
     """Component labels ``(B, n)`` of the link graphs of ``positions`` ``(B, n, 2)``.
 
     The same labels as ``components(adjacency(...))``: numbered ``0..B*n-1`` globally, in
     csgraph's order. Disk links with numba build the CSR arrays in one compiled pass,
-    with no ``(B, n, n)`` temporaries (3-5x faster for a batch); anything else goes
+    with no ``(B, n, n)`` temporaries (about 2x faster, batched or not); anything else goes
     through ``adjacency``.
     """
     radius = _disk_radius(links)
@@ -318,7 +319,7 @@ def network_connectivity(
     act = None
     if active is not None:
         act = np.asarray(active, bool).reshape(pos.shape[:2])
-    nc, fnc = connectivity_from_labels(labels(pos, links, act), act)
+    nc, fnc = connectivity_from_labels(component_labels(pos, links, act), act)
     if single:
         return nc[0], float(fnc[0])
     return nc, fnc
@@ -329,7 +330,7 @@ def fnc_field(
     comm_range: float | LinkModel,
     grid_size: int,
     active: np.ndarray | None = None,
-    component_labels: np.ndarray | None = None,
+    labels: np.ndarray | None = None,
 ) -> np.ndarray:
     """FNC the swarm would have with one more node (a relay) at each cell.
 
@@ -349,12 +350,12 @@ def fnc_field(
     links = _links(comm_range)
     b, n, _ = pos.shape
     act = np.ones((b, n), bool) if active is None else np.asarray(active, bool).reshape(b, n)
-    if component_labels is None:
-        component_labels = labels(pos, links, act)
+    if labels is None:
+        labels = component_labels(pos, links, act)
     else:
-        component_labels = np.asarray(component_labels).reshape(b, n)
+        labels = np.asarray(labels).reshape(b, n)
     # Group nodes by component (sorted by world, then label) and OR their coverage disks.
-    key = (np.arange(b)[:, None] * (b * n) + component_labels).ravel()
+    key = (np.arange(b)[:, None] * (b * n) + labels).ravel()
     order = np.argsort(key, kind="stable")
     key = key[order]
     starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])

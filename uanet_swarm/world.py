@@ -16,9 +16,9 @@ import numpy as np
 
 from uanet_swarm.config import EnvConfig
 from uanet_swarm.connectivity import (
+    component_labels,
     connectivity_from_labels,
     fnc_field,
-    labels,
 )
 from uanet_swarm.core import ACTION_DELTAS, N_ACTIONS, reaches_threshold
 from uanet_swarm.scenario import Episode, generate_episode
@@ -119,13 +119,13 @@ class World:
         pos = np.concatenate([self.agent_path[:, self.t], self.trajectories[:, self.t]], axis=1)
         span = self.config.grid_size - 1
         if frozen is None or not frozen.any():
-            self.labels = labels(pos, self.links, active, span=span)
+            self.labels = component_labels(pos, self.links, active, span=span)
             self.nc, self.fnc = connectivity_from_labels(self.labels, active)
             return
         run = ~frozen
         if not run.any():
             return
-        lab = labels(pos[run], self.links, active[run], span=span)
+        lab = component_labels(pos[run], self.links, active[run], span=span)
         nc, fnc = connectivity_from_labels(lab, active[run])
         self.labels, self.nc, self.fnc = self.labels.copy(), self.nc.copy(), self.fnc.copy()
         self.labels[run], self.nc[run], self.fnc[run] = lab, nc, fnc
