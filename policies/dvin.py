@@ -39,7 +39,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from policies.base import Actions, Infos, Observations, Policy
-from uanet_swarm.config import reject_unknown_fields
+from uanet_swarm.config import EnvConfig, reject_unknown_fields
 from uanet_swarm.core import ACTION_DELTAS, N_ACTIONS, STAY, reaches_threshold
 
 #: ``format`` key of every DVIN checkpoint's safetensors metadata.
@@ -70,6 +70,12 @@ class DVINConfig:
     """Past node-position channels read from the observation (paper: 0, current nodes only)."""
     fnc_field: bool = False
     """Read the env's FNC-field channel as relay / fnc_gap channels (paper: not used)."""
+    lookahead: tuple[int, ...] = ()
+    """Look-ahead FNC-field channels read from the observation (``EnvConfig.lookahead``,
+    not in the paper), each fed as relay / fnc_gap channels like ``fnc_field``."""
+    lookahead_source: str = "forecast"
+    """``EnvConfig.lookahead_source``: ``"forecast"`` (from the past) or ``"replay"``
+    (the true future: the policy becomes privileged, a diagnostic)."""
     coords: bool = False
     """Append two channels of cell coordinates (row, column scaled to [0, 1]) to the
     input (not in the paper). Convolutions are translation invariant; with coordinates
@@ -111,6 +117,12 @@ class DVINConfig:
         for name in ("fnc_field", "coords"):
             if not isinstance(getattr(self, name), bool):
                 fail(name, "must be a bool")
+        if isinstance(self.lookahead, list):  # from a checkpoint's JSON
+            object.__setattr__(self, "lookahead", tuple(self.lookahead))
+        try:  # the same rules as the env's
+            EnvConfig(lookahead=self.lookahead, lookahead_source=self.lookahead_source)
+        except ValueError as err:
+            raise ValueError(f"invalid DVINConfig: {err}") from None
         if self.init not in INITS:
             fail("init", f"must be one of {INITS}")
         if self.init == "relay" and not self.fnc_field:
@@ -123,16 +135,22 @@ class DVINConfig:
     @property
     def env_channels(self) -> int:
         """Channels of the env observation this model reads (see ``observation.py``)."""
-        return 4 + self.history + int(self.fnc_field)
+        return 4 + self.history + int(self.fnc_field) + len(self.lookahead)
 
     @property
     def in_channels(self) -> int:
         """Channels entering the first convolution."""
-        return 4 + self.history + 2 * int(self.fnc_field) + 2 * int(self.coords)
+        return self.env_channels + self.field_channels + 2 * int(self.coords)
+
+    @property
+    def field_channels(self) -> int:
+        """FNC-field channels of the observation (now and look-ahead), each read as two."""
+        return int(self.fnc_field) + len(self.lookahead)
 
     def env_settings(self) -> dict[str, Any]:
         """The :class:`EnvConfig` fields that must match for the observation to fit."""
-        return {"history": self.history, "fnc_field_channel": self.fnc_field}
+        return {"history": self.history, "fnc_field_channel": self.fnc_field,
+                "lookahead": self.lookahead, "lookahead_source": self.lookahead_source}
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> DVINConfig:
@@ -160,8 +178,7 @@ class DVIN(nn.Module):
     def _relay_prior(self) -> None:
         """``config.init == "relay"``: start as a planner towards cells where a relay
         succeeds now (and towards higher FNC where there is none)."""
-        # model_input's relay and fnc_gap channels (before the coordinates, if any)
-        relay = self.config.in_channels - 2 - 2 * int(self.config.coords)
+        relay = 4 + self.config.history  # model_input's relay and fnc_gap of fnc_field
         centre = self.config.hidden_kernel // 2
         for ch in (0, 1):
             self.hidden.weight[ch].zero_()
@@ -303,12 +320,17 @@ def model_input(obs: np.ndarray | torch.Tensor, config: DVINConfig,
     x = torch.as_tensor(obs, dtype=torch.float32)
     if x.shape[1] != config.env_channels:
         raise ValueError(f"DVIN expects {config.env_channels} observation channels "
-                         f"(history={config.history}, fnc_field={config.fnc_field}), "
+                         f"(history={config.history}, fnc_field={config.fnc_field}, "
+                         f"lookahead={config.lookahead}), "
                          f"got {x.shape[1]}")
-    if config.fnc_field:
-        field = x[:, -1:]
-        relay = reaches_threshold(field, threshold).float()  # a relay succeeds here now
-        x = torch.cat([x[:, :-1], relay, field - threshold], dim=1)
+    if config.field_channels:
+        first = x.shape[1] - config.field_channels
+        parts = [x[:, :first]]
+        for i in range(first, x.shape[1]):
+            field = x[:, i:i + 1]
+            parts += [reaches_threshold(field, threshold).float(),  # a relay succeeds here
+                      field - threshold]
+        x = torch.cat(parts, dim=1)
     if config.coords:
         g = x.shape[-1]
         ramp = torch.linspace(0.0, 1.0, g, dtype=x.dtype, device=x.device)
@@ -475,6 +497,11 @@ class DVINPolicy(Policy):
     """
 
     name = "dvin"
+
+    @property
+    def privileged(self) -> bool:
+        """True for a model that reads the replay's future (``lookahead_source="replay"``)."""
+        return bool(self.config.lookahead) and self.config.lookahead_source == "replay"
 
     def __init__(self, weights: str | Path | None = None, *, model: DVIN | None = None,
                  temperature: float | None = None, respect_action_mask: bool | None = None,

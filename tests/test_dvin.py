@@ -235,3 +235,28 @@ def test_coordinate_channels():
     assert relay.hidden.weight[0, 4, 1, 1] == 1.0  # the relay channel, before coordinates
     with pytest.raises(ValueError, match="coords=1"):
         DVINConfig(coords=1)
+
+
+def test_lookahead_channels_are_read_and_replay_makes_the_policy_privileged(tmp_path):
+    import uanet_swarm
+
+    config = DVINConfig(vi_iterations=3, hidden_channels=4, fnc_field=True, lookahead=(2, 4))
+    assert config.env_channels == 4 + 1 + 2 and config.in_channels == 4 + 2 * 3
+    model = DVIN(config)
+    save_checkpoint(tmp_path / "w.safetensors", model)
+    loaded, _ = load_checkpoint(tmp_path / "w.safetensors")
+    assert loaded.config.lookahead == (2, 4)  # a tuple again after the JSON round trip
+    policy = DVINPolicy(model=loaded)
+    assert not policy.privileged
+    env = uanet_swarm.parallel_env(**TINY_ENV)  # the env shows none of these channels
+    observations, infos = env.reset(seed=1)
+    policy.reset(env)
+    while env.agents:
+        observations, _, _, _, infos = env.step(policy.act(observations, infos))
+    replay = DVINPolicy(model=DVIN(DVINConfig(vi_iterations=3, hidden_channels=4,
+                                              lookahead=(1,), lookahead_source="replay")))
+    assert replay.privileged
+    with pytest.raises(ValueError, match="lookahead"):
+        DVINConfig(lookahead=(0,))
+    with pytest.raises(ValueError, match="lookahead_source"):
+        DVINConfig(lookahead=(1,), lookahead_source="future")

@@ -23,7 +23,7 @@ def test_aec_api():
 
 def test_multi_agent_api_with_all_options():
     env = uanet_swarm.parallel_env(n_agents=4, agent_collision="block", history=2,
-                                   fnc_field_channel=True, max_steps=15)
+                                   fnc_field_channel=True, lookahead=(1, 3), max_steps=15)
     parallel_api_test(env, num_cycles=200)
 
 
@@ -256,6 +256,32 @@ def test_fnc_field_channel_is_the_relay_field():
     assert np.allclose(field, env.world.relay_field(0)[0])
 
 
+@pytest.mark.parametrize("source", ["forecast", "replay"])
+def test_lookahead_channels_are_the_field_of_the_nodes_ahead(source):
+    """Channel ``fnc_field_t+h``: the relay field with the replayed nodes h steps ahead,
+    forecast from their past or (privileged) read from the replay; other agents now."""
+    from uanet_swarm.connectivity import fnc_field
+    from uanet_swarm.mobility.forecast import forecast
+    from uanet_swarm.observation import channel_names, observe
+
+    cfg = EnvConfig(n_agents=2, fnc_field_channel=True, lookahead=(2, 30), split="test",
+                    lookahead_source=source)
+    world = World.from_seeds(cfg, [3, 4])
+    for _ in range(3):
+        world.step(np.zeros((2, 2), np.int64))
+    assert channel_names(cfg)[-2:] == ["fnc_field_t+2", "fnc_field_t+30"]
+    obs = observe(world)
+    for b in range(2):
+        for i, h in enumerate(cfg.lookahead):
+            if source == "replay":
+                ahead = world.trajectories[b, min(world.t + h, cfg.max_steps)]
+            else:
+                ahead = forecast(world.trajectories[b, :world.t + 1], h, cfg.grid_size)[-1]
+            others = np.concatenate([world.agent_pos[b, 1:], ahead])  # agent 0's view
+            want = fnc_field(others, cfg.link_model, cfg.grid_size)
+            np.testing.assert_allclose(obs[b, 0, -2 + i], want, atol=1e-6)
+
+
 @pytest.mark.parametrize("bad, match", [
     ({"uav_9": 0}, "unknown agent 'uav_9'"),
     ({"uav_0": 9}, "action 9"),
@@ -293,6 +319,10 @@ def test_bad_actions_rejected_before_any_state_change(bad, match):
     ({"mobility": "nowhere"}, "mobility"),
     ({"n_nodes": "50"}, "n_nodes"),
     ({"colour": "red"}, "colour"),
+    ({"lookahead": (0,)}, "lookahead"),
+    ({"lookahead": (2, 2)}, "lookahead"),
+    ({"lookahead": 3}, "lookahead"),
+    ({"lookahead_source": "oracle"}, "lookahead_source"),
 ])
 def test_invalid_config_named(config, name):
     with pytest.raises(ValueError, match=name):

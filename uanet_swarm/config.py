@@ -12,6 +12,7 @@ from uanet_swarm.connectivity import DiskLinks, LinkModel
 COLLISION_RULES = ("allow", "block")
 SPLITS = ("train", "test")
 RENDER_MODES = ("human", "rgb_array")
+LOOKAHEAD_SOURCES = ("forecast", "replay")
 
 
 def reject_unknown_fields(cls: type, values: dict[str, Any], what: str) -> None:
@@ -62,6 +63,14 @@ class EnvConfig:
     """Extra observation channels with the nodes' positions 1..history steps ago."""
     fnc_field_channel: bool = False
     """Add the FNC field (FNC a relay at each cell would give) as an observation channel."""
+    lookahead: tuple[int, ...] = ()
+    """Steps ahead ``h`` (e.g. ``(2, 4)``): one observation channel each, the FNC field of
+    the other nodes' positions ``h`` steps from now, per ``lookahead_source``."""
+    lookahead_source: str = "forecast"
+    """Where the look-ahead positions come from: ``"forecast"``, a constant-velocity
+    forecast from the replayed nodes' observed past (``mobility.forecast``, as
+    ``fnc-predict``); or ``"replay"``, the replay's true future: privileged information,
+    for diagnostics only (as if the flight plans were known)."""
     links: LinkModel | None = None
     """Link model; ``None`` means disk links of radius ``comm_range``."""
     render_mode: str | None = None
@@ -90,6 +99,16 @@ class EnvConfig:
             fail("history", "must be >= 0")
         if self.max_reset_tries < 1:
             fail("max_reset_tries", "must be >= 1")
+        if isinstance(self.lookahead, list):
+            object.__setattr__(self, "lookahead", tuple(self.lookahead))
+        if not isinstance(self.lookahead, tuple) or not all(
+                isinstance(h, int) and not isinstance(h, bool) and h >= 1
+                for h in self.lookahead):
+            fail("lookahead", "must be a tuple of ints >= 1")
+        if len(set(self.lookahead)) != len(self.lookahead):
+            fail("lookahead", "has a repeated step")
+        if self.lookahead_source not in LOOKAHEAD_SOURCES:
+            fail("lookahead_source", f"must be one of {LOOKAHEAD_SOURCES}")
         for name in ("comm_range", "threshold", "obstacle_density", "reward_success",
                      "reward_crash", "reward_step"):
             value = getattr(self, name)

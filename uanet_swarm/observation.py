@@ -12,8 +12,12 @@ idx   name              content
 3     ``self``          1 on the agent's own cell
 4..   ``nodes_t-j``     (``history`` = h > 0) 1 on the cells of all nodes in the network
                         (this agent included) j = 1..h steps ago
-last  ``fnc_field``     (``fnc_field_channel``) FNC the swarm would have with this agent at
+next  ``fnc_field``     (``fnc_field_channel``) FNC the swarm would have with this agent at
                         each cell, other nodes where they are now
+last  ``fnc_field_t+h`` (``lookahead`` = (h, ...)) the same field with the replayed nodes
+                        where they will be h steps from now: forecast from their past, or
+                        (``lookahead_source="replay"``, privileged) the replay's truth;
+                        other agents where they are now, crashed ones left out
 ====  ================  ======================================================================
 """
 
@@ -30,6 +34,7 @@ def channel_names(config: EnvConfig) -> list[str]:
     names += [f"nodes_t-{j}" for j in range(1, config.history + 1)]
     if config.fnc_field_channel:
         names.append("fnc_field")
+    names += [f"fnc_field_t+{h}" for h in config.lookahead]
     return names
 
 
@@ -60,9 +65,14 @@ def observe(world: World) -> np.ndarray:
         seen[wb, past[wb, wj]] = 1.0
         obs[:, :, 3 + j] = seen[:, None, :]
 
+    first = 4 + cfg.history
     if cfg.fnc_field_channel:
         for a in range(k):
-            obs[:, a, -1] = world.relay_field(a).reshape(b, g * g)
+            obs[:, a, first] = world.relay_field(a).reshape(b, g * g)
+        first += 1
+    for i, h in enumerate(cfg.lookahead):
+        for a in range(k):
+            obs[:, a, first + i] = world.relay_field(a, ahead=h).reshape(b, g * g)
     return obs.reshape(b, k, c, g, g)
 
 

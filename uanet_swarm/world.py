@@ -136,12 +136,41 @@ class World:
         blocked = self._blocked[self._world_index[:, :, None], target[..., 0], target[..., 1]]
         return (~blocked).view(np.int8)
 
-    def relay_field(self, agent: int) -> np.ndarray:
-        """FNC field ``(B, G, G)`` for ``agent``: FNC if it stood at each cell now."""
+    def relay_field(self, agent: int, ahead: int = 0) -> np.ndarray:
+        """FNC field ``(B, G, G)`` for ``agent``: FNC if it stood at each cell now, or
+        (``ahead`` = h > 0) ``h`` steps from now with the replayed nodes where
+        ``config.lookahead_source`` puts them (the other agents stay where they are)."""
         others = np.ones(self.n_nodes, bool)
         others[agent] = False
-        return fnc_field(self.node_positions()[:, others], self.links, self.config.grid_size,
+        pos = self.node_positions()
+        if ahead:
+            pos = pos.copy()
+            pos[:, self.config.n_agents:] = self.replayed_ahead(ahead)
+        return fnc_field(pos[:, others], self.links, self.config.grid_size,
                          active=self.active[:, others])
+
+    def replayed_ahead(self, ahead: int) -> np.ndarray:
+        """int16 ``(B, m, 2)``: the replayed nodes ``ahead`` steps from now (at most the
+        episode's last step), forecast from their past or, with
+        ``lookahead_source="replay"``, the replay's own future (privileged)."""
+        t_max = self.trajectories.shape[1] - 1
+        if self.config.lookahead_source == "replay":
+            w = np.arange(self.batch_size)
+            rows = np.minimum(np.minimum(self.t, self.end_step) + ahead, t_max)
+            return self.trajectories[w, rows]
+        from uanet_swarm.mobility import resolve_mobility
+        from uanet_swarm.mobility.forecast import forecast
+
+        max_speed = int(getattr(resolve_mobility(self.config.mobility), "max_speed", 1))
+        now = np.minimum(self.t, self.end_step)  # an ended world stays at its last step
+        out = np.empty(self.trajectories[:, 0].shape, self.trajectories.dtype)
+        for t in np.unique(now):
+            sel = np.flatnonzero(now == t)
+            past = self.trajectories[sel, :t + 1]  # (b, t + 1, m, 2): what has been seen
+            b, steps, m, _ = past.shape
+            flat = past.transpose(1, 0, 2, 3).reshape(steps, b * m, 2)  # nodes independent
+            out[sel] = forecast(flat, ahead, self.config.grid_size, max_speed)[-1].reshape(b, m, 2)
+        return out
 
     # --- dynamics ----------------------------------------------------------------------
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

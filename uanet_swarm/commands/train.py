@@ -46,6 +46,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="past node-position channels in the input (paper: 0)")
     p.add_argument("--fnc-field", action=argparse.BooleanOptionalAction, default=False,
                    help="feed the FNC field (relay cells) to the model (paper: no)")
+    p.add_argument("--lookahead", type=int, nargs="+", default=[], metavar="H",
+                   help="look-ahead FNC-field channels H steps ahead (not in the paper; "
+                        "docs/dvin.md)")
+    p.add_argument("--lookahead-source", choices=("forecast", "replay"), default="forecast",
+                   help="forecast from the past, or the replay's true future (privileged: "
+                        "a diagnostic)")
     p.add_argument("--coords", action=argparse.BooleanOptionalAction, default=False,
                    help="append cell-coordinate channels to the model input (not in the "
                         "paper; docs/dvin.md)")
@@ -65,7 +71,8 @@ def run(args: argparse.Namespace) -> int:
     config = TrainConfig(
         dvin=DVINConfig(vi_iterations=args.vi_iterations, hidden_channels=args.hidden_channels,
                         history=args.history, fnc_field=args.fnc_field, init=args.init,
-                        coords=args.coords),
+                        coords=args.coords, lookahead=tuple(args.lookahead),
+                        lookahead_source=args.lookahead_source),
         epochs=args.epochs, episodes_per_epoch=args.episodes_per_epoch,
         batch_worlds=args.batch_worlds, gamma=args.gamma, epsilon=args.epsilon, lr=args.lr,
         max_grad_norm=args.max_grad_norm, fnc_shaping=args.fnc_shaping, seed=args.seed,
