@@ -18,8 +18,9 @@ Two modes:
   (it optimises a path offline). Defaults ``pop_size=48``, ``n_gen=30``: about 1 s per
   default episode on one core of our 2-core machine (docs/baselines.md).
 * receding horizon (``receding=True``): re-plans every step over ``horizon`` steps with
-  only what is known then: the nodes' current cells and their last move, extrapolated at
-  constant velocity. Defaults ``pop_size=12``, ``n_gen=8``, ``horizon=6``.
+  only what is known then: the nodes' current cells, extrapolated at their mean velocity
+  over the last 4 steps (``uanet_swarm.mobility.forecast``, as ``fnc-predict``).
+  Defaults ``pop_size=12``, ``n_gen=8``, ``horizon=6``.
 
 The initial population is random plus one "always stay" member (always crash-free), so
 the feasible set is never empty. Seeds are derived from ``(seed, episode seed, step)``:
@@ -42,6 +43,7 @@ from policies.base import WorldPolicy
 from uanet_swarm.config import EnvConfig
 from uanet_swarm.core import N_ACTIONS, STAY
 from uanet_swarm.mobility import MobilityEpisode
+from uanet_swarm.mobility.forecast import forecast
 from uanet_swarm.scenario import Episode
 from uanet_swarm.world import World
 
@@ -132,15 +134,12 @@ def _sub_episode(world: World, positions: np.ndarray) -> tuple[EnvConfig, Episod
     return sub, episode
 
 
-def _predict(world: World, horizon: int, max_speed: int, handover: np.ndarray) -> np.ndarray:
-    """Constant-velocity guess ``(horizon + 1, m, 2)`` from rows ``t - 1`` and ``t`` only."""
+def _predict(world: World, horizon: int, max_speed: int) -> np.ndarray:
+    """Rows ``t..t + horizon`` ``(horizon + 1, m, 2)``: now, then the constant-velocity
+    forecast of ``fnc-predict`` (``uanet_swarm.mobility.forecast``) from the past only."""
     t, g = world.t, world.config.grid_size
-    now = world.trajectories[0, t].astype(np.int64)
-    before = world.trajectories[0, max(t - 1, 0)].astype(np.int64)
-    velocity = np.clip(now - before, -max_speed, max_speed)
-    velocity[handover[t]] = 0  # a slot handed to a new flight jumped; it did not move
-    steps = np.arange(horizon + 1)[:, None, None]
-    return np.clip(now[None] + steps * velocity[None], 0, g - 1)
+    ahead = forecast(world.trajectories[0, :t + 1], horizon, g, max_speed)
+    return np.concatenate([world.trajectories[0, t:t + 1], ahead])
 
 
 class NSGA2Policy(WorldPolicy):
@@ -187,8 +186,7 @@ class NSGA2Policy(WorldPolicy):
         world = self._env.world
         if self.receding:
             horizon = min(self.horizon, world.config.max_steps - world.t)
-            guess = _predict(world, horizon, int(getattr(self._env.mobility, "max_speed", 1)),
-                             self._env.episode.mobility.handover)
+            guess = _predict(world, horizon, int(getattr(self._env.mobility, "max_speed", 1)))
             config, episode = _sub_episode(world, guess)
             plan = nsga2_plan(config, episode, self.pop_size, self.n_gen,
                               self._seed(self._env, world.t), self.discount)
