@@ -2,7 +2,7 @@
 
 Data flow of one decision, for every agent of every world at once::
 
-    observation (obstacles, nodes, goal map, self, [history], [relay cells])
+    observation (obstacles, nodes, goal map, self, [history], [relay cells], [look-ahead])
       -> conv 3x3 -> ReLU -> conv 1x1                       = reward map R   (Fig. 2)
       -> VI module: V_0 = 0; K times Q = conv3x3([R, V]),
          one output channel per action; V = max over them    (Eqs. 1-2)
@@ -17,6 +17,9 @@ map. With ``fnc_field=True`` the env's FNC-field channel is fed as two channels 
 to the threshold: ``relay`` (1 where a relay would reach the threshold now: the exact
 one-step look-ahead of the success reward) and ``fnc_gap`` (field minus threshold).
 Because both are relative to the threshold, one trained model serves every threshold.
+Look-ahead fields (``lookahead``: the FNC field with the replayed nodes h steps ahead,
+forecast from their past, or the replay's truth for a privileged diagnostic) are fed the
+same way, two channels each.
 
 Checkpoints are safetensors files (no code runs on load); the header's metadata carries
 the model config as JSON. :func:`load_checkpoint` checks format, config and every tensor
@@ -123,6 +126,8 @@ class DVINConfig:
             EnvConfig(lookahead=self.lookahead, lookahead_source=self.lookahead_source)
         except ValueError as err:
             raise ValueError(f"invalid DVINConfig: {err}") from None
+        if self.lookahead_source != "forecast" and not self.lookahead:
+            fail("lookahead_source", "needs lookahead steps")
         if self.init not in INITS:
             fail("init", f"must be one of {INITS}")
         if self.init == "relay" and not self.fnc_field:
@@ -492,8 +497,9 @@ class DVINPolicy(Policy):
 
     ``DVINPolicy()`` loads the shipped weights. One forward pass serves all live agents of
     an env (:meth:`act`) or all agents of all worlds of a :class:`World` (:meth:`act_world`).
-    If the env's observation lacks channels the model reads (history, FNC field), they are
-    built from the env's current world state (:func:`observe_for`).
+    If the env's observation is not what the model reads (history, FNC field, look-ahead
+    fields and their source), it is built from the env's current world state
+    (:func:`observe_for`).
     """
 
     name = "dvin"
@@ -568,8 +574,14 @@ class DVINPolicy(Policy):
         if not agents:
             return {}
         obs = np.stack([observations[a]["observation"] for a in agents])
-        if obs.shape[1] != self.config.env_channels:
-            obs = self._observe_from_env(agents)
+        config = getattr(self.env, "config", None)
+        if config is not None:  # the same count of channels is not enough: same meaning
+            stale = any(getattr(config, k, None) != v
+                        for k, v in self.config.env_settings().items())
+        else:
+            stale = obs.shape[1] != self.config.env_channels
+        if stale:
+            obs = self._observe_from_env(agents)  # not the channels this model reads
         mask = np.stack([observations[a]["action_mask"] for a in agents])
         fnc = np.array([infos[a]["fnc"] for a in agents])
         threshold = self._threshold()

@@ -17,6 +17,7 @@ from policies.dvin import (
     load_checkpoint,
     model_input,
     move_kernels,
+    observe_for,
     save_checkpoint,
 )
 from policies.train import TrainConfig, evaluate, load_training_checkpoint, train
@@ -260,3 +261,19 @@ def test_lookahead_channels_are_read_and_replay_makes_the_policy_privileged(tmp_
         DVINConfig(lookahead=(0,))
     with pytest.raises(ValueError, match="lookahead_source"):
         DVINConfig(lookahead=(1,), lookahead_source="future")
+    with pytest.raises(ValueError, match="needs lookahead"):
+        DVINConfig(lookahead_source="replay")
+    # Same channel count, other meaning: a forecast model in an env that shows the
+    # replay's truth gets its own (forecast) channels rebuilt, so it never reads the future.
+    seen = []
+    policy.decide = lambda obs, *args: seen.append(obs) or np.zeros(len(obs), np.int64)
+    env = uanet_swarm.parallel_env(fnc_field_channel=True, lookahead=(2, 4),
+                                   lookahead_source="replay", **TINY_ENV)
+    observations, infos = env.reset(seed=1)
+    policy.reset(env)
+    env.step({"uav_0": 0})
+    observations, _, _, _, infos = env.step({"uav_0": 0})
+    policy.act(observations, infos)
+    want = observe_for(env.world, policy.config)[0, 0]
+    np.testing.assert_array_equal(seen[-1][0], want)
+    assert not np.array_equal(want, observations["uav_0"]["observation"])

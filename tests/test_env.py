@@ -275,8 +275,9 @@ def test_lookahead_channels_are_the_field_of_the_nodes_ahead(source):
         for i, h in enumerate(cfg.lookahead):
             if source == "replay":
                 ahead = world.trajectories[b, min(world.t + h, cfg.max_steps)]
-            else:
-                ahead = forecast(world.trajectories[b, :world.t + 1], h, cfg.grid_size)[-1]
+            else:  # no further than the episode's last step, like the replay
+                steps = min(h, cfg.max_steps - world.t)
+                ahead = forecast(world.trajectories[b, :world.t + 1], steps, cfg.grid_size)[-1]
             others = np.concatenate([world.agent_pos[b, 1:], ahead])  # agent 0's view
             want = fnc_field(others, cfg.link_model, cfg.grid_size)
             np.testing.assert_allclose(obs[b, 0, -2 + i], want, atol=1e-6)
@@ -321,7 +322,7 @@ def test_bad_actions_rejected_before_any_state_change(bad, match):
     ({"colour": "red"}, "colour"),
     ({"lookahead": (0,)}, "lookahead"),
     ({"lookahead": (2, 2)}, "lookahead"),
-    ({"lookahead": 3}, "lookahead"),
+    ({"lookahead": 2.0}, "lookahead"),
     ({"lookahead_source": "oracle"}, "lookahead_source"),
 ])
 def test_invalid_config_named(config, name):

@@ -101,6 +101,8 @@ class EnvConfig:
             fail("max_reset_tries", "must be >= 1")
         if isinstance(self.lookahead, list):
             object.__setattr__(self, "lookahead", tuple(self.lookahead))
+        elif isinstance(self.lookahead, int) and not isinstance(self.lookahead, bool):
+            object.__setattr__(self, "lookahead", (self.lookahead,))  # --env lookahead=4
         if not isinstance(self.lookahead, tuple) or not all(
                 isinstance(h, int) and not isinstance(h, bool) and h >= 1
                 for h in self.lookahead):

@@ -71,7 +71,9 @@ class World:
         from uanet_swarm.mobility import resolve_mobility
 
         source = mobility if mobility is not None else resolve_mobility(config.mobility)
-        return cls(config, [generate_episode(config, int(s), source) for s in seeds])
+        world = cls(config, [generate_episode(config, int(s), source) for s in seeds])
+        world._max_speed = int(getattr(source, "max_speed", 1))
+        return world
 
     # --- state views -------------------------------------------------------------------
     @property
@@ -153,24 +155,35 @@ class World:
         """int16 ``(B, m, 2)``: the replayed nodes ``ahead`` steps from now (at most the
         episode's last step), forecast from their past or, with
         ``lookahead_source="replay"``, the replay's own future (privileged)."""
-        t_max = self.trajectories.shape[1] - 1
-        if self.config.lookahead_source == "replay":
-            w = np.arange(self.batch_size)
-            rows = np.minimum(np.minimum(self.t, self.end_step) + ahead, t_max)
-            return self.trajectories[w, rows]
-        from uanet_swarm.mobility import resolve_mobility
         from uanet_swarm.mobility.forecast import forecast
 
-        max_speed = int(getattr(resolve_mobility(self.config.mobility), "max_speed", 1))
+        t_max = self.trajectories.shape[1] - 1
         now = np.minimum(self.t, self.end_step)  # an ended world stays at its last step
+        if self.config.lookahead_source == "replay":
+            return self.trajectories[np.arange(self.batch_size), np.minimum(now + ahead, t_max)]
         out = np.empty(self.trajectories[:, 0].shape, self.trajectories.dtype)
         for t in np.unique(now):
             sel = np.flatnonzero(now == t)
             past = self.trajectories[sel, :t + 1]  # (b, t + 1, m, 2): what has been seen
-            b, steps, m, _ = past.shape
-            flat = past.transpose(1, 0, 2, 3).reshape(steps, b * m, 2)  # nodes independent
-            out[sel] = forecast(flat, ahead, self.config.grid_size, max_speed)[-1].reshape(b, m, 2)
+            steps = min(ahead, t_max - int(t))  # no further than the episode's last step
+            if steps == 0:
+                out[sel] = past[:, -1]
+                continue
+            b, seen, m, _ = past.shape
+            flat = past.transpose(1, 0, 2, 3).reshape(seen, b * m, 2)  # nodes independent
+            guess = forecast(flat, steps, self.config.grid_size, self.max_speed)[-1]
+            out[sel] = guess.reshape(b, m, 2)
         return out
+
+    @property
+    def max_speed(self) -> int:
+        """Most cells a replayed node moves per step (its mobility's ``max_speed``)."""
+        if getattr(self, "_max_speed", None) is None:
+            from uanet_swarm.mobility import resolve_mobility
+
+            self._max_speed = int(getattr(resolve_mobility(self.config.mobility),
+                                          "max_speed", 1))
+        return self._max_speed
 
     # --- dynamics ----------------------------------------------------------------------
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
