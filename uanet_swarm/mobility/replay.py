@@ -319,6 +319,7 @@ class _Pool:
     pattern: np.ndarray
     cells: list[np.ndarray]
     frames: int
+    live: np.ndarray  # bool (frames, tracks): the track is in the air at that frame
 
 
 @dataclass(frozen=True, eq=False)
@@ -359,11 +360,13 @@ class ReplayMobility:
             off = tr.offset
             cells = [to_cells(tr.uv[off[k]:off[k] + tr.length[k]], grid_size, self.max_speed)
                      for k in idx]
+            start = tr.start[idx].astype(np.int64)
+            end = (tr.start[idx] + tr.length[idx]).astype(np.int64)
+            frame = np.arange(int(tr.frames[s]))[:, None]
             self._pools[key] = _Pool(
-                start=tr.start[idx].astype(np.int64),
-                end=(tr.start[idx] + tr.length[idx]).astype(np.int64),
-                length=tr.length[idx].astype(np.int64), pattern=tr.pattern[idx],
-                cells=cells, frames=int(tr.frames[s]))
+                start=start, end=end, length=tr.length[idx].astype(np.int64),
+                pattern=tr.pattern[idx], cells=cells, frames=int(tr.frames[s]),
+                live=(start <= frame) & (frame < end))
         return self._pools[key]
 
     def episode(self, rng: np.random.Generator, n_nodes: int, n_steps: int, grid_size: int,
@@ -388,7 +391,7 @@ class ReplayMobility:
                 heapq.heappush(events, (t + take, slot))
 
         def flying(frame: int) -> np.ndarray:
-            return np.flatnonzero((pool.start <= frame) & (frame < pool.end) & ~in_use)
+            return np.flatnonzero(pool.live[frame] & ~in_use)
 
         by_length = pool.length / pool.length.sum()
         real = flying(tau)
