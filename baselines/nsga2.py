@@ -134,11 +134,11 @@ def _sub_episode(world: World, positions: np.ndarray) -> tuple[EnvConfig, Episod
     return sub, episode
 
 
-def _predict(world: World, horizon: int, max_speed: int) -> np.ndarray:
+def _predict(world: World, horizon: int) -> np.ndarray:
     """Rows ``t..t + horizon`` ``(horizon + 1, m, 2)``: now, then the constant-velocity
     forecast of ``fnc-predict`` (``uanet_swarm.mobility.forecast``) from the past only."""
     t, g = world.t, world.config.grid_size
-    ahead = forecast(world.trajectories[0, :t + 1], horizon, g, max_speed)
+    ahead = forecast(world.trajectories[0, :t + 1], horizon, g, world.max_speed)
     return np.concatenate([world.trajectories[0, t:t + 1], ahead])
 
 
@@ -186,7 +186,7 @@ class NSGA2Policy(WorldPolicy):
         world = self._env.world
         if self.receding:
             horizon = min(self.horizon, world.config.max_steps - world.t)
-            guess = _predict(world, horizon, int(getattr(self._env.mobility, "max_speed", 1)))
+            guess = _predict(world, horizon)
             config, episode = _sub_episode(world, guess)
             plan = nsga2_plan(config, episode, self.pop_size, self.n_gen,
                               self._seed(self._env, world.t), self.discount)

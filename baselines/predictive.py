@@ -20,7 +20,17 @@ from policies.base import WorldPolicy
 from uanet_swarm.core import STAY
 from uanet_swarm.mobility.forecast import forecast
 
-__all__ = ["PredictivePolicy", "forecast"]
+__all__ = ["PredictivePolicy", "first_move", "forecast"]
+
+
+def first_move(nodes: np.ndarray, free: np.ndarray, start: np.ndarray, links,
+               threshold: float) -> int:
+    """The first action of the exact one-agent plan (:mod:`baselines.exhaustive`) from
+    ``start`` when the other nodes will be at ``nodes`` ``(H, m, 2)`` after steps 1..H;
+    ``free`` bool ``(G, G)``. Stay when there is nothing to plan."""
+    fields = _fields(nodes[None], links, free.shape[0])
+    plan = _single_agent_plans(fields, free[None], np.asarray(start)[None], threshold)[0]
+    return int(plan.actions[0, 0]) if len(plan.actions) else STAY
 
 
 class PredictivePolicy(WorldPolicy):
@@ -45,8 +55,8 @@ class PredictivePolicy(WorldPolicy):
         horizon = min(self.horizon, cfg.max_steps - t)
         if horizon <= 0:
             return {a: STAY for a in observations}
-        max_speed = int(getattr(self._env.mobility, "max_speed", 1))
-        replayed = forecast(world.trajectories[0, :t + 1], horizon, g, max_speed, self.window)
+        replayed = forecast(world.trajectories[0, :t + 1], horizon, g, world.max_speed,
+                            self.window)
         free = ~world.obstacles[0]
         out = {}
         for agent in observations:
@@ -54,8 +64,6 @@ class PredictivePolicy(WorldPolicy):
             others = [j for j in range(k) if j != i and world.alive[0, j]]
             agents_now = np.repeat(world.agent_pos[0, others][None], horizon, axis=0)
             nodes = np.concatenate([agents_now, replayed], axis=1)
-            fields = _fields(nodes[None], world.links, g)
-            plan = _single_agent_plans(fields, free[None], world.agent_pos[0, i][None],
-                                       cfg.threshold)[0]
-            out[agent] = int(plan.actions[0, 0]) if len(plan.actions) else STAY
+            out[agent] = first_move(nodes, free, world.agent_pos[0, i], world.links,
+                                    cfg.threshold)
         return out

@@ -18,34 +18,29 @@ import time
 
 import numpy as np
 
-from baselines.exhaustive import _fields, _single_agent_plans
-from baselines.predictive import forecast
+from baselines.predictive import first_move
 from uanet_swarm import EnvConfig, World
-from uanet_swarm.core import STAY
+from uanet_swarm.mobility.forecast import forecast
 
 
 def success_rate(cfg: EnvConfig, seeds: range, lookahead: int | None) -> float:
     """``lookahead=None``: the constant-velocity forecast of ``fnc-predict`` (window 4)."""
-    from uanet_swarm.mobility import resolve_mobility
-
-    max_speed = int(getattr(resolve_mobility(cfg.mobility), "max_speed", 1))
     wins = 0
     for seed in seeds:
         world = World.from_seeds(cfg, [seed])
-        free = ~world.obstacles
+        free = ~world.obstacles[0]
         while not world.done[0]:
             t = world.t
             horizon = cfg.max_steps - t
             if lookahead is None:
                 future = forecast(world.trajectories[0, :t + 1], min(horizon, 12),
-                                  cfg.grid_size, max_speed)
+                                  cfg.grid_size, world.max_speed)
             else:
                 seen = world.trajectories[0, t + 1:t + 1 + lookahead]
                 last = seen[-1:] if len(seen) else world.trajectories[0, t:t + 1]
                 future = np.concatenate([seen, np.repeat(last, horizon - len(seen), axis=0)])
-            fields = _fields(future[None], world.links, cfg.grid_size)
-            plan = _single_agent_plans(fields, free, world.agent_pos[:, 0], cfg.threshold)[0]
-            action = int(plan.actions[0, 0]) if len(plan.actions) else STAY
+            action = first_move(future, free, world.agent_pos[0, 0], world.links,
+                                cfg.threshold)
             world.step(np.array([[action]]))
         wins += bool(world.success[0])
     return wins / len(seeds)

@@ -71,12 +71,13 @@ _INT16_MAX = int(np.iinfo(np.int16).max)
 _INT_MAX = {np.dtype(t): int(np.iinfo(t).max) for t in (np.int16, np.int32, np.int64)}
 
 
-def _limit(radius: float, d2: np.ndarray) -> float | int:
-    """``radius²`` as the bound for ``d2 <= bound``; an int for integer ``d2`` (same result,
-    and comparing int16 with an int skips a float conversion of the whole array)."""
+def _limit(radius: float, dtype: np.dtype) -> float | int:
+    """``radius²`` as the bound for ``d2 <= bound`` with ``d2`` of ``dtype``; an int for
+    integer ``d2`` (same result, and comparing int16 with an int skips a float conversion
+    of the whole array)."""
     bound = radius * radius
-    if d2.dtype.kind in "iu":
-        return min(math.floor(bound), _INT_MAX.get(d2.dtype, _INT16_MAX))
+    if np.dtype(dtype).kind in "iu":
+        return min(math.floor(bound), _INT_MAX.get(np.dtype(dtype), _INT16_MAX))
     return bound
 
 
@@ -91,7 +92,7 @@ class DiskLinks:
             raise ValueError(f"comm_range must be a positive number, got {self.comm_range!r}")
 
     def linked(self, d2: np.ndarray) -> np.ndarray:
-        return d2 <= _limit(self.comm_range, d2)
+        return d2 <= _limit(self.comm_range, d2.dtype)
 
     @property
     def max_range(self) -> float:
@@ -131,7 +132,7 @@ class LogDistanceLinks:
         return 10.0 ** (budget / (10.0 * self.exponent)) / self.cell_size_m
 
     def linked(self, d2: np.ndarray) -> np.ndarray:
-        return d2 <= _limit(self.max_range, d2)
+        return d2 <= _limit(self.max_range, d2.dtype)
 
 
 def _links(comm_range: float | LinkModel) -> LinkModel:
@@ -256,10 +257,8 @@ def component_labels(positions: np.ndarray, links: LinkModel,
     through ``adjacency``.
     """
     radius = _disk_radius(links)
-    if numba is None or _cc_undirected is None or radius is None:
-        return components(adjacency(positions, links, active, span))
     b, n, _ = positions.shape
-    if b * n * n >= 2**31:
+    if numba is None or _cc_undirected is None or radius is None or b * n * n >= 2**31:
         return components(adjacency(positions, links, active, span))
     if positions.dtype.kind == "f":
         x = positions[..., 0].astype(np.float64)
@@ -270,7 +269,7 @@ def component_labels(positions: np.ndarray, links: LinkModel,
             span = int(positions.max(initial=0)) - int(positions.min(initial=0))
         dtype = np.int32 if 2 * span * span < 2**31 else np.int64
         x, y = positions[..., 0].astype(dtype), positions[..., 1].astype(dtype)
-        bound = _limit(radius, np.empty(0, dtype))
+        bound = _limit(radius, dtype)
     act = np.ones((b, n), np.int32) if active is None else active.astype(np.int32)
     indices = np.empty(b * n * n, np.int32)
     indptr = np.empty(b * n + 1, np.int32)

@@ -91,7 +91,7 @@ class UanetParallelEnv(ParallelEnv, EzPickle):
                 episode_seed = int(self._seed_stream.integers(2**31 - 1))
             episode = generate_episode(self.config, episode_seed, self.mobility)
         self.episode = episode
-        self.world = World(self.config, [episode])
+        self.world = World(self.config, [episode], max_speed=self.mobility.max_speed)
         self.agents = list(self.possible_agents)
         observations = self._observations(self.agents)
         infos = self._infos(self.agents, {a: "running" for a in self.agents})

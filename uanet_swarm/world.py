@@ -41,11 +41,15 @@ class World:
         steps_above: int ``(B,)`` steps ending with FNC >= threshold.
     """
 
-    def __init__(self, config: EnvConfig, episodes: Sequence[Episode]):
+    def __init__(self, config: EnvConfig, episodes: Sequence[Episode],
+                 max_speed: int | None = None):
+        """``max_speed``: the episodes' mobility's (look-ahead forecasts need it); None
+        resolves ``config.mobility`` the first time it is asked for."""
         if not episodes:
             raise ValueError("a World needs at least one episode")
         self.config = config
         self.episodes = list(episodes)
+        self._max_speed = max_speed
         b, k, t_max = len(episodes), config.n_agents, config.max_steps
         self.batch_size = b
         self._world_index = np.arange(b)[:, None]
@@ -71,9 +75,8 @@ class World:
         from uanet_swarm.mobility import resolve_mobility
 
         source = mobility if mobility is not None else resolve_mobility(config.mobility)
-        world = cls(config, [generate_episode(config, int(s), source) for s in seeds])
-        world._max_speed = int(getattr(source, "max_speed", 1))
-        return world
+        return cls(config, [generate_episode(config, int(s), source) for s in seeds],
+                   max_speed=int(getattr(source, "max_speed", 1)))
 
     # --- state views -------------------------------------------------------------------
     @property
@@ -138,16 +141,15 @@ class World:
         blocked = self._blocked[self._world_index[:, :, None], target[..., 0], target[..., 1]]
         return (~blocked).view(np.int8)
 
-    def relay_field(self, agent: int, ahead: int = 0) -> np.ndarray:
-        """FNC field ``(B, G, G)`` for ``agent``: FNC if it stood at each cell now, or
-        (``ahead`` = h > 0) ``h`` steps from now with the replayed nodes where
-        ``config.lookahead_source`` puts them (the other agents stay where they are)."""
+    def relay_field(self, agent: int, replayed: np.ndarray | None = None) -> np.ndarray:
+        """FNC field ``(B, G, G)`` for ``agent``: FNC if it stood at each cell now, or with
+        the replayed nodes at ``replayed`` ``(B, m, 2)`` instead (``replayed_ahead``; the
+        other agents stay where they are)."""
         others = np.ones(self.n_nodes, bool)
         others[agent] = False
-        pos = self.node_positions()
-        if ahead:
-            pos = pos.copy()
-            pos[:, self.config.n_agents:] = self.replayed_ahead(ahead)
+        pos = self.node_positions()  # a fresh array
+        if replayed is not None:
+            pos[:, self.config.n_agents:] = replayed
         return fnc_field(pos[:, others], self.links, self.config.grid_size,
                          active=self.active[:, others])
 
@@ -178,7 +180,7 @@ class World:
     @property
     def max_speed(self) -> int:
         """Most cells a replayed node moves per step (its mobility's ``max_speed``)."""
-        if getattr(self, "_max_speed", None) is None:
+        if self._max_speed is None:
             from uanet_swarm.mobility import resolve_mobility
 
             self._max_speed = int(getattr(resolve_mobility(self.config.mobility),
