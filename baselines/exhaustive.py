@@ -453,6 +453,8 @@ def brute_force_plan(config: EnvConfig, episode: Episode, max_sequences: int = 6
     Same order as :meth:`Plan.key`. Sequences that lose every agent are discarded. For
     checking :func:`optimal_plan` on small episodes only.
     """
+    from baselines.nsga2 import rollout  # the batched rollout NSGA-II evaluates with
+
     k, horizon = config.n_agents, config.max_steps
     n_var = k * horizon
     total = N_ACTIONS ** n_var
@@ -465,21 +467,11 @@ def brute_force_plan(config: EnvConfig, episode: Episode, max_sequences: int = 6
         if batch.size == 0:
             break
         seqs = batch.reshape(-1, horizon, k)
-        sim = World(config, [episode] * len(seqs))
-        peak = np.full(len(seqs), -np.inf)
-        final = np.zeros(len(seqs))
-        first = np.zeros(len(seqs), np.int64)
-        for h in range(horizon):
-            running = ~sim.done
-            sim.step(seqs[:, h])
-            counted = running & sim.alive.any(axis=1)
-            peak = np.where(counted, np.maximum(peak, sim.fnc), peak)
-            final = np.where(counted, sim.fnc, final)
-            first = np.where((first == 0) & sim.success, h + 1, first)
-        keep = sim.alive.any(axis=1)
-        for i in np.flatnonzero(keep):
-            plan = Plan(seqs[i, :first[i] or horizon], int(first[i]) or None,
-                        float(peak[i]), float(final[i]))
+        done = rollout(config, episode, seqs)
+        for i in np.flatnonzero(done.crashes < k):  # an agent is left
+            first = int(done.steps[i]) if done.steps[i] <= horizon else None
+            plan = Plan(seqs[i, :first or horizon], first, float(done.peak[i]),
+                        float(done.final[i]))
             if best is None or plan.key() < best.key():
                 best = plan
     if best is None:

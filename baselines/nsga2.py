@@ -55,6 +55,7 @@ class Rollouts:
     """What each of P action sequences achieves (arrays ``(P,)``)."""
 
     peak: np.ndarray  # best (discounted) FNC after any step with an agent alive
+    final: np.ndarray  # FNC after the last such step (0 if none)
     steps: np.ndarray  # steps to reach the threshold; H + 1 if never
     crashes: np.ndarray  # agents lost
 
@@ -64,17 +65,18 @@ def rollout(config: EnvConfig, episode: Episode, actions: np.ndarray,
     """Play ``actions`` int ``(P, H, k)`` in P copies of ``episode``, all at once."""
     pop, horizon, k = actions.shape
     world = World(config, [episode] * pop)
-    peak = np.zeros(pop)
+    peak, final = np.zeros(pop), np.zeros(pop)
     steps = np.full(pop, horizon + 1)
     for h in range(horizon):
         running = ~world.done
         world.step(actions[:, h])
         counted = running & world.alive.any(axis=1)
         peak = np.where(counted, np.maximum(peak, discount ** h * world.fnc), peak)
+        final = np.where(counted, world.fnc, final)
         steps = np.where((steps > horizon) & world.success, h + 1, steps)
         if world.done.all():
             break
-    return Rollouts(peak, steps, (~world.alive).sum(axis=1))
+    return Rollouts(peak, final, steps, (~world.alive).sum(axis=1))
 
 
 class ConnectivityProblem(Problem):
