@@ -396,6 +396,16 @@ def optimal_plans(world: World) -> list[Plan]:
     return plans
 
 
+def success_maps(world: World) -> np.ndarray:
+    """bool ``(B, H, G, G)``: where one agent arriving after step ``world.t + h + 1`` would
+    reach the threshold, the replayed nodes where the replay puts them (privileged)."""
+    cfg = world.config
+    future = world.trajectories[:, world.t + 1:]
+    return np.concatenate([  # a world at a time (see _CHUNK)
+        _fields(future[w:w + _CHUNK], cfg.link_model, cfg.grid_size) >= cfg.threshold - FNC_EPS
+        for w in range(0, world.batch_size, _CHUNK)])
+
+
 def optimal_action_values(world: World, gamma: float) -> np.ndarray:
     """The EM's search as backward induction: ``Q*_h(c, a)`` float32 ``(B, H, 9, G, G)``.
 
@@ -419,10 +429,7 @@ def optimal_action_values(world: World, gamma: float) -> np.ndarray:
         raise ValueError(f"optimal_action_values needs n_agents=1, got {cfg.n_agents}")
     b, g, t0 = world.batch_size, cfg.grid_size, world.t
     horizon = cfg.max_steps - t0
-    future = world.trajectories[:, t0 + 1:]
-    success = np.concatenate([  # (B, H, G, G), a world at a time (see _CHUNK)
-        _fields(future[w:w + _CHUNK], cfg.link_model, g) >= cfg.threshold - FNC_EPS
-        for w in range(0, b, _CHUNK)])
+    success = success_maps(world)
     free = ~world.obstacles
     q = np.empty((b, horizon, N_ACTIONS, g, g), np.float32)
     value = np.zeros((b, g, g))

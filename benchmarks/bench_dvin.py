@@ -1,9 +1,11 @@
 """DVIN decision time per agent-step (batched) and success rate on held-out episodes.
 
-    python benchmarks/bench_dvin.py [--weights W] [--episodes 500] [--threads 2]
+    python benchmarks/bench_dvin.py [--weights W | --time-expanded L] [--episodes 500]
+                                    [--threads 2]
 
-Decision time is the run-time Algorithm 1 (model input, K = 40 value iterations, reading
-``poss``, the masked softmax of Eq. 8) for a batch of agent observations; building the
+Decision time is the run-time Algorithm 1 (model input, K value iterations (40 in the
+paper's module; with the time-expanded module one per step left, here a whole episode's),
+reading ``poss``, the masked softmax of Eq. 8) for a batch of agent observations; building the
 observation (the env's job, including the FNC field when the model reads it) is timed
 separately. Success is over test-split seeds ``0..episodes-1``, the episodes
 ``uanet-swarm compare`` uses.
@@ -14,9 +16,10 @@ from __future__ import annotations
 import argparse
 import time
 
+import numpy as np
 import torch
 
-from policies.dvin import DVINPolicy, observe_for
+from policies.dvin import DVINPolicy, TimeExpandedDVINPolicy, observe_for
 from policies.train import evaluate
 from uanet_swarm.config import EnvConfig
 from uanet_swarm.world import World
@@ -27,11 +30,12 @@ def decision_ms(policy: DVINPolicy, world: World, batch: int, repeats: int) -> f
     fnc = world.fnc[:batch]
     mask = world.action_mask()[:batch, 0]
     threshold = world.config.threshold
-    policy.decide(obs, fnc, threshold, mask)  # warm-up
+    left = np.full(len(obs), world.config.max_steps - world.t)  # a whole episode ahead
+    policy.decide(obs, fnc, threshold, mask, left)  # warm-up
     best = float("inf")
     for _ in range(repeats):
         start = time.perf_counter()
-        policy.decide(obs, fnc, threshold, mask)
+        policy.decide(obs, fnc, threshold, mask, left)
         best = min(best, time.perf_counter() - start)
     return 1e3 * best / len(obs)
 
@@ -39,13 +43,19 @@ def decision_ms(policy: DVINPolicy, world: World, batch: int, repeats: int) -> f
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--weights", default=None, help="DVIN weights (default: shipped)")
+    parser.add_argument("--time-expanded", type=int, metavar="L", default=None,
+                        help="the time-expanded prior (dvin-te) with L look-ahead steps "
+                             "instead of weights")
     parser.add_argument("--episodes", type=int, default=500)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
-    policy = DVINPolicy(args.weights, threads=None)
+    if args.time_expanded is not None:
+        policy = TimeExpandedDVINPolicy(args.time_expanded, threads=None)
+    else:
+        policy = DVINPolicy(args.weights, threads=None)
     config = EnvConfig(split="test")
     print(f"DVIN {policy.config}")
     print(f"scenario: grid {config.grid_size}, {config.n_nodes} nodes, mobility "

@@ -21,6 +21,17 @@ Look-ahead fields (``lookahead``: the FNC field with the replayed nodes h steps 
 forecast from their past, or the replay's truth for a privileged diagnostic) are fed the
 same way, two channels each.
 
+With ``time_expanded=True`` (not in the paper) the VI module plans over time instead::
+
+    per future step j = 1..K: relu(conv(obs) + conv(field_j) + (j / K) w) -> conv 1x1
+                                                        = R_j and continuation C_j
+    V_{K+1} = 0; for j = K..1: Q_j = conv3x3([R_j, C_j * V_{j+1}]), V_j = max_a Q_j
+    Q_1's 9 channels at the agent's cell                 = action values
+
+``field_j`` is the look-ahead field of the largest step <= j (else the present field), and
+steps beyond the episode's end count 0. The static module plans as if the map stood still;
+this one can say *when* a cell is good (docs/dvin.md, "time-expanded module").
+
 Checkpoints are safetensors files (no code runs on load); the header's metadata carries
 the model config as JSON. :func:`load_checkpoint` checks format, config and every tensor
 name and shape before anything is built or changed.
@@ -84,6 +95,15 @@ class DVINConfig:
     input (not in the paper). Convolutions are translation invariant; with coordinates
     the reward map can learn where on a fixed map (the Paris replay's airports and
     corridors) relays tend to be needed."""
+    time_expanded: bool = False
+    """Not in the paper: a time-expanded VI module (needs ``fnc_field``). One reward map
+    ``R_j`` and one continuation map ``C_j`` per future step ``j = 1..K``, each from the
+    FNC field of that step (the look-ahead channel of the largest step <= j, else the
+    present field), and backups ``Q_j = conv([R_j, C_j * V_{j+1}])``, ``V_j = max_a Q_j``
+    from ``V_{K+1} = 0``, cut at the steps left in the episode. The actions are valued by
+    ``Q_1`` at the agent's cell. The paper's static module plans as if the map stood
+    still; this one can say *when* a cell is good. With the relay prior and the true
+    future it is the exhaustive method's backward induction (docs/dvin.md)."""
     out_of_map_value: float = -1.0
     """Reward (in the VI module) and value (in ``poss``) of a cell outside the map: the
     crash reward an off-map move earns; the value beyond it is 0 (the episode ends)."""
@@ -95,6 +115,10 @@ class DVINConfig:
     with zero reward weight. Training then starts from a relay-seeking planner."""
     prior_discount: float = 0.7
     """Discount of the ``"relay"`` initial VI kernels."""
+    prior_fnc_weight: float = 0.05
+    """Time-expanded ``"relay"`` prior: reward ``w (fnc_field - 1)`` added on cells that do
+    not reach the threshold, so that among plans that reach no relay the one through
+    higher FNC wins (0: the env's rewards exactly, i.e. the exhaustive method's Q*)."""
     temperature: float = 1.0
     """tau of the run-time softmax (Eq. 8); the most probable action does not depend on it."""
     respect_action_mask: bool = True
@@ -117,7 +141,7 @@ class DVINConfig:
             fail("hidden_kernel", "must be a positive odd int")
         if self.history < 0:
             fail("history", "must be >= 0")
-        for name in ("fnc_field", "coords"):
+        for name in ("fnc_field", "coords", "time_expanded"):
             if not isinstance(getattr(self, name), bool):
                 fail(name, "must be a bool")
         if isinstance(self.lookahead, list):  # from a checkpoint's JSON
@@ -128,12 +152,17 @@ class DVINConfig:
             raise ValueError(f"invalid DVINConfig: {err}") from None
         if self.lookahead_source != "forecast" and not self.lookahead:
             fail("lookahead_source", "needs lookahead steps")
+        if self.time_expanded and not self.fnc_field:
+            fail("time_expanded", "the per-step reward maps read FNC fields: set fnc_field=True")
         if self.init not in INITS:
             fail("init", f"must be one of {INITS}")
         if self.init == "relay" and not self.fnc_field:
             fail("init", "the relay prior reads the FNC field: set fnc_field=True")
-        if self.init == "relay" and self.hidden_channels < 2:
-            fail("hidden_channels", "the relay prior needs at least 2 hidden channels")
+        if self.init == "relay" and self.hidden_channels < 2 + self.time_expanded:
+            fail("hidden_channels", "the relay prior needs at least "
+                 f"{2 + self.time_expanded} hidden channels")
+        if not 0.0 <= self.prior_fnc_weight <= 1.0:
+            fail("prior_fnc_weight", "must be in [0, 1]")
         if not self.temperature > 0:
             fail("temperature", "must be > 0")
 
@@ -151,6 +180,18 @@ class DVINConfig:
     def field_channels(self) -> int:
         """FNC-field channels of the observation (now and look-ahead), each read as two."""
         return int(self.fnc_field) + len(self.lookahead)
+
+    @property
+    def base_channels(self) -> int:
+        """Model-input channels before the field channels (obstacles .. history)."""
+        return 4 + self.history
+
+    def field_of_step(self, j: int) -> int:
+        """Time-expanded module: which field channel (0 = the present field, i + 1 =
+        ``lookahead[i]``) gives the reward map of future step ``j >= 1``: the one of the
+        largest step <= j."""
+        steps = (0,) + self.lookahead
+        return max((s, i) for i, s in enumerate(steps) if s <= j)[1]
 
     def env_settings(self) -> dict[str, Any]:
         """The :class:`EnvConfig` fields that must match for the observation to fit."""
@@ -170,14 +211,25 @@ class DVIN(nn.Module):
         super().__init__()
         self.config = config
         pad = config.hidden_kernel // 2
-        self.hidden = nn.Conv2d(config.in_channels, config.hidden_channels,
-                                config.hidden_kernel, padding=pad)
-        self.reward = nn.Conv2d(config.hidden_channels, 1, 1)
+        hidden, kernel = config.hidden_channels, config.hidden_kernel
+        if config.time_expanded:
+            # hidden_j = relu(conv(base) + conv(field_j) + (j / K) * ahead): the part that
+            # is the same for every step is computed once (see step_maps)
+            base = config.in_channels - 2 * config.field_channels
+            self.hidden = nn.Conv2d(base, hidden, kernel, padding=pad)
+            self.hidden_field = nn.Conv2d(2, hidden, kernel, padding=pad, bias=False)
+            self.hidden_ahead = nn.Parameter(torch.zeros(hidden))
+            self.reward = nn.Conv2d(hidden, 2, 1)  # R_j and the continuation C_j
+            self._fields = [config.field_of_step(j) for j in
+                            range(1, config.vi_iterations + 1)]
+        else:
+            self.hidden = nn.Conv2d(config.in_channels, hidden, kernel, padding=pad)
+            self.reward = nn.Conv2d(hidden, 1, 1)
         # Q = conv over the stack [R, V]: input channel 0 sees R, channel 1 sees V (Eq. 1);
         # no bias, so a backup is a weighted sum of neighbour rewards and values.
         self.vi = nn.Conv2d(2, N_ACTIONS, 3, padding=1, bias=False)
         if config.init == "relay":
-            self._relay_prior()
+            (self._time_relay_prior if config.time_expanded else self._relay_prior)()
 
     @torch.no_grad()
     def _relay_prior(self) -> None:
@@ -192,6 +244,28 @@ class DVIN(nn.Module):
         self.reward.weight.zero_()
         self.reward.weight[0, :2, 0, 0] = 1.0
         self.reward.bias.fill_(-1.05)  # R = relay + gap - 0.05 (the step reward)
+        self.vi.weight.copy_(move_kernels(self.config.prior_discount))
+
+    @torch.no_grad()
+    def _time_relay_prior(self) -> None:
+        """``init="relay"`` of the time-expanded module: the env's rewards written as maps,
+        ``R_j`` = success reward where a relay reaches the threshold at step j, crash
+        reward on obstacles, step reward minus ``prior_fnc_weight`` times the FNC short of
+        the threshold elsewhere; ``C_j`` = 0 where the episode ends (success or crash),
+        1 elsewhere; the VI kernels are the grid's moves."""
+        centre, w = self.config.hidden_kernel // 2, self.config.prior_fnc_weight
+        self.hidden.weight[:3].zero_()
+        self.hidden_field.weight[:3].zero_()
+        self.hidden.bias[:3].zero_()
+        self.hidden_field.weight[0, 0, centre, centre] = 1.0  # h0: relay_j ...
+        self.hidden.weight[0, 0, centre, centre] = -1.0  # ... on a free cell
+        self.hidden.weight[1, 0, centre, centre] = 1.0  # h1: obstacle
+        self.hidden_field.weight[2, 1, centre, centre] = -1.0  # h2: threshold - field_j ...
+        self.hidden.weight[2, 0, centre, centre] = -2.0  # ... on a free cell
+        self.reward.weight.zero_()
+        self.reward.weight[0, :3, 0, 0] = torch.tensor([1.05, -0.95, -w])
+        self.reward.weight[1, :2, 0, 0] = -1.0  # C = 1 - h0 - h1
+        self.reward.bias.copy_(torch.tensor([-0.05, 1.0]))
         self.vi.weight.copy_(move_kernels(self.config.prior_discount))
 
     def reward_map(self, x: torch.Tensor) -> torch.Tensor:
@@ -221,10 +295,53 @@ class DVIN(nn.Module):
             value = torch.amax(q, dim=1, keepdim=True)  # Eq. 2
         return value
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """``(N, C, G, G)`` -> value map V ``(N, G, G)`` (inference: in cache-sized chunks)."""
+    def step_maps(self, x: torch.Tensor, horizon: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Time-expanded module: ``R_j`` and ``C_j`` ``(N, horizon, G, G)``, j = 1..horizon."""
+        cfg = self.config
+        n, g, first, fields = x.shape[0], x.shape[-1], cfg.base_channels, cfg.field_channels
+        base = torch.cat([x[:, :first], x[:, first + 2 * fields:]], dim=1)
+        per_field = self.hidden_field(x[:, first:first + 2 * fields].reshape(
+            n * fields, 2, g, g)).view(n, fields, -1, g, g)
+        ahead = torch.arange(1, horizon + 1, dtype=x.dtype, device=x.device)
+        ahead = (ahead / cfg.vi_iterations)[:, None, None, None] * self.hidden_ahead[:, None, None]
+        hidden = F.relu(self.hidden(base)[:, None] + per_field[:, self._fields[:horizon]]
+                        + ahead[None])  # (N, horizon, hidden, G, G)
+        out = self.reward(hidden.flatten(0, 1)).view(n, horizon, 2, g, g)
+        return out[:, :, 0], out[:, :, 1].clamp(0.0, 1.0)
+
+    def time_value_iteration(self, x: torch.Tensor,
+                             steps_left: torch.Tensor | None = None) -> torch.Tensor:
+        """The time-expanded VI module: ``Q_1`` ``(N, 9, G, G)``, the value of each action
+        at each cell now, from backups over future steps ``j = K..1``:
+        ``Q_j = conv([R_j, C_j * V_{j+1}])`` (Eq. 1 with the step's maps),
+        ``V_j = max_a Q_j`` (Eq. 2), ``V_{K+1} = 0``, and ``Q_j = 0`` beyond the episode's
+        end (``j > steps_left``). Off the map R is ``out_of_map_value`` and V is 0."""
+        cfg = self.config
+        horizon = cfg.vi_iterations
+        if steps_left is not None:
+            steps_left = torch.as_tensor(steps_left, device=x.device)
+            horizon = max(1, min(horizon, int(steps_left.max())))
+        rewards, conts = self.step_maps(x, horizon)
+        w_reward, w_value = self.vi.weight[:, :1], self.vi.weight[:, 1:]
+        outside = cfg.out_of_map_value
+        value = torch.zeros_like(rewards[:, :1])
+        for j in range(horizon, 0, -1):
+            q = F.conv2d(F.pad(rewards[:, j - 1:j], (1, 1, 1, 1), value=outside), w_reward) \
+                + F.conv2d(conts[:, j - 1:j] * value, w_value, padding=1)
+            if steps_left is not None and j > 1:
+                q = q * (steps_left >= j).to(q.dtype)[:, None, None, None]
+            value = torch.amax(q, dim=1, keepdim=True)
+        return q
+
+    def forward(self, x: torch.Tensor, steps_left: torch.Tensor | None = None) -> torch.Tensor:
+        """``(N, C, G, G)`` -> value map V ``(N, G, G)`` (inference: in cache-sized chunks).
+
+        ``steps_left`` ``(N,)``: steps left in each episode (time-expanded module only;
+        None plans ``K`` steps ahead)."""
         if x.shape[0] > _VI_CHUNK and not torch.is_grad_enabled():
-            return torch.cat([self(part) for part in x.split(_VI_CHUNK)])
+            return torch.cat([self(*part) for part in _chunks(x, steps_left)])
+        if self.config.time_expanded:
+            return self.time_value_iteration(x, steps_left).amax(dim=1)
         return self.value_iteration(self.reward_map(x))[:, 0]
 
     def action_values(self, value: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
@@ -239,9 +356,25 @@ class DVIN(nn.Module):
         n = torch.arange(value.shape[0], device=value.device)[:, None]
         return padded[n, target[..., 0], target[..., 1]]
 
-    def q_values(self, x: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
-        """The pseudo action values Q(s, .) ``(N, 9)`` of the paper (Section 3.2.2)."""
-        return self.action_values(self(x), cells)
+    def q_values(self, x: torch.Tensor, cells: torch.Tensor,
+                 steps_left: torch.Tensor | None = None) -> torch.Tensor:
+        """The pseudo action values Q(s, .) ``(N, 9)`` of the paper (Section 3.2.2); with
+        the time-expanded module, ``Q_1``'s nine channels at the agent's cell."""
+        if not self.config.time_expanded:
+            return self.action_values(self(x), cells)
+        if x.shape[0] > _VI_CHUNK and not torch.is_grad_enabled():
+            return torch.cat([self.q_values(*part) for part in _chunks(x, cells, steps_left)])
+        q = self.time_value_iteration(x, steps_left)
+        n = torch.arange(x.shape[0], device=x.device)
+        cells = cells.long()
+        return q[n, :, cells[:, 0], cells[:, 1]]
+
+
+def _chunks(*tensors: torch.Tensor | None) -> list[tuple]:
+    """Split tensors (None passes through) along dim 0 into ``_VI_CHUNK``-sized parts."""
+    n = next(t for t in tensors if t is not None).shape[0]
+    return [tuple(None if t is None else t[i:i + _VI_CHUNK] for t in tensors)
+            for i in range(0, n, _VI_CHUNK)]
 
 
 def _shifts(x: torch.Tensor, outside: float = 0.0) -> torch.Tensor:
@@ -543,22 +676,27 @@ class DVINPolicy(Policy):
 
     @torch.no_grad()
     def decide(self, obs: np.ndarray, fnc: np.ndarray, threshold: float,
-               mask: np.ndarray | None = None) -> np.ndarray:
-        """Run-time Algorithm 1 for ``N`` agents: obs ``(N, C, G, G)``, fnc ``(N,)``."""
+               mask: np.ndarray | None = None,
+               steps_left: np.ndarray | None = None) -> np.ndarray:
+        """Run-time Algorithm 1 for ``N`` agents: obs ``(N, C, G, G)``, fnc ``(N,)``;
+        ``steps_left`` ``(N,)`` cuts the time-expanded module's plan at the episode's end."""
         start = time.perf_counter()
         if len(obs) == 0:
             return np.zeros(0, np.int64)
         x = model_input(obs, self.config, threshold)
-        q = self.model.q_values(x, agent_cells(obs))
+        left = None if steps_left is None else torch.as_tensor(np.asarray(steps_left))
+        q = self.model.q_values(x, agent_cells(obs), left)
         reached = reaches_threshold(np.asarray(fnc), threshold)
         actions = select_actions(q, reached, self.config, mask=mask)
         self.last_decision_s = time.perf_counter() - start
         return actions
 
     @torch.no_grad()
-    def value_maps(self, obs: np.ndarray, threshold: float) -> np.ndarray:
+    def value_maps(self, obs: np.ndarray, threshold: float,
+                   steps_left: np.ndarray | None = None) -> np.ndarray:
         """The state value maps V ``(N, G, G)`` (Fig. 3) of observations ``(N, C, G, G)``."""
-        return self.model(model_input(obs, self.config, threshold)).numpy()
+        left = None if steps_left is None else torch.as_tensor(np.asarray(steps_left))
+        return self.model(model_input(obs, self.config, threshold), left).numpy()
 
     def act_world(self, world: Any) -> np.ndarray:
         """Actions ``(B, k)`` for every agent of every world (one forward pass)."""
@@ -566,8 +704,9 @@ class DVINPolicy(Policy):
         b, k = obs.shape[:2]
         fnc = np.repeat(world.fnc, k)
         mask = world.action_mask().reshape(b * k, N_ACTIONS)
+        left = np.full(b * k, world.config.max_steps - world.t)
         return self.decide(obs.reshape(b * k, *obs.shape[2:]), fnc, world.config.threshold,
-                           mask).reshape(b, k)
+                           mask, left).reshape(b, k)
 
     def act(self, observations: Observations, infos: Infos) -> Actions:
         agents = list(observations)
@@ -585,7 +724,9 @@ class DVINPolicy(Policy):
         mask = np.stack([observations[a]["action_mask"] for a in agents])
         fnc = np.array([infos[a]["fnc"] for a in agents])
         threshold = self._threshold()
-        actions = self.decide(obs, fnc, threshold, mask)
+        world = getattr(self.env, "world", None)
+        left = None if world is None else np.full(len(agents), world.config.max_steps - world.t)
+        actions = self.decide(obs, fnc, threshold, mask, left)
         return {a: int(x) for a, x in zip(agents, actions)}
 
     def _threshold(self) -> float:
@@ -600,3 +741,27 @@ class DVINPolicy(Policy):
                              f"settings or call reset(env) first")
         index = {name: i for i, name in enumerate(self.env.possible_agents)}
         return observe_for(world, self.config)[0, [index[a] for a in agents]]
+
+
+def time_expanded_prior(lookahead: int = 4, source: str = "forecast",
+                        horizon: int = 20, fnc_weight: float = 0.05) -> DVIN:
+    """The time-expanded DVIN with its hand-set relay prior (``init="relay"``, no
+    training; docs/dvin.md): reward maps from the present FNC field and look-ahead fields
+    ``1..lookahead`` steps ahead (forecast from the past, or ``source="replay"``: the true
+    future, privileged), ``horizon`` steps planned, discount 0.99. Three hidden channels,
+    all of them the prior's, so the model is the same on every machine."""
+    return DVIN(DVINConfig(vi_iterations=horizon, hidden_channels=3, fnc_field=True,
+                           time_expanded=True, lookahead=tuple(range(1, lookahead + 1)),
+                           lookahead_source=source if lookahead else "forecast",
+                           init="relay", prior_discount=0.99, prior_fnc_weight=fnc_weight))
+
+
+class TimeExpandedDVINPolicy(DVINPolicy):
+    """``dvin-te`` in the registry: :func:`time_expanded_prior` as a planner."""
+
+    name = "dvin-te"
+
+    def __init__(self, lookahead: int = 4, source: str = "forecast", horizon: int = 20,
+                 fnc_weight: float = 0.05, threads: int | None = 1):
+        super().__init__(model=time_expanded_prior(lookahead, source, horizon, fnc_weight),
+                         threads=threads)

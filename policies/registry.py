@@ -22,6 +22,7 @@ _BUILTINS: dict[str, str] = {
     "nsga2": "baselines.nsga2:NSGA2Policy",
     "nsga2-rh": "baselines.nsga2:RecedingNSGA2Policy",
     "dvin": "policies.dvin:DVINPolicy",
+    "dvin-te": "policies.dvin:TimeExpandedDVINPolicy",
 }
 
 

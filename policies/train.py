@@ -52,7 +52,7 @@ CSV_FIELDS = ("epoch", "episodes", "updates", "loss", "mean_reward", "success_ra
 #: Held-out episodes for the per-epoch evaluation: test-split seeds from here on, so the
 #: benchmark's test seeds 0..9999 are never used to pick a checkpoint.
 EVAL_SEED_OFFSET = 100_000
-TARGETS = ("returns", "oracle")
+TARGETS = ("returns", "oracle", "rewards")
 
 
 @dataclass(frozen=True)
@@ -80,7 +80,11 @@ class TrainConfig:
     exhaustive method's exact ``Q*(s, a)`` for all 9 actions
     (``baselines.exhaustive.optimal_action_values``), computed from the replay's future
     for training only. The policy still sees only its observation, so it learns
-    ``E[Q* | observation]``: a dense, low-variance target in place of one sampled return."""
+    ``E[Q* | observation]``: a dense, low-variance target in place of one sampled return.
+    ``"rewards"`` (not in the paper; time-expanded module, one agent): no value targets;
+    the step maps ``R_j``, ``C_j`` are regressed on the env's true reward and
+    continuation maps of every future step (from the replay's future, training only), so
+    ``R_j`` learns ``E[reward of arriving at a cell at step j | observation]``."""
     fnc_shaping: float = 0.0
     """Potential-based shaping (not in the paper; 0 = off): each step's reward gets
     ``c (gamma FNC_{t+1} - FNC_t)`` in the returns, which leaves the optimal policy as it is."""
@@ -123,9 +127,13 @@ class TrainConfig:
             fail("lr", "must be > 0")
         if self.targets not in TARGETS:
             fail("targets", f"must be one of {TARGETS}")
-        if self.targets == "oracle" and self.n_agents != 1:
-            fail("targets", "oracle targets need n_agents=1")
-        if self.targets == "oracle" and self.fnc_shaping:
+        if self.targets != "returns" and self.n_agents != 1:
+            fail("targets", f"{self.targets} targets need n_agents=1")
+        if self.targets == "rewards" and not (self.dvin.time_expanded
+                                              and self.dvin.init == "relay"):
+            fail("targets", "reward-map targets train the step maps only: they need the "
+                 "time-expanded module with init='relay' (VI kernels = the grid's moves)")
+        if self.targets != "returns" and self.fnc_shaping:
             fail("fnc_shaping", "shaping changes the returns; oracle targets use the env's "
                  "own rewards (set fnc_shaping=0)")
         if not self.fnc_shaping >= 0:
@@ -162,7 +170,10 @@ class Rollout:
     ``inputs`` ``(N, C, G, G)``, ``cells`` ``(N, 2)``, ``actions`` ``(N,)`` and
     ``returns`` ``(N,)`` (Eq. 12) for the N steps taken by live agents;
     ``episode_rewards`` ``(B * k,)`` summed rewards; ``success`` ``(B,)``;
-    ``targets`` ``(N, 9)``: the oracle's ``Q*(s_t, .)`` when asked for, else None.
+    ``targets`` ``(N, 9)``: the oracle's ``Q*(s_t, .)`` when asked for, else None;
+    ``steps_left`` ``(N,)``: steps left in the episode at each step (the time-expanded
+    module's horizon); ``reward_maps``, when asked for: the true reward and continuation
+    maps ``(N, H, G, G)`` of steps ``t+1..t+H`` and their valid mask ``(N, H)``.
     """
 
     inputs: torch.Tensor
@@ -172,17 +183,20 @@ class Rollout:
     episode_rewards: np.ndarray
     success: np.ndarray
     targets: torch.Tensor | None = None
+    steps_left: torch.Tensor | None = None
+    reward_maps: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
 
 
 @torch.no_grad()
 def rollout(model: DVIN, world: World, epsilon: float, gamma: float,
             rng: np.random.Generator, fnc_shaping: float = 0.0,
-            oracle: bool = False) -> Rollout:
+            oracle: bool = False, reward_maps: bool = False) -> Rollout:
     """Play every world of ``world`` to its end with Algorithm 1's training branch.
 
     ``returns`` use the env's rewards, plus ``fnc_shaping * (gamma FNC' - FNC)`` per step
     if given; ``episode_rewards`` are the env's rewards only. ``oracle``: also record
     the exhaustive method's ``Q*(s_t, .)`` of every step taken (one agent).
+    ``reward_maps``: also record the env's true reward maps of the steps ahead (one agent).
     """
     cfg = world.config
     b, k = world.batch_size, cfg.n_agents
@@ -191,6 +205,12 @@ def rollout(model: DVIN, world: World, epsilon: float, gamma: float,
         from baselines.exhaustive import optimal_action_values
 
         table, t0 = optimal_action_values(world, gamma), world.t  # (B, H, 9, G, G)
+    relays = None
+    if reward_maps:
+        from baselines.exhaustive import success_maps
+
+        relays, t0 = success_maps(world), world.t  # (B, H, G, G)
+    sample_world, sample_step = [], []
     targets: list[np.ndarray] = []
     steps: list[tuple[np.ndarray, torch.Tensor, torch.Tensor, np.ndarray]] = []
     rewards = np.zeros((cfg.max_steps, b, k))
@@ -205,7 +225,8 @@ def rollout(model: DVIN, world: World, epsilon: float, gamma: float,
             w, _ = np.nonzero(acting)
             r, c = cells[:, 0].numpy(), cells[:, 1].numpy()
             targets.append(table[w, world.t - t0, :, r, c])
-        q = model.q_values(x, cells)
+        left = torch.full((len(cells),), cfg.max_steps - world.t)
+        q = model.q_values(x, cells, left)
         reached = reaches_threshold(np.repeat(world.fnc[:, None], k, axis=1)[acting],
                                     cfg.threshold)
         chosen = select_actions(q, reached, model.config, epsilon=epsilon, rng=rng)
@@ -215,7 +236,10 @@ def rollout(model: DVIN, world: World, epsilon: float, gamma: float,
         step_rewards, _, _ = world.step(actions)
         rewards[t] = step_rewards
         shaped[t] = step_rewards + acting * fnc_shaping * (gamma * world.fnc - fnc_before)[:, None]
-        steps.append((acting, x, cells, chosen))
+        steps.append((acting, x, cells, chosen, left))
+        if relays is not None:
+            sample_world.append(np.nonzero(acting)[0])
+            sample_step.append(np.full(int(acting.sum()), world.t - 1 - t0))
         t += 1
     returns = episodic_returns(shaped[:t], gamma)  # (T, B, k), Eq. 12
     return Rollout(
@@ -227,7 +251,27 @@ def rollout(model: DVIN, world: World, epsilon: float, gamma: float,
         episode_rewards=rewards[:t].sum(axis=0).reshape(-1),
         success=world.success.copy(),
         targets=None if table is None else torch.as_tensor(np.concatenate(targets)),
+        steps_left=torch.cat([s[4] for s in steps]),
+        reward_maps=None if relays is None else _reward_maps(
+            cfg, relays, world.obstacles, np.concatenate(sample_world),
+            np.concatenate(sample_step)),
     )
+
+
+def _reward_maps(cfg: EnvConfig, relays: np.ndarray, obstacles: np.ndarray,
+                 worlds: np.ndarray, steps: np.ndarray) -> tuple[torch.Tensor, ...]:
+    """The env's reward and continuation of arriving at each cell after each step ahead
+    (success ends, a crash ends, else the step reward) for samples at ``(worlds, steps)``."""
+    b, horizon, g, _ = relays.shape
+    ahead = steps[:, None] + np.arange(horizon)[None]  # (N, H) index into relays
+    valid = ahead < horizon
+    relay = relays[worlds[:, None], np.minimum(ahead, horizon - 1)]  # (N, H, G, G)
+    blocked = obstacles[worlds][:, None]
+    reward = np.where(blocked, cfg.reward_crash,
+                      np.where(relay, cfg.reward_success, cfg.reward_step))
+    cont = ~blocked & ~relay
+    return (torch.as_tensor(reward, dtype=torch.float32),
+            torch.as_tensor(cont, dtype=torch.float32), torch.as_tensor(valid))
 
 
 # --- 2. returns ------------------------------------------------------------------------
@@ -257,7 +301,13 @@ def q_learning_loss(model: DVIN, batch: Rollout, n_episodes: int, chunk: int = 6
     total = 0.0
     for i in range(0, len(batch.actions), chunk):
         sl = slice(i, i + chunk)
-        q = model.q_values(batch.inputs[sl], batch.cells[sl])
+        if batch.reward_maps is not None:
+            loss = _reward_map_loss(model, batch, sl) / n_episodes
+            loss.backward()
+            total += loss.item()
+            continue
+        left = None if batch.steps_left is None else batch.steps_left[sl]
+        q = model.q_values(batch.inputs[sl], batch.cells[sl], left)
         if batch.targets is not None:
             loss = ((batch.targets[sl] - q) ** 2).sum() / n_episodes
         else:
@@ -266,6 +316,16 @@ def q_learning_loss(model: DVIN, batch: Rollout, n_episodes: int, chunk: int = 6
         loss.backward()
         total += loss.item()
     return total
+
+
+def _reward_map_loss(model: DVIN, batch: Rollout, sl: slice) -> torch.Tensor:
+    """``sum_j mean_cells (R_j - R*_j)^2 + (C_j - C*_j)^2`` over the steps ahead of each
+    sample (``targets="rewards"``)."""
+    reward, cont, valid = (t[sl] for t in batch.reward_maps)
+    horizon = min(model.config.vi_iterations, reward.shape[1])
+    pred_r, pred_c = model.step_maps(batch.inputs[sl], horizon)
+    err = (pred_r - reward[:, :horizon]) ** 2 + (pred_c - cont[:, :horizon]) ** 2
+    return (err.mean(dim=(2, 3)) * valid[:, :horizon]).sum()
 
 
 # --- evaluation ------------------------------------------------------------------------
@@ -396,7 +456,8 @@ def train(config: TrainConfig, out_dir: str | Path, *, resume: bool = False,
             world = World.from_seeds(env_train, _episode_seeds(config, epoch, batch, n, rng))
             model.eval()
             data = rollout(model, world, config.epsilon, config.gamma, rng,
-                           config.fnc_shaping, oracle=config.targets == "oracle")  # 1.
+                           config.fnc_shaping, oracle=config.targets == "oracle",
+                           reward_maps=config.targets == "rewards")  # 1.
             model.train()
             optimizer.zero_grad()
             loss = q_learning_loss(model, data, n_episodes=n * config.n_agents)  # 2.-3.

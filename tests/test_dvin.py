@@ -277,3 +277,115 @@ def test_lookahead_channels_are_read_and_replay_makes_the_policy_privileged(tmp_
     want = observe_for(env.world, policy.config)[0, 0]
     np.testing.assert_array_equal(seen[-1][0], want)
     assert not np.array_equal(want, observations["uav_0"]["observation"])
+
+
+# --- the time-expanded VI module (not in the paper; docs/dvin.md) ----------------------
+def time_expanded_oracle_model(env, horizon: int) -> DVIN:
+    """The relay prior with the env's own rewards and the true future: the EM's Q*."""
+    return DVIN(DVINConfig(vi_iterations=horizon, hidden_channels=4, fnc_field=True,
+                           time_expanded=True, lookahead=tuple(range(1, horizon + 1)),
+                           lookahead_source="replay", init="relay", prior_discount=0.99,
+                           prior_fnc_weight=0.0))
+
+
+def test_time_expanded_module_with_the_true_future_is_the_exhaustive_backward_induction():
+    """Hand-set weights (rewards of the env, the grid's moves, discount 0.99) and the
+    replay's future as look-ahead channels: Q_1 at every cell equals the exhaustive
+    method's Q*_0 (``optimal_action_values``, tested against enumeration), at every step
+    of the episode, so ``steps_left`` cuts the plan at the episode's end."""
+    from baselines.exhaustive import optimal_action_values
+    from uanet_swarm import EnvConfig, World
+
+    env = EnvConfig(split="test", **{**TINY_ENV, "max_steps": 6}, fnc_field_channel=True,
+                    lookahead=tuple(range(1, 7)), lookahead_source="replay")
+    model = time_expanded_oracle_model(env, 6).eval()
+    world = World.from_seeds(env, range(24))
+    rng = np.random.default_rng(0)
+    while not world.done.all():
+        want = optimal_action_values(world, 0.99)[:, 0]  # (B, 9, G, G)
+        x = model_input(observe_for(world, model.config)[:, 0], model.config, env.threshold)
+        with torch.no_grad():
+            got = model.time_value_iteration(x, torch.full((24,), env.max_steps - world.t))
+        live = ~world.done
+        np.testing.assert_allclose(got.numpy()[live], want[live], atol=1e-5)
+        world.step(rng.integers(0, 9, (24, 1)))
+    assert world.success.any()  # the episodes are not all trivial
+
+
+def test_time_expanded_module_field_per_step_gradients_and_validation():
+    config = DVINConfig(vi_iterations=6, hidden_channels=8, history=1, fnc_field=True,
+                        time_expanded=True, lookahead=(4, 2), coords=True)
+    # step j reads the field of the largest step <= j: present (0), t+2 (ch 2), t+4 (ch 1)
+    assert [config.field_of_step(j) for j in range(1, 7)] == [0, 2, 2, 1, 1, 1]
+    torch.manual_seed(0)
+    model = DVIN(config)
+    x = torch.rand(4, config.in_channels, 10, 10)
+    q = model.q_values(x, torch.tensor([[0, 0], [5, 5], [9, 2], [3, 9]]),
+                       torch.tensor([6, 3, 1, 5]))
+    (q ** 2).sum().backward()
+    for name, p in model.named_parameters():
+        assert p.grad is not None and p.grad.abs().sum() > 0, name
+    with torch.no_grad():  # one step left: only the next step's map counts
+        one = model.q_values(x, torch.tensor([[5, 5]] * 4), torch.ones(4, dtype=torch.long))
+        solo = DVIN(DVINConfig(**{**config.__dict__, "vi_iterations": 1}))
+        solo.load_state_dict(model.state_dict())
+        torch.testing.assert_close(one, solo.q_values(x, torch.tensor([[5, 5]] * 4)))
+    with pytest.raises(ValueError, match="time_expanded"):
+        DVINConfig(time_expanded=True)  # no FNC field to build reward maps from
+    with pytest.raises(ValueError, match="hidden_channels"):
+        DVINConfig(time_expanded=True, fnc_field=True, init="relay", hidden_channels=2)
+
+
+def test_time_expanded_policy_trains_saves_and_acts_in_the_env(tmp_path):
+    import uanet_swarm
+
+    config = tiny_config(dvin=DVINConfig(vi_iterations=8, hidden_channels=6, fnc_field=True,
+                                         time_expanded=True, lookahead=(1, 2),
+                                         init="relay", prior_discount=0.99),
+                         episodes_per_epoch=32, lr=1e-3)
+    model = train(config, tmp_path, progress=False)
+    loaded, _ = load_checkpoint(tmp_path / "checkpoint.safetensors")
+    for key, value in model.state_dict().items():
+        torch.testing.assert_close(loaded.state_dict()[key], value)
+    policy = DVINPolicy(model=loaded)
+    env = uanet_swarm.parallel_env(**TINY_ENV)
+    observations, infos = env.reset(seed=3)
+    policy.reset(env)
+    while env.agents:
+        actions = policy.act(observations, infos)
+        for agent, action in actions.items():
+            assert observations[agent]["action_mask"][action] == 1
+        observations, _, _, _, infos = env.step(actions)
+
+
+def test_reward_map_targets_are_the_env_rewards_the_true_future_prior_computes():
+    """``targets="rewards"`` regresses R_j, C_j on the env's reward maps of the steps
+    ahead. The relay prior fed the replay's true future computes exactly those maps, so
+    its loss is 0, and a forecast-fed prior's is not."""
+    from policies.train import q_learning_loss, rollout
+    from uanet_swarm import EnvConfig, World
+
+    env = EnvConfig(split="test", **{**TINY_ENV, "max_steps": 6}, fnc_field_channel=True,
+                    lookahead=tuple(range(1, 7)), lookahead_source="replay")
+    losses = {}
+    for source in ("replay", "forecast"):
+        model = time_expanded_oracle_model(env, 6)
+        model.config = DVINConfig(**{**model.config.__dict__, "lookahead_source": source})
+        world = World.from_seeds(env.replace(lookahead_source=source), range(16))
+        data = rollout(model, world, 0.2, 0.99, np.random.default_rng(0), reward_maps=True)
+        assert data.reward_maps[0].shape == (len(data.actions), 6, 10, 10)
+        losses[source] = q_learning_loss(model, data, n_episodes=16)
+    assert losses["replay"] < 1e-9 < losses["forecast"]
+    with pytest.raises(ValueError, match="time-expanded"):
+        tiny_config(targets="rewards")
+
+
+def test_dvin_te_is_in_the_registry_and_the_true_future_makes_it_privileged():
+    from policies.dvin import TimeExpandedDVINPolicy
+    from policies.registry import make_policy
+
+    policy = make_policy("dvin-te")
+    assert policy.name == "dvin-te" and not policy.privileged
+    assert policy.config.time_expanded and policy.config.lookahead == (1, 2, 3, 4)
+    assert TimeExpandedDVINPolicy(2, source="replay").privileged
+    assert TimeExpandedDVINPolicy(0).config.lookahead == ()  # the present field only

@@ -51,7 +51,8 @@ def _plot_value_map(args: argparse.Namespace) -> int:
     while True:
         if world.t == args.step or (snapshot is None and world.done.all()):
             obs = observe_for(world, policy.config)[0, :1]
-            snapshot = (policy.value_maps(obs, world.config.threshold)[0],
+            left = [world.config.max_steps - world.t]
+            snapshot = (policy.value_maps(obs, world.config.threshold, left)[0],
                         world.trajectories[0, world.t].copy())
         if world.done.all():
             break

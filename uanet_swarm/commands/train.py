@@ -27,9 +27,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--gamma", type=float, default=0.99)
     p.add_argument("--epsilon", type=float, default=0.2)
     p.add_argument("--max-grad-norm", type=float, default=10.0)
-    p.add_argument("--targets", choices=("returns", "oracle"), default="returns",
-                   help="regress Q on the episodic returns (paper) or on the exhaustive "
-                        "method's Q* of all 9 actions (one agent; docs/dvin.md)")
+    p.add_argument("--targets", choices=("returns", "oracle", "rewards"), default="returns",
+                   help="regress Q on the episodic returns (paper), on the exhaustive "
+                        "method's Q* of all 9 actions, or (--time-expanded) regress the "
+                        "per-step reward maps on the true ones (one agent; docs/dvin.md)")
     p.add_argument("--fnc-shaping", type=float, default=0.0,
                    help="potential-based reward shaping c (gamma FNC' - FNC) (not in the "
                         "paper; 0: off)")
@@ -46,22 +47,42 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="past node-position channels in the input (paper: 0)")
     p.add_argument("--fnc-field", action=argparse.BooleanOptionalAction, default=False,
                    help="feed the FNC field (relay cells) to the model (paper: no)")
-    p.add_argument("--lookahead", type=int, nargs="+", default=[], metavar="H",
-                   help="look-ahead FNC-field channels H steps ahead (not in the paper; "
-                        "docs/dvin.md)")
+    p.add_argument("--lookahead", type=_steps, nargs="+", default=[], metavar="H",
+                   help="look-ahead FNC-field channels H steps ahead; A-B for every step "
+                        "from A to B (not in the paper; docs/dvin.md)")
     p.add_argument("--lookahead-source", choices=("forecast", "replay"), default="forecast",
                    help="forecast from the past, or the replay's true future (privileged: "
                         "a diagnostic)")
     p.add_argument("--coords", action=argparse.BooleanOptionalAction, default=False,
                    help="append cell-coordinate channels to the model input (not in the "
                         "paper; docs/dvin.md)")
+    p.add_argument("--time-expanded", action=argparse.BooleanOptionalAction, default=False,
+                   help="time-expanded VI module: one reward map per future step from the "
+                        "look-ahead fields (not in the paper; needs --fnc-field)")
     p.add_argument("--init", choices=("random", "relay"), default="random",
                    help="initial weights: random, or the relay-seeking prior (needs "
                         "--fnc-field); see docs/dvin.md")
+    p.add_argument("--prior-discount", type=float, default=0.7,
+                   help="discount of the relay prior's VI kernels")
+    p.add_argument("--prior-fnc-weight", type=float, default=0.05,
+                   help="time-expanded relay prior: reward per unit of FNC on cells that "
+                        "do not reach the threshold (breaks ties towards higher FNC)")
     p.add_argument("--export", metavar="WEIGHTS",
                    help="after training, write OUT/best.safetensors to WEIGHTS (+ .json)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
+
+
+def _steps(text: str) -> list[int]:
+    """``"4"`` -> [4]; ``"1-12"`` -> [1, ..., 12]."""
+    try:
+        first, _, last = text.partition("-")
+        lo, hi = int(first), int(last or first)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a step or a range A-B: {text!r}") from None
+    if hi < lo:
+        raise argparse.ArgumentTypeError(f"empty range {text!r}")
+    return list(range(lo, hi + 1))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -71,8 +92,11 @@ def run(args: argparse.Namespace) -> int:
     config = TrainConfig(
         dvin=DVINConfig(vi_iterations=args.vi_iterations, hidden_channels=args.hidden_channels,
                         history=args.history, fnc_field=args.fnc_field, init=args.init,
-                        coords=args.coords, lookahead=tuple(args.lookahead),
-                        lookahead_source=args.lookahead_source),
+                        coords=args.coords,
+                        lookahead=tuple(h for steps in args.lookahead for h in steps),
+                        lookahead_source=args.lookahead_source,
+                        time_expanded=args.time_expanded, prior_discount=args.prior_discount,
+                        prior_fnc_weight=args.prior_fnc_weight),
         epochs=args.epochs, episodes_per_epoch=args.episodes_per_epoch,
         batch_worlds=args.batch_worlds, gamma=args.gamma, epsilon=args.epsilon, lr=args.lr,
         max_grad_norm=args.max_grad_norm, fnc_shaping=args.fnc_shaping, seed=args.seed,
