@@ -306,7 +306,9 @@ class DVIN(nn.Module):
         ahead = (ahead / cfg.vi_iterations)[:, None, None, None] * self.hidden_ahead[:, None, None]
         hidden = F.relu(self.hidden(base)[:, None] + per_field[:, self._fields[:horizon]]
                         + ahead[None])  # (N, horizon, hidden, G, G)
-        out = self.reward(hidden.flatten(0, 1)).view(n, horizon, 2, g, g)
+        # the 1x1 convolution as an einsum (mkldnn is about 7x slower on so few channels)
+        out = torch.einsum("njcxy,oc->njoxy", hidden, self.reward.weight[:, :, 0, 0])
+        out = out + self.reward.bias[None, None, :, None, None]
         return out[:, :, 0], out[:, :, 1].clamp(0.0, 1.0)
 
     def time_value_iteration(self, x: torch.Tensor,
@@ -322,15 +324,19 @@ class DVIN(nn.Module):
             steps_left = torch.as_tensor(steps_left, device=x.device)
             horizon = max(1, min(horizon, int(steps_left.max())))
         rewards, conts = self.step_maps(x, horizon)
+        n, g = x.shape[0], x.shape[-1]
         w_reward, w_value = self.vi.weight[:, :1], self.vi.weight[:, 1:]
-        outside = cfg.out_of_map_value
+        # the R half of every step's backup in one convolution
+        q_reward = F.conv2d(F.pad(rewards.reshape(n * horizon, 1, g, g), (1, 1, 1, 1),
+                                  value=cfg.out_of_map_value), w_reward)
+        q_reward = q_reward.view(n, horizon, N_ACTIONS, g, g)
         value = torch.zeros_like(rewards[:, :1])
         for j in range(horizon, 0, -1):
-            q = F.conv2d(F.pad(rewards[:, j - 1:j], (1, 1, 1, 1), value=outside), w_reward) \
-                + F.conv2d(conts[:, j - 1:j] * value, w_value, padding=1)
-            if steps_left is not None and j > 1:
+            q = q_reward[:, j - 1] + F.conv2d(conts[:, j - 1:j] * value, w_value, padding=1)
+            if steps_left is not None and j > 1 and bool((steps_left < j).any()):
                 q = q * (steps_left >= j).to(q.dtype)[:, None, None, None]
-            value = torch.amax(q, dim=1, keepdim=True)
+            if j > 1:
+                value = torch.amax(q, dim=1, keepdim=True)
         return q
 
     def forward(self, x: torch.Tensor, steps_left: torch.Tensor | None = None) -> torch.Tensor:
