@@ -1,6 +1,7 @@
 """How much foresight does the oracle's success need? (docs/dvin.md, "foresight")
 
     python benchmarks/foresight.py [--episodes 200] [--lookahead 0 1 2 4 8 20]
+                                   [--current-flights]
 
 A receding-horizon version of the exhaustive search that knows the true future for only
 the next ``L`` steps: each step it plans on the replay's real positions for steps
@@ -8,7 +9,10 @@ the next ``L`` steps: each step it plans on the replay's real positions for step
 the first move and re-plans. ``L = 0`` sees only the present (like ``fnc-bfs``); ``L`` at
 the episode length is the exhaustive method itself. Prints success rate per ``L`` on the
 same held-out test episodes, beside the present-only ``fnc-predict`` (a constant-velocity
-forecast instead of the truth).
+forecast instead of the truth). ``--current-flights`` adds the ceiling of any forecast of
+the nodes from what they are doing now: the true future of every slot's current flight to
+the episode's end, but a slot handed over to a new flight is held where its old flight
+was (which flight comes next, and where, is not in the present).
 """
 
 from __future__ import annotations
@@ -23,8 +27,19 @@ from uanet_swarm import EnvConfig, World
 from uanet_swarm.mobility.forecast import forecast
 
 
-def success_rate(cfg: EnvConfig, seeds: range, lookahead: int | None) -> float:
-    """``lookahead=None``: the constant-velocity forecast of ``fnc-predict`` (window 4)."""
+def current_flights(world: World, t: int) -> np.ndarray:
+    """``(H, m, 2)``: the true cells of every slot's flight after step ``t``, each slot held
+    at its last cell before its next handover (world 0)."""
+    seen = world.trajectories[0, t:].copy()  # row 0: now
+    handed = np.cumsum(world.episodes[0].mobility.handover[t + 1:], axis=0) > 0
+    for h in range(1, len(seen)):
+        seen[h] = np.where(handed[h - 1][:, None], seen[h - 1], seen[h])
+    return seen[1:]
+
+
+def success_rate(cfg: EnvConfig, seeds: range, lookahead: int | str | None) -> float:
+    """``lookahead=None``: the constant-velocity forecast of ``fnc-predict`` (window 4);
+    ``"flights"``: :func:`current_flights`."""
     wins = 0
     for seed in seeds:
         world = World.from_seeds(cfg, [seed])
@@ -35,6 +50,8 @@ def success_rate(cfg: EnvConfig, seeds: range, lookahead: int | None) -> float:
             if lookahead is None:
                 future = forecast(world.trajectories[0, :t + 1], min(horizon, 12),
                                   cfg.grid_size, world.max_speed)
+            elif lookahead == "flights":
+                future = current_flights(world, t)
             else:
                 seen = world.trajectories[0, t + 1:t + 1 + lookahead]
                 last = seen[-1:] if len(seen) else world.trajectories[0, t:t + 1]
@@ -51,14 +68,19 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=200)
     parser.add_argument("--seed", type=int, default=0, help="first test-split seed")
     parser.add_argument("--lookahead", type=int, nargs="+", default=[0, 1, 2, 4, 8, 20])
+    parser.add_argument("--current-flights", action="store_true",
+                        help="add the row: true future of the current flights, no handovers")
     args = parser.parse_args()
     cfg = EnvConfig(split="test")
     seeds = range(args.seed, args.seed + args.episodes)
     print(f"{args.episodes} test episodes (seeds {seeds.start}..{seeds.stop - 1})")
-    for lookahead in [None, *args.lookahead]:
+    rows = [None, *args.lookahead] + (["flights"] if args.current_flights else [])
+    for lookahead in rows:
         start = time.perf_counter()
         rate = success_rate(cfg, seeds, lookahead)
-        name = "cv forecast (fnc-predict)" if lookahead is None else f"true future, L={lookahead}"
+        name = {None: "cv forecast (fnc-predict)",
+                "flights": "current flights, no handover"}.get(lookahead,
+                                                              f"true future, L={lookahead}")
         print(f"{name:28s} success {100 * rate:5.1f} %   ({time.perf_counter() - start:.0f} s)")
 
 
