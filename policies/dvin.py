@@ -102,8 +102,10 @@ class DVINConfig:
     present field), and backups ``Q_j = conv([R_j, C_j * V_{j+1}])``, ``V_j = max_a Q_j``
     from ``V_{K+1} = 0``, cut at the steps left in the episode. The actions are valued by
     ``Q_1`` at the agent's cell. The paper's static module plans as if the map stood
-    still; this one can say *when* a cell is good. With the relay prior and the true
-    future it is the exhaustive method's backward induction (docs/dvin.md)."""
+    still; this one can say *when* a cell is good. With the relay prior
+    (``prior_fnc_weight=0``, ``prior_discount=0.99``) and the true future it is the
+    exhaustive method's backward induction for the default rewards, success ending the
+    episode (not ``continuous``; docs/dvin.md)."""
     out_of_map_value: float = -1.0
     """Reward (in the VI module) and value (in ``poss``) of a cell outside the map: the
     crash reward an off-map move earns; the value beyond it is 0 (the episode ends)."""
@@ -115,10 +117,13 @@ class DVINConfig:
     with zero reward weight. Training then starts from a relay-seeking planner."""
     prior_discount: float = 0.7
     """Discount of the ``"relay"`` initial VI kernels."""
-    prior_fnc_weight: float = 0.05
-    """Time-expanded ``"relay"`` prior: reward ``w (fnc_field - 1)`` added on cells that do
-    not reach the threshold, so that among plans that reach no relay the one through
-    higher FNC wins (0: the env's rewards exactly, i.e. the exhaustive method's Q*)."""
+    prior_fnc_weight: float = 0.004
+    """Time-expanded ``"relay"`` prior: reward ``w (fnc_field - threshold)`` added on free
+    cells that do not reach the threshold, so that among plans that reach no relay the one
+    through higher FNC wins (0: the env's rewards exactly, i.e. the exhaustive method's
+    Q*). Keep ``w`` below about 0.005 for the default 20 steps: beyond, a plan through
+    cells far below the threshold sums to less than the crash reward, and crashing
+    becomes the backed-up optimum there (docs/dvin.md)."""
     temperature: float = 1.0
     """tau of the run-time softmax (Eq. 8); the most probable action does not depend on it."""
     respect_action_mask: bool = True
@@ -186,6 +191,12 @@ class DVINConfig:
         """Model-input channels before the field channels (obstacles .. history)."""
         return 4 + self.history
 
+    @property
+    def step_shared_channels(self) -> int:
+        """Time-expanded module: model-input channels every step's map reads (all but the
+        fields: obstacles .. history, coordinates)."""
+        return self.in_channels - 2 * self.field_channels
+
     def field_of_step(self, j: int) -> int:
         """Time-expanded module: which field channel (0 = the present field, i + 1 =
         ``lookahead[i]``) gives the reward map of future step ``j >= 1``: the one of the
@@ -215,8 +226,7 @@ class DVIN(nn.Module):
         if config.time_expanded:
             # hidden_j = relu(conv(base) + conv(field_j) + (j / K) * ahead): the part that
             # is the same for every step is computed once (see step_maps)
-            base = config.in_channels - 2 * config.field_channels
-            self.hidden = nn.Conv2d(base, hidden, kernel, padding=pad)
+            self.hidden = nn.Conv2d(config.step_shared_channels, hidden, kernel, padding=pad)
             self.hidden_field = nn.Conv2d(2, hidden, kernel, padding=pad, bias=False)
             self.hidden_ahead = nn.Parameter(torch.zeros(hidden))
             self.reward = nn.Conv2d(hidden, 2, 1)  # R_j and the continuation C_j
@@ -317,7 +327,8 @@ class DVIN(nn.Module):
         at each cell now, from backups over future steps ``j = K..1``:
         ``Q_j = conv([R_j, C_j * V_{j+1}])`` (Eq. 1 with the step's maps),
         ``V_j = max_a Q_j`` (Eq. 2), ``V_{K+1} = 0``, and ``Q_j = 0`` beyond the episode's
-        end (``j > steps_left``). Off the map R is ``out_of_map_value`` and V is 0."""
+        end (``j > steps_left``; ``Q_1`` is always computed, also for an ended episode
+        with 0 steps left). Off the map R is ``out_of_map_value`` and V is 0."""
         cfg = self.config
         horizon = cfg.vi_iterations
         if steps_left is not None:
@@ -730,10 +741,20 @@ class DVINPolicy(Policy):
         mask = np.stack([observations[a]["action_mask"] for a in agents])
         fnc = np.array([infos[a]["fnc"] for a in agents])
         threshold = self._threshold()
-        world = getattr(self.env, "world", None)
-        left = None if world is None else np.full(len(agents), world.config.max_steps - world.t)
-        actions = self.decide(obs, fnc, threshold, mask, left)
+        actions = self.decide(obs, fnc, threshold, mask, self._steps_left(agents, infos))
         return {a: int(x) for a, x in zip(agents, actions)}
+
+    def _steps_left(self, agents: list[str], infos: Infos) -> np.ndarray | None:
+        """Steps left in the env's episode (the time-expanded module's horizon): from
+        ``env.world``, else the infos' ``step`` and the env's ``max_steps``; None (plan
+        ``K`` steps) for an env that tells neither."""
+        world = getattr(self.env, "world", None)
+        if world is not None:
+            return np.full(len(agents), world.config.max_steps - world.t)
+        max_steps = getattr(getattr(self.env, "config", None), "max_steps", None)
+        if max_steps is None or not all("step" in infos[a] for a in agents):
+            return None
+        return np.array([max_steps - infos[a]["step"] for a in agents])
 
     def _threshold(self) -> float:
         config = getattr(self.env, "config", None)
@@ -750,7 +771,7 @@ class DVINPolicy(Policy):
 
 
 def time_expanded_prior(lookahead: int = 4, source: str = "forecast",
-                        horizon: int = 20, fnc_weight: float = 0.05) -> DVIN:
+                        horizon: int = 20, fnc_weight: float = 0.004) -> DVIN:
     """The time-expanded DVIN with its hand-set relay prior (``init="relay"``, no
     training; docs/dvin.md): reward maps from the present FNC field and look-ahead fields
     ``1..lookahead`` steps ahead (forecast from the past, or ``source="replay"``: the true
@@ -758,8 +779,8 @@ def time_expanded_prior(lookahead: int = 4, source: str = "forecast",
     all of them the prior's, so the model is the same on every machine."""
     return DVIN(DVINConfig(vi_iterations=horizon, hidden_channels=3, fnc_field=True,
                            time_expanded=True, lookahead=tuple(range(1, lookahead + 1)),
-                           lookahead_source=source if lookahead else "forecast",
-                           init="relay", prior_discount=0.99, prior_fnc_weight=fnc_weight))
+                           lookahead_source=source, init="relay", prior_discount=0.99,
+                           prior_fnc_weight=fnc_weight))
 
 
 class TimeExpandedDVINPolicy(DVINPolicy):
@@ -768,6 +789,6 @@ class TimeExpandedDVINPolicy(DVINPolicy):
     name = "dvin-te"
 
     def __init__(self, lookahead: int = 4, source: str = "forecast", horizon: int = 20,
-                 fnc_weight: float = 0.05, threads: int | None = 1):
+                 fnc_weight: float = 0.004, threads: int | None = 1):
         super().__init__(model=time_expanded_prior(lookahead, source, horizon, fnc_weight),
                          threads=threads)

@@ -134,8 +134,11 @@ class TrainConfig:
             fail("targets", "reward-map targets train the step maps only: they need the "
                  "time-expanded module with init='relay' (VI kernels = the grid's moves)")
         if self.targets != "returns" and self.fnc_shaping:
-            fail("fnc_shaping", "shaping changes the returns; oracle targets use the env's "
-                 "own rewards (set fnc_shaping=0)")
+            fail("fnc_shaping", f"shaping changes the returns; {self.targets} targets use "
+                 "the env's own rewards (set fnc_shaping=0)")
+        if self.targets == "rewards" and self.env.get("continuous", False):
+            fail("targets", "reward-map targets end the episode at success: not for "
+                 "continuous=True")
         if not self.fnc_shaping >= 0:
             fail("fnc_shaping", "must be >= 0")
         if not self.max_grad_norm > 0:

@@ -280,11 +280,11 @@ def test_lookahead_channels_are_read_and_replay_makes_the_policy_privileged(tmp_
 
 
 # --- the time-expanded VI module (not in the paper; docs/dvin.md) ----------------------
-def time_expanded_oracle_model(env, horizon: int) -> DVIN:
-    """The relay prior with the env's own rewards and the true future: the EM's Q*."""
+def time_expanded_oracle_model(horizon: int, source: str = "replay") -> DVIN:
+    """The relay prior with the env's own rewards; with the true future, the EM's Q*."""
     return DVIN(DVINConfig(vi_iterations=horizon, hidden_channels=4, fnc_field=True,
                            time_expanded=True, lookahead=tuple(range(1, horizon + 1)),
-                           lookahead_source="replay", init="relay", prior_discount=0.99,
+                           lookahead_source=source, init="relay", prior_discount=0.99,
                            prior_fnc_weight=0.0))
 
 
@@ -292,24 +292,60 @@ def test_time_expanded_module_with_the_true_future_is_the_exhaustive_backward_in
     """Hand-set weights (rewards of the env, the grid's moves, discount 0.99) and the
     replay's future as look-ahead channels: Q_1 at every cell equals the exhaustive
     method's Q*_0 (``optimal_action_values``, tested against enumeration), at every step
-    of the episode, so ``steps_left`` cuts the plan at the episode's end."""
+    of the episode, and in one batch mixing every step (each sample cut at its own
+    steps left, as in training)."""
     from baselines.exhaustive import optimal_action_values
     from uanet_swarm import EnvConfig, World
 
     env = EnvConfig(split="test", **{**TINY_ENV, "max_steps": 6}, fnc_field_channel=True,
                     lookahead=tuple(range(1, 7)), lookahead_source="replay")
-    model = time_expanded_oracle_model(env, 6).eval()
+    model = time_expanded_oracle_model(6).eval()
     world = World.from_seeds(env, range(24))
     rng = np.random.default_rng(0)
+    inputs, lefts, wants = [], [], []
     while not world.done.all():
+        live = ~world.done
         want = optimal_action_values(world, 0.99)[:, 0]  # (B, 9, G, G)
         x = model_input(observe_for(world, model.config)[:, 0], model.config, env.threshold)
+        left = torch.full((24,), env.max_steps - world.t)
         with torch.no_grad():
-            got = model.time_value_iteration(x, torch.full((24,), env.max_steps - world.t))
-        live = ~world.done
+            got = model.time_value_iteration(x, left)
         np.testing.assert_allclose(got.numpy()[live], want[live], atol=1e-5)
+        inputs.append(x[live]), lefts.append(left[live]), wants.append(want[live])
         world.step(rng.integers(0, 9, (24, 1)))
     assert world.success.any()  # the episodes are not all trivial
+    with torch.no_grad():
+        mixed = model.time_value_iteration(torch.cat(inputs), torch.cat(lefts))
+    assert len(set(torch.cat(lefts).tolist())) == env.max_steps
+    np.testing.assert_allclose(mixed.numpy(), np.concatenate(wants), atol=1e-5)
+
+
+def test_time_expanded_policy_is_told_the_steps_left_by_the_env_and_the_world():
+    import uanet_swarm
+    from uanet_swarm import World
+
+    policy = DVINPolicy(model=DVIN(DVINConfig(vi_iterations=8, hidden_channels=3,
+                                              fnc_field=True, time_expanded=True)))
+    seen = []
+    decide = policy.decide
+    policy.decide = lambda *args: seen.append(args[4]) or decide(*args)
+    env = uanet_swarm.parallel_env(**TINY_ENV)
+    observations, infos = env.reset(seed=2)
+    policy.reset(env)
+    steps = 0
+    while env.agents:
+        observations, _, _, _, infos = env.step(policy.act(observations, infos))
+        steps += 1
+    assert [int(s[0]) for s in seen] == list(range(TINY_ENV["max_steps"], 0, -1))[:steps]
+    env = uanet_swarm.parallel_env(**TINY_ENV, fnc_field_channel=True)
+    observations, infos = env.reset(seed=0)
+    policy.env = type("NoWorld", (), {"config": env.config})()  # infos' step instead
+    policy.act(observations, {a: {**info, "step": 3} for a, info in infos.items()})
+    assert seen[-1].tolist() == [TINY_ENV["max_steps"] - 3]
+    world = World.from_seeds(env.config.replace(fnc_field_channel=True), [0, 1])
+    world.step(np.zeros((2, 1), np.int64))
+    policy.act_world(world)
+    assert seen[-1].tolist() == [TINY_ENV["max_steps"] - 1] * 2
 
 
 def test_time_expanded_module_field_per_step_gradients_and_validation():
@@ -369,11 +405,15 @@ def test_reward_map_targets_are_the_env_rewards_the_true_future_prior_computes()
                     lookahead=tuple(range(1, 7)), lookahead_source="replay")
     losses = {}
     for source in ("replay", "forecast"):
-        model = time_expanded_oracle_model(env, 6)
-        model.config = DVINConfig(**{**model.config.__dict__, "lookahead_source": source})
+        model = time_expanded_oracle_model(6, source)
         world = World.from_seeds(env.replace(lookahead_source=source), range(16))
         data = rollout(model, world, 0.2, 0.99, np.random.default_rng(0), reward_maps=True)
         assert data.reward_maps[0].shape == (len(data.actions), 6, 10, 10)
+        # step j of a sample exists only while j <= the steps left at that sample
+        valid = data.reward_maps[2]
+        j = torch.arange(1, 7)[None]
+        assert torch.equal(valid, j <= data.steps_left[:, None])
+        assert set(data.steps_left.tolist()) > {6, 1}  # samples from many steps
         losses[source] = q_learning_loss(model, data, n_episodes=16)
     assert losses["replay"] < 1e-9 < losses["forecast"]
     with pytest.raises(ValueError, match="time-expanded"):

@@ -62,9 +62,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--init", choices=("random", "relay"), default="random",
                    help="initial weights: random, or the relay-seeking prior (needs "
                         "--fnc-field); see docs/dvin.md")
-    p.add_argument("--prior-discount", type=float, default=0.7,
-                   help="discount of the relay prior's VI kernels")
-    p.add_argument("--prior-fnc-weight", type=float, default=0.05,
+    p.add_argument("--prior-discount", type=float, default=None,
+                   help="discount of the relay prior's VI kernels (default 0.7; 0.99, the "
+                        "returns' gamma, with --time-expanded)")
+    p.add_argument("--prior-fnc-weight", type=float, default=0.004,
                    help="time-expanded relay prior: reward per unit of FNC on cells that "
                         "do not reach the threshold (breaks ties towards higher FNC)")
     p.add_argument("--export", metavar="WEIGHTS",
@@ -95,7 +96,9 @@ def run(args: argparse.Namespace) -> int:
                         coords=args.coords,
                         lookahead=tuple(h for steps in args.lookahead for h in steps),
                         lookahead_source=args.lookahead_source,
-                        time_expanded=args.time_expanded, prior_discount=args.prior_discount,
+                        time_expanded=args.time_expanded,
+                        prior_discount=args.prior_discount if args.prior_discount is not None
+                        else 0.99 if args.time_expanded else 0.7,
                         prior_fnc_weight=args.prior_fnc_weight),
         epochs=args.epochs, episodes_per_epoch=args.episodes_per_epoch,
         batch_worlds=args.batch_worlds, gamma=args.gamma, epsilon=args.epsilon, lr=args.lr,
