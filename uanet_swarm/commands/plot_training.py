@@ -20,6 +20,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                           "a heat map, with the nodes and the agent's path "
                                           "under the shipped (or given) DVIN.")
     p.add_argument("--weights", default=None, help="DVIN weights (default: shipped)")
+    p.add_argument("--time-expanded", action="store_true",
+                   help="the time-expanded dvin-te planner instead (V_1: the value of each "
+                        "cell one step ahead)")
     p.add_argument("--seed", type=int, default=0, help="episode seed")
     p.add_argument("--split", default="test", choices=("train", "test"))
     p.add_argument("--step", type=int, default=0, help="show V as seen at this step")
@@ -40,12 +43,14 @@ def _plot_curve(args: argparse.Namespace) -> int:
 
 
 def _plot_value_map(args: argparse.Namespace) -> int:
-    from policies.dvin import DVINPolicy, observe_for
+    from policies.dvin import DVINPolicy, TimeExpandedDVINPolicy, observe_for
     from policies.figures import plot_value_map
     from uanet_swarm.config import EnvConfig
     from uanet_swarm.world import World
 
-    policy = DVINPolicy(args.weights)
+    if args.time_expanded and args.weights:
+        raise ValueError("--time-expanded plays the dvin-te prior; it takes no --weights")
+    policy = TimeExpandedDVINPolicy() if args.time_expanded else DVINPolicy(args.weights)
     world = World.from_seeds(EnvConfig(split=args.split), [args.seed])
     snapshot = None
     while True:
