@@ -118,17 +118,22 @@ def tiny_config(**changes) -> TrainConfig:
     return TrainConfig(**values)
 
 
-@pytest.mark.parametrize("targets", ["returns", "oracle"])
-def test_short_training_on_tiny_episode_set_improves_success(tmp_path, targets):
-    """The paper's episodic returns, and Q regressed on the EM's Q* of all 9 actions."""
-    config = tiny_config(epochs=6, episodes_per_epoch=64, targets=targets)
+@pytest.mark.parametrize("targets,time_expanded,gain", [
+    ("returns", False, 0.15), ("oracle", False, 0.15), ("returns", True, 0.1)])
+def test_short_training_on_tiny_episode_set_improves_success(tmp_path, targets,
+                                                             time_expanded, gain):
+    """The paper's episodic returns, and Q regressed on the EM's Q* of all 9 actions;
+    the time-expanded module from random init too (measured: +12.5 points)."""
+    dvin = DVINConfig(vi_iterations=8 if time_expanded else 10, hidden_channels=16,
+                      fnc_field=True, time_expanded=time_expanded)
+    config = tiny_config(epochs=6, episodes_per_epoch=64, targets=targets, dvin=dvin)
     env = config.env_config("train")
     torch.manual_seed(config.seed)
     episodes = range(config.train_episodes)
     before = evaluate(DVINPolicy(model=DVIN(config.dvin)), env, episodes).success_rate
     model = train(config, tmp_path, progress=False)
     after = evaluate(DVINPolicy(model=model), env, episodes).success_rate
-    assert after >= before + 0.15, (before, after)
+    assert after >= before + gain, (before, after)
 
 
 def _weights(model: DVIN) -> dict[str, torch.Tensor]:
