@@ -52,7 +52,7 @@ CSV_FIELDS = ("epoch", "episodes", "updates", "loss", "mean_reward", "success_ra
 #: Held-out episodes for the per-epoch evaluation: test-split seeds from here on, so the
 #: benchmark's test seeds 0..9999 are never used to pick a checkpoint.
 EVAL_SEED_OFFSET = 100_000
-TARGETS = ("returns", "oracle", "rewards")
+TARGETS = ("returns", "oracle", "rewards", "imitation")
 
 
 @dataclass(frozen=True)
@@ -84,7 +84,13 @@ class TrainConfig:
     ``"rewards"`` (not in the paper; time-expanded module, one agent): no value targets;
     the step maps ``R_j``, ``C_j`` are regressed on the env's true reward and
     continuation maps of every future step (from the replay's future, training only), so
-    ``R_j`` learns ``E[reward of arriving at a cell at step j | observation]``."""
+    ``R_j`` learns ``E[reward of arriving at a cell at step j | observation]``.
+    ``"imitation"`` (not in the paper; one agent): cross-entropy between
+    ``softmax(Q(s, .) / imitation_tau)`` and the oracle's optimal actions at ``s`` (those
+    within 1e-6 of ``max_a Q*``, uniformly); steps where every action is optimal are
+    skipped. Only the ranking of the actions is trained, not the values."""
+    imitation_tau: float = 0.01
+    """Temperature of the ``"imitation"`` loss's softmax over the action values."""
     fnc_shaping: float = 0.0
     """Potential-based shaping (not in the paper; 0 = off): each step's reward gets
     ``c (gamma FNC_{t+1} - FNC_t)`` in the returns, which leaves the optimal policy as it is."""
@@ -127,6 +133,8 @@ class TrainConfig:
             fail("lr", "must be > 0")
         if self.targets not in TARGETS:
             fail("targets", f"must be one of {TARGETS}")
+        if not self.imitation_tau > 0:
+            fail("imitation_tau", "must be > 0")
         if self.targets != "returns" and self.n_agents != 1:
             fail("targets", f"{self.targets} targets need n_agents=1")
         if self.targets == "rewards" and not (self.dvin.time_expanded
@@ -293,13 +301,15 @@ def episodic_returns(rewards: np.ndarray, gamma: float) -> np.ndarray:
 
 
 # --- 3. loss ---------------------------------------------------------------------------
-def q_learning_loss(model: DVIN, batch: Rollout, n_episodes: int, chunk: int = 64) -> float:
+def q_learning_loss(model: DVIN, batch: Rollout, n_episodes: int, chunk: int = 64,
+                    imitation_tau: float | None = None) -> float:
     """Eqs. 10-11 averaged over episodes; backpropagates chunk by chunk, returns the loss.
 
     ``L = (1 / n_episodes) sum_episodes sum_t (R_t - Q(s_t, a_t; theta))^2`` with
     ``Q(s_t, a_t)`` the value map V at the cell action ``a_t`` leads to.
     With oracle targets (``batch.targets``) the squared error is summed over all 9 actions
-    of every step instead: ``sum_t sum_a (Q*(s_t, a) - Q(s_t, a))^2``.
+    of every step instead: ``sum_t sum_a (Q*(s_t, a) - Q(s_t, a))^2``; with
+    ``imitation_tau``, the cross-entropy of ``targets="imitation"`` instead.
     """
     total = 0.0
     for i in range(0, len(batch.actions), chunk):
@@ -311,7 +321,9 @@ def q_learning_loss(model: DVIN, batch: Rollout, n_episodes: int, chunk: int = 6
             continue
         left = None if batch.steps_left is None else batch.steps_left[sl]
         q = model.q_values(batch.inputs[sl], batch.cells[sl], left)
-        if batch.targets is not None:
+        if batch.targets is not None and imitation_tau is not None:
+            loss = _imitation_loss(q, batch.targets[sl], imitation_tau) / n_episodes
+        elif batch.targets is not None:
             loss = ((batch.targets[sl] - q) ** 2).sum() / n_episodes
         else:
             q_taken = q.gather(1, batch.actions[sl, None])[:, 0]  # Eq. 11
@@ -319,6 +331,16 @@ def q_learning_loss(model: DVIN, batch: Rollout, n_episodes: int, chunk: int = 6
         loss.backward()
         total += loss.item()
     return total
+
+
+def _imitation_loss(q: torch.Tensor, q_star: torch.Tensor, tau: float) -> torch.Tensor:
+    """``-sum_s sum_a p*(a | s) log softmax(Q(s, .) / tau)_a``, ``p*`` uniform over the
+    oracle's optimal actions, over the steps where some action is not optimal."""
+    best = q_star >= q_star.max(dim=1, keepdim=True).values - 1e-6
+    informative = ~best.all(dim=1)
+    target = best.float() / best.sum(dim=1, keepdim=True)
+    nll = -(target * torch.log_softmax(q / tau, dim=1)).sum(dim=1)
+    return nll[informative].sum()
 
 
 def _reward_map_loss(model: DVIN, batch: Rollout, sl: slice) -> torch.Tensor:
@@ -459,11 +481,14 @@ def train(config: TrainConfig, out_dir: str | Path, *, resume: bool = False,
             world = World.from_seeds(env_train, _episode_seeds(config, epoch, batch, n, rng))
             model.eval()
             data = rollout(model, world, config.epsilon, config.gamma, rng,
-                           config.fnc_shaping, oracle=config.targets == "oracle",
+                           config.fnc_shaping,
+                           oracle=config.targets in ("oracle", "imitation"),
                            reward_maps=config.targets == "rewards")  # 1.
             model.train()
             optimizer.zero_grad()
-            loss = q_learning_loss(model, data, n_episodes=n * config.n_agents)  # 2.-3.
+            loss = q_learning_loss(model, data, n_episodes=n * config.n_agents,  # 2.-3.
+                                   imitation_tau=config.imitation_tau
+                                   if config.targets == "imitation" else None)
             torch.nn.utils.clip_grad_norm_(model.parameters(), config.max_grad_norm)
             optimizer.step()  # 4.
             done += n

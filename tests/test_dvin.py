@@ -119,11 +119,13 @@ def tiny_config(**changes) -> TrainConfig:
 
 
 @pytest.mark.parametrize("targets,time_expanded,gain", [
-    ("returns", False, 0.15), ("oracle", False, 0.15), ("returns", True, 0.1)])
+    ("returns", False, 0.15), ("oracle", False, 0.15), ("imitation", False, 0.15),
+    ("returns", True, 0.1)])
 def test_short_training_on_tiny_episode_set_improves_success(tmp_path, targets,
                                                              time_expanded, gain):
-    """The paper's episodic returns, and Q regressed on the EM's Q* of all 9 actions;
-    the time-expanded module from random init too (measured: +12.5 points)."""
+    """The paper's episodic returns, Q regressed on the EM's Q* of all 9 actions, and
+    imitation of the EM's optimal actions; the time-expanded module from random init
+    too (measured: +12.5 points)."""
     dvin = DVINConfig(vi_iterations=8 if time_expanded else 10, hidden_channels=16,
                       fnc_field=True, time_expanded=time_expanded)
     config = tiny_config(epochs=6, episodes_per_epoch=64, targets=targets, dvin=dvin)
@@ -434,3 +436,18 @@ def test_dvin_te_is_in_the_registry_and_the_true_future_makes_it_privileged():
     assert policy.config.time_expanded and policy.config.lookahead == (1, 2, 3, 4)
     assert TimeExpandedDVINPolicy(2, source="replay").privileged
     assert TimeExpandedDVINPolicy(0).config.lookahead == ()  # the present field only
+
+
+def test_imitation_loss_is_cross_entropy_to_the_oracles_optimal_actions():
+    from policies.train import _imitation_loss
+
+    q = torch.tensor([[0.0, 1.0, 0.0], [2.0, 2.0, 2.0], [0.5, 0.0, 0.0]])
+    q_star = torch.tensor([[1.0, 1.0, 0.0],  # two optimal actions: half each
+                           [3.0, 3.0, 3.0],  # every action optimal: no information, skipped
+                           [0.0, -1.0, -1.0]])
+    tau = 0.5
+    logp = torch.log_softmax(q / tau, dim=1)
+    want = -(0.5 * logp[0, 0] + 0.5 * logp[0, 1]) - logp[2, 0]
+    torch.testing.assert_close(_imitation_loss(q, q_star, tau), want)
+    with pytest.raises(ValueError, match="imitation_tau=0"):
+        tiny_config(imitation_tau=0)

@@ -27,10 +27,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--gamma", type=float, default=0.99)
     p.add_argument("--epsilon", type=float, default=0.2)
     p.add_argument("--max-grad-norm", type=float, default=10.0)
-    p.add_argument("--targets", choices=("returns", "oracle", "rewards"), default="returns",
+    p.add_argument("--targets", choices=("returns", "oracle", "rewards", "imitation"),
+                   default="returns",
                    help="regress Q on the episodic returns (paper), on the exhaustive "
-                        "method's Q* of all 9 actions, or (--time-expanded) regress the "
-                        "per-step reward maps on the true ones (one agent; docs/dvin.md)")
+                        "method's Q* of all 9 actions, (--time-expanded) regress the "
+                        "per-step reward maps on the true ones, or imitate the exhaustive "
+                        "method's optimal actions (one agent; docs/dvin.md)")
+    p.add_argument("--imitation-tau", type=float, default=0.01,
+                   help="softmax temperature of --targets imitation")
     p.add_argument("--fnc-shaping", type=float, default=0.0,
                    help="potential-based reward shaping c (gamma FNC' - FNC) (not in the "
                         "paper; 0: off)")
@@ -103,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
         epochs=args.epochs, episodes_per_epoch=args.episodes_per_epoch,
         batch_worlds=args.batch_worlds, gamma=args.gamma, epsilon=args.epsilon, lr=args.lr,
         max_grad_norm=args.max_grad_norm, fnc_shaping=args.fnc_shaping, seed=args.seed,
-        targets=args.targets,
+        targets=args.targets, imitation_tau=args.imitation_tau,
         train_episodes=args.train_episodes,
         eval_episodes=args.eval_episodes, n_agents=args.n_agents, threads=args.threads,
     )
