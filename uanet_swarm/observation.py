@@ -70,10 +70,10 @@ def observe(world: World) -> np.ndarray:
         for a in range(k):
             obs[:, a, first] = world.relay_field(a).reshape(b, g * g)
         first += 1
-    for i, h in enumerate(cfg.lookahead):
-        ahead = world.replayed_ahead(h)  # once per step ahead, shared by every agent
-        for a in range(k):
-            obs[:, a, first + i] = world.relay_field(a, ahead).reshape(b, g * g)
+    if cfg.lookahead:
+        for i, ahead in enumerate(world.replayed_at(cfg.lookahead)):  # shared by all agents
+            for a in range(k):
+                obs[:, a, first + i] = world.relay_field(a, ahead).reshape(b, g * g)
     return obs.reshape(b, k, c, g, g)
 
 

@@ -157,24 +157,30 @@ class World:
         """int16 ``(B, m, 2)``: the replayed nodes ``ahead`` steps from now (at most the
         episode's last step), forecast from their past or, with
         ``lookahead_source="replay"``, the replay's own future (privileged)."""
+        return self.replayed_at((ahead,))[0]
+
+    def replayed_at(self, steps: Sequence[int]) -> np.ndarray:
+        """int16 ``(S, B, m, 2)``: :meth:`replayed_ahead` for each of ``steps``, with one
+        forecast per world (to the furthest step) instead of one per step."""
         from uanet_swarm.mobility.forecast import forecast
 
+        steps = np.asarray(steps, np.int64)
         t_max = self.trajectories.shape[1] - 1
         now = np.minimum(self.t, self.end_step)  # an ended world stays at its last step
         if self.config.lookahead_source == "replay":
-            return self.trajectories[np.arange(self.batch_size), np.minimum(now + ahead, t_max)]
-        out = np.empty(self.trajectories[:, 0].shape, self.trajectories.dtype)
+            rows = np.minimum(now[None] + steps[:, None], t_max)  # (S, B)
+            return self.trajectories[np.arange(self.batch_size)[None], rows]
+        out = np.empty((len(steps),) + self.trajectories[:, 0].shape, self.trajectories.dtype)
         for t in np.unique(now):
             sel = np.flatnonzero(now == t)
             past = self.trajectories[sel, :t + 1]  # (b, t + 1, m, 2): what has been seen
-            steps = min(ahead, t_max - int(t))  # no further than the episode's last step
-            if steps == 0:
-                out[sel] = past[:, -1]
-                continue
+            reach = np.minimum(steps, t_max - int(t))  # no further than the last step
             b, seen, m, _ = past.shape
             flat = past.transpose(1, 0, 2, 3).reshape(seen, b * m, 2)  # nodes independent
-            guess = forecast(flat, steps, self.config.grid_size, self.max_speed)[-1]
-            out[sel] = guess.reshape(b, m, 2)
+            # row h - 1 of a forecast is the same for any horizon >= h; row -1: now
+            guess = np.concatenate([forecast(flat, int(reach.max()), self.config.grid_size,
+                                             self.max_speed), flat[-1:]])
+            out[:, sel] = guess[reach - 1].reshape(len(steps), b, m, 2)
         return out
 
     @property
