@@ -245,7 +245,7 @@ class DVIN(nn.Module):
     def _relay_prior(self) -> None:
         """``config.init == "relay"``: start as a planner towards cells where a relay
         succeeds now (and towards higher FNC where there is none)."""
-        relay = 4 + self.config.history  # model_input's relay and fnc_gap of fnc_field
+        relay = self.config.base_channels  # model_input's relay and fnc_gap of fnc_field
         centre = self.config.hidden_kernel // 2
         for ch in (0, 1):
             self.hidden.weight[ch].zero_()
@@ -322,7 +322,7 @@ class DVIN(nn.Module):
         return out[:, :, 0], out[:, :, 1].clamp(0.0, 1.0)
 
     def time_value_iteration(self, x: torch.Tensor,
-                             steps_left: torch.Tensor | None = None) -> torch.Tensor:
+                             steps_left: torch.Tensor | np.ndarray | None = None) -> torch.Tensor:
         """The time-expanded VI module: ``Q_1`` ``(N, 9, G, G)``, the value of each action
         at each cell now, from backups over future steps ``j = K..1``:
         ``Q_j = conv([R_j, C_j * V_{j+1}])`` (Eq. 1 with the step's maps),
@@ -330,10 +330,11 @@ class DVIN(nn.Module):
         end (``j > steps_left``; ``Q_1`` is always computed, also for an ended episode
         with 0 steps left). Off the map R is ``out_of_map_value`` and V is 0."""
         cfg = self.config
-        horizon = cfg.vi_iterations
+        horizon, shortest = cfg.vi_iterations, cfg.vi_iterations
         if steps_left is not None:
             steps_left = torch.as_tensor(steps_left, device=x.device)
             horizon = max(1, min(horizon, int(steps_left.max())))
+            shortest = int(steps_left.min())
         rewards, conts = self.step_maps(x, horizon)
         n, g = x.shape[0], x.shape[-1]
         w_reward, w_value = self.vi.weight[:, :1], self.vi.weight[:, 1:]
@@ -344,13 +345,14 @@ class DVIN(nn.Module):
         value = torch.zeros_like(rewards[:, :1])
         for j in range(horizon, 0, -1):
             q = q_reward[:, j - 1] + F.conv2d(conts[:, j - 1:j] * value, w_value, padding=1)
-            if steps_left is not None and j > 1 and bool((steps_left < j).any()):
+            if j > max(shortest, 1):  # some episodes end before step j
                 q = q * (steps_left >= j).to(q.dtype)[:, None, None, None]
             if j > 1:
                 value = torch.amax(q, dim=1, keepdim=True)
         return q
 
-    def forward(self, x: torch.Tensor, steps_left: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, steps_left: torch.Tensor | np.ndarray | None = None
+                ) -> torch.Tensor:
         """``(N, C, G, G)`` -> value map V ``(N, G, G)`` (inference: in cache-sized chunks).
 
         ``steps_left`` ``(N,)``: steps left in each episode (time-expanded module only;
@@ -374,7 +376,7 @@ class DVIN(nn.Module):
         return padded[n, target[..., 0], target[..., 1]]
 
     def q_values(self, x: torch.Tensor, cells: torch.Tensor,
-                 steps_left: torch.Tensor | None = None) -> torch.Tensor:
+                 steps_left: torch.Tensor | np.ndarray | None = None) -> torch.Tensor:
         """The pseudo action values Q(s, .) ``(N, 9)`` of the paper (Section 3.2.2); with
         the time-expanded module, ``Q_1``'s nine channels at the agent's cell."""
         if not self.config.time_expanded:
@@ -701,8 +703,7 @@ class DVINPolicy(Policy):
         if len(obs) == 0:
             return np.zeros(0, np.int64)
         x = model_input(obs, self.config, threshold)
-        left = None if steps_left is None else torch.as_tensor(np.asarray(steps_left))
-        q = self.model.q_values(x, agent_cells(obs), left)
+        q = self.model.q_values(x, agent_cells(obs), steps_left)
         reached = reaches_threshold(np.asarray(fnc), threshold)
         actions = select_actions(q, reached, self.config, mask=mask)
         self.last_decision_s = time.perf_counter() - start
@@ -712,8 +713,7 @@ class DVINPolicy(Policy):
     def value_maps(self, obs: np.ndarray, threshold: float,
                    steps_left: np.ndarray | None = None) -> np.ndarray:
         """The state value maps V ``(N, G, G)`` (Fig. 3) of observations ``(N, C, G, G)``."""
-        left = None if steps_left is None else torch.as_tensor(np.asarray(steps_left))
-        return self.model(model_input(obs, self.config, threshold), left).numpy()
+        return self.model(model_input(obs, self.config, threshold), steps_left).numpy()
 
     def act_world(self, world: Any) -> np.ndarray:
         """Actions ``(B, k)`` for every agent of every world (one forward pass)."""
