@@ -1,7 +1,7 @@
 """How much foresight does the oracle's success need? (docs/dvin.md, "foresight")
 
     python benchmarks/foresight.py [--episodes 200] [--lookahead 0 1 2 4 8 20]
-                                   [--current-flights]
+                                   [--current-flights] [--mobility synthetic]
 
 A receding-horizon version of the exhaustive search that knows the true future for only
 the next ``L`` steps: each step it plans on the replay's real positions for steps
@@ -70,10 +70,13 @@ def main() -> None:
     parser.add_argument("--lookahead", type=int, nargs="+", default=[0, 1, 2, 4, 8, 20])
     parser.add_argument("--current-flights", action="store_true",
                         help="add the row: true future of the current flights, no handovers")
+    parser.add_argument("--mobility", default="paris",
+                        help="EnvConfig.mobility: paris (default), synthetic or a file")
     args = parser.parse_args()
-    cfg = EnvConfig(split="test")
+    cfg = EnvConfig(split="test", mobility=args.mobility)
     seeds = range(args.seed, args.seed + args.episodes)
-    print(f"{args.episodes} test episodes (seeds {seeds.start}..{seeds.stop - 1})")
+    print(f"{args.episodes} test episodes (seeds {seeds.start}..{seeds.stop - 1}), "
+          f"mobility {args.mobility}")
     rows = [None, *args.lookahead] + (["flights"] if args.current_flights else [])
     for lookahead in rows:
         start = time.perf_counter()

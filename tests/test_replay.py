@@ -212,3 +212,19 @@ def test_default_env_replays_paris_deterministically() -> None:
     assert any(not np.array_equal(v, obs_c[a][k]) for a, o in obs_a.items() for k, v in o.items())
     ep = env.episode.mobility
     check_episode(ep, 49, env.config.max_steps, 32, 1)
+
+
+def test_data_stats_reports_track_lengths_and_handovers(capsys, tmp_path: Path) -> None:
+    from uanet_swarm.cli import main
+
+    assert main(["data", "stats", "--raw", str(tmp_path / "absent.json")]) == 0
+    lines = {line.split(":")[0]: line for line in capsys.readouterr().out.splitlines()
+             if "handovers per episode" in line}
+    assert set(lines) == {"train", "test"}
+    tracks = ReplayMobility.paris().tracks
+    for s, name in enumerate(("train", "test")):
+        pieces = tracks.length[tracks.split == s]
+        assert f"track pieces {pieces.mean():.1f} steps long" in lines[name]
+        mean = float(lines[name].rsplit("mean ", 1)[1].split()[0])
+        # a slot hands over when its piece ends: about 49 x 20 / mean piece length
+        assert 0.5 < mean / (49 * 20 / pieces.mean()) < 2.0

@@ -68,6 +68,12 @@ def _stats(args: argparse.Namespace) -> int:
               f"{mob.windows(name, args.n_steps)} disjoint episodes of {args.n_steps} steps; "
               f"nodes per episode {args.n_nodes}, of them at their real time: "
               f"mean {real.mean():.1f}, min {real.min()}, max {real.max()}")
+        pieces = tracks.length[tracks.split == s]
+        handovers = [mob.episode(np.random.default_rng(seed), args.n_nodes, args.n_steps,
+                                 32, name).handover[1:].sum() for seed in range(200)]
+        print(f"{name}: track pieces {pieces.mean():.1f} steps long on average (median "
+              f"{np.median(pieces):.0f}); handovers per episode (a slot's flight ends, "
+              f"another takes the slot): mean {np.mean(handovers):.1f} over 200 episodes")
     for name in splits if args.solvable > 0 else ():
         share = _solvable_share(mob, name, args.solvable)
         print(f"{name}: solvable by a single relay at the env defaults: {100 * share:.1f} % "
