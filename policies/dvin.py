@@ -124,6 +124,18 @@ class DVINConfig:
     Q*). Keep ``w`` below about 0.005 for the default 20 steps: beyond, a plan through
     cells far below the threshold sums to less than the crash reward, and crashing
     becomes the backed-up optimum there (docs/dvin.md)."""
+    relay_forecast: float = 0.0
+    """Time-expanded module, not in the paper: weight ``lambda`` of a learned relay
+    forecast (0: none). A CNN (``forecast_hidden`` channels, dilations 1, 2, 4) reads the
+    model input but the agent's own goal and self channels, plus cell coordinates, and
+    gives per future step ``j`` the logit of "a relay here reaches the threshold after
+    step j" (``policies.train.train_relay_forecast``: binary cross-entropy on the replay's
+    true relay maps of training episodes). With ``q_j = lambda sigmoid(logit_j)`` on free
+    cells the step maps become ``R_j + q_j (1 - R_j)`` and ``C_j (1 - q_j)``: the cell is
+    a relay with probability ``q_j``. A small ``lambda`` makes it a tie-break between
+    plans that reach no forecast relay (docs/dvin.md)."""
+    forecast_hidden: int = 32
+    """Channels of the relay forecast's convolutions."""
     temperature: float = 1.0
     """tau of the run-time softmax (Eq. 8); the most probable action does not depend on it."""
     respect_action_mask: bool = True
@@ -134,7 +146,8 @@ class DVINConfig:
         def fail(name: str, why: str) -> None:
             raise ValueError(f"invalid DVINConfig.{name}={getattr(self, name)!r}: {why}")
 
-        for name in ("vi_iterations", "hidden_channels", "hidden_kernel", "history"):
+        for name in ("vi_iterations", "hidden_channels", "hidden_kernel", "history",
+                     "forecast_hidden"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int):
                 fail(name, "must be an int")
@@ -166,6 +179,13 @@ class DVINConfig:
         if self.init == "relay" and self.hidden_channels < 2 + self.time_expanded:
             fail("hidden_channels", "the relay prior needs at least "
                  f"{2 + self.time_expanded} hidden channels")
+        if self.forecast_hidden < 1:
+            fail("forecast_hidden", "must be >= 1")
+        if isinstance(self.relay_forecast, bool) or not 0.0 <= self.relay_forecast <= 1.0:
+            fail("relay_forecast", "must be in [0, 1]")
+        if self.relay_forecast and not self.time_expanded:
+            fail("relay_forecast", "the relay forecast enters the time-expanded module's "
+                 "step maps: set time_expanded=True")
         if not 0.0 <= self.prior_fnc_weight <= 1.0:
             fail("prior_fnc_weight", "must be in [0, 1]")
         if not self.temperature > 0:
@@ -196,6 +216,12 @@ class DVINConfig:
         """Time-expanded module: model-input channels every step's map reads (all but the
         fields: obstacles .. history, coordinates)."""
         return self.in_channels - 2 * self.field_channels
+
+    @property
+    def forecast_channels(self) -> int:
+        """Input channels of the relay forecast: the model input but goal and self, with
+        cell coordinates."""
+        return self.in_channels - 2 + 2 * int(not self.coords)
 
     def field_of_step(self, j: int) -> int:
         """Time-expanded module: which field channel (0 = the present field, i + 1 =
@@ -235,6 +261,14 @@ class DVIN(nn.Module):
         else:
             self.hidden = nn.Conv2d(config.in_channels, hidden, kernel, padding=pad)
             self.reward = nn.Conv2d(hidden, 1, 1)
+        self.forecaster = None
+        if config.relay_forecast:
+            width = config.forecast_hidden
+            self.forecaster = nn.Sequential(
+                nn.Conv2d(config.forecast_channels, width, 3, padding=1), nn.ReLU(),
+                nn.Conv2d(width, width, 3, padding=2, dilation=2), nn.ReLU(),
+                nn.Conv2d(width, width, 3, padding=4, dilation=4), nn.ReLU(),
+                nn.Conv2d(width, config.vi_iterations, 1))
         # Q = conv over the stack [R, V]: input channel 0 sees R, channel 1 sees V (Eq. 1);
         # no bias, so a backup is a weighted sum of neighbour rewards and values.
         self.vi = nn.Conv2d(2, N_ACTIONS, 3, padding=1, bias=False)
@@ -319,7 +353,22 @@ class DVIN(nn.Module):
         # the 1x1 convolution as an einsum (mkldnn is about 7x slower on so few channels)
         out = torch.einsum("njcxy,oc->njoxy", hidden, self.reward.weight[:, :, 0, 0])
         out = out + self.reward.bias[None, None, :, None, None]
-        return out[:, :, 0], out[:, :, 1].clamp(0.0, 1.0)
+        rewards, conts = out[:, :, 0], out[:, :, 1].clamp(0.0, 1.0)
+        if self.forecaster is not None:  # a relay with probability q_j, not on obstacles
+            q = cfg.relay_forecast * torch.sigmoid(self.relay_logits(x)[:, :horizon])
+            q = q * (1.0 - x[:, :1])
+            rewards, conts = rewards + q * (1.0 - rewards), conts * (1.0 - q)
+        return rewards, conts
+
+    def relay_logits(self, x: torch.Tensor) -> torch.Tensor:
+        """The relay forecast: ``(N, C, G, G)`` model input -> logits ``(N, K, G, G)`` of "a
+        relay on this cell reaches the threshold after step j", j = 1..K."""
+        if self.forecaster is None:
+            raise ValueError("this DVIN has no relay forecast (relay_forecast=0)")
+        parts = [x[:, :2], x[:, 4:]]
+        if not self.config.coords:
+            parts.append(_coordinates(x))
+        return self.forecaster(torch.cat(parts, dim=1))
 
     def time_value_iteration(self, x: torch.Tensor,
                              steps_left: torch.Tensor | np.ndarray | None = None) -> torch.Tensor:
@@ -489,11 +538,16 @@ def model_input(obs: np.ndarray | torch.Tensor, config: DVINConfig,
                       field - threshold]
         x = torch.cat(parts, dim=1)
     if config.coords:
-        g = x.shape[-1]
-        ramp = torch.linspace(0.0, 1.0, g, dtype=x.dtype, device=x.device)
-        grid = torch.stack([ramp[:, None].expand(g, g), ramp[None, :].expand(g, g)])
-        x = torch.cat([x, grid.expand(x.shape[0], 2, g, g)], dim=1)
+        x = torch.cat([x, _coordinates(x)], dim=1)
     return x
+
+
+def _coordinates(x: torch.Tensor) -> torch.Tensor:
+    """``(N, 2, G, G)``: each cell's row and column scaled to [0, 1]."""
+    g = x.shape[-1]
+    ramp = torch.linspace(0.0, 1.0, g, dtype=x.dtype, device=x.device)
+    grid = torch.stack([ramp[:, None].expand(g, g), ramp[None, :].expand(g, g)])
+    return grid.expand(x.shape[0], 2, g, g)
 
 
 def agent_cells(obs: np.ndarray | torch.Tensor) -> torch.Tensor:
@@ -771,16 +825,20 @@ class DVINPolicy(Policy):
 
 
 def time_expanded_prior(lookahead: int = 4, source: str = "forecast",
-                        horizon: int = 20, fnc_weight: float = 0.004) -> DVIN:
+                        horizon: int = 20, fnc_weight: float = 0.004, history: int = 0,
+                        relay_forecast: float = 0.0) -> DVIN:
     """The time-expanded DVIN with its hand-set relay prior (``init="relay"``, no
     training; docs/dvin.md): reward maps from the present FNC field and look-ahead fields
     ``1..lookahead`` steps ahead (forecast from the past, or ``source="replay"``: the true
     future, privileged), ``horizon`` steps planned, discount 0.99. Three hidden channels,
-    all of them the prior's, so the model is the same on every machine."""
+    all of them the prior's, so the model is the same on every machine. ``history``:
+    past node positions in the input (read only by a relay forecast); ``relay_forecast``:
+    its weight (the forecast starts untrained: ``policies.train.train_relay_forecast``)."""
     return DVIN(DVINConfig(vi_iterations=horizon, hidden_channels=3, fnc_field=True,
                            time_expanded=True, lookahead=tuple(range(1, lookahead + 1)),
                            lookahead_source=source, init="relay", prior_discount=0.99,
-                           prior_fnc_weight=fnc_weight))
+                           prior_fnc_weight=fnc_weight, history=history,
+                           relay_forecast=relay_forecast))
 
 
 class TimeExpandedDVINPolicy(DVINPolicy):
@@ -792,3 +850,16 @@ class TimeExpandedDVINPolicy(DVINPolicy):
                  fnc_weight: float = 0.004, threads: int | None = 1):
         super().__init__(model=time_expanded_prior(lookahead, source, horizon, fnc_weight),
                          threads=threads)
+
+
+FORECAST_WEIGHTS = Path(__file__).with_name("weights") / "dvin_tf.safetensors"
+
+
+class ForecastDVINPolicy(DVINPolicy):
+    """``dvin-tf`` in the registry: the ``dvin-te`` prior with the shipped, trained relay
+    forecast (``policies/weights/dvin_tf.safetensors``; docs/dvin.md)."""
+
+    name = "dvin-tf"
+
+    def __init__(self, weights: str | Path | None = None, *, threads: int | None = 1):
+        super().__init__(weights or FORECAST_WEIGHTS, threads=threads)

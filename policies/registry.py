@@ -23,6 +23,7 @@ _BUILTINS: dict[str, str] = {
     "nsga2-rh": "baselines.nsga2:RecedingNSGA2Policy",
     "dvin": "policies.dvin:DVINPolicy",
     "dvin-te": "policies.dvin:TimeExpandedDVINPolicy",
+    "dvin-tf": "policies.dvin:ForecastDVINPolicy",
 }
 
 

@@ -385,6 +385,84 @@ def evaluate(policy: DVINPolicy, config: EnvConfig, seeds: list[int] | range,
                       float(np.concatenate(steps).mean()), outcomes)
 
 
+# --- the relay forecast (DVINConfig.relay_forecast) -------------------------------------
+def relay_forecast_data(config: DVINConfig, seeds: list[int] | np.ndarray, steps: int,
+                        rng: np.random.Generator, env: dict[str, Any] | None = None
+                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Samples for the relay forecast from training-split episodes ``seeds``: at
+    ``steps`` random steps t of each, the model input (float16) ``(N, C, G, G)``, the
+    replay's true relay maps after steps ``t+1..t+K`` (bool ``(N, K, G, G)``,
+    ``baselines.exhaustive.success_maps``) and their valid mask ``(N, K)`` (steps
+    before the episode's end). The agent stays (the maps do not depend on it) and the
+    episode runs to its last step (``continuous``)."""
+    from baselines.exhaustive import success_maps
+
+    cfg = EnvConfig.from_kwargs(**{**(env or {}), "split": "train", "continuous": True,
+                                   "n_agents": 1, **config.env_settings()})
+    k = config.vi_iterations
+    inputs, targets, valid = [], [], []
+    for first in range(0, len(seeds), 100):
+        world = World.from_seeds(cfg, list(seeds[first:first + 100]))
+        relays = success_maps(world)  # (B, T, G, G): after steps 1..T
+        picks = np.stack([rng.choice(cfg.max_steps, steps, replace=False)
+                          for _ in range(world.batch_size)])
+        while not world.done.all():
+            t = world.t
+            rows = np.flatnonzero((picks == t).any(axis=1))
+            if rows.size:
+                obs = observe_for(world, config)[rows, 0]
+                inputs.append(model_input(obs, config, cfg.threshold).half())
+                n = min(k, cfg.max_steps - t)
+                target = np.zeros((rows.size, k, cfg.grid_size, cfg.grid_size), bool)
+                target[:, :n] = relays[rows, t:t + n]
+                ok = np.zeros((rows.size, k), bool)
+                ok[:, :n] = True
+                targets.append(torch.as_tensor(target))
+                valid.append(torch.as_tensor(ok))
+            world.step(np.zeros((world.batch_size, 1), np.int64))
+    return torch.cat(inputs), torch.cat(targets), torch.cat(valid)
+
+
+def relay_forecast_loss(model: DVIN, x: torch.Tensor, target: torch.Tensor,
+                        valid: torch.Tensor) -> torch.Tensor:
+    """Binary cross-entropy of the relay forecast, mean over the cells and valid steps."""
+    bce = torch.nn.functional.binary_cross_entropy_with_logits(
+        model.relay_logits(x), target.float(), reduction="none").mean(dim=(2, 3))
+    return (bce * valid).sum() / valid.sum().clamp(min=1)
+
+
+def train_relay_forecast(model: DVIN, seeds: list[int] | np.ndarray, *, steps: int = 5,
+                         epochs: int = 12, batch: int = 64, lr: float = 1e-3, seed: int = 0,
+                         progress: bool = True) -> list[float]:
+    """Fit ``model``'s relay forecast (only its weights) by Adam on
+    :func:`relay_forecast_data` of training episodes ``seeds``; the training loss of
+    every epoch. Every random draw comes from ``seed``."""
+    from tqdm import tqdm
+
+    if model.forecaster is None:
+        raise ValueError("the model has no relay forecast: set DVINConfig.relay_forecast > 0")
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    x, target, valid = relay_forecast_data(model.config, seeds, steps, rng)
+    optimizer = torch.optim.Adam(model.forecaster.parameters(), lr=lr)
+    losses = []
+    for epoch in tqdm(range(epochs), desc="relay forecast", disable=not progress):
+        order = torch.randperm(len(x))
+        total = 0.0
+        for i in range(0, len(x), batch):
+            rows = order[i:i + batch]
+            loss = relay_forecast_loss(model, x[rows].float(), target[rows], valid[rows])
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            total += loss.item() * len(rows)
+        losses.append(total / len(x))
+        if progress:
+            tqdm.write(f"epoch {epoch + 1}: loss {losses[-1]:.5f}")
+    model.eval()
+    return losses
+
+
 # --- checkpoints -----------------------------------------------------------------------
 def optimizer_tensors(optimizer: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor],
                                                                   list[dict]]:

@@ -451,3 +451,118 @@ def test_imitation_loss_is_cross_entropy_to_the_oracles_optimal_actions():
     torch.testing.assert_close(_imitation_loss(q, q_star, tau), want)
     with pytest.raises(ValueError, match="imitation_tau=0"):
         tiny_config(imitation_tau=0)
+
+
+def _forecast_model(weight: float = 0.5, logit: float | None = None) -> DVIN:
+    from policies.dvin import time_expanded_prior
+
+    torch.manual_seed(0)
+    model = time_expanded_prior(2, horizon=6, history=1, relay_forecast=weight)
+    if logit is not None:  # a forecast that says sigmoid(logit) everywhere
+        with torch.no_grad():
+            for layer in model.forecaster:
+                if isinstance(layer, torch.nn.Conv2d):
+                    layer.weight.zero_()
+            model.forecaster[-1].bias.fill_(logit)
+    return model
+
+
+def _forecast_inputs(model: DVIN, n: int = 6):
+    from uanet_swarm import EnvConfig, World
+
+    env = EnvConfig(split="test", **{**TINY_ENV, "max_steps": 6}, **model.config.env_settings())
+    world = World.from_seeds(env, range(n))
+    obs = observe_for(world, model.config)[:, 0]
+    return model_input(obs, model.config, env.threshold), world
+
+
+def test_relay_forecast_enters_the_step_maps_as_a_relay_probability():
+    """``R_j + q (1 - R_j)`` and ``C_j (1 - q)`` with ``q = lambda sigmoid(logit)`` on free
+    cells, nothing on obstacles; a forecast of 0 is the prior exactly, actions included."""
+    from policies.dvin import time_expanded_prior
+
+    prior = time_expanded_prior(2, horizon=6, history=1)
+    x, world = _forecast_inputs(prior)
+    r0, c0 = prior.step_maps(x, 6)
+    model = _forecast_model(0.5, logit=0.0)  # q = 0.5 * 0.5 on every free cell
+    r, c = model.step_maps(x, 6)
+    free = torch.as_tensor(~world.obstacles)[:, None]
+    q = 0.25 * free
+    torch.testing.assert_close(r, r0 + q * (1 - r0))
+    torch.testing.assert_close(c, c0 * (1 - q))
+    assert torch.equal(r[~free.expand_as(r)], r0[~free.expand_as(r)])  # obstacles: -1
+    silent = _forecast_model(0.5, logit=-1e4)
+    cells = torch.as_tensor(world.agent_pos[:, 0])
+    left = torch.full((len(x),), 6)
+    assert torch.equal(silent.q_values(x, cells, left), prior.q_values(x, cells, left))
+    with pytest.raises(ValueError, match="relay_forecast"):
+        DVINConfig(fnc_field=True, relay_forecast=0.1)  # not time-expanded
+    with pytest.raises(ValueError, match="relay_forecast"):
+        DVINConfig(fnc_field=True, time_expanded=True, relay_forecast=1.5)
+    with pytest.raises(ValueError, match="no relay forecast"):
+        prior.relay_logits(x)
+
+
+def test_relay_forecast_targets_are_the_replays_relay_maps():
+    """The samples' targets are the FNC field of the replay's true positions after each
+    step ahead at or above the threshold, computed here from the trajectories."""
+    from policies.train import relay_forecast_data
+    from uanet_swarm import EnvConfig, World
+    from uanet_swarm.connectivity import fnc_field
+
+    model = _forecast_model()  # K = 6 steps ahead; the tiny episodes have 8 steps
+    x, target, valid = relay_forecast_data(model.config, [3, 4], 8,
+                                           np.random.default_rng(0), env=TINY_ENV)
+    assert x.shape[0] == 16 and x.dtype == torch.float16  # every step of 2 episodes
+    env = EnvConfig(**TINY_ENV, continuous=True, **model.config.env_settings())
+    for i, seed in enumerate([3, 4]):
+        world = World.from_seeds(env, [seed])
+        future = world.trajectories[0, 1:]  # the replayed nodes after steps 1..8
+        field = fnc_field(future, env.link_model, env.grid_size) >= env.threshold - 1e-9
+        for t in range(8):  # rows by step, then by episode
+            maps, n = target[2 * t + i], min(6, 8 - t)
+            assert torch.equal(maps[:n], torch.as_tensor(field[t:t + n]))
+            assert not maps[n:].any() and valid[2 * t + i].sum() == n
+    assert target.any()  # some relay cells in these episodes
+
+
+def test_relay_forecast_training_fits_only_the_forecast_and_lowers_its_loss():
+    from policies.train import relay_forecast_data, relay_forecast_loss, train_relay_forecast
+
+    model = _forecast_model()
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    held_out = relay_forecast_data(model.config, range(100, 108), 3, np.random.default_rng(1),
+                                   env=TINY_ENV)
+    with torch.no_grad():
+        start = relay_forecast_loss(model, held_out[0].float(), *held_out[1:]).item()
+    # the tiny env: train_relay_forecast reads the model's env settings only, so patch
+    import policies.train as train_module
+
+    data = train_module.relay_forecast_data
+    train_module.relay_forecast_data = lambda c, s, n, r: data(c, s, n, r, env=TINY_ENV)
+    try:
+        losses = train_relay_forecast(model, range(24), steps=3, epochs=4, lr=3e-3,
+                                      progress=False)
+    finally:
+        train_module.relay_forecast_data = data
+    with torch.no_grad():
+        end = relay_forecast_loss(model, held_out[0].float(), *held_out[1:]).item()
+    assert losses[-1] < losses[0] and end < start
+    for key, value in model.state_dict().items():
+        assert key.startswith("forecaster.") or torch.equal(value, before[key]), key
+
+
+def test_dvin_tf_ships_trained_weights_and_acts_in_the_env():
+    from policies.dvin import FORECAST_WEIGHTS, ForecastDVINPolicy
+    from policies.registry import make_policy
+    from uanet_swarm import parallel_env
+
+    policy = make_policy("dvin-tf")
+    assert isinstance(policy, ForecastDVINPolicy) and not policy.privileged
+    assert policy.config.relay_forecast > 0 and FORECAST_WEIGHTS.exists()
+    assert policy.metadata["command"].startswith("uanet-swarm train-forecast")
+    env = parallel_env(split="test")
+    obs, infos = env.reset(seed=1)
+    policy.reset(env)
+    actions = policy.act(obs, infos)
+    assert set(actions) == {"uav_0"} and 0 <= actions["uav_0"] < 9

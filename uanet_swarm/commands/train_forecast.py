@@ -1,0 +1,70 @@
+"""``uanet-swarm train-forecast``: the relay forecast of ``dvin-tf`` (policies/train.py)."""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "train-forecast", help="train the relay forecast of the time-expanded DVIN (dvin-tf)",
+        description="Train the relay forecast of the time-expanded DVIN (DVINConfig."
+                    "relay_forecast, not in the paper) by binary cross-entropy on the "
+                    "replay's true relay maps of training episodes, on top of the dvin-te "
+                    "prior, and write it as a weights file (safetensors + JSON sidecar).")
+    p.add_argument("--out", required=True, help="weights file to write (.safetensors)")
+    p.add_argument("--episodes", type=int, default=3000, help="training-split episodes")
+    p.add_argument("--steps", type=int, default=5, help="sampled steps per episode")
+    p.add_argument("--epochs", type=int, default=12)
+    p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--weight", type=float, default=0.01,
+                   help="lambda: weight of the forecast in the step maps")
+    p.add_argument("--hidden", type=int, default=32, help="channels of the forecast CNN")
+    p.add_argument("--lookahead", type=int, default=4, help="forecast FNC fields 1..L ahead")
+    p.add_argument("--history", type=int, default=2, help="past node-position channels")
+    p.add_argument("--fnc-weight", type=float, default=0.004, help="the prior's FNC weight")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+    from dataclasses import asdict, replace
+    from pathlib import Path
+
+    import torch
+
+    from policies.dvin import DVIN, save_checkpoint, time_expanded_prior
+    from policies.train import train_relay_forecast
+
+    if args.episodes < 1 or args.epochs < 1 or args.batch < 1:
+        raise ValueError(f"--episodes, --epochs and --batch must be >= 1, got "
+                         f"{args.episodes}, {args.epochs}, {args.batch}")
+    if not 1 <= args.steps <= 20:
+        raise ValueError(f"--steps must be in 1..20 (the episode's steps), got {args.steps}")
+    out = Path(args.out)
+    if out.suffix != ".safetensors":
+        raise ValueError(f"--out must end in .safetensors, got {args.out!r}")
+    torch.set_num_threads(args.threads)
+    prior = time_expanded_prior(args.lookahead, fnc_weight=args.fnc_weight,
+                                history=args.history, relay_forecast=args.weight)
+    torch.manual_seed(args.seed)  # the forecast's initial weights
+    model = DVIN(replace(prior.config, forecast_hidden=args.hidden))
+    losses = train_relay_forecast(model, range(args.episodes), steps=args.steps,
+                                  epochs=args.epochs, batch=args.batch, lr=args.lr,
+                                  seed=args.seed, progress=not args.no_progress)
+    command = "uanet-swarm " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    info = {"command": command, "losses": losses}
+    save_checkpoint(out, model, metadata=info)
+    sidecar = out.with_suffix(".json")
+    tmp = sidecar.with_name(sidecar.name + ".tmp")
+    tmp.write_text(json.dumps({"dvin_config": asdict(model.config), **info}, indent=2) + "\n")
+    tmp.replace(sidecar)
+    print(f"relay forecast trained (loss {losses[0]:.5f} -> {losses[-1]:.5f}); "
+          f"weights written to {out} and {sidecar}")
+    return 0
