@@ -134,7 +134,7 @@ class DVINConfig:
     cells the step maps become ``R_j + q_j (1 - R_j)`` and ``C_j (1 - q_j)``: the cell is
     a relay with probability ``q_j``. A small ``lambda`` makes it a tie-break between
     plans that reach no forecast relay (docs/dvin.md)."""
-    forecast_hidden: int = 32
+    forecast_hidden: int = 16
     """Channels of the relay forecast's convolutions."""
     temperature: float = 1.0
     """tau of the run-time softmax (Eq. 8); the most probable action does not depend on it."""

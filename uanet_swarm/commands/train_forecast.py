@@ -22,7 +22,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--weight", type=float, default=0.01,
                    help="lambda: weight of the forecast in the step maps")
-    p.add_argument("--hidden", type=int, default=32, help="channels of the forecast CNN")
+    p.add_argument("--hidden", type=int, default=16, help="channels of the forecast CNN")
     p.add_argument("--lookahead", type=int, default=4, help="forecast FNC fields 1..L ahead")
     p.add_argument("--history", type=int, default=2, help="past node-position channels")
     p.add_argument("--fnc-weight", type=float, default=0.004, help="the prior's FNC weight")
