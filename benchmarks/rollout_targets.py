@@ -4,8 +4,8 @@
                                          [--absolute] [--train-vi] [--threads 1]
 
 Approximate policy iteration, the low-variance version of the paper's Monte-Carlo
-returns: at one random step ``t`` of each training episode (reached by the policy's
-epsilon-greedy training branch), each of the 9 actions is played and then the current
+returns: at one random step ``t`` per batch of training episodes (reached by the
+policy's epsilon-greedy training branch), each of the 9 actions is played and then the current
 run-time policy to the episode's end, in copies of the same episode (the replay's future,
 training only), giving ``Q^pi(s_t, a)`` for all 9 actions with common random numbers. The
 model's ``Q(s_t, .)`` is regressed on it, by default centred over the legal actions (only

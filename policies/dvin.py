@@ -863,3 +863,7 @@ class ForecastDVINPolicy(DVINPolicy):
 
     def __init__(self, weights: str | Path | None = None, *, threads: int | None = 1):
         super().__init__(weights or FORECAST_WEIGHTS, threads=threads)
+        if not (self.config.time_expanded and self.config.relay_forecast > 0):
+            raise CheckpointError(f"{weights}: not a time-expanded DVIN with a relay "
+                                  "forecast (dvin-tf needs time_expanded and relay_forecast "
+                                  "> 0); load other DVIN weights with DVINPolicy")

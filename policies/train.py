@@ -394,7 +394,9 @@ def relay_forecast_data(config: DVINConfig, seeds: list[int] | np.ndarray, steps
     replay's true relay maps after steps ``t+1..t+K`` (bool ``(N, K, G, G)``,
     ``baselines.exhaustive.success_maps``) and their valid mask ``(N, K)`` (steps
     before the episode's end). The agent stays (the maps do not depend on it) and the
-    episode runs to its last step (``continuous``)."""
+    episode runs to its last step (``continuous``). Inputs are stored as float16 (the
+    FNC gaps rounded to about 3 digits). The history channels show the agent's own past
+    cells too, which do not move here but do at run time (docs/dvin.md)."""
     from baselines.exhaustive import success_maps
 
     cfg = EnvConfig.from_kwargs(**{**(env or {}), "split": "train", "continuous": True,
@@ -433,17 +435,20 @@ def relay_forecast_loss(model: DVIN, x: torch.Tensor, target: torch.Tensor,
 
 def train_relay_forecast(model: DVIN, seeds: list[int] | np.ndarray, *, steps: int = 5,
                          epochs: int = 12, batch: int = 64, lr: float = 1e-3, seed: int = 0,
+                         env: dict[str, Any] | None = None,
                          progress: bool = True) -> list[float]:
     """Fit ``model``'s relay forecast (only its weights) by Adam on
-    :func:`relay_forecast_data` of training episodes ``seeds``; the training loss of
-    every epoch. Every random draw comes from ``seed``."""
+    :func:`relay_forecast_data` of training episodes ``seeds`` (``env``: other
+    :class:`EnvConfig` settings; default scenario); the training loss of every epoch.
+    Every random draw comes from ``seed``. The samples stay in memory: about 55 kB per
+    sample at the default grid (0.8 GB for 3000 episodes x 5 steps)."""
     from tqdm import tqdm
 
     if model.forecaster is None:
         raise ValueError("the model has no relay forecast: set DVINConfig.relay_forecast > 0")
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    x, target, valid = relay_forecast_data(model.config, seeds, steps, rng)
+    x, target, valid = relay_forecast_data(model.config, seeds, steps, rng, env)
     optimizer = torch.optim.Adam(model.forecaster.parameters(), lr=lr)
     losses = []
     for epoch in tqdm(range(epochs), desc="relay forecast", disable=not progress):

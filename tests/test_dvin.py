@@ -535,16 +535,8 @@ def test_relay_forecast_training_fits_only_the_forecast_and_lowers_its_loss():
                                    env=TINY_ENV)
     with torch.no_grad():
         start = relay_forecast_loss(model, held_out[0].float(), *held_out[1:]).item()
-    # the tiny env: train_relay_forecast reads the model's env settings only, so patch
-    import policies.train as train_module
-
-    data = train_module.relay_forecast_data
-    train_module.relay_forecast_data = lambda c, s, n, r: data(c, s, n, r, env=TINY_ENV)
-    try:
-        losses = train_relay_forecast(model, range(24), steps=3, epochs=4, lr=3e-3,
-                                      progress=False)
-    finally:
-        train_module.relay_forecast_data = data
+    losses = train_relay_forecast(model, range(24), steps=3, epochs=4, lr=3e-3,
+                                  env=TINY_ENV, progress=False)
     with torch.no_grad():
         end = relay_forecast_loss(model, held_out[0].float(), *held_out[1:]).item()
     assert losses[-1] < losses[0] and end < start
@@ -553,13 +545,18 @@ def test_relay_forecast_training_fits_only_the_forecast_and_lowers_its_loss():
 
 
 def test_dvin_tf_ships_trained_weights_and_acts_in_the_env():
-    from policies.dvin import FORECAST_WEIGHTS, ForecastDVINPolicy
+    from policies.dvin import DEFAULT_WEIGHTS, FORECAST_WEIGHTS, ForecastDVINPolicy
     from policies.registry import make_policy
     from uanet_swarm import parallel_env
 
     policy = make_policy("dvin-tf")
     assert isinstance(policy, ForecastDVINPolicy) and not policy.privileged
-    assert policy.config.relay_forecast > 0 and FORECAST_WEIGHTS.exists()
+    assert FORECAST_WEIGHTS.exists()
+    cfg = policy.config  # as docs/dvin.md describes it
+    assert (cfg.relay_forecast, cfg.forecast_hidden, cfg.history, cfg.lookahead,
+            cfg.prior_fnc_weight, cfg.vi_iterations) == (0.01, 16, 2, (1, 2, 3, 4), 0.004, 20)
+    with pytest.raises(CheckpointError, match="relay forecast"):
+        ForecastDVINPolicy(DEFAULT_WEIGHTS)  # the paper's DVIN is no dvin-tf
     assert policy.metadata["command"].startswith("uanet-swarm train-forecast")
     env = parallel_env(split="test")
     obs, infos = env.reset(seed=1)

@@ -226,5 +226,10 @@ def test_data_stats_reports_track_lengths_and_handovers(capsys, tmp_path: Path) 
         pieces = tracks.length[tracks.split == s]
         assert f"track pieces {pieces.mean():.1f} steps long" in lines[name]
         mean = float(lines[name].rsplit("mean ", 1)[1].split()[0])
-        # a slot hands over when its piece ends: about 49 x 20 / mean piece length
+        # the line reports the handover flags of episodes drawn from seeds 0..199
+        mob = ReplayMobility.paris()
+        counts = [mob.episode(np.random.default_rng(seed), 49, 20, 32, name).handover[1:].sum()
+                  for seed in range(200)]
+        assert mean == pytest.approx(np.mean(counts), abs=0.05)
+        # and of the order a slot's piece length implies: 49 x 20 / mean length
         assert 0.5 < mean / (49 * 20 / pieces.mean()) < 2.0

@@ -42,11 +42,18 @@ def run(args: argparse.Namespace) -> int:
     from policies.dvin import DVIN, save_checkpoint, time_expanded_prior
     from policies.train import train_relay_forecast
 
-    if args.episodes < 1 or args.epochs < 1 or args.batch < 1:
-        raise ValueError(f"--episodes, --epochs and --batch must be >= 1, got "
-                         f"{args.episodes}, {args.epochs}, {args.batch}")
+    for name in ("episodes", "epochs", "batch", "hidden", "threads"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name} must be >= 1, got {getattr(args, name)}")
+    for name in ("lookahead", "history"):
+        if getattr(args, name) < 0:
+            raise ValueError(f"--{name} must be >= 0, got {getattr(args, name)}")
     if not 1 <= args.steps <= 20:
         raise ValueError(f"--steps must be in 1..20 (the episode's steps), got {args.steps}")
+    if not args.lr > 0:
+        raise ValueError(f"--lr must be > 0, got {args.lr}")
+    if not 0 < args.weight <= 1:
+        raise ValueError(f"--weight must be in (0, 1], got {args.weight}")
     out = Path(args.out)
     if out.suffix != ".safetensors":
         raise ValueError(f"--out must end in .safetensors, got {args.out!r}")
