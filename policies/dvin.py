@@ -826,19 +826,20 @@ class DVINPolicy(Policy):
 
 def time_expanded_prior(lookahead: int = 4, source: str = "forecast",
                         horizon: int = 20, fnc_weight: float = 0.004, history: int = 0,
-                        relay_forecast: float = 0.0) -> DVIN:
+                        relay_forecast: float = 0.0, forecast_hidden: int = 16) -> DVIN:
     """The time-expanded DVIN with its hand-set relay prior (``init="relay"``, no
     training; docs/dvin.md): reward maps from the present FNC field and look-ahead fields
     ``1..lookahead`` steps ahead (forecast from the past, or ``source="replay"``: the true
     future, privileged), ``horizon`` steps planned, discount 0.99. Three hidden channels,
     all of them the prior's, so the model is the same on every machine. ``history``:
     past node positions in the input (read only by a relay forecast); ``relay_forecast``:
-    its weight (the forecast starts untrained: ``policies.train.train_relay_forecast``)."""
+    its weight and ``forecast_hidden`` its channels (the forecast starts untrained:
+    ``policies.train.train_relay_forecast``)."""
     return DVIN(DVINConfig(vi_iterations=horizon, hidden_channels=3, fnc_field=True,
                            time_expanded=True, lookahead=tuple(range(1, lookahead + 1)),
                            lookahead_source=source, init="relay", prior_discount=0.99,
                            prior_fnc_weight=fnc_weight, history=history,
-                           relay_forecast=relay_forecast))
+                           relay_forecast=relay_forecast, forecast_hidden=forecast_hidden))
 
 
 class TimeExpandedDVINPolicy(DVINPolicy):
@@ -864,6 +865,7 @@ class ForecastDVINPolicy(DVINPolicy):
     def __init__(self, weights: str | Path | None = None, *, threads: int | None = 1):
         super().__init__(weights or FORECAST_WEIGHTS, threads=threads)
         if not (self.config.time_expanded and self.config.relay_forecast > 0):
-            raise CheckpointError(f"{weights}: not a time-expanded DVIN with a relay "
-                                  "forecast (dvin-tf needs time_expanded and relay_forecast "
-                                  "> 0); load other DVIN weights with DVINPolicy")
+            raise CheckpointError(f"{weights or FORECAST_WEIGHTS}: not a time-expanded DVIN "
+                                  "with a relay forecast (dvin-tf needs time_expanded and "
+                                  "relay_forecast > 0); load other DVIN weights with "
+                                  "DVINPolicy")

@@ -613,16 +613,21 @@ def export_weights(checkpoint: str | Path, weights: str | Path, command: str = "
     from policies.dvin import load_checkpoint
 
     model, metadata = load_checkpoint(checkpoint)
-    info = {"dvin_config": asdict(model.config), "command": command}
+    info: dict[str, Any] = {"command": command}
     for key in ("train_config", "epoch", "log"):
         if key in metadata:
             info[key] = json.loads(metadata[key])
+    return save_weights(weights, model, info)
+
+
+def save_weights(weights: str | Path, model: DVIN, info: dict[str, Any]) -> Path:
+    """``weights`` (safetensors, ``info`` in its metadata) and the JSON sidecar
+    ``weights.with_suffix(".json")``: the model's config and ``info``, written atomically."""
     weights = Path(weights)
-    save_checkpoint(weights, model, metadata={k: v for k, v in info.items()
-                                              if k != "dvin_config"})
+    save_checkpoint(weights, model, metadata=info)
     sidecar = weights.with_suffix(".json")
     tmp = sidecar.with_name(sidecar.name + ".tmp")
-    tmp.write_text(json.dumps(info, indent=2) + "\n")
+    tmp.write_text(json.dumps({"dvin_config": asdict(model.config), **info}, indent=2) + "\n")
     tmp.replace(sidecar)
     return weights
 

@@ -33,14 +33,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import json
-    from dataclasses import asdict, replace
     from pathlib import Path
 
     import torch
 
-    from policies.dvin import DVIN, save_checkpoint, time_expanded_prior
-    from policies.train import train_relay_forecast
+    from policies.dvin import time_expanded_prior
+    from policies.train import save_weights, train_relay_forecast
 
     for name in ("episodes", "epochs", "batch", "hidden", "threads"):
         if getattr(args, name) < 1:
@@ -58,20 +56,15 @@ def run(args: argparse.Namespace) -> int:
     if out.suffix != ".safetensors":
         raise ValueError(f"--out must end in .safetensors, got {args.out!r}")
     torch.set_num_threads(args.threads)
-    prior = time_expanded_prior(args.lookahead, fnc_weight=args.fnc_weight,
-                                history=args.history, relay_forecast=args.weight)
     torch.manual_seed(args.seed)  # the forecast's initial weights
-    model = DVIN(replace(prior.config, forecast_hidden=args.hidden))
+    model = time_expanded_prior(args.lookahead, fnc_weight=args.fnc_weight,
+                                history=args.history, relay_forecast=args.weight,
+                                forecast_hidden=args.hidden)
     losses = train_relay_forecast(model, range(args.episodes), steps=args.steps,
                                   epochs=args.epochs, batch=args.batch, lr=args.lr,
                                   seed=args.seed, progress=not args.no_progress)
     command = "uanet-swarm " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    info = {"command": command, "losses": losses}
-    save_checkpoint(out, model, metadata=info)
-    sidecar = out.with_suffix(".json")
-    tmp = sidecar.with_name(sidecar.name + ".tmp")
-    tmp.write_text(json.dumps({"dvin_config": asdict(model.config), **info}, indent=2) + "\n")
-    tmp.replace(sidecar)
+    save_weights(out, model, {"command": command, "losses": losses})
     print(f"relay forecast trained (loss {losses[0]:.5f} -> {losses[-1]:.5f}); "
-          f"weights written to {out} and {sidecar}")
+          f"weights written to {out} and {out.with_suffix('.json')}")
     return 0
