@@ -346,13 +346,21 @@ class DVIN(nn.Module):
         base = torch.cat([x[:, :first], x[:, first + 2 * fields:]], dim=1)
         per_field = self.hidden_field(x[:, first:first + 2 * fields].reshape(
             n * fields, 2, g, g)).view(n, fields, -1, g, g)
-        ahead = torch.arange(1, horizon + 1, dtype=x.dtype, device=x.device)
-        ahead = (ahead / cfg.vi_iterations)[:, None, None, None] * self.hidden_ahead[:, None, None]
-        hidden = F.relu(self.hidden(base)[:, None] + per_field[:, self._fields[:horizon]]
-                        + ahead[None])  # (N, horizon, hidden, G, G)
-        # the 1x1 convolution as an einsum (mkldnn is about 7x slower on so few channels)
+        steps = self._fields[:horizon]
+        trained = torch.is_grad_enabled() and self.hidden_ahead.requires_grad
+        if trained or bool(self.hidden_ahead.any()):
+            ahead = torch.arange(1, horizon + 1, dtype=x.dtype, device=x.device) / cfg.vi_iterations
+            ahead = ahead[:, None, None, None] * self.hidden_ahead[:, None, None]
+            hidden = F.relu(self.hidden(base)[:, None] + per_field[:, steps] + ahead[None])
+        else:  # no step term: steps that read the same field have the same maps
+            used = sorted(set(steps))
+            hidden = F.relu(self.hidden(base)[:, None] + per_field[:, used])
+        # (N, steps, hidden, G, G); the 1x1 convolution as an einsum (mkldnn is about 7x
+        # slower on so few channels)
         out = torch.einsum("njcxy,oc->njoxy", hidden, self.reward.weight[:, :, 0, 0])
         out = out + self.reward.bias[None, None, :, None, None]
+        if hidden.shape[1] < horizon:
+            out = out[:, [used.index(f) for f in steps]]
         rewards, conts = out[:, :, 0], out[:, :, 1].clamp(0.0, 1.0)
         if self.forecaster is not None:  # a relay with probability q_j, not on obstacles
             q = cfg.relay_forecast * torch.sigmoid(self.relay_logits(x)[:, :horizon])
@@ -386,19 +394,20 @@ class DVIN(nn.Module):
             shortest = int(steps_left.min())
         rewards, conts = self.step_maps(x, horizon)
         n, g = x.shape[0], x.shape[-1]
-        w_reward, w_value = self.vi.weight[:, :1], self.vi.weight[:, 1:]
-        # the R half of every step's backup in one convolution
-        q_reward = F.conv2d(F.pad(rewards.reshape(n * horizon, 1, g, g), (1, 1, 1, 1),
-                                  value=cfg.out_of_map_value), w_reward)
-        q_reward = q_reward.view(n, horizon, N_ACTIONS, g, g)
-        value = torch.zeros_like(rewards[:, :1])
+        # a 3x3 convolution as a (9 actions, 9 taps) matrix times the map's 9 shifts: about
+        # 2x faster than conv2d with one input channel on CPU; layout (9, step, N, G, G)
+        w_reward, w_value = self.vi.weight[:, 0].reshape(9, 9), self.vi.weight[:, 1].reshape(9, 9)
+        q_reward = (w_reward @ _shifts(rewards.transpose(0, 1).reshape(-1, g, g),
+                                       cfg.out_of_map_value)).view(N_ACTIONS, horizon, n, g, g)
+        value = torch.zeros_like(rewards[:, 0])
         for j in range(horizon, 0, -1):
-            q = q_reward[:, j - 1] + F.conv2d(conts[:, j - 1:j] * value, w_value, padding=1)
+            q = q_reward[:, j - 1] + (w_value @ _shifts(conts[:, j - 1] * value)).view(
+                N_ACTIONS, n, g, g)
             if j > max(shortest, 1):  # some episodes end before step j
-                q = q * (steps_left >= j).to(q.dtype)[:, None, None, None]
+                q = q * (steps_left >= j).to(q.dtype)[None, :, None, None]
             if j > 1:
-                value = torch.amax(q, dim=1, keepdim=True)
-        return q
+                value = torch.amax(q, dim=0)
+        return q.transpose(0, 1)
 
     def forward(self, x: torch.Tensor, steps_left: torch.Tensor | np.ndarray | None = None
                 ) -> torch.Tensor:

@@ -379,6 +379,26 @@ def test_time_expanded_module_field_per_step_gradients_and_validation():
         DVINConfig(time_expanded=True, fnc_field=True, init="relay", hidden_channels=2)
 
 
+def test_time_expanded_inference_shortcut_equals_the_per_step_maps():
+    """With no step term (``hidden_ahead`` = 0) inference builds each field's maps once;
+    it gives the per-step maps the training path builds (and both agree with one)."""
+    config = DVINConfig(vi_iterations=6, hidden_channels=8, history=1, fnc_field=True,
+                        time_expanded=True, lookahead=(4, 2))
+    torch.manual_seed(1)
+    model = DVIN(config)
+    x = torch.rand(3, config.in_channels, 9, 9)
+    cells, left = torch.tensor([[0, 0], [4, 4], [8, 3]]), torch.tensor([6, 4, 2])
+    for ahead in (0.0, 0.5):
+        with torch.no_grad():
+            model.hidden_ahead.fill_(ahead)
+            fast = model.step_maps(x, 6), model.q_values(x, cells, left)
+        slow = model.step_maps(x, 6), model.q_values(x, cells, left)  # gradients on
+        assert slow[1].requires_grad
+        for a, b in zip((*fast[0], fast[1]), (*slow[0], slow[1])):
+            torch.testing.assert_close(a, b.detach())
+    assert not torch.equal(fast[0][0][:, 0], fast[0][0][:, 1])  # steps 1, 2: other fields
+
+
 def test_time_expanded_policy_trains_saves_and_acts_in_the_env(tmp_path):
     import uanet_swarm
 
