@@ -25,19 +25,23 @@ from uanet_swarm.config import EnvConfig
 from uanet_swarm.world import World
 
 
-def decision_ms(policy: DVINPolicy, world: World, batch: int, repeats: int) -> float:
-    obs = observe_for(world, policy.config)[:batch, 0]
-    fnc = world.fnc[:batch]
-    mask = world.action_mask()[:batch, 0]
+def decision_ms(policy: DVINPolicy, world: World, batches: tuple[int, ...],
+                repeats: int) -> dict[int, float]:
+    """Best time per agent-step of each batch size over ``repeats`` rounds; every round
+    times every size in turn, so a slow spell of a shared machine hits all sizes alike."""
+    obs = observe_for(world, policy.config)[:, 0]
+    fnc, mask = world.fnc, world.action_mask()[:, 0]
     threshold = world.config.threshold
     left = np.full(len(obs), world.config.max_steps - world.t)  # a whole episode ahead
-    policy.decide(obs, fnc, threshold, mask, left)  # warm-up
-    best = float("inf")
+    best = dict.fromkeys(batches, float("inf"))
+    for b in batches:
+        policy.decide(obs[:b], fnc[:b], threshold, mask[:b], left[:b])  # warm-up
     for _ in range(repeats):
-        start = time.perf_counter()
-        policy.decide(obs, fnc, threshold, mask, left)
-        best = min(best, time.perf_counter() - start)
-    return 1e3 * best / len(obs)
+        for b in batches:
+            start = time.perf_counter()
+            policy.decide(obs[:b], fnc[:b], threshold, mask[:b], left[:b])
+            best[b] = min(best[b], 1e3 * (time.perf_counter() - start) / b)
+    return best
 
 
 def main() -> None:
@@ -48,7 +52,7 @@ def main() -> None:
                              "instead of weights")
     parser.add_argument("--episodes", type=int, default=500)
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=15)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
@@ -65,8 +69,7 @@ def main() -> None:
     start = time.perf_counter()
     observe_for(world, policy.config)
     obs_ms = 1e3 * (time.perf_counter() - start) / world.batch_size
-    for batch in (1, 16, 64, 256):
-        ms = decision_ms(policy, world, batch, args.repeats)
+    for batch, ms in decision_ms(policy, world, (1, 16, 64, 256), args.repeats).items():
         print(f"decision, batch {batch:4d} agent-steps: {ms:7.3f} ms per agent-step")
     print(f"observation building (env side):  {obs_ms:7.3f} ms per agent-step")
 

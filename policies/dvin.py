@@ -40,6 +40,7 @@ name and shape before anything is built or changed.
 from __future__ import annotations
 
 import copy
+import hashlib
 import json
 import os
 import time
@@ -457,9 +458,10 @@ def _chunks(*tensors: torch.Tensor | None) -> list[tuple]:
 def _shifts(x: torch.Tensor, outside: float = 0.0) -> torch.Tensor:
     """``(N, G, G)`` -> ``(9, N*G*G)``: tap ``3 i + j`` holds ``x[r + i - 1, c + j - 1]``
     (``outside`` off the map), so a 3x3 convolution is a ``(9, 9)`` matrix times this."""
-    g = x.shape[-1]
-    p = F.pad(x, (1, 1, 1, 1), value=outside)
-    return torch.stack([p[:, i:i + g, j:j + g] for i in range(3) for j in range(3)]).view(9, -1)
+    n, g = x.shape[0], x.shape[-1]
+    w = g + 2
+    p = F.pad(x, (1, 1, 1, 1), value=outside)  # contiguous: the 9 shifts are one strided view
+    return p.as_strided((3, 3, n, g, g), (w, 1, w * w, w, 1)).reshape(9, -1)
 
 
 def _unshift_sum(taps: torch.Tensor, n: int, g: int) -> torch.Tensor:
@@ -633,10 +635,11 @@ def save_checkpoint(path: str | Path, model: DVIN, extra_tensors: dict[str, torc
                model.state_dict().items()}
     for key, value in (extra_tensors or {}).items():
         tensors[key] = value.detach().cpu().contiguous()
-    header = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
-              "dvin_config": json.dumps(asdict(model.config))}
-    header.update({k: v if isinstance(v, str) else json.dumps(v)
-                   for k, v in (metadata or {}).items()})
+    header = {k: v if isinstance(v, str) else json.dumps(v)
+              for k, v in (metadata or {}).items()}
+    header.update({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
+                   "dvin_config": json.dumps(asdict(model.config)),
+                   "sha256": tensor_digest(tensors)})
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         save_file(tensors, str(tmp), metadata=header)
@@ -645,6 +648,18 @@ def save_checkpoint(path: str | Path, model: DVIN, extra_tensors: dict[str, torc
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+def tensor_digest(tensors: dict[str, torch.Tensor]) -> str:
+    """SHA-256 over the tensors' names, dtypes, shapes and bytes, in name order: stored in
+    a checkpoint's metadata, it catches a changed byte that still parses (safetensors
+    checks only the layout)."""
+    digest = hashlib.sha256()
+    for name in sorted(tensors):
+        t = tensors[name].detach().cpu().contiguous()
+        digest.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
+        digest.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()
 
 
 def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
@@ -670,6 +685,9 @@ def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str
     if metadata.get("version") != CHECKPOINT_VERSION:
         raise CheckpointError(f"{path}: unsupported DVIN checkpoint version "
                               f"{metadata.get('version')!r} (expected {CHECKPOINT_VERSION})")
+    if "sha256" in metadata and tensor_digest(tensors) != metadata["sha256"]:
+        raise CheckpointError(f"{path}: the tensors do not match the SHA-256 written with "
+                              f"them (the file was changed or corrupted after saving)")
     return tensors, metadata
 
 

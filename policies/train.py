@@ -386,17 +386,22 @@ def evaluate(policy: DVINPolicy, config: EnvConfig, seeds: list[int] | range,
 
 
 # --- the relay forecast (DVINConfig.relay_forecast) -------------------------------------
+#: How the agent moves while the relay forecast's samples are drawn.
+AGENT_MOVES = ("stay", "policy")
+
+
 def relay_forecast_data(config: DVINConfig, seeds: list[int] | np.ndarray, steps: int,
-                        rng: np.random.Generator, env: dict[str, Any] | None = None
+                        rng: np.random.Generator, env: dict[str, Any] | None = None,
+                        mover: DVINPolicy | None = None
                         ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Samples for the relay forecast from training-split episodes ``seeds``: at
     ``steps`` random steps t of each, the model input (float16) ``(N, C, G, G)``, the
     replay's true relay maps after steps ``t+1..t+K`` (bool ``(N, K, G, G)``,
     ``baselines.exhaustive.success_maps``) and their valid mask ``(N, K)`` (steps
-    before the episode's end). The agent stays (the maps do not depend on it) and the
-    episode runs to its last step (``continuous``). Inputs are stored as float16 (the
-    FNC gaps rounded to about 3 digits). The history channels show the agent's own past
-    cells too, which do not move here but do at run time (docs/dvin.md)."""
+    before the episode's end). The maps do not depend on the agent: it stays, or moves
+    by ``mover``'s run-time decisions (so the history channels show its trail as they
+    do at run time), and the episode runs to its last step (``continuous``). Inputs
+    are stored as float16 (the FNC gaps rounded to about 3 digits)."""
     from baselines.exhaustive import success_maps
 
     cfg = EnvConfig.from_kwargs(**{**(env or {}), "split": "train", "continuous": True,
@@ -411,9 +416,9 @@ def relay_forecast_data(config: DVINConfig, seeds: list[int] | np.ndarray, steps
         while not world.done.all():
             t = world.t
             rows = np.flatnonzero((picks == t).any(axis=1))
+            obs = observe_for(world, config)[:, 0] if rows.size or mover else None
             if rows.size:
-                obs = observe_for(world, config)[rows, 0]
-                inputs.append(model_input(obs, config, cfg.threshold).half())
+                inputs.append(model_input(obs[rows], config, cfg.threshold).half())
                 n = min(k, cfg.max_steps - t)
                 target = np.zeros((rows.size, k, cfg.grid_size, cfg.grid_size), bool)
                 target[:, :n] = relays[rows, t:t + n]
@@ -421,7 +426,11 @@ def relay_forecast_data(config: DVINConfig, seeds: list[int] | np.ndarray, steps
                 ok[:, :n] = True
                 targets.append(torch.as_tensor(target))
                 valid.append(torch.as_tensor(ok))
-            world.step(np.zeros((world.batch_size, 1), np.int64))
+            actions = np.zeros(world.batch_size, np.int64)
+            if mover is not None:
+                actions = mover.decide(obs, world.fnc, cfg.threshold, world.action_mask()[:, 0],
+                                       np.full(world.batch_size, cfg.max_steps - t))
+            world.step(actions[:, None])
     return torch.cat(inputs), torch.cat(targets), torch.cat(valid)
 
 
@@ -435,20 +444,25 @@ def relay_forecast_loss(model: DVIN, x: torch.Tensor, target: torch.Tensor,
 
 def train_relay_forecast(model: DVIN, seeds: list[int] | np.ndarray, *, steps: int = 5,
                          epochs: int = 12, batch: int = 64, lr: float = 1e-3, seed: int = 0,
-                         env: dict[str, Any] | None = None,
+                         env: dict[str, Any] | None = None, agent_moves: str = "stay",
                          progress: bool = True) -> list[float]:
     """Fit ``model``'s relay forecast (only its weights) by Adam on
     :func:`relay_forecast_data` of training episodes ``seeds`` (``env``: other
     :class:`EnvConfig` settings; default scenario); the training loss of every epoch.
-    Every random draw comes from ``seed``. The samples stay in memory: about 55 kB per
-    sample at the default grid (0.8 GB for 3000 episodes x 5 steps)."""
+    ``agent_moves``: ``"stay"``, or ``"policy"``: the agent moves by the model's own
+    run-time decisions as it is before training. Every random draw comes from ``seed``.
+    The samples stay in memory: about 55 kB per sample at the default grid (2.5 GB for
+    the CLI's 9000 episodes x 5 steps)."""
     from tqdm import tqdm
 
     if model.forecaster is None:
         raise ValueError("the model has no relay forecast: set DVINConfig.relay_forecast > 0")
+    if agent_moves not in AGENT_MOVES:
+        raise ValueError(f"agent_moves must be one of {AGENT_MOVES}, got {agent_moves!r}")
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    x, target, valid = relay_forecast_data(model.config, seeds, steps, rng, env)
+    mover = DVINPolicy(model=model, threads=None) if agent_moves == "policy" else None
+    x, target, valid = relay_forecast_data(model.config, seeds, steps, rng, env, mover)
     optimizer = torch.optim.Adam(model.forecaster.parameters(), lr=lr)
     losses = []
     for epoch in tqdm(range(epochs), desc="relay forecast", disable=not progress):

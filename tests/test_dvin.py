@@ -18,6 +18,7 @@ from policies.dvin import (
     model_input,
     move_kernels,
     observe_for,
+    read_checkpoint,
     save_checkpoint,
 )
 from policies.train import TrainConfig, evaluate, load_training_checkpoint, train
@@ -184,8 +185,12 @@ def test_corrupted_or_foreign_checkpoints_are_refused(tmp_path):
     save_file(tensors, str(wrong_shape), metadata={"format": "uanet-swarm-dvin", "version": "1",
                                                    "dvin_config": json.dumps({"hidden_channels":
                                                                               8})})
+    flipped = tmp_path / "flipped.safetensors"  # one bit of the last weight: still parses
+    flipped.write_bytes(data[:-1] + bytes([data[-1] ^ 1]))
+    read_checkpoint(good)  # the digest of a good file matches
     for bad, match in ((truncated, "corrupted"), (garbage, "corrupted"),
-                       (foreign, "not a DVIN checkpoint"), (wrong_shape, "shape")):
+                       (foreign, "not a DVIN checkpoint"), (wrong_shape, "shape"),
+                       (flipped, "SHA-256")):
         with pytest.raises(CheckpointError, match=match):
             DVINPolicy(bad)
 
@@ -193,7 +198,7 @@ def test_corrupted_or_foreign_checkpoints_are_refused(tmp_path):
     target = DVIN(DVINConfig(hidden_channels=8))
     optimizer = torch.optim.Adam(target.parameters())
     before = _weights(target)
-    for bad in (truncated, foreign, wrong_shape, good):  # good: weights only, no Adam state
+    for bad in (truncated, foreign, wrong_shape, flipped, good):  # good: no Adam state
         with pytest.raises(CheckpointError):
             load_training_checkpoint(bad, target, optimizer)
     assert all(torch.equal(before[k], v) for k, v in target.state_dict().items())
@@ -217,8 +222,13 @@ def test_policy_acts_in_the_pettingzoo_env_with_any_observation_channels():
 
 
 def test_shipped_weights_load():
+    from policies.dvin import DEFAULT_WEIGHTS, FORECAST_WEIGHTS, tensor_digest
+
     policy = DVINPolicy()
     assert policy.config.vi_iterations == 40
+    for path in (DEFAULT_WEIGHTS, FORECAST_WEIGHTS):  # with the digest that guards them
+        tensors, metadata = read_checkpoint(path)
+        assert metadata["sha256"] == tensor_digest(tensors)
 
 
 def test_bad_training_targets_are_refused():
@@ -526,7 +536,7 @@ def test_relay_forecast_enters_the_step_maps_as_a_relay_probability():
 def test_relay_forecast_targets_are_the_replays_relay_maps():
     """The samples' targets are the FNC field of the replay's true positions after each
     step ahead at or above the threshold, computed here from the trajectories."""
-    from policies.train import relay_forecast_data
+    from policies.train import relay_forecast_data, train_relay_forecast
     from uanet_swarm import EnvConfig, World
     from uanet_swarm.connectivity import fnc_field
 
@@ -544,6 +554,13 @@ def test_relay_forecast_targets_are_the_replays_relay_maps():
             assert torch.equal(maps[:n], torch.as_tensor(field[t:t + n]))
             assert not maps[n:].any() and valid[2 * t + i].sum() == n
     assert target.any()  # some relay cells in these episodes
+    # the agent moving by the model's decisions: the same targets, its own cells move
+    moved = relay_forecast_data(model.config, [3, 4], 8, np.random.default_rng(0),
+                                env=TINY_ENV, mover=DVINPolicy(model=model, threads=None))
+    assert torch.equal(moved[1], target) and torch.equal(moved[2], valid)
+    assert not torch.equal(moved[0][:, 3], x[:, 3])  # channel 3: the agent's cell
+    with pytest.raises(ValueError, match="agent_moves"):
+        train_relay_forecast(model, [3], agent_moves="random", env=TINY_ENV)
 
 
 def test_relay_forecast_training_fits_only_the_forecast_and_lowers_its_loss():

@@ -15,7 +15,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "replay's true relay maps of training episodes, on top of the dvin-te "
                     "prior, and write it as a weights file (safetensors + JSON sidecar).")
     p.add_argument("--out", required=True, help="weights file to write (.safetensors)")
-    p.add_argument("--episodes", type=int, default=3000, help="training-split episodes")
+    p.add_argument("--episodes", type=int, default=9000, help="training-split episodes")
     p.add_argument("--steps", type=int, default=5, help="sampled steps per episode")
     p.add_argument("--epochs", type=int, default=12)
     p.add_argument("--batch", type=int, default=64)
@@ -26,6 +26,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--lookahead", type=int, default=4, help="forecast FNC fields 1..L ahead")
     p.add_argument("--history", type=int, default=2, help="past node-position channels")
     p.add_argument("--fnc-weight", type=float, default=0.004, help="the prior's FNC weight")
+    p.add_argument("--agent-moves", choices=("stay", "policy"), default="stay",
+                   help="the agent while samples are drawn: stays, or moves by the model's "
+                        "own run-time decisions (its trail in the history channels)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -62,7 +65,8 @@ def run(args: argparse.Namespace) -> int:
                                 forecast_hidden=args.hidden)
     losses = train_relay_forecast(model, range(args.episodes), steps=args.steps,
                                   epochs=args.epochs, batch=args.batch, lr=args.lr,
-                                  seed=args.seed, progress=not args.no_progress)
+                                  seed=args.seed, agent_moves=args.agent_moves,
+                                  progress=not args.no_progress)
     command = "uanet-swarm " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     save_weights(out, model, {"command": command, "losses": losses})
     print(f"relay forecast trained (loss {losses[0]:.5f} -> {losses[-1]:.5f}); "
