@@ -1,7 +1,7 @@
 """DVIN decision time per agent-step (batched) and success rate on held-out episodes.
 
     python benchmarks/bench_dvin.py [--weights W | --time-expanded L] [--episodes 500]
-                                    [--threads 2]
+                                    [--threads 2] [--repeats 15]
 
 Decision time is the run-time Algorithm 1 (model input, K value iterations (40 in the
 paper's module; with the time-expanded module one per step left, here a whole episode's),
@@ -33,6 +33,8 @@ def decision_ms(policy: DVINPolicy, world: World, batches: tuple[int, ...],
     fnc, mask = world.fnc, world.action_mask()[:, 0]
     threshold = world.config.threshold
     left = np.full(len(obs), world.config.max_steps - world.t)  # a whole episode ahead
+    if len(obs) < max(batches):
+        raise ValueError(f"the world has {len(obs)} agents, fewer than batch {max(batches)}")
     best = dict.fromkeys(batches, float("inf"))
     for b in batches:
         policy.decide(obs[:b], fnc[:b], threshold, mask[:b], left[:b])  # warm-up

@@ -56,8 +56,9 @@ def main() -> None:
     for path, policy in zip(args.weights, policies, strict=True):
         start = time.perf_counter()
         results.append(successes(policy, config, seeds))
+        note = " (privileged: reads the replay's future)" if policy.privileged else ""
         print(f"{path}: success {100 * results[-1].mean():.2f} % "
-              f"({time.perf_counter() - start:.0f} s)", flush=True)
+              f"({time.perf_counter() - start:.0f} s){note}", flush=True)
     base = results[0]
     for path, other in zip(args.weights[1:], results[1:], strict=True):
         won, lost = int((other & ~base).sum()), int((base & ~other).sum())

@@ -59,7 +59,11 @@ from uanet_swarm.core import ACTION_DELTAS, N_ACTIONS, STAY, reaches_threshold
 
 #: ``format`` key of every DVIN checkpoint's safetensors metadata.
 CHECKPOINT_FORMAT = "uanet-swarm-dvin"
-CHECKPOINT_VERSION = "1"
+#: Version 2 holds a SHA-256 of its metadata and tensors (``checkpoint_digest``);
+#: version 1 files (written before it) still load, without that check.
+CHECKPOINT_VERSION = "2"
+_LEGACY_VERSIONS = ("1",)
+_RESERVED_METADATA = ("format", "version", "dvin_config", "sha256")
 #: The weights shipped with the package (trained by the command in docs/dvin.md).
 DEFAULT_WEIGHTS = Path(__file__).with_name("weights") / "dvin_default.safetensors"
 
@@ -348,19 +352,18 @@ class DVIN(nn.Module):
         per_field = self.hidden_field(x[:, first:first + 2 * fields].reshape(
             n * fields, 2, g, g)).view(n, fields, -1, g, g)
         steps = self._fields[:horizon]
-        trained = torch.is_grad_enabled() and self.hidden_ahead.requires_grad
-        if trained or bool(self.hidden_ahead.any()):
+        used = list(dict.fromkeys(steps)) if self.shares_step_maps() else steps
+        if used is steps:
             ahead = torch.arange(1, horizon + 1, dtype=x.dtype, device=x.device) / cfg.vi_iterations
             ahead = ahead[:, None, None, None] * self.hidden_ahead[:, None, None]
             hidden = F.relu(self.hidden(base)[:, None] + per_field[:, steps] + ahead[None])
-        else:  # no step term: steps that read the same field have the same maps
-            used = sorted(set(steps))
+        else:  # one map per field read, in order of first use
             hidden = F.relu(self.hidden(base)[:, None] + per_field[:, used])
         # (N, steps, hidden, G, G); the 1x1 convolution as an einsum (mkldnn is about 7x
         # slower on so few channels)
         out = torch.einsum("njcxy,oc->njoxy", hidden, self.reward.weight[:, :, 0, 0])
         out = out + self.reward.bias[None, None, :, None, None]
-        if hidden.shape[1] < horizon:
+        if used != steps:
             out = out[:, [used.index(f) for f in steps]]
         rewards, conts = out[:, :, 0], out[:, :, 1].clamp(0.0, 1.0)
         if self.forecaster is not None:  # a relay with probability q_j, not on obstacles
@@ -368,6 +371,13 @@ class DVIN(nn.Module):
             q = q * (1.0 - x[:, :1])
             rewards, conts = rewards + q * (1.0 - rewards), conts * (1.0 - q)
         return rewards, conts
+
+    def shares_step_maps(self) -> bool:
+        """Time-expanded inference with no step term (``hidden_ahead`` = 0 and no gradient
+        asked for it): steps that read the same field have the same maps, built once."""
+        if torch.is_grad_enabled() and self.hidden_ahead.requires_grad:
+            return False
+        return not bool(self.hidden_ahead.any())
 
     def relay_logits(self, x: torch.Tensor) -> torch.Tensor:
         """The relay forecast: ``(N, C, G, G)`` model input -> logits ``(N, K, G, G)`` of "a
@@ -395,8 +405,8 @@ class DVIN(nn.Module):
             shortest = int(steps_left.min())
         rewards, conts = self.step_maps(x, horizon)
         n, g = x.shape[0], x.shape[-1]
-        # a 3x3 convolution as a (9 actions, 9 taps) matrix times the map's 9 shifts: about
-        # 2x faster than conv2d with one input channel on CPU; layout (9, step, N, G, G)
+        # a 3x3 convolution as a (9 actions, 9 taps) matrix times the map's 9 shifts, faster
+        # on CPU than conv2d with one input channel (docs/dvin.md); layout (9, step, N, G, G)
         w_reward, w_value = self.vi.weight[:, 0].reshape(9, 9), self.vi.weight[:, 1].reshape(9, 9)
         q_reward = (w_reward @ _shifts(rewards.transpose(0, 1).reshape(-1, g, g),
                                        cfg.out_of_map_value)).view(N_ACTIONS, horizon, n, g, g)
@@ -460,7 +470,7 @@ def _shifts(x: torch.Tensor, outside: float = 0.0) -> torch.Tensor:
     (``outside`` off the map), so a 3x3 convolution is a ``(9, 9)`` matrix times this."""
     n, g = x.shape[0], x.shape[-1]
     w = g + 2
-    p = F.pad(x, (1, 1, 1, 1), value=outside)  # contiguous: the 9 shifts are one strided view
+    p = F.pad(x, (1, 1, 1, 1), value=outside).contiguous()  # the 9 shifts: one strided view
     return p.as_strided((3, 3, n, g, g), (w, 1, w * w, w, 1)).reshape(9, -1)
 
 
@@ -635,11 +645,14 @@ def save_checkpoint(path: str | Path, model: DVIN, extra_tensors: dict[str, torc
                model.state_dict().items()}
     for key, value in (extra_tensors or {}).items():
         tensors[key] = value.detach().cpu().contiguous()
+    reserved = sorted(set(metadata or {}) & set(_RESERVED_METADATA))
+    if reserved:
+        raise ValueError(f"metadata keys {reserved} are written by save_checkpoint itself")
     header = {k: v if isinstance(v, str) else json.dumps(v)
               for k, v in (metadata or {}).items()}
     header.update({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
-                   "dvin_config": json.dumps(asdict(model.config)),
-                   "sha256": tensor_digest(tensors)})
+                   "dvin_config": json.dumps(asdict(model.config))})
+    header["sha256"] = checkpoint_digest(tensors, header)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         save_file(tensors, str(tmp), metadata=header)
@@ -650,14 +663,16 @@ def save_checkpoint(path: str | Path, model: DVIN, extra_tensors: dict[str, torc
             tmp.unlink()
 
 
-def tensor_digest(tensors: dict[str, torch.Tensor]) -> str:
-    """SHA-256 over the tensors' names, dtypes, shapes and bytes, in name order: stored in
-    a checkpoint's metadata, it catches a changed byte that still parses (safetensors
-    checks only the layout)."""
+def checkpoint_digest(tensors: dict[str, torch.Tensor], metadata: dict[str, str]) -> str:
+    """SHA-256 over the metadata (all but ``sha256``, as sorted JSON) and the tensors'
+    names, dtypes, shapes and bytes in name order: stored in a checkpoint, it catches a
+    changed byte that still parses (safetensors checks only the layout)."""
     digest = hashlib.sha256()
+    header = {k: v for k, v in metadata.items() if k != "sha256"}
+    digest.update(json.dumps(header, sort_keys=True).encode())
     for name in sorted(tensors):
         t = tensors[name].detach().cpu().contiguous()
-        digest.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
+        digest.update(f"{len(name)}:{name}|{t.dtype}|{tuple(t.shape)}|".encode())
         digest.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
     return digest.hexdigest()
 
@@ -682,12 +697,16 @@ def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str
     if metadata.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path} is not a DVIN checkpoint (metadata format="
                               f"{metadata.get('format')!r}, expected {CHECKPOINT_FORMAT!r})")
-    if metadata.get("version") != CHECKPOINT_VERSION:
-        raise CheckpointError(f"{path}: unsupported DVIN checkpoint version "
-                              f"{metadata.get('version')!r} (expected {CHECKPOINT_VERSION})")
-    if "sha256" in metadata and tensor_digest(tensors) != metadata["sha256"]:
-        raise CheckpointError(f"{path}: the tensors do not match the SHA-256 written with "
-                              f"them (the file was changed or corrupted after saving)")
+    version = metadata.get("version")
+    if version not in (CHECKPOINT_VERSION, *_LEGACY_VERSIONS):
+        raise CheckpointError(f"{path}: unsupported DVIN checkpoint version {version!r} "
+                              f"(expected {CHECKPOINT_VERSION} or {_LEGACY_VERSIONS})")
+    if version == CHECKPOINT_VERSION:
+        stored, found = metadata.get("sha256", ""), checkpoint_digest(tensors, metadata)
+        if stored != found:
+            raise CheckpointError(f"{path}: SHA-256 of the contents {found[:12]}... differs "
+                                  f"from the one written with them {stored[:12]!r} (the file "
+                                  f"was changed or corrupted after saving)")
     return tensors, metadata
 
 

@@ -404,6 +404,10 @@ def relay_forecast_data(config: DVINConfig, seeds: list[int] | np.ndarray, steps
     are stored as float16 (the FNC gaps rounded to about 3 digits)."""
     from baselines.exhaustive import success_maps
 
+    if mover is not None and mover.config.env_settings() != config.env_settings():
+        raise ValueError(f"the mover reads other observation channels "
+                         f"({mover.config.env_settings()}) than the samples "
+                         f"({config.env_settings()})")
     cfg = EnvConfig.from_kwargs(**{**(env or {}), "split": "train", "continuous": True,
                                    "n_agents": 1, **config.env_settings()})
     k = config.vi_iterations
@@ -416,7 +420,7 @@ def relay_forecast_data(config: DVINConfig, seeds: list[int] | np.ndarray, steps
         while not world.done.all():
             t = world.t
             rows = np.flatnonzero((picks == t).any(axis=1))
-            obs = observe_for(world, config)[:, 0] if rows.size or mover else None
+            obs = observe_for(world, config)[:, 0] if rows.size or mover is not None else None
             if rows.size:
                 inputs.append(model_input(obs[rows], config, cfg.threshold).half())
                 n = min(k, cfg.max_steps - t)

@@ -187,10 +187,21 @@ def test_corrupted_or_foreign_checkpoints_are_refused(tmp_path):
                                                                               8})})
     flipped = tmp_path / "flipped.safetensors"  # one bit of the last weight: still parses
     flipped.write_bytes(data[:-1] + bytes([data[-1] ^ 1]))
-    read_checkpoint(good)  # the digest of a good file matches
+    edited = tmp_path / "edited.safetensors"  # the header's config, same length: parses
+    assert data.count(b'\\"temperature\\": 1.0') == 1
+    edited.write_bytes(data.replace(b'\\"temperature\\": 1.0', b'\\"temperature\\": 9.0'))
+    tensors_good, metadata = read_checkpoint(good)  # the digest of a good file matches
+    unsigned = tmp_path / "unsigned.safetensors"  # version 2 without its digest
+    save_file(tensors_good, str(unsigned), metadata={k: v for k, v in metadata.items()
+                                                    if k != "sha256"})
+    legacy = tmp_path / "legacy.safetensors"  # version 1 (before the digest): loads
+    save_file(tensors_good, str(legacy), metadata={**metadata, "version": "1", "sha256": ""})
+    assert DVINPolicy(legacy).config == model.config
+    with pytest.raises(ValueError, match="sha256"):
+        save_checkpoint(tmp_path / "x.safetensors", model, metadata={"sha256": "0" * 64})
     for bad, match in ((truncated, "corrupted"), (garbage, "corrupted"),
                        (foreign, "not a DVIN checkpoint"), (wrong_shape, "shape"),
-                       (flipped, "SHA-256")):
+                       (flipped, "SHA-256"), (edited, "SHA-256"), (unsigned, "SHA-256")):
         with pytest.raises(CheckpointError, match=match):
             DVINPolicy(bad)
 
@@ -222,13 +233,12 @@ def test_policy_acts_in_the_pettingzoo_env_with_any_observation_channels():
 
 
 def test_shipped_weights_load():
-    from policies.dvin import DEFAULT_WEIGHTS, FORECAST_WEIGHTS, tensor_digest
+    from policies.dvin import CHECKPOINT_VERSION, DEFAULT_WEIGHTS, FORECAST_WEIGHTS
 
     policy = DVINPolicy()
     assert policy.config.vi_iterations == 40
-    for path in (DEFAULT_WEIGHTS, FORECAST_WEIGHTS):  # with the digest that guards them
-        tensors, metadata = read_checkpoint(path)
-        assert metadata["sha256"] == tensor_digest(tensors)
+    for path in (DEFAULT_WEIGHTS, FORECAST_WEIGHTS):  # the version checked by a digest
+        assert read_checkpoint(path)[1]["version"] == CHECKPOINT_VERSION
 
 
 def test_bad_training_targets_are_refused():
@@ -391,22 +401,31 @@ def test_time_expanded_module_field_per_step_gradients_and_validation():
 
 def test_time_expanded_inference_shortcut_equals_the_per_step_maps():
     """With no step term (``hidden_ahead`` = 0) inference builds each field's maps once;
-    it gives the per-step maps the training path builds (and both agree with one)."""
-    config = DVINConfig(vi_iterations=6, hidden_channels=8, history=1, fnc_field=True,
-                        time_expanded=True, lookahead=(4, 2))
+    it gives the per-step maps the training path builds, for any order of look-ahead
+    steps and any horizon."""
     torch.manual_seed(1)
-    model = DVIN(config)
-    x = torch.rand(3, config.in_channels, 9, 9)
-    cells, left = torch.tensor([[0, 0], [4, 4], [8, 3]]), torch.tensor([6, 4, 2])
-    for ahead in (0.0, 0.5):
+    x = torch.rand(3, 16, 9, 9)
+    cells = torch.tensor([[0, 0], [4, 4], [8, 3]])
+    for lookahead in ((4, 2), (4, 3, 2, 1), (2, 1)):
+        config = DVINConfig(vi_iterations=6, hidden_channels=8, history=1, fnc_field=True,
+                            time_expanded=True, lookahead=lookahead)
+        model = DVIN(config)
+        xs = x[:, :config.in_channels]
+        for ahead in (0.0, 0.5):
+            for left in (torch.tensor([6, 4, 2]), torch.tensor([2, 1, 2])):
+                with torch.no_grad():
+                    model.hidden_ahead.fill_(ahead)
+                    assert model.shares_step_maps() == (ahead == 0)
+                    horizon = int(left.max())
+                    fast = model.step_maps(xs, horizon), model.q_values(xs, cells, left)
+                assert not model.shares_step_maps()  # gradients on: every step's map
+                slow = model.step_maps(xs, horizon), model.q_values(xs, cells, left)
+                for a, b in zip((*fast[0], fast[1]), (*slow[0], slow[1])):
+                    torch.testing.assert_close(a, b.detach())
         with torch.no_grad():
-            model.hidden_ahead.fill_(ahead)
-            fast = model.step_maps(x, 6), model.q_values(x, cells, left)
-        slow = model.step_maps(x, 6), model.q_values(x, cells, left)  # gradients on
-        assert slow[1].requires_grad
-        for a, b in zip((*fast[0], fast[1]), (*slow[0], slow[1])):
-            torch.testing.assert_close(a, b.detach())
-    assert not torch.equal(fast[0][0][:, 0], fast[0][0][:, 1])  # steps 1, 2: other fields
+            model.hidden_ahead.zero_()
+            rewards = model.step_maps(xs, 2)[0]
+        assert not torch.equal(rewards[:, 0], rewards[:, 1])  # steps 1, 2: other fields
 
 
 def test_time_expanded_policy_trains_saves_and_acts_in_the_env(tmp_path):
