@@ -455,8 +455,8 @@ def train_relay_forecast(model: DVIN, seeds: list[int] | np.ndarray, *, steps: i
     :class:`EnvConfig` settings; default scenario); the training loss of every epoch.
     ``agent_moves``: ``"stay"``, or ``"policy"``: the agent moves by the model's own
     run-time decisions as it is before training. Every random draw comes from ``seed``.
-    The samples stay in memory: about 55 kB per sample at the default grid (2.5 GB for
-    the CLI's 9000 episodes x 5 steps)."""
+    The samples stay in memory: about 55 kB per sample at the default grid (5 GB for
+    the CLI's 18000 episodes x 5 steps)."""
     from tqdm import tqdm
 
     if model.forecaster is None:

@@ -15,7 +15,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "replay's true relay maps of training episodes, on top of the dvin-te "
                     "prior, and write it as a weights file (safetensors + JSON sidecar).")
     p.add_argument("--out", required=True, help="weights file to write (.safetensors)")
-    p.add_argument("--episodes", type=int, default=9000, help="training-split episodes")
+    p.add_argument("--episodes", type=int, default=18000, help="training-split episodes")
     p.add_argument("--steps", type=int, default=5, help="sampled steps per episode")
     p.add_argument("--epochs", type=int, default=12)
     p.add_argument("--batch", type=int, default=64)
