@@ -16,25 +16,12 @@ from __future__ import annotations
 import argparse
 import time
 
-import numpy as np
 import torch
 from scipy.stats import binomtest
 
 from policies.dvin import DVINPolicy
+from policies.train import evaluate
 from uanet_swarm.config import SPLITS, EnvConfig
-from uanet_swarm.world import World
-
-
-def successes(policy: DVINPolicy, config: EnvConfig, seeds: range,
-              batch_worlds: int = 100) -> np.ndarray:
-    """bool ``(len(seeds),)``: whether the policy reaches the threshold in each episode."""
-    out = []
-    for i in range(0, len(seeds), batch_worlds):
-        world = World.from_seeds(config, seeds[i:i + batch_worlds])
-        while not world.done.all():
-            world.step(policy.act_world(world))
-        out.append(world.success.copy())
-    return np.concatenate(out)
 
 
 def main() -> None:
@@ -55,7 +42,7 @@ def main() -> None:
     results = []
     for path, policy in zip(args.weights, policies, strict=True):
         start = time.perf_counter()
-        results.append(successes(policy, config, seeds))
+        results.append(evaluate(policy, config, seeds).successes)
         note = " (privileged: reads the replay's future)" if policy.privileged else ""
         print(f"{path}: success {100 * results[-1].mean():.2f} % "
               f"({time.perf_counter() - start:.0f} s){note}", flush=True)

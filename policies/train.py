@@ -360,6 +360,8 @@ class Evaluation:
     mean_reward: float
     mean_steps: float
     outcomes: dict[str, int]
+    successes: np.ndarray = field(repr=False, compare=False)
+    """bool per episode, in the order of the seeds (for paired comparisons)."""
 
 
 def evaluate(policy: DVINPolicy, config: EnvConfig, seeds: list[int] | range,
@@ -381,8 +383,9 @@ def evaluate(policy: DVINPolicy, config: EnvConfig, seeds: list[int] | range,
         steps.append(ended_at)
         for name in world.outcome():
             outcomes[name] = outcomes.get(name, 0) + 1
-    return Evaluation(float(np.concatenate(success).mean()), float(np.concatenate(rewards).mean()),
-                      float(np.concatenate(steps).mean()), outcomes)
+    successes = np.concatenate(success)
+    return Evaluation(float(successes.mean()), float(np.concatenate(rewards).mean()),
+                      float(np.concatenate(steps).mean()), outcomes, successes)
 
 
 # --- the relay forecast (DVINConfig.relay_forecast) -------------------------------------
