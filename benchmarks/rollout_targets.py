@@ -28,12 +28,10 @@ from policies.dvin import (
     agent_cells,
     model_input,
     observe_for,
-    select_actions,
     time_expanded_prior,
 )
-from policies.train import EVAL_SEED_OFFSET, evaluate
+from policies.train import EVAL_SEED_OFFSET, evaluate, explore
 from uanet_swarm.config import EnvConfig
-from uanet_swarm.core import reaches_threshold
 from uanet_swarm.world import World
 
 
@@ -46,12 +44,9 @@ def rollout_targets(policy: DVINPolicy, cfg: EnvConfig, seeds: np.ndarray, epsil
     t_s = int(rng.integers(0, cfg.max_steps))
     world = World.from_seeds(cfg, seeds)
     prefix = []
+    every = np.ones((world.batch_size, 1), bool)  # finished worlds too: the rng stream
     while world.t < t_s and not world.done.all():
-        obs = observe_for(world, model.config)[:, 0]
-        q = model.q_values(model_input(obs, model.config, cfg.threshold), agent_cells(obs),
-                           np.full(len(obs), cfg.max_steps - world.t))
-        actions = select_actions(q, reaches_threshold(world.fnc, cfg.threshold),
-                                 model.config, epsilon=epsilon, rng=rng)
+        actions = explore(model, world, epsilon, rng, acting=every).actions[:, 0]
         prefix.append(actions)
         world.step(actions[:, None])
     live = np.flatnonzero(~world.done)

@@ -198,6 +198,44 @@ class Rollout:
     reward_maps: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
 
 
+@dataclass(frozen=True)
+class Decision:
+    """One step of Algorithm 1's training branch for the acting agents of a batch."""
+
+    actions: np.ndarray
+    """``(B, k)`` int64: the chosen actions, 0 (stay) for agents not acting."""
+    acting: np.ndarray
+    """``(B, k)`` bool: the agents that decided."""
+    inputs: torch.Tensor
+    """``(N, C, G, G)``: their model inputs (observation map + goal map), in ``acting`` order."""
+    cells: torch.Tensor
+    """``(N, 2)``: their cells."""
+    chosen: np.ndarray
+    """``(N,)``: their actions."""
+    steps_left: torch.Tensor
+    """``(N,)``: the steps left in the episode."""
+
+
+def explore(model: DVIN, world: World, epsilon: float, rng: np.random.Generator,
+            acting: np.ndarray | None = None) -> Decision:
+    """Epsilon-greedy on the pseudo action values (Eq. 9; stay once FNC reaches the
+    threshold) for ``acting`` agents (default: alive, in running worlds)."""
+    cfg = world.config
+    if acting is None:
+        acting = world.alive & ~world.done[:, None]  # (B, k)
+    obs = observe_for(world, model.config)[acting]  # (N, C, G, G)
+    x = model_input(obs, model.config, cfg.threshold)
+    cells = agent_cells(obs)
+    left = torch.full((len(cells),), cfg.max_steps - world.t)
+    q = model.q_values(x, cells, left)
+    reached = reaches_threshold(np.repeat(world.fnc[:, None], cfg.n_agents, axis=1)[acting],
+                                cfg.threshold)
+    chosen = select_actions(q, reached, model.config, epsilon=epsilon, rng=rng)
+    actions = np.zeros((world.batch_size, cfg.n_agents), np.int64)
+    actions[acting] = chosen
+    return Decision(actions, acting, x, cells, chosen, left)
+
+
 @torch.no_grad()
 def rollout(model: DVIN, world: World, epsilon: float, gamma: float,
             rng: np.random.Generator, fnc_shaping: float = 0.0,
@@ -228,29 +266,20 @@ def rollout(model: DVIN, world: World, epsilon: float, gamma: float,
     shaped = np.zeros((cfg.max_steps, b, k))
     t = 0
     while not world.done.all():
-        acting = world.alive & ~world.done[:, None]  # (B, k)
-        obs = observe_for(world, model.config)[acting]  # (N_t, C, G, G)
-        x = model_input(obs, model.config, cfg.threshold)
-        cells = agent_cells(obs)
+        d = explore(model, world, epsilon, rng)
         if table is not None:
-            w, _ = np.nonzero(acting)
-            r, c = cells[:, 0].numpy(), cells[:, 1].numpy()
+            w, _ = np.nonzero(d.acting)
+            r, c = d.cells[:, 0].numpy(), d.cells[:, 1].numpy()
             targets.append(table[w, world.t - t0, :, r, c])
-        left = torch.full((len(cells),), cfg.max_steps - world.t)
-        q = model.q_values(x, cells, left)
-        reached = reaches_threshold(np.repeat(world.fnc[:, None], k, axis=1)[acting],
-                                    cfg.threshold)
-        chosen = select_actions(q, reached, model.config, epsilon=epsilon, rng=rng)
-        actions = np.zeros((b, k), np.int64)
-        actions[acting] = chosen
         fnc_before = world.fnc.copy()
-        step_rewards, _, _ = world.step(actions)
+        step_rewards, _, _ = world.step(d.actions)
         rewards[t] = step_rewards
-        shaped[t] = step_rewards + acting * fnc_shaping * (gamma * world.fnc - fnc_before)[:, None]
-        steps.append((acting, x, cells, chosen, left))
+        shaped[t] = step_rewards + d.acting * fnc_shaping * (gamma * world.fnc
+                                                             - fnc_before)[:, None]
+        steps.append((d.acting, d.inputs, d.cells, d.chosen, d.steps_left))
         if relays is not None:
-            sample_world.append(np.nonzero(acting)[0])
-            sample_step.append(np.full(int(acting.sum()), world.t - 1 - t0))
+            sample_world.append(np.nonzero(d.acting)[0])
+            sample_step.append(np.full(int(d.acting.sum()), world.t - 1 - t0))
         t += 1
     returns = episodic_returns(shaped[:t], gamma)  # (T, B, k), Eq. 12
     return Rollout(

@@ -619,3 +619,24 @@ def test_dvin_tf_ships_trained_weights_and_acts_in_the_env():
     policy.reset(env)
     actions = policy.act(obs, infos)
     assert set(actions) == {"uav_0"} and 0 <= actions["uav_0"] < 9
+
+
+def test_cli_choices_are_the_library_constants():
+    """The CLI spells out the torch-side choices (it parses without importing torch)."""
+    import argparse
+
+    from policies.dvin import INITS
+    from policies.train import AGENT_MOVES, TARGETS
+    from uanet_swarm.cli import build_parser
+
+    def choices(parser: argparse.ArgumentParser, *path: str) -> tuple[str, ...]:
+        *commands, option = path
+        for name in commands:
+            sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+            parser = sub.choices[name]
+        return tuple(next(a for a in parser._actions if option in a.option_strings).choices)
+
+    parser = build_parser()
+    assert choices(parser, "train", "--targets") == TARGETS
+    assert choices(parser, "train", "--init") == INITS
+    assert choices(parser, "train-forecast", "--agent-moves") == AGENT_MOVES

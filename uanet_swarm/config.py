@@ -8,9 +8,9 @@ from pathlib import Path
 from typing import Any
 
 from uanet_swarm.connectivity import DiskLinks, LinkModel
+from uanet_swarm.mobility.base import SPLITS
 
 COLLISION_RULES = ("allow", "block")
-SPLITS = ("train", "test")
 RENDER_MODES = ("human", "rgb_array")
 LOOKAHEAD_SOURCES = ("forecast", "replay")
 

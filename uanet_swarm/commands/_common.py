@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import shlex
+import sys
 from typing import Any
 
 
@@ -43,3 +45,8 @@ def _convert(raw: str) -> Any:
     if lowered == "none":
         return None
     return raw
+
+
+def command_line() -> str:
+    """This process's ``uanet-swarm ...`` invocation, shell-quoted (recorded in sidecars)."""
+    return "uanet-swarm " + " ".join(shlex.quote(a) for a in sys.argv[1:])

@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from uanet_swarm.commands._common import add_env_option, parse_env_overrides
+from uanet_swarm.config import SPLITS
 
 DEFAULT_PLANNERS = "exhaustive,nsga2,fnc-bfs,greedy,random"
 
@@ -23,7 +24,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--seed", type=int, default=0,
                         help="seed of the first episode; episode i is reset(seed=S+i) "
                              "(default: 0)")
-    parser.add_argument("--split", choices=("train", "test"), default=None,
+    parser.add_argument("--split", choices=SPLITS, default=None,
                         help="episode split (default: test, or --env split=...)")
     parser.add_argument("--json", type=Path, default=None, metavar="PATH",
                         help="also write every episode and the summary as JSON "

@@ -49,8 +49,8 @@ def _stats(args: argparse.Namespace) -> int:
     import numpy as np
 
     from uanet_swarm.mobility.base import PATTERNS
+    from uanet_swarm.mobility.base import SPLITS as splits
     from uanet_swarm.mobility.replay import SHIPPED, ReplayMobility, ReplayTracks
-    from uanet_swarm.mobility.replay import SPLIT_NAMES as splits
 
     tracks = ReplayTracks.load(args.tracks or SHIPPED)
     mob = ReplayMobility(tracks)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from uanet_swarm.config import SPLITS
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     for name, column, eval_column, fig in (("loss", "loss", None, "Fig. 6"),
@@ -24,7 +26,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="the time-expanded dvin-te planner instead (V_1: the value of each "
                         "cell one step ahead)")
     p.add_argument("--seed", type=int, default=0, help="episode seed")
-    p.add_argument("--split", default="test", choices=("train", "test"))
+    p.add_argument("--split", default="test", choices=SPLITS)
     p.add_argument("--step", type=int, default=0, help="show V as seen at this step")
     p.add_argument("--out", default="figures/fig3_value_map.png", help="PNG path")
     p.set_defaults(func=_plot_value_map)

@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from uanet_swarm.commands._common import add_env_option, parse_env_overrides
+from uanet_swarm.config import SPLITS
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -15,7 +16,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="registry name (random, fnc-bfs, dvin, dvin-te, ...) or module:Class "
                              "(default: random)")
     parser.add_argument("--seed", type=int, default=0, help="episode seed (default: 0)")
-    parser.add_argument("--split", choices=("train", "test"), default=None,
+    parser.add_argument("--split", choices=SPLITS, default=None,
                         help="episode split (default: test, or --env split=...)")
     parser.add_argument("--out", type=Path, default=Path("episode.mp4"),
                         help="output file, .mp4 or .gif (default: episode.mp4)")

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import shlex
-import sys
+
+from uanet_swarm.commands._common import command_line
+from uanet_swarm.config import LOOKAHEAD_SOURCES
 
 _DEFAULT_OUT = "runs/dvin"
 
@@ -54,7 +55,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--lookahead", type=_steps, nargs="+", default=[], metavar="H",
                    help="look-ahead FNC-field channels H steps ahead; A-B for every step "
                         "from A to B (not in the paper; docs/dvin.md)")
-    p.add_argument("--lookahead-source", choices=("forecast", "replay"), default="forecast",
+    p.add_argument("--lookahead-source", choices=LOOKAHEAD_SOURCES, default="forecast",
                    help="forecast from the past, or the replay's true future (privileged: "
                         "a diagnostic)")
     p.add_argument("--coords", action=argparse.BooleanOptionalAction, default=False,
@@ -119,6 +120,5 @@ def run(args: argparse.Namespace) -> int:
         source = Path(args.out) / "best.safetensors"
         if not source.exists():
             source = Path(args.out) / "checkpoint.safetensors"
-        command = "uanet-swarm " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-        print(f"weights exported to {export_weights(source, args.export, command)}")
+        print(f"weights exported to {export_weights(source, args.export, command_line())}")
     return 0

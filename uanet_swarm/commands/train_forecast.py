@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import shlex
-import sys
+
+from uanet_swarm.commands._common import command_line
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -67,8 +67,7 @@ def run(args: argparse.Namespace) -> int:
                                   epochs=args.epochs, batch=args.batch, lr=args.lr,
                                   seed=args.seed, agent_moves=args.agent_moves,
                                   progress=not args.no_progress)
-    command = "uanet-swarm " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    save_weights(out, model, {"command": command, "losses": losses})
+    save_weights(out, model, {"command": command_line(), "losses": losses})
     print(f"relay forecast trained (loss {losses[0]:.5f} -> {losses[-1]:.5f}); "
           f"weights written to {out} and {out.with_suffix('.json')}")
     return 0

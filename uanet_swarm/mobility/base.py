@@ -16,6 +16,8 @@ from typing import Literal, Protocol, runtime_checkable
 import numpy as np
 
 Split = Literal["train", "test"]
+#: The episode splits, in the order of their seed streams and replay indices.
+SPLITS: tuple[str, ...] = ("train", "test")
 
 #: The paper's four mobility patterns (Fig. 4), as integer labels.
 PATTERNS: tuple[str, ...] = ("straight", "fly_in", "land", "take_off")

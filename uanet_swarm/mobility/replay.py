@@ -34,11 +34,10 @@ from pathlib import Path
 import numpy as np
 
 from uanet_swarm.mobility.adsb import Reports
-from uanet_swarm.mobility.base import PATTERNS, MobilityEpisode, Split
+from uanet_swarm.mobility.base import PATTERNS, SPLITS, MobilityEpisode, Split
 
 EARTH_RADIUS_KM = 6371.0
 KT_TO_KMS = 1.852 / 3600.0
-SPLIT_NAMES = ("train", "test")
 #: Airports drawn on the map (name, latitude, longitude).
 AIRPORTS = (("LFPG", 49.0097, 2.5479), ("LFPO", 48.7233, 2.3794), ("LFPB", 48.9694, 2.4414))
 SHIPPED = Path(__file__).resolve().parent.parent / "data" / "paris_tracks.npz"
@@ -128,8 +127,8 @@ class ReplayTracks:
 
     def flying(self, split: Split) -> np.ndarray:
         """Tracks flying at each frame of the split's time line (real concurrency)."""
-        m = self.split == SPLIT_NAMES.index(split)
-        frames = np.arange(self.frames[SPLIT_NAMES.index(split)])[:, None]
+        m = self.split == SPLITS.index(split)
+        frames = np.arange(self.frames[SPLITS.index(split)])[:, None]
         start = self.start[m][None]
         return ((start <= frames) & (frames < start + self.length[m][None])).sum(axis=1)
 
@@ -353,7 +352,7 @@ class ReplayMobility:
         key = (split, grid_size)
         if key not in self._pools:
             tr = self.tracks
-            s = SPLIT_NAMES.index(split)
+            s = SPLITS.index(split)
             idx = np.flatnonzero(tr.split == s)
             if idx.size == 0:
                 raise ValueError(f"the replay has no {split} tracks")
@@ -420,4 +419,4 @@ class ReplayMobility:
 
     def windows(self, split: Split, n_steps: int) -> int:
         """Non-overlapping windows of ``n_steps`` steps on the split's time line."""
-        return int(self.tracks.frames[SPLIT_NAMES.index(split)]) // (n_steps + 1)
+        return int(self.tracks.frames[SPLITS.index(split)]) // (n_steps + 1)
