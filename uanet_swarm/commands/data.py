@@ -48,6 +48,7 @@ def _build(args: argparse.Namespace) -> int:
 def _stats(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from uanet_swarm.config import EnvConfig
     from uanet_swarm.mobility.base import PATTERNS
     from uanet_swarm.mobility.base import SPLITS as splits
     from uanet_swarm.mobility.replay import SHIPPED, ReplayMobility, ReplayTracks
@@ -61,6 +62,7 @@ def _stats(args: argparse.Namespace) -> int:
     print("tracks per pattern: " + ", ".join(
         f"{name} {int((flights == i).sum())}" for i, name in enumerate(PATTERNS))
         + f" (total {flights.size})")
+    grid = EnvConfig().grid_size  # episodes on the env's default grid
     for s, name in enumerate(splits):
         real = np.minimum(tracks.flying(name), args.n_nodes)
         print(f"{name}: {int(tracks.frames[s])} frames ({tracks.frames[s] * cfg.step_s / 60:.0f} "
@@ -70,7 +72,7 @@ def _stats(args: argparse.Namespace) -> int:
               f"mean {real.mean():.1f}, min {real.min()}, max {real.max()}")
         pieces = tracks.length[tracks.split == s]
         handovers = [mob.episode(np.random.default_rng(seed), args.n_nodes, args.n_steps,
-                                 32, name).handover[1:].sum() for seed in range(200)]
+                                 grid, name).handover[1:].sum() for seed in range(200)]
         print(f"{name}: track pieces {pieces.mean():.1f} steps long on average (median "
               f"{np.median(pieces):.0f}); handovers per episode (a slot's flight ends, "
               f"another takes the slot): mean {np.mean(handovers):.1f} over 200 episodes")
