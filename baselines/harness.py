@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, fields
@@ -51,6 +50,7 @@ from policies.base import Policy, PolicyError, decide
 from policies.registry import make_policy
 from uanet_swarm.config import EnvConfig
 from uanet_swarm.env import UanetParallelEnv
+from uanet_swarm.paths import writable_path as check_writable
 from uanet_swarm.scenario import generate_episode
 
 __all__ = [
@@ -176,25 +176,7 @@ def _jsonable(value: Any) -> Any:
     return repr(value)
 
 
-# --- validation before any work ---------------------------------------------------------
-def check_writable(path: str | Path) -> Path:
-    """Raise a clear error unless ``path`` can be written (checked by opening it)."""
-    path = Path(path)
-    if path.is_dir():
-        raise IsADirectoryError(f"output path {str(path)!r} is a directory")
-    if not path.parent.is_dir():
-        raise FileNotFoundError(f"output directory {str(path.parent)!r} does not exist")
-    existed = path.exists()
-    try:
-        with open(path, "a"):
-            pass
-    except OSError as err:
-        raise PermissionError(f"cannot write output path {str(path)!r}: {err}") from err
-    if not existed:
-        os.remove(path)
-    return path
-
-
+# --- validation before any work (and check_writable: uanet_swarm.paths) ----------------
 def make_planners(specs: Sequence[str | Policy]) -> list[Policy]:
     """Policies from registry names, ``module:Class`` specs or Policy objects.
 
@@ -326,6 +308,11 @@ def format_table(results: ComparisonResults) -> str:
     lines.append(f"{results.n_episodes} episodes, seeds {results.seed}.."
                  f"{results.seed + results.n_episodes - 1} ({results.split} split); "
                  f"* = privileged (knows the replay's future)")
+    for name in results.planners:  # why a planner failed, not only how often
+        failed = [e for e in results.by_planner(name) if e.outcome == "error"]
+        if failed:
+            lines.append(f"{name}: {len(failed)} episode(s) failed; the first (seed "
+                         f"{failed[0].seed}): {failed[0].error}")
     return "\n".join(lines)
 
 

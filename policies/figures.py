@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from uanet_swarm.paths import writable_path
+
 
 def _figure(figsize=(5.0, 3.6)):
     import matplotlib
@@ -19,8 +21,7 @@ def _figure(figsize=(5.0, 3.6)):
 
 
 def _save(plt, fig, out: str | Path) -> Path:
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    out = writable_path(out)
     fig.savefig(out, dpi=150)
     plt.close(fig)
     return out

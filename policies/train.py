@@ -561,6 +561,27 @@ def load_training_checkpoint(path: Path, model: DVIN,
 
 
 # --- the run ---------------------------------------------------------------------------
+def _check_resumable(ckpt: Path, config: TrainConfig) -> None:
+    """Raise ``ValueError`` naming every setting (``--epochs`` aside) in which ``config``
+    differs from the run that wrote ``ckpt``, before anything is loaded."""
+    _, metadata = read_checkpoint(ckpt)
+    try:
+        saved = TrainConfig.from_dict(json.loads(metadata["train_config"]))
+    except (KeyError, TypeError, ValueError) as err:
+        raise CheckpointError(f"{ckpt} is not a training checkpoint ({err})") from err
+
+    def flat(c: TrainConfig) -> dict[str, Any]:
+        d = c.to_dict()
+        return {**{k: v for k, v in d.items() if k not in ("dvin", "epochs")},
+                **{f"dvin.{k}": v for k, v in d["dvin"].items()}}
+
+    old, new = flat(saved), flat(config)
+    differ = [f"{k}={old[k]!r} (now {new[k]!r})" for k in old if old[k] != new[k]]
+    if differ:
+        raise ValueError(f"{ckpt} was written with other settings; resume with the same ones "
+                         f"(only the epochs may change): {', '.join(differ)}")
+
+
 def _episode_seeds(config: TrainConfig, epoch: int, batch: int, n: int,
                    rng: np.random.Generator) -> np.ndarray:
     if config.train_episodes:
@@ -586,17 +607,17 @@ def train(config: TrainConfig, out_dir: str | Path, *, resume: bool = False,
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
     start_epoch, best = 0, -1.0
     if resume and ckpt.exists():
+        _check_resumable(ckpt, config)
         meta = load_training_checkpoint(ckpt, model, optimizer)
-        saved = TrainConfig.from_dict(meta["train_config"])
-        if {**saved.to_dict(), "epochs": 0} != {**config.to_dict(), "epochs": 0}:
-            raise ValueError(f"{ckpt} was written by a run with another config; resume with "
-                             f"the same settings (only --epochs may change): {saved}")
         start_epoch = meta["epoch"] + 1
         rows = _read_log(log_path)[:start_epoch]
         best = max((float(r["eval_success_rate"]) for r in rows), default=-1.0)
         _write_log(log_path, rows)
     elif resume:
         raise FileNotFoundError(f"nothing to resume: no {ckpt}")
+    elif ckpt.exists() or _read_log(log_path):
+        raise ValueError(f"{out} already holds a run ({ckpt.name}, {log_path.name}); resume it "
+                         "(--resume), choose another --out, or delete it first")
     else:
         _write_log(log_path, [])
 
@@ -687,7 +708,16 @@ def read_log(path: str | Path) -> list[dict[str, float]]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no training log at {path}")
-    return [{k: float(v) for k, v in row.items()} for row in _read_log(path)]
+    try:
+        with path.open(newline="") as f:
+            reader = csv.DictReader(f)
+            missing = sorted(set(CSV_FIELDS) - set(reader.fieldnames or ()))
+            if missing:
+                raise ValueError(f"no column(s) {missing}")
+            return [{k: float(v) for k, v in row.items()} for row in reader]
+    except (ValueError, TypeError, UnicodeDecodeError, csv.Error) as err:
+        raise ValueError(f"{path}: not a training log.csv of `uanet-swarm train` "
+                         f"({err})") from None
 
 
 def _read_log(path: Path) -> list[dict[str, str]]:

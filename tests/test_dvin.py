@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -154,6 +155,14 @@ def test_seeded_run_is_reproducible_and_resumes_exactly(tmp_path):
         assert torch.equal(one[key], resumed[key]), key
     rows = (tmp_path / "c" / "log.csv").read_text().strip().splitlines()
     assert len(rows) == 3  # header + 2 epochs, no duplicate after resume
+    before = {f.name: f.read_bytes() for f in (tmp_path / "c").iterdir()}
+    with pytest.raises(ValueError, match="already holds a run"):  # no silent overwrite
+        train(tiny_config(epochs=2), tmp_path / "c", progress=False)
+    with pytest.raises(ValueError, match=r"lr=0\.01 \(now 0\.001\).*dvin\.history=0 \(now 1\)"):
+        other = tiny_config(epochs=3, lr=0.001)
+        train(replace(other, dvin=replace(other.dvin, history=1)), tmp_path / "c",
+              resume=True, progress=False)
+    assert {f.name: f.read_bytes() for f in (tmp_path / "c").iterdir()} == before
 
 
 def test_saved_weights_round_trip(tmp_path):

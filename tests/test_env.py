@@ -324,6 +324,10 @@ def test_bad_actions_rejected_before_any_state_change(bad, match):
     ({"lookahead": (2, 2)}, "lookahead"),
     ({"lookahead": 2.0}, "lookahead"),
     ({"lookahead_source": "oracle"}, "lookahead_source"),
+    ({"mobility": "nowhere.npz"}, "mobility.*no such file"),
+    ({"continuous": "no"}, "continuous='no'"),
+    ({"continuous": 1}, "continuous"),
+    ({"fnc_field_channel": "x"}, "fnc_field_channel"),
 ])
 def test_invalid_config_named(config, name):
     with pytest.raises(ValueError, match=name):

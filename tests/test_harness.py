@@ -114,6 +114,9 @@ def test_failing_planners_are_recorded_and_comparison_continues():
     rows = {r["planner"]: r for r in res.summary}
     assert rows["raising"]["errors"] == 2 and rows["raising"]["success_rate"] == 0
     assert rows["greedy"]["errors"] == 0
+    table = format_table(res)  # the table says why, not only how often
+    assert "raising: 2 episode(s) failed; the first (seed 0):" in table
+    assert "planner exploded" in table and "greedy: " not in table
 
 
 @pytest.mark.parametrize(("kwargs", "error", "match"), [
@@ -137,12 +140,13 @@ def test_bad_input_fails_before_any_work(kwargs, error, match):
 
 def test_unwritable_output_fails_before_any_work(tmp_path):
     counter = Counting()
-    with pytest.raises(FileNotFoundError):
-        compare([counter], 2, json_path=tmp_path / "missing" / "out.json")
+    (tmp_path / "a_file").write_text("x")
+    with pytest.raises(NotADirectoryError, match="a_file"):
+        compare([counter], 2, json_path=tmp_path / "a_file" / "out.json")
     with pytest.raises(IsADirectoryError):
         compare([counter], 2, json_path=tmp_path)
     assert counter.resets == 0
-    target = tmp_path / "fine.json"
+    target = tmp_path / "new" / "folder" / "fine.json"  # missing folders are made
     compare([counter], 1, env_overrides=SMALL, json_path=target)
     assert target.exists()
 
@@ -173,7 +177,7 @@ def test_cli_compare(tmp_path, capsys):
 @pytest.mark.parametrize("argv", [
     ["--planners", "exhaustive,bogus"],
     ["--episodes", "0"],
-    ["--json", "/nonexistent-dir/x.json"],
+    ["--json", f"{__file__}/x.json"],  # a file where a folder should be
     ["--env", "bogus=1"],
     ["--env", "max_steps"],
     ["--split", "train", "--env", "split=test"],
@@ -203,3 +207,24 @@ def test_policies_are_asked_only_about_live_agents():
     results = compare([_CrashFirst()], episodes=3, env_overrides={"n_agents": 2})
     assert all(e.error is None for e in results.episodes)
     assert all(e.outcome != "error" for e in results.episodes)
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["record", "--hold", "-3"], "--hold must be >= 0, got -3"),
+    (["demo", "--fps", "0"], "--fps must be >= 1, got 0"),
+    (["demo", "--out", f"{__file__}/x.mp4"], "a file stands where its folder should be"),
+    (["plot", "value-map", "--step", "-1"], "--step must be in 0..20"),
+    (["plot", "mobility", "--grid-size", "0"], "--grid-size must be >= 4, got 0"),
+    (["plot", "mobility", "--tracks", __file__], "not a replay dataset"),
+    (["plot", "loss", "--log", __file__], "not a training log.csv"),
+    (["sweep", "--thresholds", "0.9,1.5", "--episodes", "1"], "threshold=1.5"),
+    (["compare", "--env", "continuous=no"], "continuous='no'"),
+    (["compare", "--env", "mobility=nowhere.npz"], "no such file"),
+])
+def test_cli_errors_name_the_bad_value_before_any_work(argv, needle, capsys, tmp_path,
+                                                       monkeypatch):
+    monkeypatch.chdir(tmp_path)  # default outputs would land here
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert needle in err and "Traceback" not in err
+    assert list(tmp_path.iterdir()) == []  # nothing written

@@ -16,7 +16,7 @@ from policies.base import FunctionPolicy, Policy
 from uanet_swarm import render
 from uanet_swarm.cli import main
 from uanet_swarm.commands._common import parse_env_overrides
-from uanet_swarm.commands.demo import best_available_policy
+from uanet_swarm.commands.demo import demo_policy
 from uanet_swarm.video import record_episode
 
 NORTH = 1
@@ -158,9 +158,9 @@ def test_demo_command_with_a_given_policy(tmp_path, capsys):
     assert out.is_file() and "test split" in printed and "decision time:" in printed
 
 
-def test_demo_command_with_the_best_available_policy(tmp_path, capsys):
+def test_demo_command_with_the_demo_policy(tmp_path, capsys):
     try:
-        policy = best_available_policy()
+        policy = demo_policy()
     except ValueError as err:
         pytest.skip(f"no built-in policy here yet: {err}")
     assert isinstance(policy, Policy)

@@ -16,8 +16,21 @@ import sys
 from uanet_swarm import commands
 
 
+class _Parser(argparse.ArgumentParser):
+    """Every option's help ends with its default, unless the help names it already."""
+
+    def add_argument(self, *args, **kwargs) -> argparse.Action:
+        action = super().add_argument(*args, **kwargs)
+        shown = action.help or ""
+        unset = any(action.default is v for v in (None, False, argparse.SUPPRESS))
+        if (action.option_strings and not unset and action.help is not argparse.SUPPRESS
+                and "default" not in shown):
+            action.help = (shown + " " if shown else "") + "(default: %(default)s)"
+        return action
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="uanet-swarm",
         description="UAV ad-hoc network swarm simulator and planners (DVIN, NSGA-II, exhaustive).",
     )
@@ -36,7 +49,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError, PermissionError, IsADirectoryError) as err:
+    except (ValueError, FileNotFoundError, PermissionError, IsADirectoryError,
+            NotADirectoryError) as err:
         print(f"uanet-swarm {args.command}: error: {err}", file=sys.stderr)
         return 2
 

@@ -7,12 +7,16 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from uanet_swarm.connectivity import DiskLinks, LinkModel
 from uanet_swarm.mobility.base import SPLITS
 
 COLLISION_RULES = ("allow", "block")
 RENDER_MODES = ("human", "rgb_array")
 LOOKAHEAD_SOURCES = ("forecast", "replay")
+#: Built-in mobility sources (``mobility.resolve_mobility``); anything else is a file.
+MOBILITY_NAMES = ("paris", "synthetic")
 
 
 def reject_unknown_fields(cls: type, values: dict[str, Any], what: str) -> None:
@@ -129,9 +133,21 @@ class EnvConfig:
             fail("agent_collision", f"must be one of {COLLISION_RULES}")
         if self.render_mode is not None and self.render_mode not in RENDER_MODES:
             fail("render_mode", f"must be None or one of {RENDER_MODES}")
+        for name in ("continuous", "fnc_field_channel"):
+            value = getattr(self, name)
+            if not isinstance(value, (bool, np.bool_)):
+                fail(name, "must be True or False")
+            object.__setattr__(self, name, bool(value))
         if self.links is not None and not isinstance(self.links, LinkModel):
             fail("links", "must implement uanet_swarm.connectivity.LinkModel")
-        if not isinstance(self.mobility, (str, Path)) and not hasattr(self.mobility, "episode"):
+        if isinstance(self.mobility, (str, Path)):
+            if str(self.mobility) not in MOBILITY_NAMES:
+                if not Path(self.mobility).suffix:
+                    fail("mobility", f"expected one of {MOBILITY_NAMES}, a file path or a "
+                                     "Mobility object")
+                if not Path(self.mobility).is_file():
+                    fail("mobility", "no such file")
+        elif not hasattr(self.mobility, "episode"):
             fail("mobility", "must be a name, a path or a Mobility object")
         if self.n_agents > self.grid_size * self.grid_size // 2:
             fail("n_agents", f"too many agents for a {self.grid_size}x{self.grid_size} grid")

@@ -21,6 +21,7 @@ import numpy as np
 from policies.base import Policy, decide
 from uanet_swarm.config import EnvConfig
 from uanet_swarm.env import UanetParallelEnv
+from uanet_swarm.paths import writable_path
 from uanet_swarm.render import Renderer
 
 VIDEO_SUFFIXES = (".mp4", ".gif")
@@ -61,6 +62,7 @@ def record_episode(
         raise ValueError(f"fps must be a positive int, got {fps!r}")
     if isinstance(hold_last, bool) or not isinstance(hold_last, int) or hold_last < 0:
         raise ValueError(f"hold_last must be a non-negative int, got {hold_last!r}")
+    writable_path(path)
     if isinstance(policy, str):
         from policies.registry import make_policy
 
@@ -68,7 +70,6 @@ def record_episode(
     env, own_env = _as_env(env_or_config)
     renderer = Renderer(env.config, fps=fps, show_field=show_field)
     name = getattr(policy, "name", type(policy).__name__)
-    path.parent.mkdir(parents=True, exist_ok=True)
     writer = _GifWriter(path, fps) if suffix == ".gif" else _Mp4Writer(path, fps)
     frames, frame, decision_time, fnc_per_step = 0, None, 0.0, []
     try:

@@ -1,6 +1,6 @@
 """Write docs/img/frame.png: the README's picture of a default episode, mid-way.
 
-The best available policy (as ``uanet-swarm demo`` picks it) plays the demo's held-out
+The demo's policy (as ``uanet-swarm demo`` picks it) plays the demo's held-out
 episode (test split, seed 0, default settings); the frame half-way through the episode is
 saved. Run from the repository root::
 
@@ -14,7 +14,7 @@ from pathlib import Path
 
 import imageio.v3 as iio
 
-from uanet_swarm.commands.demo import best_available_policy
+from uanet_swarm.commands.demo import demo_policy
 from uanet_swarm.env import UanetParallelEnv
 from uanet_swarm.render import Renderer
 from uanet_swarm.video import play_episode
@@ -26,7 +26,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path(__file__).with_name("frame.png"))
     args = parser.parse_args()
 
-    policy = best_available_policy()
+    policy = demo_policy()
     env = UanetParallelEnv(split="test")
     renderer = Renderer(env.config)
     frames = [renderer.draw(env.world, 0, env.episode, caption=f"policy {policy.name}")

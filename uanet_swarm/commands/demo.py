@@ -1,9 +1,10 @@
-"""``uanet-swarm demo``: the main job: the best available policy on a held-out episode.
+"""``uanet-swarm demo``: the main job: the shipped DVIN on a held-out episode.
 
-The best available policy is ``dvin`` when its shipped weights exist, else the ``fnc-bfs``
-heuristic, else ``random``. It plays one episode of the test split (never seen in
-training) on the default swarm; the command writes the video and prints the outcome,
-FNC per step and decision time.
+The policy is the paper's ``dvin`` with its shipped weights; if those cannot be loaded, the
+``fnc-bfs`` heuristic, else ``random`` (``--policy`` picks any planner, e.g. ``dvin-tf``,
+the best one here that does not know the future). It plays one episode of the test split
+(never seen in training) on the default swarm; the command writes the video, with the
+last frame held for one second, and prints the outcome, FNC per step and decision time.
 """
 
 from __future__ import annotations
@@ -16,13 +17,17 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from policies.base import Policy
 
-#: Tried in order by :func:`best_available_policy`.
+#: Tried in order by :func:`demo_policy`.
 PREFERENCE = ("dvin", "fnc-bfs", "random")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
-        "demo", help="run the best available policy on a held-out episode and write a video")
+        "demo", help="run the shipped DVIN on a held-out episode and write a video",
+        description="Run the paper's DVIN with its shipped weights (or the first of "
+                    f"{', '.join(PREFERENCE[1:])} that can be built, if they cannot be "
+                    "loaded) on a held-out test episode, print outcome, steps, FNC and "
+                    "decision time, and write the video (the last frame held for a second).")
     parser.add_argument("--out", type=Path, default=Path("demo.mp4"),
                         help="output video, .mp4 or .gif (default: demo.mp4)")
     parser.add_argument("--policy", default=None,
@@ -33,8 +38,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=run)
 
 
-def best_available_policy() -> Policy:
-    """The first policy of :data:`PREFERENCE` that can be built here, built.
+def demo_policy() -> Policy:
+    """The demo's default: the first policy of :data:`PREFERENCE` that can be built here.
 
     ``dvin`` counts only with its shipped weights; the others need ``baselines.heuristics``.
     Raises ``ValueError`` naming why each failed when none can.
@@ -60,10 +65,11 @@ def best_available_policy() -> Policy:
 
 
 def run(args: argparse.Namespace) -> int:
-    from uanet_swarm.commands.record import print_summary
+    from uanet_swarm.commands.record import check_video_flags, print_summary
     from uanet_swarm.video import record_episode
 
-    policy = args.policy or best_available_policy()
+    check_video_flags(args)
+    policy = args.policy or demo_policy()
     summary = record_episode({"split": "test"}, policy, args.out, seed=args.seed, fps=args.fps,
                              hold_last=args.fps)
     print_summary(summary)

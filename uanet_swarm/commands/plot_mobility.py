@@ -31,7 +31,11 @@ def _plot(args: argparse.Namespace) -> int:
     import matplotlib.pyplot as plt
 
     from uanet_swarm.mobility.replay import SHIPPED, ReplayTracks, to_cells
+    from uanet_swarm.paths import writable_path
 
+    if args.grid_size < 4:  # as EnvConfig.grid_size
+        raise ValueError(f"--grid-size must be >= 4, got {args.grid_size}")
+    writable_path(args.out)
     tracks = ReplayTracks.load(args.tracks or SHIPPED)
     g = args.grid_size
     cfg = tracks.config

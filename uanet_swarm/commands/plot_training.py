@@ -50,6 +50,9 @@ def _plot_value_map(args: argparse.Namespace) -> int:
     from uanet_swarm.config import EnvConfig
     from uanet_swarm.world import World
 
+    if not 0 <= args.step <= EnvConfig().max_steps:
+        raise ValueError(f"--step must be in 0..{EnvConfig().max_steps} (the episode's steps), "
+                         f"got {args.step}")
     if args.time_expanded and args.weights:
         raise ValueError("--time-expanded plays the dvin-te prior; it takes no --weights")
     policy = TimeExpandedDVINPolicy() if args.time_expanded else DVINPolicy(args.weights)

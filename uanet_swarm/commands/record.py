@@ -32,6 +32,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from uanet_swarm.video import record_episode
 
+    check_video_flags(args)
     env_settings = parse_env_overrides(args.env)
     env_settings["split"] = args.split or env_settings.get("split", "test")
     summary = record_episode(env_settings, args.policy, args.out, seed=args.seed,
@@ -51,3 +52,11 @@ def print_summary(summary: dict) -> None:
     print(f"decision time: {summary['decision_time_s'] * 1e3:.1f} ms in all, "
           f"{summary['decision_time_per_step_s'] * 1e3:.2f} ms per step")
     print(f"video:         {summary['path']} ({summary['frames']} frames)")
+
+
+def check_video_flags(args: argparse.Namespace) -> None:
+    """``--fps`` >= 1 and ``--hold`` >= 0, named as the user typed them."""
+    if args.fps < 1:
+        raise ValueError(f"--fps must be >= 1, got {args.fps}")
+    if getattr(args, "hold", 0) < 0:
+        raise ValueError(f"--hold must be >= 0, got {args.hold}")

@@ -21,10 +21,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "sweep", help="Fig. 8: DVIN success rate vs threshold and communication range",
         description="Evaluate the DVIN (run-time policy) on the same held-out test episodes "
-                    "for every threshold x communication range; write a CSV and Fig. 8.")
+                    "for every threshold x communication range; write a CSV and Fig. 8. "
+                    "The defaults play 25 settings x 200 episodes (docs/dvin.md's 12 x 100 "
+                    "took 2 min 49 s on a 2-core CPU).")
     p.add_argument("--weights", default=None, help="DVIN weights (default: shipped)")
-    p.add_argument("--thresholds", type=_floats, default=_floats("0.6,0.7,0.8,0.9,1.0"))
-    p.add_argument("--comm-ranges", type=_floats, default=_floats("4,5,6,7,8"))
+    p.add_argument("--thresholds", type=_floats, default=_floats("0.6,0.7,0.8,0.9,1.0"),
+                   help="comma-separated FNC thresholds (default: 0.6,0.7,0.8,0.9,1.0)")
+    p.add_argument("--comm-ranges", type=_floats, default=_floats("4,5,6,7,8"),
+                   help="comma-separated communication ranges in cells (default: 4,5,6,7,8)")
     p.add_argument("--episodes", type=int, default=200, help="test episodes per setting")
     p.add_argument("--first-seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2)
@@ -35,7 +39,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     import csv
-    from pathlib import Path
 
     import torch
 
@@ -43,9 +46,15 @@ def run(args: argparse.Namespace) -> int:
     from policies.figures import plot_sweep
     from policies.train import evaluate
     from uanet_swarm.config import EnvConfig
+    from uanet_swarm.paths import writable_path
 
     if args.episodes < 1:
         raise ValueError("--episodes must be >= 1")
+    for comm in args.comm_ranges:  # every setting and output checked before any work
+        for threshold in args.thresholds:
+            EnvConfig(split="test", comm_range=comm, threshold=threshold)
+    path = writable_path(args.csv)
+    writable_path(args.out)
     torch.set_num_threads(args.threads)
     policy = DVINPolicy(args.weights, threads=None)
     seeds = range(args.first_seed, args.first_seed + args.episodes)
@@ -59,8 +68,6 @@ def run(args: argparse.Namespace) -> int:
                             "episodes": args.episodes})
             print(f"comm_range={comm:g} threshold={threshold:g} "
                   f"success={100 * ev.success_rate:.1f}% steps={ev.mean_steps:.1f}")
-    path = Path(args.csv)
-    path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(results[0]))
         writer.writeheader()

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from uanet_swarm.commands._common import command_line
 from uanet_swarm.config import LOOKAHEAD_SOURCES
+from uanet_swarm.paths import writable_path
 
 _DEFAULT_OUT = "runs/dvin"
 
@@ -112,11 +114,11 @@ def run(args: argparse.Namespace) -> int:
         train_episodes=args.train_episodes,
         eval_episodes=args.eval_episodes, n_agents=args.n_agents, threads=args.threads,
     )
+    if args.export:
+        writable_path(args.export), writable_path(Path(args.export).with_suffix(".json"))
     train(config, args.out, resume=args.resume, progress=not args.no_progress)
     print(f"run written to {args.out}/ (log.csv, checkpoint.safetensors, best.safetensors)")
     if args.export:
-        from pathlib import Path
-
         source = Path(args.out) / "best.safetensors"
         if not source.exists():
             source = Path(args.out) / "checkpoint.safetensors"

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from uanet_swarm.commands._common import command_line
+from uanet_swarm.paths import writable_path
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -15,7 +16,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "replay's true relay maps of training episodes, on top of the dvin-te "
                     "prior, and write it as a weights file (safetensors + JSON sidecar).")
     p.add_argument("--out", required=True, help="weights file to write (.safetensors)")
-    p.add_argument("--episodes", type=int, default=18000, help="training-split episodes")
+    p.add_argument("--episodes", type=int, default=18000,
+                   help="training-split episodes; the default takes about 23 min and 5 GB "
+                        "of memory on a 2-core CPU")
     p.add_argument("--steps", type=int, default=5, help="sampled steps per episode")
     p.add_argument("--epochs", type=int, default=12)
     p.add_argument("--batch", type=int, default=64)
@@ -58,6 +61,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.suffix != ".safetensors":
         raise ValueError(f"--out must end in .safetensors, got {args.out!r}")
+    writable_path(out), writable_path(out.with_suffix(".json"))  # before the long run
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)  # the forecast's initial weights
     model = time_expanded_prior(args.lookahead, fnc_weight=args.fnc_weight,

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import heapq
 import json
+import zipfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -140,12 +141,22 @@ class ReplayTracks:
 
     @classmethod
     def load(cls, path: str | Path) -> ReplayTracks:
-        with np.load(path, allow_pickle=False) as z:
-            config = ReplayConfig(**json.loads(str(z["config"])))
-            return cls(uv=z["uv"], start=z["start"], length=z["length"], split=z["split"],
-                       pattern=z["pattern"], flight=z["flight"], epoch=z["epoch"],
-                       frames=z["frames"],
-                       airports=z["airports"], config=config)
+        """A dataset written by :meth:`save`; anything else raises ``ValueError`` naming
+        the file (arrays are read without pickle)."""
+        if not Path(path).is_file():
+            raise FileNotFoundError(f"{path}: no such replay dataset")
+        try:
+            if not zipfile.is_zipfile(path):
+                raise ValueError("not a zip archive")
+            with np.load(path, allow_pickle=False) as z:
+                config = ReplayConfig(**json.loads(str(z["config"])))
+                return cls(uv=z["uv"], start=z["start"], length=z["length"], split=z["split"],
+                           pattern=z["pattern"], flight=z["flight"], epoch=z["epoch"],
+                           frames=z["frames"],
+                           airports=z["airports"], config=config)
+        except (OSError, ValueError, KeyError, TypeError, zipfile.BadZipFile) as e:
+            raise ValueError(f"{path}: not a replay dataset (.npz written by `uanet-swarm "
+                             f"data build`): {type(e).__name__}: {e}") from None
 
 
 # -- processing --------------------------------------------------------------------------------
