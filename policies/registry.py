@@ -2,12 +2,14 @@
 
 Built-ins are imported lazily from ``module:attribute`` strings; a user's planner is given
 as ``module:Class`` (anything importable; a class or factory called with keyword options,
-or a ``Policy`` instance). Plain callables are wrapped in :class:`FunctionPolicy`.
+or a ``Policy`` instance), and a trained DVIN as ``dvin@WEIGHTS``. Plain callables are
+wrapped in :class:`FunctionPolicy`.
 """
 
 from __future__ import annotations
 
 import importlib
+import inspect
 from typing import Any
 
 from policies.base import FunctionPolicy, Policy
@@ -56,7 +58,24 @@ def resolve_target(spec: str) -> Any:
 
 
 def make_policy(spec: str, **options: Any) -> Policy:
-    """A ready policy from a registry name or ``module:Class`` spec."""
+    """A ready policy from a registry name or ``module:Class`` spec.
+
+    ``NAME@PATH`` builds ``NAME`` from a weights file, ``NAME(PATH)``: e.g.
+    ``dvin@runs/dvin/best.safetensors`` (a DVIN you trained) or ``dvin-tf@my.safetensors``;
+    the policy is named by the whole spec, so it can stand beside ``dvin`` in a table.
+    """
+    base, at, weights = spec.partition("@")
+    if at:
+        if not weights:
+            raise ValueError(f"planner {spec!r}: no weights file after '@'")
+        factory = resolve_target(base)
+        if not (isinstance(factory, type)
+                and "weights" in inspect.signature(factory).parameters):
+            raise ValueError(f"planner {spec!r}: {base!r} takes no weights file (the DVIN "
+                             "planners dvin and dvin-tf do)")
+        policy = factory(weights=weights, **options)
+        policy.name = spec
+        return policy
     obj = resolve_target(spec)
     if isinstance(obj, Policy):
         policy = obj

@@ -649,3 +649,24 @@ def test_cli_choices_are_the_library_constants():
     assert choices(parser, "train", "--targets") == TARGETS
     assert choices(parser, "train", "--init") == INITS
     assert choices(parser, "train-forecast", "--agent-moves") == AGENT_MOVES
+
+
+def test_name_at_weights_specs_load_a_trained_dvin():
+    from policies.dvin import DEFAULT_WEIGHTS, FORECAST_WEIGHTS, ForecastDVINPolicy
+    from policies.registry import make_policy
+
+    mine = make_policy(f"dvin@{DEFAULT_WEIGHTS}")
+    assert isinstance(mine, DVINPolicy) and mine.name == f"dvin@{DEFAULT_WEIGHTS}"
+    shipped = make_policy("dvin")
+    for key, value in shipped.model.state_dict().items():
+        assert torch.equal(value, mine.model.state_dict()[key]), key
+    assert isinstance(make_policy(f"dvin-tf@{FORECAST_WEIGHTS}"), ForecastDVINPolicy)
+    for spec, match in [("dvin-te@x.safetensors", "takes no weights"),
+                        ("greedy@x", "takes no weights"), ("dvin@", "no weights file"),
+                        ("nosuch@x", "unknown planner")]:
+        with pytest.raises(ValueError, match=match):
+            make_policy(spec)
+    with pytest.raises(FileNotFoundError, match="nope.safetensors"):
+        make_policy("dvin@nope.safetensors")
+    with pytest.raises(CheckpointError, match="relay forecast"):
+        make_policy(f"dvin-tf@{DEFAULT_WEIGHTS}")

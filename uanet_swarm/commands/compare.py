@@ -17,7 +17,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "(success rate, time per episode and decision, steps, FNC)")
     parser.add_argument("--planners", default=DEFAULT_PLANNERS,
                         help="comma-separated registry names (exhaustive, nsga2, fnc-bfs, "
-                             "greedy, random, dvin, dvin-te, ...) or module:Class "
+                             "greedy, random, dvin, dvin-te, dvin-tf, ...), module:Class, "
+                             "or dvin@WEIGHTS / dvin-tf@WEIGHTS for weights you trained "
                              f"(default: {DEFAULT_PLANNERS})")
     parser.add_argument("--episodes", type=int, default=100,
                         help="episodes per planner (default: 100)")

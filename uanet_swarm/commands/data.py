@@ -15,7 +15,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     build.add_argument("--from", dest="source", type=Path, required=True,
                        help="ADS-B reports: JSON list (.json/.json.gz), CSV or Parquet")
     build.add_argument("--out", type=Path, default=None,
-                       help="output .npz (default: the shipped uanet_swarm/data/paris_tracks.npz)")
+                       help="output .npz (default: overwrite the shipped uanet_swarm/data/"
+                            "paris_tracks.npz)")
     build.set_defaults(func=_build)
     stats = sub.add_parser("stats", help="tracks per pattern, episodes per split, import cost")
     stats.add_argument("--tracks", type=Path, default=None,
@@ -34,13 +35,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _build(args: argparse.Namespace) -> int:
     from uanet_swarm.mobility.adsb import load_reports
     from uanet_swarm.mobility.replay import SHIPPED, build_tracks
+    from uanet_swarm.paths import writable_path
 
     reports = load_reports(args.source)
     tracks = build_tracks(reports)
-    out = args.out or SHIPPED
+    out = writable_path(args.out or SHIPPED)
     tracks.save(out)
     print(f"{len(reports)} reports of {len(reports.icao24_names)} aircraft "
-          f"({reports.dropped} dropped) -> {tracks.length.size} tracks, {tracks.uv.shape[0]} "
+          f"({reports.dropped} dropped) -> {tracks.flight_patterns().size} tracks, cut at "
+          f"the split's blocks into {tracks.length.size} pieces of {tracks.uv.shape[0]} "
           f"points: {out} ({out.stat().st_size / 1e3:.0f} kB)")
     return 0
 
