@@ -613,21 +613,27 @@ def select_actions(q: torch.Tensor, reached: np.ndarray, config: DVINConfig, *,
         greedy = q.argmax(dim=1).cpu().numpy()
         explore = rng.random(len(greedy)) < epsilon
         actions = np.where(explore, rng.integers(0, N_ACTIONS, len(greedy)), greedy)
-    else:
-        probs = action_probabilities(q, config, mask)
-        actions = probs.argmax(dim=1).cpu().numpy()
+    else:  # the most probable action of Eq. 8 is the best allowed one, whatever tau
+        actions = _allowed_values(q, config, mask).argmax(dim=1).cpu().numpy()
     return np.where(reached, STAY, actions).astype(np.int64)
 
 
 def action_probabilities(q: torch.Tensor, config: DVINConfig,
                          mask: np.ndarray | None = None) -> torch.Tensor:
-    """Eq. 8: ``softmax(V_poss / tau)``, masked moves given probability 0."""
-    logits = q / config.temperature
-    if mask is not None and config.respect_action_mask:
-        allowed = torch.as_tensor(np.asarray(mask) > 0)
-        allowed[~allowed.any(dim=1), STAY] = True  # a boxed-in agent may still stay
-        logits = logits.masked_fill(~allowed, float("-inf"))
-    return torch.softmax(logits, dim=1)
+    """Eq. 8: ``softmax(V_poss / tau)``, masked moves given probability 0 (computed from
+    ``q - max q``, so any tau > 0 gives finite probabilities)."""
+    q = _allowed_values(q, config, mask)
+    return torch.softmax((q - q.amax(dim=1, keepdim=True)) / config.temperature, dim=1)
+
+
+def _allowed_values(q: torch.Tensor, config: DVINConfig,
+                    mask: np.ndarray | None) -> torch.Tensor:
+    """``q`` with the moves ``mask`` forbids at -inf (when ``respect_action_mask``)."""
+    if mask is None or not config.respect_action_mask:
+        return q
+    allowed = torch.as_tensor(np.asarray(mask) > 0)
+    allowed[~allowed.any(dim=1), STAY] = True  # a boxed-in agent may still stay
+    return q.masked_fill(~allowed, float("-inf"))
 
 
 # --- checkpoints ---------------------------------------------------------------------

@@ -68,6 +68,9 @@ def make_policy(spec: str, **options: Any) -> Policy:
     if at:
         if not weights:
             raise ValueError(f"planner {spec!r}: no weights file after '@'")
+        if "weights" in options:
+            raise ValueError(f"planner {spec!r}: weights given twice (in the spec and as an "
+                             "option)")
         factory = resolve_target(base)
         if not (isinstance(factory, type)
                 and "weights" in inspect.signature(factory).parameters):

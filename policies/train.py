@@ -119,6 +119,15 @@ class TrainConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int):
                 fail(name, "must be an int")
+        if not isinstance(self.dvin, DVINConfig):
+            fail("dvin", "must be a DVINConfig")
+        if not isinstance(self.env, dict):
+            fail("env", "must be a dict of EnvConfig settings")
+        for key, value in self.env.items():  # checkpoints keep the config as JSON
+            items = value if isinstance(value, (list, tuple)) else [value]
+            if not all(v is None or isinstance(v, (str, int, float, bool)) for v in items):
+                fail("env", f"{key}={value!r} is not a plain value (checkpoints store the "
+                     "config as JSON; give e.g. comm_range or a mobility file path)")
         for name in ("epochs", "episodes_per_epoch", "batch_worlds", "n_agents", "threads"):
             if getattr(self, name) < 1:
                 fail(name, "must be >= 1")
@@ -151,10 +160,6 @@ class TrainConfig:
             fail("fnc_shaping", "must be >= 0")
         if not self.max_grad_norm > 0:
             fail("max_grad_norm", "must be > 0 (use math.inf for no clipping)")
-        if not isinstance(self.dvin, DVINConfig):
-            fail("dvin", "must be a DVINConfig")
-        if not isinstance(self.env, dict):
-            fail("env", "must be a dict of EnvConfig settings")
         self.env_config()  # validates the env settings now, not mid-run
 
     def env_config(self, split: str = "train") -> EnvConfig:
@@ -243,7 +248,8 @@ def rollout(model: DVIN, world: World, epsilon: float, gamma: float,
     """Play every world of ``world`` to its end with Algorithm 1's training branch.
 
     ``returns`` use the env's rewards, plus ``fnc_shaping * (gamma FNC' - FNC)`` per step
-    if given; ``episode_rewards`` are the env's rewards only. ``oracle``: also record
+    if given (``FNC' = 0`` on the agent's last step); ``episode_rewards`` are the env's
+    rewards only. ``oracle``: also record
     the exhaustive method's ``Q*(s_t, .)`` of every step taken (one agent).
     ``reward_maps``: also record the env's true reward maps of the steps ahead (one agent).
     """
@@ -274,8 +280,12 @@ def rollout(model: DVIN, world: World, epsilon: float, gamma: float,
         fnc_before = world.fnc.copy()
         step_rewards, _, _ = world.step(d.actions)
         rewards[t] = step_rewards
-        shaped[t] = step_rewards + d.acting * fnc_shaping * (gamma * world.fnc
-                                                             - fnc_before)[:, None]
+        # potential-based shaping, Phi = FNC; Phi = 0 once the agent's episode is over
+        # (crash, success, step limit), so the shaped return differs from the env's by
+        # -c Phi(s_0) only and the optimal policy stays the same (Ng et al. 1999)
+        going_on = world.alive & ~world.done[:, None]  # (B, k)
+        shaped[t] = step_rewards + d.acting * fnc_shaping * (
+            gamma * world.fnc[:, None] * going_on - fnc_before[:, None])
         steps.append((d.acting, d.inputs, d.cells, d.chosen, d.steps_left))
         if relays is not None:
             sample_world.append(np.nonzero(d.acting)[0])
@@ -387,6 +397,8 @@ def _reward_map_loss(model: DVIN, batch: Rollout, sl: slice) -> torch.Tensor:
 class Evaluation:
     success_rate: float
     mean_reward: float
+    """An agent's episode reward, averaged over episodes and agents (as training's
+    ``mean_reward`` in log.csv)."""
     mean_steps: float
     outcomes: dict[str, int]
     successes: np.ndarray = field(repr=False, compare=False)
@@ -405,7 +417,7 @@ def evaluate(policy: DVINPolicy, config: EnvConfig, seeds: list[int] | range,
         while not world.done.all():
             running = ~world.done
             r, _, _ = world.step(policy.act_world(world))
-            total += r.sum(axis=1)
+            total += r.mean(axis=1)  # per agent, as training's mean_reward
             ended_at[running & world.done] = world.t
         success.append(world.success)
         rewards.append(total)
@@ -561,6 +573,23 @@ def load_training_checkpoint(path: Path, model: DVIN,
 
 
 # --- the run ---------------------------------------------------------------------------
+def check_run_folder(out_dir: str | Path, config: TrainConfig, resume: bool) -> None:
+    """Raise before any work (and before the folder is made) if ``train`` could not start
+    in ``out_dir``: nothing to resume, a resume with other settings, or a run that a fresh
+    start would overwrite (its checkpoint, best weights or log rows)."""
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(f"run folder {str(out)!r} is a file")
+    ckpt = out / "checkpoint.safetensors"
+    if resume:
+        if not ckpt.exists():
+            raise FileNotFoundError(f"nothing to resume: no {ckpt}")
+        _check_resumable(ckpt, config)
+    elif ckpt.exists() or (out / "best.safetensors").exists() or _read_log(out / "log.csv"):
+        raise ValueError(f"{out} already holds a run (checkpoint, best weights or log); "
+                         "resume it (--resume), choose another --out, or delete it first")
+
+
 def _check_resumable(ckpt: Path, config: TrainConfig) -> None:
     """Raise ``ValueError`` naming every setting (``--epochs`` aside) in which ``config``
     differs from the run that wrote ``ckpt``, before anything is loaded."""
@@ -570,8 +599,8 @@ def _check_resumable(ckpt: Path, config: TrainConfig) -> None:
     except (KeyError, TypeError, ValueError) as err:
         raise CheckpointError(f"{ckpt} is not a training checkpoint ({err})") from err
 
-    def flat(c: TrainConfig) -> dict[str, Any]:
-        d = c.to_dict()
+    def flat(c: TrainConfig) -> dict[str, Any]:  # as JSON holds it: tuples are lists
+        d = json.loads(json.dumps(c.to_dict()))
         return {**{k: v for k, v in d.items() if k not in ("dvin", "epochs")},
                 **{f"dvin.{k}": v for k, v in d["dvin"].items()}}
 
@@ -597,6 +626,7 @@ def train(config: TrainConfig, out_dir: str | Path, *, resume: bool = False,
     (best held-out success so far), ``log.csv``. Returns the final model."""
     from tqdm import tqdm
 
+    check_run_folder(out_dir, config, resume)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     ckpt, best_path, log_path = out / "checkpoint.safetensors", out / "best.safetensors", \
@@ -606,18 +636,12 @@ def train(config: TrainConfig, out_dir: str | Path, *, resume: bool = False,
     model = DVIN(config.dvin)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
     start_epoch, best = 0, -1.0
-    if resume and ckpt.exists():
-        _check_resumable(ckpt, config)
+    if resume:
         meta = load_training_checkpoint(ckpt, model, optimizer)
         start_epoch = meta["epoch"] + 1
         rows = _read_log(log_path)[:start_epoch]
         best = max((float(r["eval_success_rate"]) for r in rows), default=-1.0)
         _write_log(log_path, rows)
-    elif resume:
-        raise FileNotFoundError(f"nothing to resume: no {ckpt}")
-    elif ckpt.exists() or _read_log(log_path):
-        raise ValueError(f"{out} already holds a run ({ckpt.name}, {log_path.name}); resume it "
-                         "(--resume), choose another --out, or delete it first")
     else:
         _write_log(log_path, [])
 

@@ -670,3 +670,59 @@ def test_name_at_weights_specs_load_a_trained_dvin():
         make_policy("dvin@nope.safetensors")
     with pytest.raises(CheckpointError, match="relay forecast"):
         make_policy(f"dvin-tf@{DEFAULT_WEIGHTS}")
+
+
+def test_fnc_shaping_changes_each_return_by_minus_c_fnc_only():
+    """Potential-based shaping (Phi = FNC, 0 once an agent's episode is over): the shaped
+    return of every step is the env's return minus c * FNC of that step, crashes and
+    successes included, so shaping cannot make a crash pay."""
+    from policies.train import rollout
+    from uanet_swarm.config import EnvConfig
+    from uanet_swarm.world import World
+
+    model = DVIN(DVINConfig(vi_iterations=5, hidden_channels=8, fnc_field=True))
+    c, gamma = 2.0, 0.99
+    cfg = EnvConfig(split="train", n_agents=2, **TINY_ENV)
+    seeds = range(24)
+    plain = rollout(model, World.from_seeds(cfg, seeds), 0.5, gamma, np.random.default_rng(3))
+    shaped_world = World.from_seeds(cfg, seeds)
+    fnc0 = shaped_world.fnc.copy()
+    shaped = rollout(model, shaped_world, 0.5, gamma, np.random.default_rng(3), fnc_shaping=c)
+    assert torch.equal(plain.actions, shaped.actions)  # shaping does not change the play
+    outcomes = set(shaped_world.outcome())
+    assert "crash" in outcomes or (~shaped_world.alive).any()  # crashes are covered
+    first = len(seeds) * 2  # step 0: every agent of every world acts, in (world, agent) order
+    expected = plain.returns[:first] - c * torch.as_tensor(np.repeat(fnc0, 2), dtype=torch.float32)
+    assert torch.allclose(shaped.returns[:first], expected, atol=1e-5)
+
+
+def test_evaluate_reports_an_agents_reward_whatever_the_number_of_agents():
+    from uanet_swarm.config import EnvConfig
+    from uanet_swarm.world import World
+
+    class Stay:
+        def act_world(self, world):
+            return np.zeros((world.batch_size, world.config.n_agents), np.int64)
+
+    for k in (1, 3):
+        cfg = EnvConfig(split="test", n_agents=k, **TINY_ENV)
+        world, per_agent = World.from_seeds(cfg, range(30)), 0.0
+        while not world.done.all():
+            r, _, _ = world.step(Stay().act_world(world))
+            per_agent += r  # (B, k)
+        ev = evaluate(Stay(), cfg, range(30), batch_worlds=7)
+        assert ev.mean_reward == pytest.approx(per_agent.mean())
+        assert ev.success_rate == pytest.approx(world.success.mean())
+
+
+def test_resume_compares_settings_as_the_checkpoint_stores_them(tmp_path):
+    from uanet_swarm.connectivity import DiskLinks
+
+    env = {**TINY_ENV, "lookahead": (2,)}  # a tuple here, a list in the checkpoint's JSON
+    small = {"dvin": DVINConfig(vi_iterations=5, hidden_channels=8, fnc_field=True),
+             "episodes_per_epoch": 16, "train_episodes": 16, "env": env}
+    train(tiny_config(**small), tmp_path, progress=False)
+    train(tiny_config(**small, epochs=2), tmp_path, resume=True, progress=False)
+    assert len((tmp_path / "log.csv").read_text().strip().splitlines()) == 3
+    with pytest.raises(ValueError, match="links=DiskLinks.*not a plain value"):
+        tiny_config(env={**TINY_ENV, "links": DiskLinks(3.0)})  # could not be resumed

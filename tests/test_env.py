@@ -393,3 +393,10 @@ def test_ended_worlds_are_frozen():
         assert world.fnc[b] == fnc
         assert np.array_equal(world.node_positions()[b], pos)
         assert np.array_equal(world.labels[b], labels)
+
+
+def test_too_few_open_cells_for_blocking_agents_is_named():
+    env = uanet_swarm.parallel_env(n_nodes=34, n_agents=32, grid_size=8,
+                                   obstacle_density=0.95, agent_collision="block")
+    with pytest.raises(ValueError, match="open cells for n_agents=32"):
+        env.reset(seed=0)

@@ -228,3 +228,20 @@ def test_cli_errors_name_the_bad_value_before_any_work(argv, needle, capsys, tmp
     err = capsys.readouterr().err
     assert needle in err and "Traceback" not in err
     assert list(tmp_path.iterdir()) == []  # nothing written
+
+
+def test_writable_path_leaves_nothing_behind(tmp_path):
+    from uanet_swarm.paths import writable_path
+
+    kept = tmp_path / "kept.json"
+    kept.write_text("old")
+    link = tmp_path / "link.json"
+    link.symlink_to(tmp_path / "target.json")  # dangling until the real write
+    assert writable_path(kept) == kept and kept.read_text() == "old"
+    assert writable_path(link) == link and link.is_symlink()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["kept.json", "link.json"]
+    assert writable_path(tmp_path / "a" / "b" / "c.png").parent.is_dir()  # folders made
+    with pytest.raises(NotADirectoryError, match="a file stands"):
+        writable_path(kept / "x.png")
+    with pytest.raises(IsADirectoryError):
+        writable_path(tmp_path / "a")

@@ -8,8 +8,8 @@ from pathlib import Path
 
 def writable_path(path: str | Path) -> Path:
     """``path`` as a ``Path`` once it is known to be writable: missing parent folders are
-    made, and an error naming the path is raised if it is a folder, a file stands where a
-    folder should be, or it cannot be opened for writing (checked by opening it)."""
+    made (nothing else is left on disk), and an error naming the path is raised if
+    it is a folder, a file stands where a folder should be, or it cannot be written."""
     path = Path(path)
     if path.is_dir():
         raise IsADirectoryError(f"output path {str(path)!r} is a directory")
@@ -18,12 +18,15 @@ def writable_path(path: str | Path) -> Path:
     except (FileExistsError, NotADirectoryError):
         raise NotADirectoryError(f"output path {str(path)!r}: a file stands where its "
                                  "folder should be") from None
-    existed = path.exists()
-    try:
-        with open(path, "a"):
+    target = path.resolve()  # a symlink's target, even a dangling one
+    if target.is_dir():
+        raise IsADirectoryError(f"output path {str(path)!r} leads to a directory")
+    existed = target.exists()
+    try:  # opened as the real write will open it; a file made for the test is removed
+        with open(target, "a"):
             pass
     except OSError as err:
         raise PermissionError(f"cannot write output path {str(path)!r}: {err}") from err
     if not existed:
-        os.remove(path)
+        os.remove(target)
     return path

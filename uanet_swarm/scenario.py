@@ -76,6 +76,10 @@ def generate_episode(config: EnvConfig, seed: int, mobility: Mobility | None = N
         obstacles = np.zeros(g * g, bool)
         obstacles[rng.choice(free, n_obst, replace=False)] = True
         open_cells = np.flatnonzero(~obstacles)
+        if config.agent_collision == "block" and open_cells.size < k:
+            raise ValueError(f"episode {seed}: {open_cells.size} open cells for n_agents={k} "
+                             f"agents in separate cells (agent_collision='block'); lower "
+                             f"obstacle_density={config.obstacle_density} or n_agents")
         starts = rng.choice(open_cells, k, replace=config.agent_collision == "allow")
         agent_start = np.stack(np.divmod(starts, g), axis=1).astype(np.int16)
         nodes = np.concatenate([agent_start, mob.positions[0]])

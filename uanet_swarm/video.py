@@ -62,13 +62,18 @@ def record_episode(
         raise ValueError(f"fps must be a positive int, got {fps!r}")
     if isinstance(hold_last, bool) or not isinstance(hold_last, int) or hold_last < 0:
         raise ValueError(f"hold_last must be a non-negative int, got {hold_last!r}")
-    writable_path(path)
     if isinstance(policy, str):
         from policies.registry import make_policy
 
         policy = make_policy(policy)
     env, own_env = _as_env(env_or_config)
-    renderer = Renderer(env.config, fps=fps, show_field=show_field)
+    try:  # the output last: a rejected policy or setting leaves no folder behind
+        renderer = Renderer(env.config, fps=fps, show_field=show_field)
+        writable_path(path)
+    except BaseException:
+        if own_env:
+            env.close()
+        raise
     name = getattr(policy, "name", type(policy).__name__)
     writer = _GifWriter(path, fps) if suffix == ".gif" else _Mp4Writer(path, fps)
     frames, frame, decision_time, fnc_per_step = 0, None, 0.0, []

@@ -95,7 +95,7 @@ def _steps(text: str) -> list[int]:
 
 def run(args: argparse.Namespace) -> int:
     from policies.dvin import DVINConfig
-    from policies.train import TrainConfig, export_weights, train
+    from policies.train import TrainConfig, check_run_folder, export_weights, train
 
     config = TrainConfig(
         dvin=DVINConfig(vi_iterations=args.vi_iterations, hidden_channels=args.hidden_channels,
@@ -114,6 +114,7 @@ def run(args: argparse.Namespace) -> int:
         train_episodes=args.train_episodes,
         eval_episodes=args.eval_episodes, n_agents=args.n_agents, threads=args.threads,
     )
+    check_run_folder(args.out, config, args.resume)  # before the export's folder is made
     if args.export:
         writable_path(args.export), writable_path(Path(args.export).with_suffix(".json"))
     train(config, args.out, resume=args.resume, progress=not args.no_progress)
