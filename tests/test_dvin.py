@@ -726,3 +726,16 @@ def test_resume_compares_settings_as_the_checkpoint_stores_them(tmp_path):
     assert len((tmp_path / "log.csv").read_text().strip().splitlines()) == 3
     with pytest.raises(ValueError, match="links=DiskLinks.*not a plain value"):
         tiny_config(env={**TINY_ENV, "links": DiskLinks(3.0)})  # could not be resumed
+
+
+@pytest.mark.parametrize("tau", [1e-40, 1e-3, 1.0, 1e3, 1e5])
+def test_run_time_action_is_the_best_allowed_one_whatever_the_temperature(tau):
+    from policies.dvin import action_probabilities, select_actions
+
+    q = torch.tensor([[0.5, 0.50001, 0.1, 0.9, 0, 0, 0, 0, 0]])
+    mask = np.array([[1, 1, 1, 0, 1, 1, 1, 1, 1]])  # the best value's move is forbidden
+    config = DVINConfig(temperature=tau)
+    assert select_actions(q, np.array([False]), config, mask=mask).tolist() == [1]
+    probs = action_probabilities(q, config, mask)
+    assert torch.isfinite(probs).all() and probs[0, 3] == 0
+    assert probs.sum().item() == pytest.approx(1.0)
