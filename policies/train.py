@@ -123,6 +123,10 @@ class TrainConfig:
             fail("dvin", "must be a DVINConfig")
         if not isinstance(self.env, dict):
             fail("env", "must be a dict of EnvConfig settings")
+        owned = sorted(set(self.env) & ({"n_agents", "split"} | set(self.dvin.env_settings())))
+        if owned:
+            fail("env", f"{owned} are set by TrainConfig.n_agents, the split (train, then "
+                 "test for evaluation) and the DVIN config's channels, not by env")
         for key, value in self.env.items():  # checkpoints keep the config as JSON
             items = value if isinstance(value, (list, tuple)) else [value]
             if not all(v is None or isinstance(v, (str, int, float, bool)) for v in items):

@@ -718,14 +718,16 @@ def test_evaluate_reports_an_agents_reward_whatever_the_number_of_agents():
 def test_resume_compares_settings_as_the_checkpoint_stores_them(tmp_path):
     from uanet_swarm.connectivity import DiskLinks
 
-    env = {**TINY_ENV, "lookahead": (2,)}  # a tuple here, a list in the checkpoint's JSON
-    small = {"dvin": DVINConfig(vi_iterations=5, hidden_channels=8, fnc_field=True),
-             "episodes_per_epoch": 16, "train_episodes": 16, "env": env}
+    small = {"dvin": DVINConfig(vi_iterations=5, hidden_channels=8, fnc_field=True,
+                                lookahead=(2,)),  # a tuple here, a list in the JSON
+             "episodes_per_epoch": 16, "train_episodes": 16}
     train(tiny_config(**small), tmp_path, progress=False)
     train(tiny_config(**small, epochs=2), tmp_path, resume=True, progress=False)
     assert len((tmp_path / "log.csv").read_text().strip().splitlines()) == 3
     with pytest.raises(ValueError, match="links=DiskLinks.*not a plain value"):
         tiny_config(env={**TINY_ENV, "links": DiskLinks(3.0)})  # could not be resumed
+    with pytest.raises(ValueError, match=r"\['history', 'n_agents'\] are set by"):
+        tiny_config(env={**TINY_ENV, "n_agents": 3, "history": 2})  # not silently replaced
 
 
 @pytest.mark.parametrize("tau", [1e-40, 1e-3, 1.0, 1e3, 1e5])
