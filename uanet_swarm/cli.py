@@ -22,7 +22,8 @@ class _Parser(argparse.ArgumentParser):
     def add_argument(self, *args, **kwargs) -> argparse.Action:
         action = super().add_argument(*args, **kwargs)
         shown = action.help or ""
-        unset = any(action.default is v for v in (None, False, argparse.SUPPRESS))
+        unset = (any(action.default is v for v in (None, False, argparse.SUPPRESS))
+                 or action.default == [])  # repeatable / list options start empty
         if (action.option_strings and not unset and action.help is not argparse.SUPPRESS
                 and "default" not in shown):
             action.help = (shown + " " if shown else "") + "(default: %(default)s)"

@@ -17,7 +17,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "train", help="train the DVIN by episodic Q-learning (paper Section 3.2.3)",
         description="Train the DVIN by episodic Q-learning. Defaults are the paper's values "
                     "(32 epochs of 4440 episodes, gamma 0.99, epsilon 0.2, Adam lr 0.01, "
-                    "K = 40). Writes OUT/log.csv, OUT/checkpoint.safetensors (resumable) and "
+                    "K = 40): about 2 hours on a 2-core CPU; the shipped weights took --fnc-field "
+                    "--epochs 3 --episodes-per-epoch 512, 2-3 minutes (docs/dvin.md). Writes "
+                    "OUT/log.csv, OUT/checkpoint.safetensors (resumable) and "
                     "OUT/best.safetensors (best held-out success).")
     p.add_argument("--out", default=_DEFAULT_OUT, help=f"run folder (default {_DEFAULT_OUT})")
     p.add_argument("--resume", action="store_true",
