@@ -61,8 +61,10 @@ __all__ = [
     "EpisodeResult",
     "check_writable",
     "compare",
+    "format_paired",
     "format_table",
     "make_planners",
+    "mcnemar",
     "write_json",
 ]
 
@@ -110,6 +112,17 @@ class ComparisonResults:
 
     def by_planner(self, name: str) -> list[EpisodeResult]:
         return [e for e in self.episodes if e.planner == name]
+
+    def successes(self, name: str) -> np.ndarray:
+        """bool per episode, in episode order: did ``name`` succeed (errors count as not)."""
+        if name not in self.planners:
+            raise ValueError(f"no planner {name!r} in these results: {self.planners}")
+        runs = sorted(self.by_planner(name), key=lambda e: e.index)
+        return np.array([e.outcome == "success" for e in runs], bool)
+
+    def paired(self, name: str, versus: str) -> tuple[int, int, float]:
+        """:func:`mcnemar` of ``name`` against ``versus`` on these episodes."""
+        return mcnemar(self.successes(name), self.successes(versus))
 
     @property
     def summary(self) -> list[dict[str, Any]]:
@@ -275,6 +288,30 @@ def _play(env: UanetParallelEnv, policy: Policy, episode, index: int) -> Episode
         peak_fnc=peak if math.isfinite(peak) else float(episode.initial_fnc),
         initial_fnc=float(episode.initial_fnc), planner_s=planner_s,
         wall_s=time.perf_counter() - start, decisions=decisions, error=error)
+
+
+def mcnemar(a: Sequence[bool] | np.ndarray, b: Sequence[bool] | np.ndarray
+            ) -> tuple[int, int, float]:
+    """Exact McNemar test of two planners' successes on the same episodes: the episodes
+    ``a`` wins and ``b`` loses, the reverse, and the two-sided p of a binomial test
+    (p = 1/2) on those discordant episodes (1.0 when there are none)."""
+    from scipy.stats import binomtest
+
+    a, b = np.asarray(a, bool), np.asarray(b, bool)
+    if a.shape != b.shape:
+        raise ValueError(f"paired outcomes need the same episodes: {a.shape} vs {b.shape}")
+    won, lost = int((a & ~b).sum()), int((b & ~a).sum())
+    return won, lost, (binomtest(won, won + lost).pvalue if won + lost else 1.0)
+
+
+def format_paired(results: ComparisonResults, versus: str) -> str:
+    """One line per other planner: episodes won and lost against ``versus``, exact p."""
+    lines = [f"paired against {versus} on the same episodes (won : lost, exact McNemar p):"]
+    for name in results.planners:
+        if name != versus:
+            won, lost, p = results.paired(name, versus)
+            lines.append(f"  {name}: {won} : {lost}, p = {p:.2g}")
+    return "\n".join(lines)
 
 
 # --- output -----------------------------------------------------------------------------

@@ -17,8 +17,8 @@ import argparse
 import time
 
 import torch
-from scipy.stats import binomtest
 
+from baselines.harness import mcnemar
 from policies.dvin import DVINPolicy
 from policies.train import evaluate
 from uanet_swarm.config import SPLITS, EnvConfig
@@ -48,8 +48,7 @@ def main() -> None:
               f"({time.perf_counter() - start:.0f} s){note}", flush=True)
     base = results[0]
     for path, other in zip(args.weights[1:], results[1:], strict=True):
-        won, lost = int((other & ~base).sum()), int((base & ~other).sum())
-        p = binomtest(won, won + lost).pvalue if won + lost else 1.0
+        won, lost, p = mcnemar(other, base)
         print(f"{path} vs {args.weights[0]}: {won} won, {lost} lost (exact McNemar p = {p:.2g})")
 
 

@@ -245,3 +245,27 @@ def test_writable_path_leaves_nothing_behind(tmp_path):
         writable_path(kept / "x.png")
     with pytest.raises(IsADirectoryError):
         writable_path(tmp_path / "a")
+
+
+def test_mcnemar_is_the_exact_two_sided_binomial_test_on_discordant_episodes():
+    from math import comb
+
+    from baselines.harness import mcnemar
+
+    a = [True] * 9 + [False] * 22 + [True] * 5 + [False] * 64
+    b = [False] * 9 + [True] * 22 + [True] * 5 + [False] * 64
+    won, lost, p = mcnemar(a, b)
+    n, k = won + lost, min(won, lost)
+    assert (won, lost) == (9, 22)
+    assert p == pytest.approx(min(1.0, 2 * sum(comb(n, i) for i in range(k + 1)) / 2 ** n))
+    assert mcnemar([True, False], [True, False]) == (0, 0, 1.0)
+    with pytest.raises(ValueError, match="same episodes"):
+        mcnemar([True], [True, False])
+
+
+def test_cli_compare_versus_prints_the_paired_test(capsys):
+    assert main(["compare", "--no-progress", "--planners", "greedy,random,stay",
+                 "--episodes", "6", "--versus", "stay", *sum((["--env", f"{k}={v}"]
+                                                              for k, v in SMALL.items()), [])]) == 0
+    out = capsys.readouterr().out
+    assert "paired against stay" in out and "  greedy: " in out and "  stay:" not in out

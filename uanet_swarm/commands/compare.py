@@ -30,6 +30,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--json", type=Path, default=None, metavar="PATH",
                         help="also write every episode and the summary as JSON "
                              "(schema in baselines/harness.py)")
+    parser.add_argument("--versus", metavar="PLANNER", default=None,
+                        help="also print, for every other planner, the episodes it wins and "
+                             "loses against PLANNER and an exact McNemar p")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_env_option(parser)
     parser.set_defaults(func=run)
@@ -38,7 +41,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from baselines.harness import check_writable, compare, format_table, make_planners
+    from baselines.harness import (
+        check_writable,
+        compare,
+        format_paired,
+        format_table,
+        make_planners,
+    )
     from uanet_swarm.config import EnvConfig
 
     env_settings = parse_env_overrides(args.env)
@@ -52,6 +61,9 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--seed must be >= 0, got {args.seed}")
     EnvConfig.from_kwargs(**env_settings, split=split)  # bad settings fail before any work
     planners = make_planners(args.planners)  # so do unknown planner names
+    if args.versus is not None and args.versus not in [p.name for p in planners]:
+        raise ValueError(f"--versus {args.versus!r} is not among the --planners "
+                         f"{[p.name for p in planners]}")
     if args.json is not None:
         check_writable(args.json)
     with tqdm(total=args.episodes * len(planners), desc="compare", unit="run",
@@ -59,6 +71,8 @@ def run(args: argparse.Namespace) -> int:
         results = compare(planners, args.episodes, args.seed, split, env_settings,
                           progress=bar.update, json_path=args.json)
     print(format_table(results))
+    if args.versus is not None:
+        print(format_paired(results, args.versus))
     if args.json is not None:
         print(f"wrote {args.json}")
     return 0
