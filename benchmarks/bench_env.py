@@ -3,7 +3,8 @@
     python benchmarks/bench_env.py [--seconds 5] [--batch 64 256 1024]
 
 Prints steps/s for: the default swarm (50 nodes, 1 agent), all 50 nodes as agents, MPE's
-simple_spread with 3 and 50 agents (package ``mpe2``, the ``[bench]`` extra), and the
+simple_spread with 3 and 50 agents (package ``mpe2``, the ``[bench]`` extra: ``simple_spread_v4``
+from mpe2 1.2, ``simple_spread_v3`` before), and the
 batched ``World`` at several batch sizes (world-steps/s, no observations; mid-sized
 batches fit the cache best). Resets are included in the env
 figures: an episode that ends is reset and the clock keeps running. Issue 2's targets:
@@ -13,8 +14,10 @@ figures: an episode that ends is reset and the clock keeps running. Issue 2's ta
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import time
+from types import ModuleType
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core, as the targets say
 
@@ -62,6 +65,21 @@ def world_steps_per_second(batch: int, seconds: float) -> float:
     return steps / elapsed
 
 
+def mpe_simple_spread() -> ModuleType | None:
+    """MPE2's simple_spread module: ``simple_spread_v4`` from mpe2 1.2, ``_v3`` before."""
+    try:
+        import mpe2
+    except ImportError:
+        return None
+    for name in ("simple_spread_v4", "simple_spread_v3"):
+        try:
+            return importlib.import_module(f"mpe2.{name}")
+        except ImportError:
+            continue
+    raise ImportError(f"mpe2 {getattr(mpe2, '__version__', '?')} has no simple_spread_v4 "
+                      "or simple_spread_v3")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=5.0)
@@ -75,19 +93,18 @@ def main() -> None:
          lambda: parallel_steps_per_second(uanet_swarm.parallel_env(n_agents=50),
                                            args.seconds, True)),
     ]
-    try:
-        from mpe2 import simple_spread_v3
-
-        rows += [
-            ("mpe2 simple_spread_v3 (3 agents)",
-             lambda: parallel_steps_per_second(simple_spread_v3.parallel_env(), args.seconds,
-                                               False)),
-            ("mpe2 simple_spread_v3 (50 agents)",
-             lambda: parallel_steps_per_second(simple_spread_v3.parallel_env(N=50),
-                                               args.seconds, False)),
-        ]
-    except ImportError:
+    spread = mpe_simple_spread()
+    if spread is None:
         print("(mpe2 not installed: pip install -e '.[bench]' for the MPE peer)")
+    else:
+        label = spread.__name__.rsplit(".", 1)[-1]
+        rows += [
+            (f"mpe2 {label} (3 agents)",
+             lambda: parallel_steps_per_second(spread.parallel_env(), args.seconds, False)),
+            (f"mpe2 {label} (50 agents)",
+             lambda: parallel_steps_per_second(spread.parallel_env(N=50), args.seconds,
+                                               False)),
+        ]
     for name, run in rows:
         print(f"{name:45s} {run():>12,.0f} steps/s")
     for batch in args.batch:

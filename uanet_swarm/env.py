@@ -193,7 +193,7 @@ def parallel_env(**kwargs: Any) -> UanetParallelEnv:
 
 
 def raw_env(**kwargs: Any) -> AECEnv:
-    """The AEC version without wrappers."""
+    """The AEC version as ``parallel_to_aec`` gives it (with only its own order check)."""
     return parallel_to_aec(UanetParallelEnv(**kwargs))
 
 

@@ -1,9 +1,10 @@
 """Episodes from seeds: replayed motion, obstacles and the agents' start cells.
 
 ``generate_episode(config, seed)`` is a pure function: the same seed and config give the
-same episode bit for bit. The random stream is ``SeedSequence(seed, spawn_key=(split,))``,
-so the train and test splits draw from independent streams; a mobility source with
-recorded data (the ADS-B replay) also keeps their time windows disjoint.
+same episode bit for bit. The random stream is
+``SeedSequence(seed, spawn_key=(SPLITS.index(split),))``, so the train and test splits
+draw from independent streams; a mobility source with recorded data (the ADS-B replay)
+also keeps their time windows disjoint.
 """
 
 from __future__ import annotations
