@@ -50,6 +50,7 @@ from policies.base import Policy, PolicyError, decide
 from policies.registry import make_policy
 from uanet_swarm.config import EnvConfig
 from uanet_swarm.env import UanetParallelEnv
+from uanet_swarm.paths import atomic_write
 from uanet_swarm.paths import writable_path as check_writable
 from uanet_swarm.scenario import generate_episode
 
@@ -318,7 +319,8 @@ def format_paired(results: ComparisonResults, versus: str) -> str:
 def write_json(results: ComparisonResults, path: str | Path) -> Path:
     """Write the documented JSON (module docstring) to ``path``."""
     path = Path(path)
-    path.write_text(json.dumps(results.to_json(), indent=2) + "\n")
+    with atomic_write(path) as tmp:
+        tmp.write_text(json.dumps(results.to_json(), indent=2) + "\n")
     return path
 
 

@@ -56,6 +56,7 @@ from torch import nn
 from policies.base import Actions, Infos, Observations, Policy
 from uanet_swarm.config import EnvConfig, reject_unknown_fields
 from uanet_swarm.core import ACTION_DELTAS, N_ACTIONS, STAY, reaches_threshold
+from uanet_swarm.paths import atomic_write
 
 #: ``format`` key of every DVIN checkpoint's safetensors metadata.
 CHECKPOINT_FORMAT = "uanet-swarm-dvin"
@@ -639,9 +640,8 @@ def _allowed_values(q: torch.Tensor, config: DVINConfig,
 # --- checkpoints ---------------------------------------------------------------------
 def save_checkpoint(path: str | Path, model: DVIN, extra_tensors: dict[str, torch.Tensor]
                     | None = None, metadata: dict[str, Any] | None = None) -> None:
-    """Write ``model`` (and e.g. optimizer state) atomically: temp file + ``os.replace``.
-
-    A crash mid-write leaves the previous file at ``path`` untouched.
+    """Write ``model`` (and e.g. optimizer state) atomically (``uanet_swarm.paths.atomic_write``):
+    a crash mid-write leaves the previous file at ``path`` untouched.
     """
     from safetensors.torch import save_file
 
@@ -659,14 +659,9 @@ def save_checkpoint(path: str | Path, model: DVIN, extra_tensors: dict[str, torc
     header.update({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
                    "dvin_config": json.dumps(asdict(model.config))})
     header["sha256"] = checkpoint_digest(tensors, header)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
+    with atomic_write(path) as tmp:
         save_file(tensors, str(tmp), metadata=header)
         os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def checkpoint_digest(tensors: dict[str, torch.Tensor], metadata: dict[str, str]) -> str:

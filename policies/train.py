@@ -45,6 +45,7 @@ from policies.dvin import (
 )
 from uanet_swarm.config import EnvConfig, reject_unknown_fields
 from uanet_swarm.core import reaches_threshold
+from uanet_swarm.paths import atomic_write
 from uanet_swarm.world import World
 
 CSV_FIELDS = ("epoch", "episodes", "updates", "loss", "mean_reward", "success_rate",
@@ -725,9 +726,9 @@ def save_weights(weights: str | Path, model: DVIN, info: dict[str, Any]) -> Path
     weights = Path(weights)
     save_checkpoint(weights, model, metadata=info)
     sidecar = weights.with_suffix(".json")
-    tmp = sidecar.with_name(sidecar.name + ".tmp")
-    tmp.write_text(json.dumps({"dvin_config": asdict(model.config), **info}, indent=2) + "\n")
-    tmp.replace(sidecar)
+    with atomic_write(sidecar) as tmp:
+        tmp.write_text(json.dumps({"dvin_config": asdict(model.config), **info}, indent=2)
+                       + "\n")
     return weights
 
 
@@ -756,9 +757,7 @@ def _read_log(path: Path) -> list[dict[str, str]]:
 
 
 def _write_log(path: Path, rows: list[dict]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with tmp.open("w", newline="") as f:
+    with atomic_write(path) as tmp, tmp.open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=CSV_FIELDS)
         writer.writeheader()
         writer.writerows(rows)
-    tmp.replace(path)

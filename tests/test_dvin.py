@@ -174,6 +174,25 @@ def test_saved_weights_round_trip(tmp_path):
         assert torch.equal(loaded.state_dict()[key], value)
 
 
+def test_a_crash_mid_write_leaves_the_last_good_checkpoint(tmp_path, monkeypatch):
+    import safetensors.torch
+
+    path = tmp_path / "w.safetensors"
+    save_checkpoint(path, DVIN(DVINConfig(hidden_channels=8)))
+    good = path.read_bytes()
+
+    def crash(tensors, filename, metadata=None):  # half a file on disk, then the crash
+        with open(filename, "wb") as f:
+            f.write(b"\x00" * 1000)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(safetensors.torch, "save_file", crash)
+    with pytest.raises(KeyboardInterrupt):
+        save_checkpoint(path, DVIN(DVINConfig(hidden_channels=8, history=1)))
+    assert path.read_bytes() == good and DVINPolicy(path).config.history == 0
+    assert [f.name for f in tmp_path.iterdir()] == ["w.safetensors"]  # no temp file left
+
+
 def test_corrupted_or_foreign_checkpoints_are_refused(tmp_path):
     from safetensors.torch import save_file
 

@@ -247,6 +247,26 @@ def test_writable_path_leaves_nothing_behind(tmp_path):
         writable_path(tmp_path / "a")
 
 
+def test_atomic_write_keeps_the_old_file_on_error_and_follows_symlinks(tmp_path):
+    from uanet_swarm.paths import atomic_write
+
+    kept = tmp_path / "kept.json"
+    kept.write_text("old")
+    with pytest.raises(RuntimeError), atomic_write(kept) as tmp:
+        tmp.write_text("half")
+        raise RuntimeError("killed mid-write")
+    assert kept.read_text() == "old" and [p.name for p in tmp_path.iterdir()] == ["kept.json"]
+    with atomic_write(kept) as tmp:
+        tmp.write_text("new")
+    assert kept.read_text() == "new"
+    link = tmp_path / "link.json"
+    link.symlink_to(kept)
+    with atomic_write(link) as tmp:
+        tmp.write_text("through the link")
+    assert link.is_symlink() and kept.read_text() == "through the link"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["kept.json", "link.json"]
+
+
 def test_mcnemar_is_the_exact_two_sided_binomial_test_on_discordant_episodes():
     from math import comb
 

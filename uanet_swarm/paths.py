@@ -1,8 +1,11 @@
-"""Output paths checked before any work, so a long run never fails at its last write."""
+"""Output paths checked before any work, so a long run never fails at its last write, and
+files replaced atomically, so a crash mid-write never corrupts the last good one."""
 
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 
@@ -30,3 +33,38 @@ def writable_path(path: str | Path) -> Path:
     if not existed:
         os.remove(target)
     return path
+
+
+@contextmanager
+def atomic_write(path: str | Path) -> Iterator[Path]:
+    """Yield a temporary path beside ``path`` to write; once the block ends without an
+    error it is flushed to disk and renamed onto ``path`` (``os.replace``, then the folder
+    is synced). On an error it is removed and ``path`` keeps its previous content. A
+    symlink stays a symlink: its target is what gets replaced."""
+    path = Path(path).resolve()
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        yield tmp
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, path)
+        _sync_folder(path.parent)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def _sync_folder(folder: Path) -> None:
+    try:  # makes the rename itself durable; not possible on every platform (Windows)
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)

@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
     from policies.figures import plot_sweep
     from policies.train import evaluate
     from uanet_swarm.config import EnvConfig
-    from uanet_swarm.paths import writable_path
+    from uanet_swarm.paths import atomic_write, writable_path
 
     if args.episodes < 1:
         raise ValueError("--episodes must be >= 1")
@@ -68,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
                             "episodes": args.episodes})
             print(f"comm_range={comm:g} threshold={threshold:g} "
                   f"success={100 * ev.success_rate:.1f}% steps={ev.mean_steps:.1f}")
-    with path.open("w", newline="") as f:
+    with atomic_write(path) as tmp, tmp.open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(results[0]))
         writer.writeheader()
         writer.writerows(results)
