@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import os
 import time
 from types import ModuleType
@@ -72,10 +73,8 @@ def mpe_simple_spread() -> ModuleType | None:
     except ImportError:
         return None
     for name in ("simple_spread_v4", "simple_spread_v3"):
-        try:
+        if importlib.util.find_spec(f"mpe2.{name}") is not None:  # its own import errors show
             return importlib.import_module(f"mpe2.{name}")
-        except ImportError:
-            continue
     raise ImportError(f"mpe2 {getattr(mpe2, '__version__', '?')} has no simple_spread_v4 "
                       "or simple_spread_v3")
 
