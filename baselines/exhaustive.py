@@ -37,14 +37,16 @@ number of steps spent above the threshold.
 from __future__ import annotations
 
 import itertools
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
-from policies.base import Policy
+from policies.base import Actions, Infos, Observations, Policy
 from uanet_swarm.config import EnvConfig
 from uanet_swarm.connectivity import LinkModel, component_labels, fnc_field
 from uanet_swarm.core import ACTION_DELTAS, FNC_EPS, N_ACTIONS, king_dilate
+from uanet_swarm.env import UanetParallelEnv
 from uanet_swarm.scenario import Episode
 from uanet_swarm.world import World
 
@@ -103,7 +105,8 @@ def _reach_layers(start: np.ndarray, free: np.ndarray, horizon: int,
 
 
 def _backtrack(layers: np.ndarray, h: int, cell: tuple[int, int],
-               path: list[tuple[int, int]], actions: list[int], stop=None) -> int:
+               path: list[tuple[int, int]], actions: list[int],
+               stop: Callable[[int, tuple[int, int]], bool] | None = None) -> int:
     """Walk back from ``(h, cell)`` through ``layers`` (``(H + 1, G, G)``), stay first.
 
     Prepends cells to ``path`` and actions to ``actions``; stops at step 0, or earlier
@@ -184,7 +187,8 @@ def _fields(others: np.ndarray, links: LinkModel, grid_size: int,
 
 
 # --- two agents, exact ------------------------------------------------------------------
-def _coverage(positions: np.ndarray, links: LinkModel, grid_size: int):
+def _coverage(positions: np.ndarray, links: LinkModel,
+              grid_size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Component sizes ``s`` ``(n_comp,)`` of the nodes and coverage ``(n_comp, G*G)``."""
     m = positions.shape[0]
     cells = np.stack(np.divmod(np.arange(grid_size * grid_size), grid_size), axis=1)
@@ -497,7 +501,7 @@ class ExhaustivePolicy(Policy):
         self._plan: Plan | None = None
         self._t0 = 0
 
-    def reset(self, env) -> None:
+    def reset(self, env: UanetParallelEnv) -> None:
         self._env = env
         self._t0 = env.world.t
         self._plan = optimal_plans(env.world)[0]
@@ -506,7 +510,7 @@ class ExhaustivePolicy(Policy):
     def plan(self) -> Plan | None:
         return self._plan
 
-    def act(self, observations, infos):
+    def act(self, observations: Observations, infos: Infos) -> Actions:
         index = {name: i for i, name in enumerate(self._env.possible_agents)}
         h = self._env.world.t - self._t0
         row = self._plan.actions[h] if h < len(self._plan.actions) else None

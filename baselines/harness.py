@@ -52,7 +52,7 @@ from uanet_swarm.config import EnvConfig
 from uanet_swarm.env import UanetParallelEnv
 from uanet_swarm.paths import atomic_write
 from uanet_swarm.paths import writable_path as check_writable
-from uanet_swarm.scenario import generate_episode
+from uanet_swarm.scenario import Episode, generate_episode
 
 __all__ = [
     "EPISODE_FIELDS",
@@ -256,7 +256,8 @@ def compare(planners: Sequence[str | Policy] | str, episodes: int, seed: int = 0
     return results
 
 
-def _play(env: UanetParallelEnv, policy: Policy, episode, index: int) -> EpisodeResult:
+def _play(env: UanetParallelEnv, policy: Policy, episode: Episode,
+          index: int) -> EpisodeResult:
     start = time.perf_counter()
     observations, infos = env.reset(options={"episode": episode})
     world = env.world

@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from policies.base import Policy, WorldPolicy
+from policies.base import Actions, Infos, Observations, Policy, WorldPolicy
 from uanet_swarm.core import ACTION_DELTAS, FNC_EPS, N_ACTIONS, STAY, king_dilate
+from uanet_swarm.env import UanetParallelEnv
 
 __all__ = ["FncBfsPolicy", "GreedyPolicy", "RandomPolicy", "StayPolicy", "grid_distances"]
-
 
 
 class StayPolicy(Policy):
@@ -22,7 +22,7 @@ class StayPolicy(Policy):
 
     name = "stay"
 
-    def act(self, observations, infos):
+    def act(self, observations: Observations, infos: Infos) -> Actions:
         return {agent: STAY for agent in observations}
 
 
@@ -39,10 +39,10 @@ class RandomPolicy(Policy):
         self.seed = int(seed)
         self._rng = np.random.default_rng(self.seed)
 
-    def reset(self, env) -> None:
+    def reset(self, env: UanetParallelEnv) -> None:
         self._rng = np.random.default_rng([self.seed, int(env.episode.seed)])
 
-    def act(self, observations, infos):
+    def act(self, observations: Observations, infos: Infos) -> Actions:
         return {a: int(self._rng.choice(np.flatnonzero(obs["action_mask"])))
                 for a, obs in observations.items()}
 
@@ -56,7 +56,7 @@ class GreedyPolicy(WorldPolicy):
 
     name = "greedy"
 
-    def act(self, observations, infos):
+    def act(self, observations: Observations, infos: Infos) -> Actions:
         world = self._env.world
         g = world.config.grid_size
         out = {}
@@ -98,7 +98,7 @@ class FncBfsPolicy(WorldPolicy):
 
     name = "fnc-bfs"
 
-    def act(self, observations, infos):
+    def act(self, observations: Observations, infos: Infos) -> Actions:
         world = self._env.world
         cfg = world.config
         free = ~world.obstacles[0]

@@ -30,6 +30,7 @@ the same seed gives the same plan whatever order the episodes run in.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from pymoo.algorithms.moo.nsga2 import NSGA2
@@ -39,9 +40,10 @@ from pymoo.operators.mutation.pm import PM
 from pymoo.operators.repair.rounding import RoundingRepair
 from pymoo.optimize import minimize
 
-from policies.base import WorldPolicy
+from policies.base import Actions, Infos, Observations, WorldPolicy
 from uanet_swarm.config import EnvConfig
 from uanet_swarm.core import N_ACTIONS, STAY
+from uanet_swarm.env import UanetParallelEnv
 from uanet_swarm.mobility import MobilityEpisode
 from uanet_swarm.mobility.forecast import forecast
 from uanet_swarm.scenario import Episode
@@ -88,7 +90,7 @@ class ConnectivityProblem(Problem):
         super().__init__(n_var=self.horizon * self.k, n_obj=2, n_ieq_constr=1, xl=0,
                          xu=N_ACTIONS - 1, vtype=int)
 
-    def _evaluate(self, x, out, *args, **kwargs):
+    def _evaluate(self, x: np.ndarray, out: dict[str, Any], *args: Any, **kwargs: Any) -> None:
         actions = np.rint(x).astype(np.int64).reshape(-1, self.horizon, self.k)
         result = rollout(self.config, self.episode, actions, self.discount)
         out["F"] = np.column_stack([-result.peak, result.steps.astype(np.float64)])
@@ -163,11 +165,11 @@ class NSGA2Policy(WorldPolicy):
             self.name = "nsga2-rh"
         self._plan = np.zeros((0, 1), np.int64)
 
-    def _seed(self, env, t: int) -> int:
+    def _seed(self, env: UanetParallelEnv, t: int) -> int:
         seq = np.random.SeedSequence([self.seed, int(env.episode.seed), t])
         return int(seq.generate_state(1)[0])
 
-    def reset(self, env) -> None:
+    def reset(self, env: UanetParallelEnv) -> None:
         super().reset(env)
         self._t0 = env.world.t
         if not self.receding:
@@ -184,7 +186,7 @@ class NSGA2Policy(WorldPolicy):
         rows[:, world.alive[0]] = plan
         return rows
 
-    def act(self, observations, infos):
+    def act(self, observations: Observations, infos: Infos) -> Actions:
         world = self._env.world
         if self.receding:
             horizon = min(self.horizon, world.config.max_steps - world.t)
@@ -202,5 +204,5 @@ class NSGA2Policy(WorldPolicy):
 class RecedingNSGA2Policy(NSGA2Policy):
     """``nsga2-rh``: NSGA-II re-planning every step from current positions only."""
 
-    def __init__(self, **options):
+    def __init__(self, **options: Any) -> None:
         super().__init__(receding=True, **options)

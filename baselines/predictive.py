@@ -16,15 +16,16 @@ from __future__ import annotations
 import numpy as np
 
 from baselines.exhaustive import _fields, _single_agent_plans
-from policies.base import WorldPolicy
+from policies.base import Actions, Infos, Observations, WorldPolicy
+from uanet_swarm.connectivity import LinkModel
 from uanet_swarm.core import STAY
 from uanet_swarm.mobility.forecast import forecast
 
 __all__ = ["PredictivePolicy", "first_move", "forecast"]
 
 
-def first_move(nodes: np.ndarray, free: np.ndarray, start: np.ndarray, links,
-               threshold: float) -> int:
+def first_move(nodes: np.ndarray, free: np.ndarray, start: np.ndarray,
+               links: LinkModel, threshold: float) -> int:
     """The first action of the exact one-agent plan (:mod:`baselines.exhaustive`) from
     ``start`` when the other nodes will be at ``nodes`` ``(H, m, 2)`` after steps 1..H;
     ``free`` bool ``(G, G)``. Stay when there is nothing to plan."""
@@ -48,7 +49,7 @@ class PredictivePolicy(WorldPolicy):
             raise ValueError(f"horizon and window must be >= 1, got {horizon}, {window}")
         self.horizon, self.window = int(horizon), int(window)
 
-    def act(self, observations, infos):
+    def act(self, observations: Observations, infos: Infos) -> Actions:
         world = self._env.world
         cfg = world.config
         t, g, k = world.t, cfg.grid_size, cfg.n_agents

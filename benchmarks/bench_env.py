@@ -23,12 +23,13 @@ from types import ModuleType
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core, as the targets say
 
 import numpy as np  # noqa: E402
+from pettingzoo import ParallelEnv  # noqa: E402
 
 import uanet_swarm  # noqa: E402
 from uanet_swarm import EnvConfig, World  # noqa: E402
 
 
-def parallel_steps_per_second(env, seconds: float, masked: bool) -> float:
+def parallel_steps_per_second(env: ParallelEnv, seconds: float, masked: bool) -> float:
     """Env steps per second under uniform random actions, drawn inside the timed loop for
     all agents at once (legal moves only when ``masked``), resets included."""
     rng = np.random.default_rng(0)

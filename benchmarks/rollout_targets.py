@@ -37,7 +37,8 @@ from uanet_swarm.world import World
 
 @torch.no_grad()
 def rollout_targets(policy: DVINPolicy, cfg: EnvConfig, seeds: np.ndarray, epsilon: float,
-                    gamma: float, rng: np.random.Generator):
+                    gamma: float, rng: np.random.Generator
+                    ) -> tuple[torch.Tensor, ...] | None:
     """Model inputs, cells, steps left, legal moves and ``Q^pi(s_t, a)`` ``(N, 9)`` at one
     random step ``t`` of the episodes ``seeds`` (those still running then)."""
     model = policy.model

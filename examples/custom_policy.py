@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from policies import Policy, register_policy
+from policies.base import Actions, Infos, Observations
 from uanet_swarm import ACTION_DELTAS
 
 CHANNEL = {"nodes": 1, "goal": 2, "self": 3}  # see uanet_swarm.observation
@@ -37,7 +38,7 @@ class SeekDisconnected(Policy):
 
     name = "seek-disconnected"
 
-    def act(self, observations, infos):
+    def act(self, observations: Observations, infos: Infos) -> Actions:
         return {agent: self._move(obs["observation"], obs["action_mask"])
                 for agent, obs in observations.items()}
 

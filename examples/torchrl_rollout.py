@@ -23,6 +23,7 @@ never picks a masked move. Run ``python examples/torchrl_rollout.py --steps 50``
 from __future__ import annotations
 
 import argparse
+from typing import Any
 
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
@@ -35,11 +36,12 @@ GROUP = "uav"
 class NumericInfos(BaseParallelWrapper):
     """The swarm with ``infos[agent]["outcome"]`` as an index into ``OUTCOMES``."""
 
-    def reset(self, seed=None, options=None):
+    def reset(self, seed: int | None = None, options: dict | None = None
+              ) -> tuple[dict, dict]:
         observations, infos = self.env.reset(seed=seed, options=options)
         return observations, _numeric(infos)
 
-    def step(self, actions):
+    def step(self, actions: dict[str, int]) -> tuple[dict, dict, dict, dict, dict]:
         *out, infos = self.env.step(actions)
         return (*out, _numeric(infos))
 
@@ -48,14 +50,15 @@ def _numeric(infos: dict) -> dict:
     return {a: {**info, "outcome": OUTCOMES.index(info["outcome"])} for a, info in infos.items()}
 
 
-def make_env(seed: int = 0, **config):
+def make_env(seed: int = 0, **config: Any) -> Any:
+    """The swarm as a TorchRL env (``torchrl.envs.PettingZooWrapper``)."""
     from torchrl.envs import PettingZooWrapper
 
     return PettingZooWrapper(NumericInfos(uanet_swarm.parallel_env(**config)), use_mask=True,
                              done_on_any=False, categorical_actions=True, seed=seed)
 
 
-def make_actor(env, hidden: int = 64):
+def make_actor(env: Any, hidden: int = 64) -> Any:
     """A masked categorical policy over the group ``"uav"``, one network shared by all agents."""
     from tensordict.nn import TensorDictModule, TensorDictSequential
     from torch import nn
@@ -77,7 +80,7 @@ def make_actor(env, hidden: int = 64):
         spec=env.full_action_spec[GROUP, "action"])
 
 
-def rollout(steps: int = 50, seed: int = 0, **config):
+def rollout(steps: int = 50, seed: int = 0, **config: Any) -> tuple[Any, Any]:
     """``steps`` steps of the (untrained) actor, resetting between episodes."""
     import torch
 
@@ -90,7 +93,7 @@ def rollout(steps: int = 50, seed: int = 0, **config):
     return data, actor
 
 
-def main(argv: list[str] | None = None):
+def main(argv: list[str] | None = None) -> Any:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=50)
     parser.add_argument("--seed", type=int, default=0)

@@ -66,20 +66,21 @@ class Args:
 class SB3View(BaseParallelWrapper):
     """The swarm with a Box observation and every agent present until the episode ends."""
 
-    def __init__(self, env):
+    def __init__(self, env: Any):
         super().__init__(env)
         self.agents: list[str] = []
         self._dead_obs = np.zeros_like(self.observation_space(env.possible_agents[0]).low)
 
-    def observation_space(self, agent):
+    def observation_space(self, agent: str) -> Any:
         return self.env.observation_space(agent)["observation"]
 
-    def reset(self, seed=None, options=None):
+    def reset(self, seed: int | None = None, options: dict | None = None
+              ) -> tuple[dict, dict]:
         observations, infos = self.env.reset(seed=seed, options=options)
         self.agents = list(self.env.possible_agents)
         return {a: o["observation"] for a, o in observations.items()}, infos
 
-    def step(self, actions):
+    def step(self, actions: dict[str, int]) -> tuple[dict, dict, dict, dict, dict]:
         live = {a: actions[a] for a in self.env.agents}
         observations, rewards, terminations, truncations, infos = self.env.step(live)
         ended = not self.env.agents
@@ -99,7 +100,7 @@ class SB3View(BaseParallelWrapper):
         return obs, rew, term, trunc, info
 
 
-def make_vec_env(args: Args):
+def make_vec_env(args: Args) -> Any:
     """The SuperSuit vector env SB3 trains on, seeded: copy ``i`` plays seeds from ``seed + i``."""
     import supersuit as ss
 
@@ -111,7 +112,7 @@ def make_vec_env(args: Args):
     return venv
 
 
-def train(args: Args):
+def train(args: Args) -> Any:
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.utils import set_random_seed
@@ -127,7 +128,7 @@ def train(args: Args):
     return model
 
 
-def evaluate(model, args: Args, episodes: int = 10) -> float:
+def evaluate(model: Any, args: Args, episodes: int = 10) -> float:
     """Share of ``episodes`` (seeds ``10_000 ...``) that reach full connectivity."""
     from policies.adapters import SB3Policy
     from policies.base import decide

@@ -9,11 +9,14 @@ replay's future) read it from ``env`` there, and declare ``privileged = True``.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from uanet_swarm.core import as_action
+
+if TYPE_CHECKING:
+    from uanet_swarm.env import UanetParallelEnv
 
 Observations = dict[str, dict[str, np.ndarray]]
 Infos = dict[str, dict[str, Any]]
@@ -31,7 +34,7 @@ class Policy:
     #: True when the policy uses more than the observations (e.g. the replay's future).
     privileged: bool = False
 
-    def reset(self, env: Any) -> None:
+    def reset(self, env: UanetParallelEnv) -> None:
         """Called after ``env.reset``; ``env`` is the :class:`UanetParallelEnv`."""
 
     def act(self, observations: Observations, infos: Infos) -> Actions:
@@ -45,7 +48,7 @@ class WorldPolicy(Policy):
     """A planner that reads the env's simulator state (``env.world``) rather than the
     observations: ``reset`` keeps the env and each agent's node index."""
 
-    def reset(self, env: Any) -> None:
+    def reset(self, env: UanetParallelEnv) -> None:
         self._env = env
         self._index = {name: i for i, name in enumerate(env.possible_agents)}
 
@@ -91,7 +94,8 @@ def checked_actions(policy: Policy, observations: Observations, infos: Infos) ->
     return out
 
 
-def decide(policy: Policy, env: Any, observations: Observations, infos: Infos) -> Actions:
+def decide(policy: Policy, env: UanetParallelEnv, observations: Observations,
+           infos: Infos) -> Actions:
     """The live agents' actions: ``policy`` sees only agents still in ``env.agents``.
 
     ``env.step`` returns observations for every agent that acted, including those it just

@@ -490,7 +490,7 @@ class _ValueIteration(torch.autograd.Function):
     each step's argmax action is kept (uint8), and the gradient flows back through it."""
 
     @staticmethod
-    def forward(ctx, reward: torch.Tensor, weight: torch.Tensor, k: int,
+    def forward(ctx: Any, reward: torch.Tensor, weight: torch.Tensor, k: int,
                 outside: float) -> torch.Tensor:
         n, g = reward.shape[0], reward.shape[-1]
         w_reward, w_value = weight[:, 0].reshape(9, 9), weight[:, 1].reshape(9, 9)
@@ -508,7 +508,7 @@ class _ValueIteration(torch.autograd.Function):
         return value.view(n, 1, g, g)
 
     @staticmethod
-    def backward(ctx, grad: torch.Tensor):
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
         reward, weight, reward_taps, values, picks = ctx.saved_tensors
         n, g = reward.shape[0], reward.shape[-1]
         w_reward, w_value = weight[:, 0].reshape(9, 9), weight[:, 1].reshape(9, 9)

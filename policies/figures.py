@@ -5,13 +5,14 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from uanet_swarm.paths import writable_path
 
 
-def _figure(figsize=(5.0, 3.6)):
+def _figure(figsize: tuple[float, float] = (5.0, 3.6)) -> tuple[Any, Any, Any]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -20,7 +21,8 @@ def _figure(figsize=(5.0, 3.6)):
     return plt, *plt.subplots(figsize=figsize, constrained_layout=True)
 
 
-def _save(plt, fig, out: str | Path) -> Path:
+def _save(plt: Any, fig: Any, out: str | Path) -> Path:
+    """Write ``fig`` (its parent folders made) and close it."""
     out = writable_path(out)
     fig.savefig(out, dpi=150)
     plt.close(fig)

@@ -12,6 +12,7 @@ import argparse
 import importlib
 import pkgutil
 import sys
+from typing import Any
 
 from uanet_swarm import commands
 
@@ -19,7 +20,7 @@ from uanet_swarm import commands
 class _Parser(argparse.ArgumentParser):
     """Every option's help ends with its default, unless the help names it already."""
 
-    def add_argument(self, *args, **kwargs) -> argparse.Action:
+    def add_argument(self, *args: Any, **kwargs: Any) -> argparse.Action:
         action = super().add_argument(*args, **kwargs)
         shown = action.help or ""
         unset = (any(action.default is v for v in (None, False, argparse.SUPPRESS))

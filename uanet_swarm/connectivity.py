@@ -205,7 +205,8 @@ def components(adj: np.ndarray) -> np.ndarray:
     return labels.reshape(b, n)
 
 
-def _csr_disk(x, y, active, bound, indices, indptr):  # pragma: no cover - compiled
+def _csr_disk(x: np.ndarray, y: np.ndarray,  # pragma: no cover - compiled
+              active: np.ndarray, bound: float, indices: np.ndarray, indptr: np.ndarray) -> int:
     """CSR arrays of B disk graphs, block-diagonal: node ``w*n + j`` is j of world w.
 
     Row by row: a vectorisable pass marks the nodes in range, a branch-free pass appends

@@ -23,7 +23,7 @@ OUTCOMES = ("running", "success", "crash", "timeout")
 FNC_EPS = 1e-9
 
 
-def reaches_threshold(fnc, threshold: float):
+def reaches_threshold(fnc: np.ndarray | float, threshold: float) -> np.ndarray | bool:
     """``fnc >= threshold`` up to :data:`FNC_EPS` (array or float)."""
     return fnc >= threshold - FNC_EPS
 

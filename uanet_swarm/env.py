@@ -72,7 +72,8 @@ class UanetParallelEnv(ParallelEnv, EzPickle):
         return self._action_spaces[agent]
 
     # --- episode -----------------------------------------------------------------------
-    def reset(self, seed: int | None = None, options: dict | None = None):
+    def reset(self, seed: int | None = None, options: dict | None = None
+              ) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, dict]]:
         """Start the episode of ``seed``; with no seed, the next one of the seeded stream."""
         episode = (options or {}).get("episode")
         if episode is not None:
@@ -99,7 +100,9 @@ class UanetParallelEnv(ParallelEnv, EzPickle):
             self.render()
         return observations, infos
 
-    def step(self, actions: dict[str, Any]):
+    def step(self, actions: dict[str, Any]) -> tuple[
+            dict[str, dict[str, np.ndarray]], dict[str, float], dict[str, bool],
+            dict[str, bool], dict[str, dict]]:
         """Move every live agent; see :meth:`World.step` for the dynamics and rewards."""
         if self.world is None:
             raise RuntimeError("call reset() before step()")

@@ -38,7 +38,8 @@ class UanetGymEnv(gymnasium.Env):
         self.observation_space = self.swarm.observation_space(_AGENT)
         self.action_space = self.swarm.action_space(_AGENT)
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
+    def reset(self, *, seed: int | None = None, options: dict | None = None
+              ) -> tuple[dict[str, np.ndarray], dict]:
         super().reset(seed=seed)
         # One RNG: a seedless reset draws the episode seed from np_random, which Gymnasium
         # seeds like the ParallelEnv's stream (default_rng(seed)), so both play the same list.
@@ -46,7 +47,7 @@ class UanetGymEnv(gymnasium.Env):
         observations, infos = self.swarm.reset(seed=episode_seed, options=options)
         return observations[_AGENT], infos[_AGENT]
 
-    def step(self, action: Any):
+    def step(self, action: Any) -> tuple[dict[str, np.ndarray], float, bool, bool, dict]:
         if not self.swarm.agents:
             raise RuntimeError("the episode has ended; call reset()")
         observations, rewards, terminations, truncations, infos = self.swarm.step(
@@ -60,7 +61,7 @@ class UanetGymEnv(gymnasium.Env):
             raise RuntimeError("call reset() before action_masks()")
         return self.swarm.world.action_mask()[0, 0].astype(bool)
 
-    def render(self):
+    def render(self) -> np.ndarray | None:
         return self.swarm.render()
 
     def close(self) -> None:

@@ -27,12 +27,18 @@ from __future__ import annotations
 
 import os
 import warnings
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from uanet_swarm.config import EnvConfig
 from uanet_swarm.connectivity import adjacency
 from uanet_swarm.core import FNC_EPS
+
+if TYPE_CHECKING:
+    from uanet_swarm.connectivity import LinkModel
+    from uanet_swarm.scenario import Episode
+    from uanet_swarm.world import World
 
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 import pygame  # noqa: E402  (after the variable that silences its banner)
@@ -145,7 +151,8 @@ class Renderer:
                            self.cell - 2 * inset, self.cell - 2 * inset)
 
     # --- frame --------------------------------------------------------------------------
-    def draw(self, world, b: int = 0, episode=None, caption: str | None = None) -> np.ndarray:
+    def draw(self, world: World, b: int = 0, episode: Episode | None = None,
+             caption: str | None = None) -> np.ndarray:
         """Draw world ``b``; return the frame as uint8 ``(height, width, 3)``.
 
         ``episode`` (default ``world.episodes[b]``) gives the airports and the seed;
@@ -225,7 +232,7 @@ class Renderer:
         pygame.draw.polygon(self.surface, AIRPORT_FILL, diamond)
         pygame.draw.polygon(self.surface, AIRPORT, diamond, 2)
 
-    def _draw_links(self, links, positions: np.ndarray, active: np.ndarray,
+    def _draw_links(self, links: LinkModel, positions: np.ndarray, active: np.ndarray,
                     colours: list[tuple[int, int, int]]) -> None:
         pos = positions.astype(np.int32)
         linked = adjacency(pos[None], links, active[None])[0]  # the simulator's own links
@@ -268,7 +275,8 @@ class Renderer:
         _disc(self.surface, AGENT_RING, (x, y), r - 2)
         _disc(self.surface, NODE, (x, y), r - 4)
 
-    def _draw_header(self, world, b: int, episode, caption: str | None) -> None:
+    def _draw_header(self, world: World, b: int, episode: Episode | None,
+                     caption: str | None) -> None:
         s, cfg = self.surface, self.config
         pygame.draw.rect(s, HEADER_BG, (0, 0, self.width, HEADER_PX))
         fnc = float(world.fnc[b])
@@ -372,7 +380,7 @@ def component_colours(labels: np.ndarray, active: np.ndarray) -> list[tuple[int,
             for label, on in zip(labels, active)]
 
 
-def agent_target(world, b: int, agent: int) -> np.ndarray | None:
+def agent_target(world: World, b: int, agent: int) -> np.ndarray | None:
     """The red cell of ``agent`` in world ``b`` (see the module docstring), or None."""
     if not world.alive[b, agent]:
         return None

@@ -126,7 +126,7 @@ def play_episode(env: UanetParallelEnv, policy: Policy, seed: int) -> Iterator[f
         yield decision_time
 
 
-def _as_env(spec) -> tuple[UanetParallelEnv, bool]:
+def _as_env(spec: UanetParallelEnv | EnvConfig | dict | None) -> tuple[UanetParallelEnv, bool]:
     if isinstance(spec, UanetParallelEnv):
         return spec, False
     if spec is None:

@@ -11,6 +11,7 @@ connectivity stay as they were at their last step (``end_step``).
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -22,6 +23,9 @@ from uanet_swarm.connectivity import (
 )
 from uanet_swarm.core import ACTION_DELTAS, N_ACTIONS, reaches_threshold
 from uanet_swarm.scenario import Episode, generate_episode
+
+if TYPE_CHECKING:
+    from uanet_swarm.mobility import Mobility
 
 _PADDED_DELTAS = ACTION_DELTAS + 1  # index into the padded obstacle map
 
@@ -70,7 +74,8 @@ class World:
         self._update_connectivity()
 
     @classmethod
-    def from_seeds(cls, config: EnvConfig, seeds: Sequence[int], mobility=None) -> World:
+    def from_seeds(cls, config: EnvConfig, seeds: Sequence[int] | np.ndarray,
+                   mobility: Mobility | None = None) -> World:
         """Generate one episode per seed (``generate_episode``) and batch them."""
         from uanet_swarm.mobility import resolve_mobility
 
@@ -261,7 +266,7 @@ class World:
         self.done |= ended
         return rewards, terminated, truncated
 
-    def outcome(self, index: int | None = None):
+    def outcome(self, index: int | None = None) -> np.ndarray | str:
         """Outcome "success", "crash" (no agent left), "timeout" or "running": an object
         array over worlds, or the string of world ``index``."""
         if index is not None:

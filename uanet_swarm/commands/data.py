@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from uanet_swarm.mobility.replay import ReplayMobility
 
 RAW_PARIS = Path("../shared/data/adsb/paris_2021-10-07.json.gz")
 
@@ -92,7 +96,7 @@ def _stats(args: argparse.Namespace) -> int:
     return 0
 
 
-def _solvable_share(mob, split: str, n: int) -> float:
+def _solvable_share(mob: ReplayMobility, split: str, n: int) -> float:
     """Share of env episodes where some cell reachable by step t has FNC >= threshold.
 
     Time-aware: at step t the agent can be on any obstacle-free cell within t king moves
