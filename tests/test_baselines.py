@@ -236,19 +236,20 @@ def test_nsga2_receding_mode_is_not_privileged_and_runs():
 
 
 def test_rollout_counts_crashes_and_success():
-    episode = generate_episode(NSGA_CFG, 0)
-    world = World(NSGA_CFG, [episode])
-    mask = world.action_mask()[0, 0]
+    for seed in range(100):  # an episode whose agent starts beside an obstacle or the edge
+        episode = generate_episode(NSGA_CFG, seed)
+        bad = np.flatnonzero(World(NSGA_CFG, [episode]).action_mask()[0, 0] == 0)
+        if bad.size:
+            break
+    assert bad.size, "no episode with a forbidden first move in seeds 0-99"
     plan = optimal_plan(NSGA_CFG, episode)
     acts = np.zeros((2, NSGA_CFG.max_steps, 1), np.int64)
     acts[0, :len(plan.actions)] = plan.actions
-    bad = np.flatnonzero(mask == 0)
-    if bad.size:
-        acts[1, 0] = bad[0]
+    acts[1, 0] = bad[0]  # row 1 crashes on its first move
     out = rollout(NSGA_CFG, episode, acts)
     assert out.crashes[0] == 0
-    assert (out.steps[0] == plan.success_step) if plan.success_step else out.steps[0] == 9
-    assert out.crashes[1] == (1 if bad.size else 0)
+    assert out.steps[0] == (plan.success_step or NSGA_CFG.max_steps + 1)
+    assert out.crashes[1] == 1 and out.steps[1] == NSGA_CFG.max_steps + 1  # never succeeded
 
 
 def test_nsga2_bad_settings():

@@ -192,12 +192,38 @@ def test_fnc_field_batched_and_default_size():
         assert field[1, r, c] == pytest.approx(network_connectivity(pos, 6.0)[1], abs=1e-12)
 
 
+def _received_dbm(d_m: float, exponent: float = 3.0) -> float:
+    """Mininet-WiFi's logDistance model at its station defaults, written out: 14 dBm, two
+    5 dBi antennas, 2.412 GHz, free-space loss at d0 = 1 m, then ``10 n log10(d / d0)``."""
+    wavelength = 299_792_458.0 / 2.412e9
+    return 14.0 + 5.0 + 5.0 - (20.0 * np.log10(4.0 * np.pi / wavelength)
+                               + 10.0 * exponent * np.log10(d_m))
+
+
 def test_log_distance_links_reduce_to_a_disk():
-    links = LogDistanceLinks()
-    radius = links.max_range
-    assert 1.0 < radius < 100.0
-    pos = np.array([[0, 0], [0, int(np.floor(radius))], [0, int(np.floor(radius)) + 1]])
-    nc, _ = network_connectivity(pos, links)
-    assert nc[0] > 0  # the node within max_range is linked
+    links = LogDistanceLinks()  # 25 m cells
+    # 24 dBm + 91 dB of sensitivity - 40.09 dB at 1 m = 74.9 dB = 30 log10(313.9 m)
+    assert links.max_range == pytest.approx(313.92 / 25.0, abs=1e-3)
+    assert _received_dbm(25.0 * links.max_range) == pytest.approx(-91.0, abs=1e-9)
+    r = int(np.floor(links.max_range))  # 12
+    for gap, fnc in ((r, 1.0), (r + 1, 0.0)):  # the range's edge, both sides
+        assert network_connectivity(np.array([[0, 0], [gap, 0]]), links)[1] == fnc
+        assert network_connectivity(np.array([[3, 3], [3 + gap, 3]]), links)[1] == fnc
+    # NC of random swarms: links where the received power reaches the sensitivity
+    rng = np.random.default_rng(0)
+    for exponent in (2.8, 3.0, 3.5):  # ranges of 19, 12.6 and 5.5 cells
+        model = LogDistanceLinks(exponent=exponent)
+        for _ in range(20):
+            pos = rng.integers(0, 60, (25, 2))
+            graph = nx.Graph()
+            graph.add_nodes_from(range(len(pos)))
+            graph.add_edges_from(
+                (i, j) for i in range(len(pos)) for j in range(i + 1, len(pos))
+                if _received_dbm(25.0 * np.hypot(*(pos[i] - pos[j]).astype(float)),
+                                 exponent) >= -91.0 - 1e-9)
+            expected = np.zeros(len(pos))
+            for comp in nx.connected_components(graph):
+                expected[list(comp)] = (len(comp) - 1) / (len(pos) - 1)
+            np.testing.assert_allclose(network_connectivity(pos, model)[0], expected)
     with pytest.raises(ValueError, match="exponent"):
         LogDistanceLinks(exponent=0)

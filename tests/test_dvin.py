@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 from dataclasses import replace
 
@@ -69,6 +70,20 @@ def test_vi_module_equals_classical_value_iteration(grad):
     with torch.set_grad_enabled(grad):
         v = model.value_iteration(r)[0, 0].detach().numpy()
     np.testing.assert_allclose(v, classical_value_iteration(reward, GAMMA, k), atol=1e-4)
+
+
+def test_move_kernels_give_each_action_its_own_cell():
+    """Q(s, a) = R(s') + gamma V(s') with s' = s + ACTION_DELTAS[a], action by action (V
+    alone would not notice mirrored or permuted taps)."""
+    rng = np.random.default_rng(1)
+    reward, value = rng.normal(size=(2, 7, 7))
+    stack = torch.tensor(np.stack([reward, value])[None], dtype=torch.float64)
+    q = F.conv2d(stack, move_kernels(GAMMA).double(), padding=1)[0].numpy()
+    for a, (dr, dc) in enumerate(ACTION_DELTAS):
+        for r in range(1, 6):
+            for c in range(1, 6):
+                want = reward[r + dr, c + dc] + GAMMA * value[r + dr, c + dc]
+                assert q[a, r, c] == pytest.approx(want, abs=1e-6), (a, r, c)  # float32 gamma
 
 
 def test_action_values_read_poss_and_value_off_map_cells():
@@ -145,16 +160,25 @@ def _weights(model: DVIN) -> dict[str, torch.Tensor]:
 
 
 def test_seeded_run_is_reproducible_and_resumes_exactly(tmp_path):
+    torch.manual_seed(tiny_config().seed)
+    initial = _weights(DVIN(tiny_config().dvin))  # train()'s seeded initial model
     one = _weights(train(tiny_config(epochs=2), tmp_path / "a", progress=False))
     two = _weights(train(tiny_config(epochs=2), tmp_path / "b", progress=False))
     train(tiny_config(epochs=1), tmp_path / "c", progress=False)
+    first_row = (tmp_path / "c" / "log.csv").read_text().splitlines()[1]
     resumed = _weights(train(tiny_config(epochs=2), tmp_path / "c", resume=True,
                              progress=False))
+    assert any(not torch.equal(initial[k], one[k]) for k in one)  # training changed it
     for key in one:
         assert torch.equal(one[key], two[key]), key
         assert torch.equal(one[key], resumed[key]), key
     rows = (tmp_path / "c" / "log.csv").read_text().strip().splitlines()
     assert len(rows) == 3  # header + 2 epochs, no duplicate after resume
+    # epoch 1 was not run again (its row, timing included, is the first run's), and
+    # epoch 2 continued from its state: the same losses and rewards as the straight run
+    assert rows[1] == first_row
+    straight = (tmp_path / "a" / "log.csv").read_text().strip().splitlines()
+    assert rows[2].rsplit(",", 1)[0] == straight[2].rsplit(",", 1)[0]  # all but seconds
     before = {f.name: f.read_bytes() for f in (tmp_path / "c").iterdir()}
     with pytest.raises(ValueError, match="already holds a run"):  # no silent overwrite
         train(tiny_config(epochs=2), tmp_path / "c", progress=False)
@@ -233,15 +257,73 @@ def test_corrupted_or_foreign_checkpoints_are_refused(tmp_path):
         with pytest.raises(CheckpointError, match=match):
             DVINPolicy(bad)
 
-    # a training resume from a bad file leaves the model and optimizer untouched
+
+def _adam_state(optimizer: torch.optim.Optimizer) -> dict:
+    state = copy.deepcopy(optimizer.state_dict())
+    return {"groups": state["param_groups"],
+            "state": {i: {k: v.clone() for k, v in s.items()} for i, s in state["state"].items()}}
+
+
+def _same_state(a: dict, b: dict) -> bool:
+    return a["groups"] == b["groups"] and a["state"].keys() == b["state"].keys() and all(
+        torch.equal(a["state"][i][k], b["state"][i][k]) for i in a["state"]
+        for k in a["state"][i])
+
+
+def test_a_bad_training_checkpoint_leaves_model_and_adam_state_untouched(tmp_path):
+    """``load_training_checkpoint`` refuses each bad file at its own stage (the file, the
+    training metadata, the model's shapes, Adam's groups) before anything is restored."""
+    from policies.train import save_training_checkpoint
+
+    config = tiny_config()
+
+    def stepped(model: DVIN, params: list | None = None) -> torch.optim.Optimizer:
+        optimizer = torch.optim.Adam(params or model.parameters())
+        model(torch.rand(2, model.config.in_channels, 8, 8)).sum().backward()
+        optimizer.step()  # so that Adam has state to lose
+        return optimizer
+
+    torch.manual_seed(0)
+    source = DVIN(DVINConfig(hidden_channels=8))
+    good = tmp_path / "good.safetensors"
+    save_training_checkpoint(good, source, stepped(source), config, epoch=3)
+    saved = _weights(source)
+    data = good.read_bytes()
+    flipped = tmp_path / "flipped.safetensors"
+    flipped.write_bytes(data[:-1] + bytes([data[-1] ^ 1]))
+    weights_only = tmp_path / "weights.safetensors"
+    save_checkpoint(weights_only, source)
+    narrow = DVIN(DVINConfig(hidden_channels=4))  # a valid file, other shapes
+    wrong_shape = tmp_path / "shape.safetensors"
+    save_training_checkpoint(wrong_shape, narrow, stepped(narrow), config, epoch=0)
+    fewer = tmp_path / "fewer.safetensors"  # same model, Adam over a subset of it
+    save_training_checkpoint(fewer, source, stepped(source, [source.vi.weight]), config, 0)
+
+    torch.manual_seed(1)
     target = DVIN(DVINConfig(hidden_channels=8))
-    optimizer = torch.optim.Adam(target.parameters())
-    before = _weights(target)
-    for bad in (truncated, foreign, wrong_shape, flipped, good):  # good: no Adam state
-        with pytest.raises(CheckpointError):
+    optimizer = stepped(target)
+    weights, adam = _weights(target), _adam_state(optimizer)
+    for bad, match in ((flipped, "SHA-256"), (weights_only, "not a training checkpoint"),
+                       (wrong_shape, "shape"), (fewer, "does not fit this optimizer")):
+        with pytest.raises(CheckpointError, match=match):
             load_training_checkpoint(bad, target, optimizer)
-    assert all(torch.equal(before[k], v) for k, v in target.state_dict().items())
-    assert not optimizer.state
+        assert all(torch.equal(weights[k], v) for k, v in target.state_dict().items()), bad
+        assert _same_state(adam, _adam_state(optimizer)), bad
+    # the good file restores both (the control: the checks above are not vacuous)
+    assert load_training_checkpoint(good, target, optimizer)["epoch"] == 3
+    assert all(torch.equal(saved[k], v) for k, v in target.state_dict().items())
+    assert not _same_state(adam, _adam_state(optimizer))
+
+
+def test_a_resume_from_a_corrupted_checkpoint_changes_no_file(tmp_path):
+    train(tiny_config(), tmp_path / "run", progress=False)
+    ckpt = tmp_path / "run" / "checkpoint.safetensors"
+    data = ckpt.read_bytes()
+    ckpt.write_bytes(data[:-1] + bytes([data[-1] ^ 1]))
+    before = {f.name: f.read_bytes() for f in (tmp_path / "run").iterdir()}
+    with pytest.raises(CheckpointError, match="SHA-256"):
+        train(tiny_config(epochs=2), tmp_path / "run", resume=True, progress=False)
+    assert {f.name: f.read_bytes() for f in (tmp_path / "run").iterdir()} == before
 
 
 def test_policy_acts_in_the_pettingzoo_env_with_any_observation_channels():

@@ -334,10 +334,28 @@ def test_invalid_config_named(config, name):
         uanet_swarm.parallel_env(**config)
 
 
-def test_bad_seed_rejected():
-    env = uanet_swarm.parallel_env()
-    with pytest.raises(ValueError, match="seed"):
-        env.reset(seed=-1)
+def _env_state(env) -> tuple:
+    w = env.world
+    return (env.episode.seed, list(env.agents), w.t, w.agent_pos.tobytes(), w.fnc.tobytes(),
+            w.alive.tobytes(), str(env._seed_stream.bit_generator.state))
+
+
+def test_bad_seed_or_episode_is_refused_and_the_running_episode_goes_on():
+    env = small_env(n_nodes=6)
+    env.reset()  # the unseeded stream
+    env.reset(seed=3)
+    env.step({"uav_0": 0})
+    before = _env_state(env)
+    nodes = np.tile(np.array([[[5, 1], [5, 5]]]), (3, 1, 1))  # 2 steps, config has 4
+    for kwargs, match in (({"seed": -1}, "seed"), ({"seed": True}, "seed"),
+                          ({"seed": 1.5}, "seed"), ({"options": {"episode": "x"}}, "Episode"),
+                          ({"options": {"episode": hand_episode(nodes, (6, 3))}},
+                           "episode positions")):
+        with pytest.raises(ValueError, match=match):
+            env.reset(**kwargs)
+        assert _env_state(env) == before, kwargs
+    env.step({"uav_0": 0})  # the episode runs on
+    assert env.world.t == 2
 
 
 def test_step_after_the_end_is_refused():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import pytest
@@ -160,6 +161,14 @@ def test_write_json_roundtrip(tmp_path):
     res = compare([Counting()], episodes=2, env_overrides=SMALL)
     data = json.loads(write_json(res, tmp_path / "r.json").read_text())
     assert data["summary"][0]["em_share"] is None  # no exhaustive planner in the run
+    assert (data["seed"], data["n_episodes"], data["split"], data["planners"]) == (
+        res.seed, 2, res.split, ["counting"])
+    assert data["env"]["grid_size"] == SMALL["grid_size"]
+    assert data["summary"][0]["success_rate"] == pytest.approx(res.summary[0]["success_rate"])
+    assert len(data["episodes"]) == 2
+    for row, episode in zip(data["episodes"], res.episodes):  # every field, every episode
+        assert row == {f: getattr(episode, f) for f in row}
+        assert set(row) == {f.name for f in dataclasses.fields(episode)}
 
 
 def test_cli_compare(tmp_path, capsys):

@@ -119,8 +119,16 @@ def test_video_of_a_default_episode_decodes(tmp_path, suffix):
     frames = iio.imread(path)
     assert summary["frames"] == summary["steps"] + 1 == len(frames)
     assert frames.shape[1:] == (644, 576, 3)
-    assert len(summary["fnc_per_step"]) == summary["steps"] + 1
-    assert summary["outcome"] in ("success", "timeout", "crash")
+    # the summary is the episode's: the same episode played by a plain PettingZoo loop
+    env = uanet_swarm.parallel_env()
+    _, infos = env.reset(seed=2)
+    fnc = [infos["uav_0"]["fnc"]]
+    while env.agents:
+        _, _, _, _, infos = env.step({"uav_0": 0})
+        fnc.append(infos["uav_0"]["fnc"])
+    assert summary["outcome"] == infos["uav_0"]["outcome"]
+    assert summary["steps"] == len(fnc) - 1
+    np.testing.assert_allclose(summary["fnc_per_step"], fnc)
 
 
 def test_video_rejects_an_unknown_format(tmp_path):
@@ -159,12 +167,26 @@ def test_demo_command_with_a_given_policy(tmp_path, capsys):
 
 
 def test_demo_command_with_the_demo_policy(tmp_path, capsys):
-    try:
-        policy = demo_policy()
-    except ValueError as err:
-        pytest.skip(f"no built-in policy here yet: {err}")
-    assert isinstance(policy, Policy)
+    policy = demo_policy()
+    assert isinstance(policy, Policy) and policy.name == "dvin"  # the shipped weights
     out = tmp_path / "demo.mp4"
     assert main(["demo", "--out", str(out)]) == 0
-    assert f"policy:        {policy.name}" in capsys.readouterr().out
+    assert "policy:        dvin\n" in capsys.readouterr().out
     assert len(iio.imread(out)) >= 2
+
+
+@pytest.mark.parametrize("damage", ["missing", "flipped"])
+def test_demo_refuses_damaged_shipped_weights_instead_of_switching_planner(
+        tmp_path, capsys, monkeypatch, damage):
+    import policies.dvin
+
+    weights = tmp_path / "dvin_default.safetensors"
+    if damage == "flipped":
+        data = policies.dvin.DEFAULT_WEIGHTS.read_bytes()
+        weights.write_bytes(data[:-1] + bytes([data[-1] ^ 1]))
+    monkeypatch.setattr(policies.dvin, "DEFAULT_WEIGHTS", weights)
+    out = tmp_path / "demo.mp4"
+    assert main(["demo", "--out", str(out)]) != 0
+    err = capsys.readouterr().err
+    assert "shipped DVIN weights" in err and str(weights) in err and "--policy" in err
+    assert not out.exists()

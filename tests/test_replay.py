@@ -199,8 +199,7 @@ def test_default_env_replays_paris_deterministically() -> None:
     import uanet_swarm
     from uanet_swarm.config import EnvConfig
 
-    if EnvConfig().mobility != "paris":
-        pytest.skip("the env's default mobility is not the Paris replay yet")
+    assert EnvConfig().mobility == "paris"
     env = uanet_swarm.parallel_env()
     assert isinstance(env.mobility, ReplayMobility)
     obs_a, _ = env.reset(seed=11)
