@@ -129,14 +129,15 @@ def train(args: Args) -> Any:
 
 
 def evaluate(model: Any, args: Args, episodes: int = 10) -> float:
-    """Share of ``episodes`` (seeds ``10_000 ...``) that reach full connectivity."""
+    """Share of held-out episodes (test split, seeds ``0 .. episodes - 1``, as
+    ``uanet-swarm compare``) in which the swarm reaches full connectivity."""
     from policies.adapters import SB3Policy
     from policies.base import decide
 
     policy = SB3Policy(model, name="ppo")
-    env = uanet_swarm.parallel_env(**args.env_config())
+    env = uanet_swarm.parallel_env(**args.env_config(), split="test")
     wins = 0
-    for seed in range(10_000, 10_000 + episodes):
+    for seed in range(episodes):
         observations, infos = env.reset(seed=seed)
         policy.reset(env)
         while env.agents:
@@ -153,7 +154,8 @@ def main(argv: list[str] | None = None) -> Args:
                             default=f.default)
     args = Args(**vars(parser.parse_args(argv)))
     model = train(args)
-    print(f"saved {args.out}; success rate on 10 test seeds: {evaluate(model, args):.0%}")
+    rate = evaluate(model, args)
+    print(f"saved {args.out}; success rate on 10 held-out test episodes: {rate:.0%}")
     return args
 
 
