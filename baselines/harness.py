@@ -299,7 +299,11 @@ def mcnemar(a: Sequence[bool] | np.ndarray, b: Sequence[bool] | np.ndarray
     (p = 1/2) on those discordant episodes (1.0 when there are none)."""
     from scipy.stats import binomtest
 
-    a, b = np.asarray(a, bool), np.asarray(b, bool)
+    a, b = np.asarray(a), np.asarray(b)
+    if a.ndim != 1 or b.ndim != 1:  # two counts would read as two single successes
+        raise ValueError(f"mcnemar takes one success flag per episode, got arrays of shape "
+                         f"{a.shape} and {b.shape}")
+    a, b = a.astype(bool), b.astype(bool)
     if a.shape != b.shape:
         raise ValueError(f"paired outcomes need the same episodes: {a.shape} vs {b.shape}")
     won, lost = int((a & ~b).sum()), int((b & ~a).sum())

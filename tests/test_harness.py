@@ -290,6 +290,8 @@ def test_mcnemar_is_the_exact_two_sided_binomial_test_on_discordant_episodes():
     assert mcnemar([True, False], [True, False]) == (0, 0, 1.0)
     with pytest.raises(ValueError, match="same episodes"):
         mcnemar([True], [True, False])
+    with pytest.raises(ValueError, match="one success flag per episode"):
+        mcnemar(37, 58)  # counts, not per-episode outcomes
 
 
 def test_cli_compare_versus_prints_the_paired_test(capsys):
