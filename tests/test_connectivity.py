@@ -195,6 +195,8 @@ def test_fnc_field_batched_and_default_size():
 def _received_dbm(d_m: float, exponent: float = 3.0) -> float:
     """Mininet-WiFi's logDistance model at its station defaults, written out: 14 dBm, two
     5 dBi antennas, 2.412 GHz, free-space loss at d0 = 1 m, then ``10 n log10(d / d0)``."""
+    if d_m == 0.0:
+        return np.inf  # two nodes on one cell
     wavelength = 299_792_458.0 / 2.412e9
     return 14.0 + 5.0 + 5.0 - (20.0 * np.log10(4.0 * np.pi / wavelength)
                                + 10.0 * exponent * np.log10(d_m))
