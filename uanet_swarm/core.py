@@ -23,8 +23,9 @@ OUTCOMES = ("running", "success", "crash", "timeout")
 FNC_EPS = 1e-9
 
 
-def reaches_threshold(fnc: np.ndarray | float, threshold: float) -> np.ndarray | bool:
-    """``fnc >= threshold`` up to :data:`FNC_EPS` (array or float)."""
+def reaches_threshold(fnc: Any, threshold: float) -> Any:
+    """``fnc >= threshold`` up to :data:`FNC_EPS`, elementwise for a numpy array or torch
+    tensor (of the same kind), a bool for a float."""
     return fnc >= threshold - FNC_EPS
 
 

@@ -39,11 +39,11 @@ def demo_policy() -> Policy:
     A missing or damaged weights file is an error naming it (``ValueError``), never a
     quiet switch to another planner: the main job says it runs the shipped DVIN.
     """
-    from policies.dvin import DEFAULT_WEIGHTS, DVINPolicy
+    from policies.dvin import DEFAULT_WEIGHTS, CheckpointError, DVINPolicy
 
     try:
         return DVINPolicy()
-    except (OSError, ValueError) as err:
+    except (OSError, CheckpointError) as err:  # the file's errors; a bug shows as itself
         raise ValueError(f"the shipped DVIN weights {DEFAULT_WEIGHTS} could not be loaded "
                          f"({err}); reinstall the package, or pick another planner with "
                          f"--policy (e.g. --policy fnc-bfs)") from err
