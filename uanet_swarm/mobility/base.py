@@ -56,8 +56,11 @@ class MobilityEpisode:
 class Mobility(Protocol):
     """A source of replayed node motion (synthetic generator, ADS-B replay, ...)."""
 
-    #: Most cells (Chebyshev) a node moves per step.
-    max_speed: int
+    @property
+    def max_speed(self) -> int:
+        """Most cells (Chebyshev) a node moves per step (read-only: a property or a plain
+        attribute of the implementation)."""
+        ...
 
     def episode(
         self,
