@@ -42,7 +42,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from policies.base import Actions, Infos, Observations, Policy
+from policies.base import Actions, Infos, Observations, WorldPolicy
 from uanet_swarm.config import EnvConfig
 from uanet_swarm.connectivity import LinkModel, component_labels, fnc_field
 from uanet_swarm.core import ACTION_DELTAS, FNC_EPS, N_ACTIONS, king_dilate
@@ -490,19 +490,18 @@ def brute_force_plan(config: EnvConfig, episode: Episode, max_sequences: int = 6
     return best
 
 
-class ExhaustivePolicy(Policy):
+class ExhaustivePolicy(WorldPolicy):
     """Plays the EM plan, computed at ``reset`` from the replay's future (privileged)."""
 
     name = "exhaustive"
     privileged = True
 
     def __init__(self) -> None:
-        self._env = None
         self._plan: Plan | None = None
         self._t0 = 0
 
     def reset(self, env: UanetParallelEnv) -> None:
-        self._env = env
+        super().reset(env)
         self._t0 = env.world.t
         self._plan = optimal_plans(env.world)[0]
 
@@ -511,7 +510,6 @@ class ExhaustivePolicy(Policy):
         return self._plan
 
     def act(self, observations: Observations, infos: Infos) -> Actions:
-        index = {name: i for i, name in enumerate(self._env.possible_agents)}
         h = self._env.world.t - self._t0
         row = self._plan.actions[h] if h < len(self._plan.actions) else None
-        return {a: 0 if row is None else int(row[index[a]]) for a in observations}
+        return {a: 0 if row is None else int(row[self._index[a]]) for a in observations}
