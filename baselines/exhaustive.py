@@ -136,14 +136,14 @@ def _single_agent_plans(fields: np.ndarray, free: np.ndarray, start: np.ndarray,
         return [Plan(np.zeros((0, 1), np.int64), None, float("nan"), float("nan"))] * b
     reach = _reach_layers(start, free, horizon, forbidden)
     masked = np.where(reach[:, 1:], fields, -np.inf)  # (B, H, G, G)
-    ok = (masked >= threshold - FNC_EPS).reshape(b, horizon, -1).any(axis=2)
+    ok = np.asarray((masked >= threshold - FNC_EPS).reshape(b, horizon, -1).any(axis=2))
     plans = []
     for w in range(b):
         steps = np.flatnonzero(ok[w])
         if steps.size:
             h = int(steps[0]) + 1
-            cell = np.unravel_index(int(np.argmax(masked[w, h - 1])), (g, g))
-            path, actions = [cell], []
+            cell = divmod(int(np.argmax(masked[w, h - 1])), g)
+            path, actions = [cell], list[int]()
             _backtrack(reach[w], h, cell, path, actions)
             fnc = [fields[w, s, r, c] for s, (r, c) in enumerate(path[1:])]
             plans.append(Plan(np.array(actions, np.int64)[:, None], h, float(max(fnc)),
@@ -166,8 +166,8 @@ def _best_peak_plan(field: np.ndarray, masked: np.ndarray, reach: np.ndarray,
         if forbidden is not None:
             after[h] &= ~forbidden[h] | at_peak[h - 1]
     final_masked = np.where(after[horizon], field[horizon - 1], -np.inf)
-    cell = np.unravel_index(int(np.argmax(final_masked)), (g, g))
-    path, actions = [cell], []
+    cell = divmod(int(np.argmax(final_masked)), g)
+    path, actions = [cell], list[int]()
     h = _backtrack(after, horizon, cell, path, actions,
                    stop=lambda s, rc: bool(at_peak[s - 1, rc[0], rc[1]]))
     _backtrack(reach, h, path[0], path, actions)
@@ -254,8 +254,9 @@ def _two_agent_plan(world: World, w: int) -> Plan:
     solo = _fields(replay[None], links, g)[0]  # (H, G, G) with the other agent crashed
     crash = [_crash_step(reach[j], free) for j in range(2)]
 
-    best = None  # (key, builder)
-    peak_best = None
+    # each agent's target cell at step h (None: it crashes on the way), as (cell, None)
+    best: tuple[int, list[tuple[int | None, None]]] | None = None  # (h, targets)
+    peak_best: tuple[float, int, list[tuple[int | None, None]]] | None = None
     for h in range(1, horizon + 1):
         c1, c2 = np.flatnonzero(reach[0, h]), np.flatnonzero(reach[1, h])
         pair = _pair_fnc(replay[h - 1], links, g, c1, c2)
@@ -284,26 +285,27 @@ def _two_agent_plan(world: World, w: int) -> Plan:
         h, targets = best
         success = h
     else:
+        assert peak_best is not None  # set at step 1
         _, h, targets = peak_best
         success = None
     actions = np.zeros((h if success else horizon, 2), np.int64)
-    for j, (cell, _) in enumerate(targets):
-        if cell is None:  # agent j is sacrificed: go to its crash cell, then crash
+    for j, (target, _) in enumerate(targets):
+        if target is None:  # agent j is sacrificed: go to its crash cell, then crash
             step, leave, a = crash[j]
             path, acts = [leave], [a]
             _backtrack(reach[j], step - 1, leave, path, acts)
             actions[:step, j] = acts
         else:
-            path, acts = [tuple(np.unravel_index(cell, (g, g)))], []
+            path, acts = [divmod(target, g)], list[int]()
             _backtrack(reach[j], h, path[0], path, acts)
             actions[:h, j] = acts
     return _evaluate(world, w, actions, exact=True)
 
 
-def _survivor(i: int, j: int, cell: int) -> list:
-    targets = [None, None]
+def _survivor(i: int, j: int, cell: int) -> list[tuple[int | None, None]]:
+    """Targets of a two-agent plan where agent ``j`` crashes and ``i`` goes to ``cell``."""
+    targets: list[tuple[int | None, None]] = [(None, None), (None, None)]
     targets[i] = (cell, None)
-    targets[j] = (None, None)
     return targets
 
 
@@ -392,7 +394,7 @@ def optimal_plans(world: World) -> list[Plan]:
             for w, plan in zip(part, found):
                 plans[w] = plan
         return plans
-    for w in running:
+    for w in map(int, running):
         if k == 2 and cfg.agent_collision == "allow" and world.alive[w].all():
             plans[w] = _two_agent_plan(world, w)
         else:
@@ -502,14 +504,16 @@ class ExhaustivePolicy(WorldPolicy):
 
     def reset(self, env: UanetParallelEnv) -> None:
         super().reset(env)
-        self._t0 = env.world.t
-        self._plan = optimal_plans(env.world)[0]
+        self._t0 = self.world.t
+        self._plan = optimal_plans(self.world)[0]
 
     @property
     def plan(self) -> Plan | None:
         return self._plan
 
     def act(self, observations: Observations, infos: Infos) -> Actions:
-        h = self._env.world.t - self._t0
+        if self._plan is None:
+            raise RuntimeError("policy 'exhaustive': call reset(env) after env.reset() first")
+        h = self.world.t - self._t0
         row = self._plan.actions[h] if h < len(self._plan.actions) else None
         return {a: 0 if row is None else int(row[self._index[a]]) for a in observations}

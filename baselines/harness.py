@@ -261,6 +261,7 @@ def _play(env: UanetParallelEnv, policy: Policy, episode: Episode,
     start = time.perf_counter()
     observations, infos = env.reset(options={"episode": episode})
     world = env.world
+    assert world is not None  # set by reset
     planner_s, decisions, peak, first = 0.0, 0, -math.inf, None
     error = None
     try:

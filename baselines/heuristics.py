@@ -40,6 +40,8 @@ class RandomPolicy(Policy):
         self._rng = np.random.default_rng(self.seed)
 
     def reset(self, env: UanetParallelEnv) -> None:
+        if env.episode is None:
+            raise RuntimeError("policy 'random': call reset(env) after env.reset()")
         self._rng = np.random.default_rng([self.seed, int(env.episode.seed)])
 
     def act(self, observations: Observations, infos: Infos) -> Actions:
@@ -57,7 +59,7 @@ class GreedyPolicy(WorldPolicy):
     name = "greedy"
 
     def act(self, observations: Observations, infos: Infos) -> Actions:
-        world = self._env.world
+        world = self.world
         g = world.config.grid_size
         out = {}
         for agent, obs in observations.items():
@@ -99,13 +101,14 @@ class FncBfsPolicy(WorldPolicy):
     name = "fnc-bfs"
 
     def act(self, observations: Observations, infos: Infos) -> Actions:
-        world = self._env.world
+        world = self.world
         cfg = world.config
         free = ~world.obstacles[0]
         out = {}
         for agent in observations:
             i = self._index[agent]
-            pos = tuple(int(x) for x in world.agent_pos[0, i])
+            r, c = world.agent_pos[0, i]
+            pos = (int(r), int(c))
             field = world.relay_field(i)[0]
             dist = grid_distances(free, pos)
             reachable = dist >= 0
@@ -119,7 +122,7 @@ class FncBfsPolicy(WorldPolicy):
                 top = reachable & (best >= best.max() - FNC_EPS)
                 d = np.where(top, dist, np.iinfo(np.int64).max)
                 score = np.where(top & (d == d.min()), 1.0, -np.inf)
-            target = np.unravel_index(int(np.argmax(score)), field.shape)
+            target = divmod(int(np.argmax(score)), field.shape[1])
             out[agent] = _first_move(free, pos, target)
         return out
 

@@ -165,35 +165,35 @@ class NSGA2Policy(WorldPolicy):
             self.name = "nsga2-rh"
         self._plan = np.zeros((0, 1), np.int64)
 
-    def _seed(self, env: UanetParallelEnv, t: int) -> int:
-        seq = np.random.SeedSequence([self.seed, int(env.episode.seed), t])
+    def _seed(self, t: int) -> int:
+        seq = np.random.SeedSequence([self.seed, int(self.episode.seed), t])
         return int(seq.generate_state(1)[0])
 
     def reset(self, env: UanetParallelEnv) -> None:
         super().reset(env)
-        self._t0 = env.world.t
+        world = self.world
+        self._t0 = world.t
         if not self.receding:
-            world = env.world
             config, episode = _sub_episode(world, world.trajectories[0, world.t:])
             plan = nsga2_plan(config, episode, self.pop_size, self.n_gen,
-                              self._seed(env, world.t), self.discount)
+                              self._seed(world.t), self.discount)
             self._plan = self._full_rows(plan)
 
     def _full_rows(self, plan: np.ndarray) -> np.ndarray:
         """Map a plan over the live agents back to one column per agent."""
-        world = self._env.world
+        world = self.world
         rows = np.zeros((plan.shape[0], world.config.n_agents), np.int64)
         rows[:, world.alive[0]] = plan
         return rows
 
     def act(self, observations: Observations, infos: Infos) -> Actions:
-        world = self._env.world
+        world = self.world
         if self.receding:
             horizon = min(self.horizon, world.config.max_steps - world.t)
             guess = _predict(world, horizon)
             config, episode = _sub_episode(world, guess)
             plan = nsga2_plan(config, episode, self.pop_size, self.n_gen,
-                              self._seed(self._env, world.t), self.discount)
+                              self._seed(world.t), self.discount)
             row = self._full_rows(plan)[0]
         else:
             h = world.t - self._t0

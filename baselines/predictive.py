@@ -50,7 +50,7 @@ class PredictivePolicy(WorldPolicy):
         self.horizon, self.window = int(horizon), int(window)
 
     def act(self, observations: Observations, infos: Infos) -> Actions:
-        world = self._env.world
+        world = self.world
         cfg = world.config
         t, g, k = world.t, cfg.grid_size, cfg.n_agents
         horizon = min(self.horizon, cfg.max_steps - t)

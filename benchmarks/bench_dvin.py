@@ -58,6 +58,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
+    policy: DVINPolicy
     if args.time_expanded is not None:
         policy = TimeExpandedDVINPolicy(args.time_expanded, threads=None)
     else:

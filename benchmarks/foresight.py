@@ -53,6 +53,7 @@ def success_rate(cfg: EnvConfig, seeds: range, lookahead: int | str | None) -> f
             elif lookahead == "flights":
                 future = current_flights(world, t)
             else:
+                assert isinstance(lookahead, int)
                 seen = world.trajectories[0, t + 1:t + 1 + lookahead]
                 last = seen[-1:] if len(seen) else world.trajectories[0, t:t + 1]
                 future = np.concatenate([seen, np.repeat(last, horizon - len(seen), axis=0)])

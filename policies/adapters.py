@@ -29,7 +29,7 @@ class AgentwisePolicy(Policy):
 
     def __init__(self, fn: Callable[..., Any], name: str | None = None):
         self.fn = fn
-        self.name = name or getattr(fn, "__name__", "agentwise")
+        self.name = name or str(getattr(fn, "__name__", "agentwise"))
         self._with_info = _n_positional(fn) >= 2
 
     def act(self, observations: Observations, infos: Infos) -> Actions:
@@ -80,6 +80,7 @@ class SB3Policy(Policy):
         agents = list(observations)
         if not agents:
             return {}
+        obs: dict[str, np.ndarray] | np.ndarray
         if self.obs_key is None:
             obs = {key: np.stack([observations[a][key] for a in agents])
                    for key in observations[agents[0]]}

@@ -17,6 +17,8 @@ from uanet_swarm.core import as_action
 
 if TYPE_CHECKING:
     from uanet_swarm.env import UanetParallelEnv
+    from uanet_swarm.scenario import Episode
+    from uanet_swarm.world import World
 
 Observations = dict[str, dict[str, np.ndarray]]
 Infos = dict[str, dict[str, Any]]
@@ -52,13 +54,30 @@ class WorldPolicy(Policy):
         self._env = env
         self._index = {name: i for i, name in enumerate(env.possible_agents)}
 
+    @property
+    def world(self) -> World:
+        """The simulator state of the running episode (``env.world``)."""
+        return self._of_env("world")
+
+    @property
+    def episode(self) -> Episode:
+        """The running episode (``env.episode``)."""
+        return self._of_env("episode")
+
+    def _of_env(self, name: str) -> Any:
+        value = getattr(getattr(self, "_env", None), name, None)
+        if value is None:
+            raise RuntimeError(f"policy {self.name!r}: call reset(env) after env.reset() "
+                               f"first")
+        return value
+
 
 class FunctionPolicy(Policy):
     """Wrap any callable ``f(observations, infos) -> actions`` (or ``f(observations)``)."""
 
     def __init__(self, fn: Callable[..., Actions], name: str | None = None):
         self.fn = fn
-        self.name = name or getattr(fn, "__name__", "function")
+        self.name = name or str(getattr(fn, "__name__", "function"))
         try:
             import inspect
 

@@ -290,10 +290,10 @@ class DVIN(nn.Module):
         for ch in (0, 1):
             self.hidden.weight[ch].zero_()
             self.hidden.weight[ch, relay + ch, centre, centre] = 1.0
-        self.hidden.bias[:2] = torch.tensor([0.0, 1.0])  # relu(relay), relu(gap + 1)
+        _bias(self.hidden)[:2] = torch.tensor([0.0, 1.0])  # relu(relay), relu(gap + 1)
         self.reward.weight.zero_()
         self.reward.weight[0, :2, 0, 0] = 1.0
-        self.reward.bias.fill_(-1.05)  # R = relay + gap - 0.05 (the step reward)
+        _bias(self.reward).fill_(-1.05)  # R = relay + gap - 0.05 (the step reward)
         self.vi.weight.copy_(move_kernels(self.config.prior_discount))
 
     @torch.no_grad()
@@ -306,7 +306,7 @@ class DVIN(nn.Module):
         centre, w = self.config.hidden_kernel // 2, self.config.prior_fnc_weight
         self.hidden.weight[:3].zero_()
         self.hidden_field.weight[:3].zero_()
-        self.hidden.bias[:3].zero_()
+        _bias(self.hidden)[:3].zero_()
         self.hidden_field.weight[0, 0, centre, centre] = 1.0  # h0: relay_j ...
         self.hidden.weight[0, 0, centre, centre] = -1.0  # ... on a free cell
         self.hidden.weight[1, 0, centre, centre] = 1.0  # h1: obstacle
@@ -315,7 +315,7 @@ class DVIN(nn.Module):
         self.reward.weight.zero_()
         self.reward.weight[0, :3, 0, 0] = torch.tensor([1.05, -0.95, -w])
         self.reward.weight[1, :2, 0, 0] = -1.0  # C = 1 - h0 - h1
-        self.reward.bias.copy_(torch.tensor([-0.05, 1.0]))
+        _bias(self.reward).copy_(torch.tensor([-0.05, 1.0]))
         self.vi.weight.copy_(move_kernels(self.config.prior_discount))
 
     def reward_map(self, x: torch.Tensor) -> torch.Tensor:
@@ -363,7 +363,7 @@ class DVIN(nn.Module):
         # (N, steps, hidden, G, G); the 1x1 convolution as an einsum (mkldnn is about 7x
         # slower on so few channels)
         out = torch.einsum("njcxy,oc->njoxy", hidden, self.reward.weight[:, :, 0, 0])
-        out = out + self.reward.bias[None, None, :, None, None]
+        out = out + _bias(self.reward)[None, None, :, None, None]
         if used != steps:
             out = out[:, [used.index(f) for f in steps]]
         rewards, conts = out[:, :, 0], out[:, :, 1].clamp(0.0, 1.0)
@@ -400,10 +400,10 @@ class DVIN(nn.Module):
         with 0 steps left). Off the map R is ``out_of_map_value`` and V is 0."""
         cfg = self.config
         horizon, shortest = cfg.vi_iterations, cfg.vi_iterations
-        if steps_left is not None:
-            steps_left = torch.as_tensor(steps_left, device=x.device)
-            horizon = max(1, min(horizon, int(steps_left.max())))
-            shortest = int(steps_left.min())
+        left = None if steps_left is None else torch.as_tensor(steps_left, device=x.device)
+        if left is not None:
+            horizon = max(1, min(horizon, int(left.max())))
+            shortest = int(left.min())
         rewards, conts = self.step_maps(x, horizon)
         n, g = x.shape[0], x.shape[-1]
         # a 3x3 convolution as a (9 actions, 9 taps) matrix times the map's 9 shifts, faster
@@ -415,8 +415,8 @@ class DVIN(nn.Module):
         for j in range(horizon, 0, -1):
             q = q_reward[:, j - 1] + (w_value @ _shifts(conts[:, j - 1] * value)).view(
                 N_ACTIONS, n, g, g)
-            if j > max(shortest, 1):  # some episodes end before step j
-                q = q * (steps_left >= j).to(q.dtype)[None, :, None, None]
+            if left is not None and j > max(shortest, 1):  # some episodes end before step j
+                q = q * (left >= j).to(q.dtype)[None, :, None, None]
             if j > 1:
                 value = torch.amax(q, dim=0)
         return q.transpose(0, 1)
@@ -459,7 +459,14 @@ class DVIN(nn.Module):
         return q[n, :, cells[:, 0], cells[:, 1]]
 
 
-def _chunks(*tensors: torch.Tensor | None) -> list[tuple]:
+def _bias(conv: nn.Conv2d) -> torch.Tensor:
+    """The bias of a convolution built with one (torch types ``bias`` as optional)."""
+    bias = conv.bias
+    assert bias is not None
+    return bias
+
+
+def _chunks(*tensors: torch.Tensor | np.ndarray | None) -> list[tuple]:
     """Split tensors (None passes through) along dim 0 into ``_VI_CHUNK``-sized parts."""
     n = next(t for t in tensors if t is not None).shape[0]
     return [tuple(None if t is None else t[i:i + _VI_CHUNK] for t in tensors)
@@ -757,11 +764,6 @@ class DVINPolicy(Policy):
 
     name = "dvin"
 
-    @property
-    def privileged(self) -> bool:
-        """True for a model that reads the replay's future (``lookahead_source="replay"``)."""
-        return bool(self.config.lookahead) and self.config.lookahead_source == "replay"
-
     def __init__(self, weights: str | Path | None = None, *, model: DVIN | None = None,
                  temperature: float | None = None, respect_action_mask: bool | None = None,
                  threads: int | None = 1):
@@ -778,9 +780,11 @@ class DVINPolicy(Policy):
                    if v is not None}
         self.config = DVINConfig.from_dict({**asdict(model.config), **changes})
         self.model = model.eval()
+        #: True for a model that reads the replay's future (``lookahead_source="replay"``)
+        self.privileged = bool(self.config.lookahead) and self.config.lookahead_source == "replay"
         if threads is not None:
             torch.set_num_threads(threads)
-        self.env = None
+        self.env: Any = None  # the env of the episode, set by reset
         self.last_decision_s = 0.0
         self._warm: set[int] = set()
 
@@ -862,12 +866,13 @@ class DVINPolicy(Policy):
         return float(config.threshold) if config is not None else 1.0
 
     def _observe_from_env(self, agents: list[str]) -> np.ndarray:
-        world = getattr(self.env, "world", None)
-        if world is None:
+        env = self.env
+        world = getattr(env, "world", None)
+        if env is None or world is None:
             raise ValueError(f"the observations have the wrong channels for this DVIN "
                              f"(needs {self.config.env_settings()}); build the env with these "
                              f"settings or call reset(env) first")
-        index = {name: i for i, name in enumerate(self.env.possible_agents)}
+        index = {name: i for i, name in enumerate(env.possible_agents)}
         return observe_for(world, self.config)[0, [index[a] for a in agents]]
 
 

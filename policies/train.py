@@ -23,6 +23,7 @@ import csv
 import json
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -272,7 +273,7 @@ def rollout(model: DVIN, world: World, epsilon: float, gamma: float,
         relays, t0 = success_maps(world), world.t  # (B, H, G, G)
     sample_world, sample_step = [], []
     targets: list[np.ndarray] = []
-    steps: list[tuple[np.ndarray, torch.Tensor, torch.Tensor, np.ndarray]] = []
+    steps: list[tuple[np.ndarray, torch.Tensor, torch.Tensor, np.ndarray, torch.Tensor]] = []
     rewards = np.zeros((cfg.max_steps, b, k))
     shaped = np.zeros((cfg.max_steps, b, k))
     t = 0
@@ -314,7 +315,8 @@ def rollout(model: DVIN, world: World, epsilon: float, gamma: float,
 
 
 def _reward_maps(cfg: EnvConfig, relays: np.ndarray, obstacles: np.ndarray,
-                 worlds: np.ndarray, steps: np.ndarray) -> tuple[torch.Tensor, ...]:
+                 worlds: np.ndarray, steps: np.ndarray
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The env's reward and continuation of arriving at each cell after each step ahead
     (success ends, a crash ends, else the step reward) for samples at ``(worlds, steps)``."""
     b, horizon, g, _ = relays.shape
@@ -390,6 +392,7 @@ def _imitation_loss(q: torch.Tensor, q_star: torch.Tensor, tau: float) -> torch.
 def _reward_map_loss(model: DVIN, batch: Rollout, sl: slice) -> torch.Tensor:
     """``sum_j mean_cells (R_j - R*_j)^2 + (C_j - C*_j)^2`` over the steps ahead of each
     sample (``targets="rewards"``)."""
+    assert batch.reward_maps is not None  # recorded for targets="rewards"
     reward, cont, valid = (t[sl] for t in batch.reward_maps)
     horizon = min(model.config.vi_iterations, reward.shape[1])
     pred_r, pred_c = model.step_maps(batch.inputs[sl], horizon)
@@ -413,7 +416,8 @@ class Evaluation:
 def evaluate(policy: DVINPolicy, config: EnvConfig, seeds: list[int] | range,
              batch_worlds: int = 100) -> Evaluation:
     """The run-time policy (Algorithm 1 lines 8-9) on the episodes of ``seeds``."""
-    success, rewards, steps, outcomes = [], [], [], {}
+    success, rewards, steps = [], [], []
+    outcomes: dict[str, int] = {}
     seeds = list(seeds)
     for i in range(0, len(seeds), batch_worlds):
         world = World.from_seeds(config, seeds[i:i + batch_worlds])
@@ -439,7 +443,7 @@ def evaluate(policy: DVINPolicy, config: EnvConfig, seeds: list[int] | range,
 AGENT_MOVES = ("stay", "policy")
 
 
-def relay_forecast_data(config: DVINConfig, seeds: list[int] | np.ndarray, steps: int,
+def relay_forecast_data(config: DVINConfig, seeds: Sequence[int] | np.ndarray, steps: int,
                         rng: np.random.Generator, env: dict[str, Any] | None = None,
                         mover: DVINPolicy | None = None
                         ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -471,6 +475,7 @@ def relay_forecast_data(config: DVINConfig, seeds: list[int] | np.ndarray, steps
             rows = np.flatnonzero((picks == t).any(axis=1))
             obs = observe_for(world, config)[:, 0] if rows.size or mover is not None else None
             if rows.size:
+                assert obs is not None
                 inputs.append(model_input(obs[rows], config, cfg.threshold).half())
                 n = min(k, cfg.max_steps - t)
                 target = np.zeros((rows.size, k, cfg.grid_size, cfg.grid_size), bool)
@@ -481,6 +486,7 @@ def relay_forecast_data(config: DVINConfig, seeds: list[int] | np.ndarray, steps
                 valid.append(torch.as_tensor(ok))
             actions = np.zeros(world.batch_size, np.int64)
             if mover is not None:
+                assert obs is not None
                 actions = mover.decide(obs, world.fnc, cfg.threshold, world.action_mask()[:, 0],
                                        np.full(world.batch_size, cfg.max_steps - t))
             world.step(actions[:, None])
@@ -495,7 +501,7 @@ def relay_forecast_loss(model: DVIN, x: torch.Tensor, target: torch.Tensor,
     return (bce * valid).sum() / valid.sum().clamp(min=1)
 
 
-def train_relay_forecast(model: DVIN, seeds: list[int] | np.ndarray, *, steps: int = 5,
+def train_relay_forecast(model: DVIN, seeds: Sequence[int] | np.ndarray, *, steps: int = 5,
                          epochs: int = 12, batch: int = 64, lr: float = 1e-3, seed: int = 0,
                          env: dict[str, Any] | None = None, agent_moves: str = "stay",
                          progress: bool = True) -> list[float]:

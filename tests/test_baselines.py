@@ -301,3 +301,16 @@ def test_greedy_takes_the_best_neighbouring_cell():
     mask = obs["uav_0"]["action_mask"]
     values = [field[tuple(pos + ACTION_DELTAS[a])] for a in range(9) if mask[a]]
     assert mask[action] and field[tuple(pos + ACTION_DELTAS[action])] == max(values)
+
+
+@pytest.mark.parametrize("make", [GreedyPolicy, FncBfsPolicy, ExhaustivePolicy,
+                                  lambda: NSGA2Policy(receding=True), RandomPolicy])
+def test_planners_asked_before_an_episode_say_so(make):
+    """A planner used before ``reset(env)`` (or reset with an env never reset) raises a
+    RuntimeError that names it, not an AttributeError from inside."""
+    policy = make()
+    obs = {"uav_0": {"action_mask": np.ones(9, np.int8)}}
+    env = UanetParallelEnv()
+    with pytest.raises(RuntimeError, match=rf"policy {policy.name!r}: call reset\(env\)"):
+        policy.reset(env)
+        policy.act(obs, {"uav_0": {}})

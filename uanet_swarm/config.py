@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from uanet_swarm.connectivity import DiskLinks, LinkModel
-from uanet_swarm.mobility.base import SPLITS
+from uanet_swarm.mobility.base import SPLITS, Split
 
 COLLISION_RULES = ("allow", "block")
 RENDER_MODES = ("human", "rgb_array")
@@ -48,7 +48,7 @@ class EnvConfig:
     mobility: Any = "paris"
     """``"paris"`` (replayed real flight tracks), ``"synthetic"`` (the four patterns), a
     file of tracks or ADS-B reports, or a ``Mobility`` object."""
-    split: str = "train"
+    split: Split = "train"
     """``"train"`` or ``"test"``: independent random streams; the real replay also keeps
     their time windows disjoint, so a test episode never shows a training configuration."""
     reward_success: float = 1.0

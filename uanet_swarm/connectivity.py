@@ -20,9 +20,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, cast, runtime_checkable
 
 import numpy as np
+from numpy.typing import DTypeLike
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
@@ -33,6 +34,7 @@ try:  # the kernel behind connected_components; the public call is the fallback
 except ImportError:  # pragma: no cover - depends on the scipy version
     _cc_undirected = None
 
+numba: Any
 try:
     import numba
 except ImportError:  # pragma: no cover - numba is a dependency; this keeps a bare numpy path
@@ -68,10 +70,11 @@ class LinkModel(Protocol):
 
 
 _INT16_MAX = int(np.iinfo(np.int16).max)
-_INT_MAX = {np.dtype(t): int(np.iinfo(t).max) for t in (np.int16, np.int32, np.int64)}
+_INT_MAX: dict[np.dtype, int] = {np.dtype(t): int(np.iinfo(t).max)
+                                 for t in (np.int16, np.int32, np.int64)}
 
 
-def _limit(radius: float, dtype: np.dtype) -> float | int:
+def _limit(radius: float, dtype: DTypeLike) -> float | int:
     """``radius²`` as the bound for ``d2 <= bound`` with ``d2`` of ``dtype``; an int for
     integer ``d2`` (same result, and comparing int16 with an int skips a float conversion
     of the whole array)."""
@@ -137,7 +140,9 @@ class LogDistanceLinks:
 
 def _links(comm_range: float | LinkModel) -> LinkModel:
     # duck typing: isinstance() on a runtime Protocol costs ~50 us, a step's whole budget
-    return comm_range if hasattr(comm_range, "linked") else DiskLinks(float(comm_range))
+    if hasattr(comm_range, "linked"):
+        return cast("LinkModel", comm_range)
+    return DiskLinks(float(cast(float, comm_range)))
 
 
 def _as_batch(positions: np.ndarray) -> tuple[np.ndarray, bool]:
@@ -156,13 +161,14 @@ def adjacency(positions: np.ndarray, links: LinkModel,
     ``span``: the caller's bound on ``max - min`` of integer coordinates (the grid side),
     which saves a pass over them.
     """
-    if positions.dtype.kind == "f":
-        dtype = np.float64
-    else:  # int16 when 2 * span^2 fits: the (B, n, n) temporaries dominate the cost
+    dtype: DTypeLike = np.float64
+    # integers: int16 when 2 * span^2 fits, the (B, n, n) temporaries dominate the cost
+    if positions.dtype.kind != "f":
         if span is None:
             span = int(positions.max(initial=0)) - int(positions.min(initial=0))
         dtype = np.int16 if 2 * span * span <= _INT16_MAX else np.int64
-    x, y = positions[..., 0].astype(dtype), positions[..., 1].astype(dtype)
+    x: np.ndarray = positions[..., 0].astype(dtype)
+    y: np.ndarray = positions[..., 1].astype(dtype)
     dx = x[:, :, None] - x[:, None, :]
     dy = y[:, :, None] - y[:, None, :]
     np.multiply(dx, dx, out=dx)

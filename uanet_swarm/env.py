@@ -7,7 +7,7 @@ AEC version without wrappers. Keywords are the fields of :class:`EnvConfig`.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from gymnasium import spaces
@@ -24,6 +24,9 @@ from uanet_swarm.observation import channel_names, observe
 from uanet_swarm.scenario import Episode, check_episode_fits, generate_episode
 from uanet_swarm.world import World
 
+if TYPE_CHECKING:
+    from uanet_swarm.render import Renderer
+
 
 class UanetParallelEnv(ParallelEnv, EzPickle):
     """A UANET of ``n_nodes`` UAVs; ``n_agents`` of them learn to restore connectivity.
@@ -36,7 +39,7 @@ class UanetParallelEnv(ParallelEnv, EzPickle):
     ``reset(options={"episode": ep})`` replays a given :class:`Episode` instead of drawing one.
     """
 
-    metadata = {
+    metadata: dict[str, Any] = {
         "name": "uanet_swarm_v0",
         "render_modes": ["human", "rgb_array"],
         "render_fps": 4,
@@ -63,7 +66,7 @@ class UanetParallelEnv(ParallelEnv, EzPickle):
         self.world: World | None = None
         self.episode: Episode | None = None
         self._seed_stream: np.random.Generator | None = None
-        self._renderer = None
+        self._renderer: Renderer | None = None
 
     def observation_space(self, agent: str) -> spaces.Space:
         return self._observation_spaces[agent]
@@ -145,20 +148,27 @@ class UanetParallelEnv(ParallelEnv, EzPickle):
             chosen[self._index[agent]] = _as_action(agent, actions[agent])
         return chosen
 
+    def _running(self) -> tuple[World, Episode]:
+        """The world and episode of the running episode (set by ``reset``)."""
+        if self.world is None or self.episode is None:
+            raise RuntimeError("call reset() first")
+        return self.world, self.episode
+
     def _observations(self, agents: list[str]) -> dict[str, dict[str, np.ndarray]]:
-        obs = observe(self.world)[0]
-        mask = self.world.action_mask()[0]
+        world, _ = self._running()
+        obs = observe(world)[0]
+        mask = world.action_mask()[0]
         return {a: {"observation": obs[self._index[a]], "action_mask": mask[self._index[a]]}
                 for a in agents}
 
     def _infos(self, agents: list[str], outcomes: dict[str, str]) -> dict[str, dict]:
-        w = self.world
+        w, episode = self._running()
         common = {
             "fnc": float(w.fnc[0]),
             "step": w.t,
             "steps_above": int(w.steps_above[0]),
             "fraction_above": float(w.steps_above[0]) / max(w.t, 1),
-            "seed": self.episode.seed,
+            "seed": episode.seed,
         }
         return {a: {**common, "nc": w.nc[0].copy(), "outcome": outcomes[a]} for a in agents}
 
@@ -167,7 +177,7 @@ class UanetParallelEnv(ParallelEnv, EzPickle):
         if self.render_mode is None:
             warn("render() called without a render_mode; pass render_mode='rgb_array'")
             return None
-        if self.world is None:
+        if self.world is None or self.episode is None:
             raise RuntimeError("call reset() before render()")
         from uanet_swarm.render import Renderer
 

@@ -275,7 +275,7 @@ class Renderer:
         _disc(self.surface, AGENT_RING, (x, y), r - 2)
         _disc(self.surface, NODE, (x, y), r - 4)
 
-    def _draw_header(self, world: World, b: int, episode: Episode | None,
+    def _draw_header(self, world: World, b: int, episode: Episode,
                      caption: str | None) -> None:
         s, cfg = self.surface, self.config
         pygame.draw.rect(s, HEADER_BG, (0, 0, self.width, HEADER_PX))
@@ -334,14 +334,15 @@ class Renderer:
 
     # --- window -------------------------------------------------------------------------
     def _show(self) -> None:
-        if self.window is None:
-            self._open_window()
+        if self.window is None or self.clock is None:
+            self.window, self.clock = self._open_window()
         pygame.event.pump()
         self.window.blit(self.surface, (0, 0))
         pygame.display.flip()
         self.clock.tick(self.fps)
 
-    def _open_window(self) -> None:
+    def _open_window(self) -> tuple[pygame.Surface, pygame.time.Clock]:
+        """Open the display (off-screen when there is none): the window and its clock."""
         global _set_dummy_driver
         if _set_dummy_driver:  # an earlier headless renderer chose it, not the user
             del os.environ["SDL_VIDEODRIVER"]
@@ -349,16 +350,16 @@ class Renderer:
             pygame.display.quit()
         try:
             pygame.display.init()
-            self.window = pygame.display.set_mode((self.width, self.height))
+            window = pygame.display.set_mode((self.width, self.height))
         except pygame.error as err:
             warnings.warn(f"no display for render_mode='human' ({err}); drawing off-screen",
                           stacklevel=3)
             pygame.display.quit()
             _use_dummy_driver()
             pygame.display.init()
-            self.window = pygame.display.set_mode((self.width, self.height))
+            window = pygame.display.set_mode((self.width, self.height))
         pygame.display.set_caption("uanet-swarm")
-        self.clock = pygame.time.Clock()
+        return window, pygame.time.Clock()
 
     def close(self) -> None:
         if self.window is not None:

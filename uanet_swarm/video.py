@@ -79,18 +79,22 @@ def record_episode(
     frames, frame, decision_time, fnc_per_step = 0, None, 0.0, []
     try:
         for elapsed in play_episode(env, policy, seed):
+            world = env.world
+            assert world is not None  # play_episode yields after env.reset
             decision_time = elapsed
-            fnc_per_step.append(float(env.world.fnc[0]))
-            frame = renderer.draw(env.world, 0, env.episode, caption=f"policy {name}")
+            fnc_per_step.append(float(world.fnc[0]))
+            frame = renderer.draw(world, 0, env.episode, caption=f"policy {name}")
             writer.append_data(frame)
             frames += 1
-        frames += writer.hold(frame, hold_last)
+        if frame is not None:
+            frames += writer.hold(frame, hold_last)
     finally:
         writer.close()
         renderer.close()
         if own_env:
             env.close()
     world = env.world
+    assert world is not None
     steps = world.t
     return {
         "policy": name,

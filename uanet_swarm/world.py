@@ -11,7 +11,7 @@ connectivity stay as they were at their last step (``end_step``).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, overload
 
 import numpy as np
 
@@ -169,23 +169,23 @@ class World:
         forecast per world (to the furthest step) instead of one per step."""
         from uanet_swarm.mobility.forecast import forecast
 
-        steps = np.asarray(steps, np.int64)
+        ahead = np.asarray(steps, np.int64)
         t_max = self.trajectories.shape[1] - 1
         now = np.minimum(self.t, self.end_step)  # an ended world stays at its last step
         if self.config.lookahead_source == "replay":
-            rows = np.minimum(now[None] + steps[:, None], t_max)  # (S, B)
+            rows = np.minimum(now[None] + ahead[:, None], t_max)  # (S, B)
             return self.trajectories[np.arange(self.batch_size)[None], rows]
-        out = np.empty((len(steps),) + self.trajectories[:, 0].shape, self.trajectories.dtype)
+        out = np.empty((len(ahead),) + self.trajectories[:, 0].shape, self.trajectories.dtype)
         for t in np.unique(now):
             sel = np.flatnonzero(now == t)
             past = self.trajectories[sel, :t + 1]  # (b, t + 1, m, 2): what has been seen
-            reach = np.minimum(steps, t_max - int(t))  # no further than the last step
+            reach = np.minimum(ahead, t_max - int(t))  # no further than the last step
             b, seen, m, _ = past.shape
             flat = past.transpose(1, 0, 2, 3).reshape(seen, b * m, 2)  # nodes independent
             # row h - 1 of a forecast is the same for any horizon >= h; row -1: now
             guess = np.concatenate([forecast(flat, int(reach.max()), self.config.grid_size,
                                              self.max_speed), flat[-1:]])
-            out[:, sel] = guess[reach - 1].reshape(len(steps), b, m, 2)
+            out[:, sel] = guess[reach - 1].reshape(len(ahead), b, m, 2)
         return out
 
     @property
@@ -257,7 +257,7 @@ class World:
         terminated = crash if cfg.continuous else crash | won
         last = self.t >= cfg.max_steps
         truncated = live & ~terminated if last else np.zeros_like(live)
-        ended = ~self.alive.any(axis=1)
+        ended = np.logical_not(self.alive.any(axis=1))
         if last:
             ended[:] = True
         if not cfg.continuous:
@@ -266,6 +266,10 @@ class World:
         self.done |= ended
         return rewards, terminated, truncated
 
+    @overload
+    def outcome(self, index: None = None) -> np.ndarray: ...
+    @overload
+    def outcome(self, index: int) -> str: ...
     def outcome(self, index: int | None = None) -> np.ndarray | str:
         """Outcome "success", "crash" (no agent left), "timeout" or "running": an object
         array over worlds, or the string of world ``index``."""

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
+    from uanet_swarm.mobility.base import Split
     from uanet_swarm.mobility.replay import ReplayMobility
 
 RAW_PARIS = Path("../shared/data/adsb/paris_2021-10-07.json.gz")
@@ -96,7 +97,7 @@ def _stats(args: argparse.Namespace) -> int:
     return 0
 
 
-def _solvable_share(mob: ReplayMobility, split: str, n: int) -> float:
+def _solvable_share(mob: ReplayMobility, split: Split, n: int) -> float:
     """Share of env episodes where some cell reachable by step t has FNC >= threshold.
 
     Time-aware: at step t the agent can be on any obstacle-free cell within t king moves

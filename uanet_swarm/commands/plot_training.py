@@ -45,6 +45,8 @@ def _plot_curve(args: argparse.Namespace) -> int:
 
 
 def _plot_value_map(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from policies.dvin import DVINPolicy, TimeExpandedDVINPolicy, observe_for
     from policies.figures import plot_value_map
     from uanet_swarm.config import EnvConfig
@@ -61,12 +63,13 @@ def _plot_value_map(args: argparse.Namespace) -> int:
     while True:
         if world.t == args.step or (snapshot is None and world.done.all()):
             obs = observe_for(world, policy.config)[0, :1]
-            left = [world.config.max_steps - world.t]
+            left = np.array([world.config.max_steps - world.t])
             snapshot = (policy.value_maps(obs, world.config.threshold, left)[0],
                         world.trajectories[0, world.t].copy())
         if world.done.all():
             break
         world.step(policy.act_world(world))
+    assert snapshot is not None  # taken at args.step or, at the latest, at the end
     value, nodes = snapshot
     path = world.agent_path[0, :world.t + 1, 0]
     title = (f"Fig. 3: V at step {min(args.step, world.t)}, {args.split} seed {args.seed}: "

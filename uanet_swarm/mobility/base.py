@@ -17,7 +17,7 @@ import numpy as np
 
 Split = Literal["train", "test"]
 #: The episode splits, in the order of their seed streams and replay indices.
-SPLITS: tuple[str, ...] = ("train", "test")
+SPLITS: tuple[Split, ...] = ("train", "test")
 
 #: The paper's four mobility patterns (Fig. 4), as integer labels.
 PATTERNS: tuple[str, ...] = ("straight", "fly_in", "land", "take_off")
@@ -38,7 +38,8 @@ class MobilityEpisode:
     positions: np.ndarray
     patterns: np.ndarray
     airports: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int16))
-    handover: np.ndarray | None = None
+    #: None at construction means no handovers; ``__post_init__`` makes it the array
+    handover: np.ndarray = None  # type: ignore[assignment]
 
     def __post_init__(self) -> None:
         pos = self.positions

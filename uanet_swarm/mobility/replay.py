@@ -33,6 +33,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from uanet_swarm.mobility.adsb import Reports
 from uanet_swarm.mobility.base import PATTERNS, SPLITS, MobilityEpisode, Split
@@ -211,9 +212,9 @@ def label_track(xy_frac: np.ndarray, altitude: np.ndarray, cfg: ReplayConfig) ->
     return PATTERNS.index("fly_in")
 
 
-def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+def _runs(mask: ArrayLike) -> list[tuple[int, int]]:
     """(start, stop) of the runs of True in a 1-D mask."""
-    d = np.diff(np.r_[0, mask.astype(np.int8), 0])
+    d = np.diff(np.r_[0, np.asarray(mask, np.int8), 0])
     return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1), strict=True))
 
 
@@ -297,9 +298,9 @@ def build_tracks(reports: Reports, cfg: ReplayConfig | None = None) -> ReplayTra
     airports = []
     for _, lat, lon in AIRPORTS:
         x, y = project(np.array(lat), np.array(lon), cfg.centre_lat, cfg.centre_lon)
-        rc = ((half - y) / cfg.side_km, (x + half) / cfg.side_km)
-        if 0 <= rc[0] < 1 and 0 <= rc[1] < 1:
-            airports.append(rc)
+        cell = ((half - y) / cfg.side_km, (x + half) / cfg.side_km)
+        if 0 <= cell[0] < 1 and 0 <= cell[1] < 1:
+            airports.append(cell)
     return ReplayTracks(
         uv=np.concatenate(uv_parts), start=np.array(start, np.int32),
         length=np.array(length, np.int32), split=np.array(split, np.int8),
