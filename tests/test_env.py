@@ -17,6 +17,10 @@ def test_parallel_api():
     parallel_api_test(uanet_swarm.parallel_env(), num_cycles=200)
 
 
+# api_test's advice for Box observations: ours is a Dict with the action mask, the
+# convention PettingZoo's own masked environments follow
+@pytest.mark.filterwarnings("ignore:Observation space for each agent probably should be")
+@pytest.mark.filterwarnings("ignore:Observation is not a NumPy array")
 def test_aec_api():
     api_test(uanet_swarm.env(), num_cycles=200)
 
