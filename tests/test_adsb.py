@@ -10,11 +10,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from uanet_swarm.mobility import adsb
-from uanet_swarm.mobility.adsb import ReportFormatError, load_reports, write_reports
+from uanet_swarm.mobility.adsb import ReportFormatError, Reports, load_reports, write_reports
 
 PARIS = Path(__file__).resolve().parents[1] / "../shared/data/adsb/paris_2021-10-07.json.gz"
 FORMATS = [".json", ".json.gz", ".csv", ".csv.gz"]
@@ -39,6 +39,13 @@ def records() -> list[dict]:
          "altitude": 1500.0, "onground": False, "vertical_rate": None, "groundspeed": None,
          "track": None, "callsign": "DLH1A"},  # null coordinate: dropped
     ]
+
+
+def assert_same_reports(a: Reports, b: Reports) -> None:
+    for name in ("aircraft", "icao24_names", "timestamp", "latitude", "longitude",
+                 "altitude", "onground", "vertical_rate", "groundspeed", "track", "callsign",
+                 "callsign_names"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
 
 
 def write_json(path: Path, rows: list) -> Path:
@@ -89,11 +96,7 @@ def test_write_then_load_round_trips(tmp_path: Path, suffix: str) -> None:
         pytest.importorskip("pyarrow")
     rep = load_reports(write_json(tmp_path / "a.json", records()))
     write_reports(rep, tmp_path / f"b{suffix}")
-    again = load_reports(tmp_path / f"b{suffix}")
-    for name in ("aircraft", "icao24_names", "timestamp", "latitude", "longitude",
-                 "altitude", "onground", "vertical_rate", "groundspeed", "track", "callsign",
-                 "callsign_names"):
-        np.testing.assert_array_equal(getattr(again, name), getattr(rep, name), err_msg=name)
+    assert_same_reports(load_reports(tmp_path / f"b{suffix}"), rep)
 
 
 def test_small_chunks_give_the_same_result(tmp_path: Path, monkeypatch) -> None:
@@ -204,8 +207,13 @@ def test_fuzzed_bad_value_rejects_the_file(tmp_path: Path, n: int, data, field: 
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=FIXTURE_OK)
-@given(cut=st.integers(1, 400), junk=st.binary(max_size=20))
+@given(cut=st.integers(1, 700), junk=st.binary(max_size=20))
+@example(cut=700, junk=b"]")  # the whole list again
+@example(cut=630, junk=b'"}]')  # a valid list whose last callsign lost two letters
+@example(cut=700, junk=b"]x")  # data after the list
 def test_fuzzed_truncated_or_garbled_json(tmp_path: Path, cut: int, junk: bytes) -> None:
+    """A damaged file is a ReportFormatError, or it is valid JSON and loads exactly as
+    the standard library's parse of it (written back cleanly) loads."""
     text = json.dumps(records()[:3]).encode()
     blob = text[:min(cut, len(text) - 1)] + junk
     path = tmp_path / "cut.json"
@@ -214,7 +222,9 @@ def test_fuzzed_truncated_or_garbled_json(tmp_path: Path, cut: int, junk: bytes)
         rep = load_reports(path)
     except ReportFormatError:
         return
-    assert len(rep) <= 3  # only a blob that is still a valid list of reports loads
+    ref = load_reports(write_json(tmp_path / "clean.json", json.loads(blob)))
+    assert rep.dropped == ref.dropped
+    assert_same_reports(rep, ref)
 
 
 @pytest.mark.skipif(not PARIS.exists(), reason="raw Paris ADS-B file not available")
