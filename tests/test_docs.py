@@ -43,3 +43,27 @@ def test_python_snippets_of_the_docs_run_as_written(where, code, tmp_path, monke
     if "torchrl" in code:
         pytest.importorskip("torchrl")
     exec(compile(code, where, "exec"), {"__name__": "__doc_snippet__"})
+
+
+def test_the_record_episode_example_shows_what_it_returns(tmp_path, monkeypatch):
+    """docs/rendering.md's commented summary of record_episode is what the call returns
+    (FNC rounded as shown; decision times are the machine's, so only their keys)."""
+    import ast
+    import re
+
+    from uanet_swarm.video import record_episode
+
+    text = (DOCS / "rendering.md").read_text()
+    found = re.search(r'summary = record_episode\(\{"split": "test"\}, "fnc-bfs", '
+                      r'"episode.mp4", seed=0, fps=4\)\n((?:# .*\n)+)', text)
+    assert found, "docs/rendering.md lost its record_episode example"
+    shown = ast.literal_eval("".join(line[2:] for line in found.group(1).splitlines())
+                             .replace("[...]", "None"))
+    monkeypatch.chdir(tmp_path)
+    summary = record_episode({"split": "test"}, "fnc-bfs", "episode.mp4", seed=0, fps=4)
+    assert set(summary) == set(shown)
+    for key in ("policy", "seed", "split", "outcome", "steps", "frames", "path"):
+        assert summary[key] == shown[key], key
+    for key in ("initial_fnc", "fnc"):
+        assert round(summary[key], 2) == shown[key], key
+    assert len(summary["fnc_per_step"]) == summary["steps"] + 1
