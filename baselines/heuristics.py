@@ -41,7 +41,7 @@ class RandomPolicy(Policy):
 
     def reset(self, env: UanetParallelEnv) -> None:
         if env.episode is None:
-            raise RuntimeError("policy 'random': call reset(env) after env.reset()")
+            raise RuntimeError("policy 'random': call reset(env) after env.reset() first")
         self._rng = np.random.default_rng([self.seed, int(env.episode.seed)])
 
     def act(self, observations: Observations, infos: Infos) -> Actions:

@@ -305,12 +305,19 @@ def test_greedy_takes_the_best_neighbouring_cell():
 
 @pytest.mark.parametrize("make", [GreedyPolicy, FncBfsPolicy, ExhaustivePolicy,
                                   lambda: NSGA2Policy(receding=True), RandomPolicy])
-def test_planners_asked_before_an_episode_say_so(make):
-    """A planner used before ``reset(env)`` (or reset with an env never reset) raises a
+@pytest.mark.parametrize("reset", [False, True])
+def test_planners_asked_before_an_episode_say_so(make, reset):
+    """A planner asked before ``reset(env)``, or reset with an env never reset, raises a
     RuntimeError that names it, not an AttributeError from inside."""
     policy = make()
     obs = {"uav_0": {"action_mask": np.ones(9, np.int8)}}
-    env = UanetParallelEnv()
-    with pytest.raises(RuntimeError, match=rf"policy {policy.name!r}: call reset\(env\)"):
-        policy.reset(env)
-        policy.act(obs, {"uav_0": {}})
+    message = rf"policy {policy.name!r}: call reset\(env\)"
+    if reset:
+        with pytest.raises(RuntimeError, match=message):
+            policy.reset(UanetParallelEnv())
+            policy.act(obs, {"uav_0": {}})
+    elif isinstance(policy, RandomPolicy):  # its act needs only the mask and its seed
+        assert 0 <= policy.act(obs, {"uav_0": {}})["uav_0"] < 9
+    else:
+        with pytest.raises(RuntimeError, match=message):
+            policy.act(obs, {"uav_0": {}})
