@@ -47,7 +47,7 @@ from typing import Any
 import numpy as np
 
 from policies.base import Policy, PolicyError, decide
-from policies.registry import make_policy
+from policies.registry import make_policy, split_specs
 from uanet_swarm.config import EnvConfig
 from uanet_swarm.env import UanetParallelEnv
 from uanet_swarm.paths import atomic_write
@@ -197,7 +197,7 @@ def make_planners(specs: Sequence[str | Policy]) -> list[Policy]:
     Raises ``ValueError`` for an unknown name, an empty list or two planners of one name.
     """
     if isinstance(specs, str):
-        specs = [s.strip() for s in specs.split(",") if s.strip()]
+        specs = split_specs(specs)
     if not specs:
         raise ValueError("no planners given")
     planners = [s if isinstance(s, Policy) else make_policy(s) for s in specs]

@@ -159,7 +159,9 @@ class NSGA2Policy(WorldPolicy):
         self.n_gen = int(n_gen if n_gen is not None else (8 if receding else 30))
         self.horizon, self.seed, self.discount = int(horizon), int(seed), float(discount)
         if self.pop_size < 2 or self.n_gen < 1 or self.horizon < 1:
-            raise ValueError("NSGA2Policy needs pop_size >= 2, n_gen >= 1, horizon >= 1")
+            raise ValueError(f"NSGA2Policy needs pop_size >= 2, n_gen >= 1, horizon >= 1, "
+                             f"got pop_size={self.pop_size}, n_gen={self.n_gen}, "
+                             f"horizon={self.horizon}")
         self.privileged = not self.receding
         if self.receding:
             self.name = "nsga2-rh"

@@ -2,8 +2,9 @@
 
 Built-ins are imported lazily from ``module:attribute`` strings; a user's planner is given
 as ``module:Class`` (anything importable; a class or factory called with keyword options,
-or a ``Policy`` instance), and a trained DVIN as ``dvin@WEIGHTS``. Plain callables are
-wrapped in :class:`FunctionPolicy`.
+or a ``Policy`` instance), and a trained DVIN as ``dvin@WEIGHTS``. Keyword options follow
+in brackets: ``nsga2[pop_size=40,n_gen=60]``, ``dvin@my.safetensors[temperature=0.5]``.
+Plain callables are wrapped in :class:`FunctionPolicy`.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import inspect
 from typing import Any
 
 from policies.base import FunctionPolicy, Policy
+from uanet_swarm.config import parse_key_values
 
 _BUILTINS: dict[str, str] = {
     "random": "baselines.heuristics:RandomPolicy",
@@ -57,29 +59,58 @@ def resolve_target(spec: str) -> Any:
         raise ValueError(f"planner {spec!r}: module {module_name!r} has no {attr!r}") from None
 
 
+def split_specs(text: str) -> list[str]:
+    """``"nsga2[pop_size=40,n_gen=60],dvin"`` -> ``["nsga2[pop_size=40,n_gen=60]", "dvin"]``:
+    the commas inside brackets belong to a planner's options."""
+    specs, depth, start = [], 0, 0
+    for i, char in enumerate(text):
+        depth += {"[": 1, "]": -1}.get(char, 0)
+        if char == "," and depth == 0:
+            specs.append(text[start:i])
+            start = i + 1
+    specs.append(text[start:])
+    return [s.strip() for s in specs if s.strip()]
+
+
 def make_policy(spec: str, **options: Any) -> Policy:
     """A ready policy from a registry name or ``module:Class`` spec.
 
     ``NAME@PATH`` builds ``NAME`` from a weights file, ``NAME(PATH)``: e.g.
-    ``dvin@runs/dvin/best.safetensors`` (a DVIN you trained) or ``dvin-tf@my.safetensors``;
-    the policy is named by the whole spec, so it can stand beside ``dvin`` in a table.
+    ``dvin@runs/dvin/best.safetensors`` (a DVIN you trained) or ``dvin-tf@my.safetensors``.
+    ``SPEC[key=value,...]`` passes keyword options (values read as by ``--env``), e.g.
+    ``nsga2[pop_size=40]``. A policy built from weights or options is named by the whole
+    spec, so it can stand beside ``dvin`` or ``nsga2`` in a table.
     """
-    base, at, weights = spec.partition("@")
+    base = spec
+    if spec.endswith("]") and "[" in spec:
+        base, _, inside = spec[:-1].partition("[")
+        base = base.strip()
+        given = parse_key_values([s for s in inside.split(",") if s.strip()],
+                                 f"planner {spec!r} option")
+        twice = sorted(set(given) & set(options))
+        if twice:
+            raise ValueError(f"planner {spec!r}: option(s) {twice} given twice (in the spec "
+                             "and as keywords)")
+        options = {**options, **given}
+    name, at, weights = base.partition("@")
     if at:
         if not weights:
             raise ValueError(f"planner {spec!r}: no weights file after '@'")
         if "weights" in options:
             raise ValueError(f"planner {spec!r}: weights given twice (in the spec and as an "
                              "option)")
-        factory = resolve_target(base)
+        factory = resolve_target(name)
         if not (isinstance(factory, type)
                 and "weights" in inspect.signature(factory).parameters):
-            raise ValueError(f"planner {spec!r}: {base!r} takes no weights file (the DVIN "
+            raise ValueError(f"planner {spec!r}: {name!r} takes no weights file (the DVIN "
                              "planners dvin and dvin-tf do)")
+        _check_options(spec, factory, options)
         policy = factory(weights=weights, **options)
         policy.name = spec
         return policy
-    obj = resolve_target(spec)
+    obj = resolve_target(base)
+    if options:
+        _check_options(spec, obj, options)
     if isinstance(obj, Policy):
         policy = obj
     elif isinstance(obj, type) or callable(obj) and options:
@@ -90,6 +121,24 @@ def make_policy(spec: str, **options: Any) -> Policy:
         if not callable(policy):
             raise ValueError(f"planner {spec!r} is not a Policy or callable: {policy!r}")
         policy = FunctionPolicy(policy, name=spec)
-    if getattr(policy, "name", "policy") == "policy":
+    if base != spec or getattr(policy, "name", "policy") == "policy":
         policy.name = spec
     return policy
+
+
+def _check_options(spec: str, factory: Any, options: dict[str, Any]) -> None:
+    """Raise ``ValueError`` naming ``spec`` if ``factory`` does not take ``options``."""
+    if isinstance(factory, Policy):
+        raise ValueError(f"planner {spec!r} is a ready Policy object; it takes no options")
+    try:
+        params = inspect.signature(factory).parameters
+    except (TypeError, ValueError):  # no signature to check: let the call decide
+        return
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        return
+    known = [n for n, p in params.items() if p.kind in (inspect.Parameter.KEYWORD_ONLY,
+                                                         inspect.Parameter.POSITIONAL_OR_KEYWORD)]
+    unknown = sorted(set(options) - set(known))
+    if unknown:
+        raise ValueError(f"planner {spec!r}: unknown option(s) {unknown}; it takes "
+                         f"{[n for n in known if n != 'weights']}")

@@ -13,6 +13,7 @@ from baselines.harness import (
     SUMMARY_FIELDS,
     compare,
     format_table,
+    make_planners,
     write_json,
 )
 from policies.base import Policy
@@ -157,6 +158,34 @@ def test_user_planner_by_module_class():
     assert res.planners == ["greedy"]
 
 
+def test_planner_options_in_brackets():
+    """``NAME[key=value,...]`` builds NAME with those keywords and is named by the spec, so
+    two settings of one planner stand side by side; the commas inside the brackets do not
+    split the planner list."""
+    from baselines.nsga2 import NSGA2Policy
+
+    res = compare("nsga2-rh,nsga2-rh[pop_size=4,n_gen=2],random[seed=7]", episodes=2,
+                  env_overrides=SMALL)
+    assert res.planners == ["nsga2-rh", "nsga2-rh[pop_size=4,n_gen=2]", "random[seed=7]"]
+    small, = make_planners(["nsga2-rh[pop_size=4, n_gen=2]"])
+    assert isinstance(small, NSGA2Policy) and small.receding
+    assert (small.pop_size, small.n_gen) == (4, 2)
+    assert make_planners(["random[seed=7]"])[0].seed == 7
+
+
+@pytest.mark.parametrize("spec,message", [
+    ("nsga2[pop=3]", r"planner 'nsga2\[pop=3\]': unknown option\(s\) \['pop'\]; it takes"),
+    ("nsga2[pop_size]", r"bad planner 'nsga2\[pop_size\]' option item 'pop_size'"),
+    ("random[seed=1,seed=2]", r"'seed' given twice"),
+    ("nsga2[pop_size=1]", r"pop_size=1"),
+    ("stay[x=1]", r"unknown option\(s\) \['x'\]; it takes \[\]"),
+    ("fnc-bfs@w.safetensors", r"takes no weights file"),
+])
+def test_bad_planner_options_are_refused_by_name(spec, message):
+    with pytest.raises(ValueError, match=message):
+        make_planners([spec])
+
+
 def test_write_json_roundtrip(tmp_path):
     res = compare([Counting()], episodes=2, env_overrides=SMALL)
     data = json.loads(write_json(res, tmp_path / "r.json").read_text())
@@ -181,6 +210,14 @@ def test_cli_compare(tmp_path, capsys):
     assert "success %" in printed and "fnc-bfs" in printed
     data = json.loads(out.read_text())
     assert data["config"]["max_steps"] == 4 and data["env"]["grid_size"] == 12
+
+
+def test_cli_compare_takes_planner_options(capsys):
+    assert main(["compare", "--no-progress", "--planners", "random,random[seed=3]",
+                 "--episodes", "4", "--versus", "random",
+                 *sum((["--env", f"{k}={v}"] for k, v in SMALL.items()), [])]) == 0
+    out = capsys.readouterr().out
+    assert "random[seed=3]" in out and "paired against random" in out
 
 
 @pytest.mark.parametrize("argv", [

@@ -19,6 +19,39 @@ LOOKAHEAD_SOURCES = ("forecast", "replay")
 MOBILITY_NAMES = ("paris", "synthetic")
 
 
+def parse_key_values(items: list[str], what: str) -> dict[str, Any]:
+    """``["n_nodes=30", "continuous=true"]`` -> ``{"n_nodes": 30, "continuous": True}``.
+
+    Values become an int, then a float, then a bool (``true``/``false``), then None
+    (``none``), else stay a string. Raises ``ValueError`` naming the first bad item, as
+    "bad ``what`` item".
+    """
+    values: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        key = key.strip()
+        if not sep or not key.isidentifier():
+            raise ValueError(f"bad {what} item {item!r}: expected key=value")
+        if key in values:
+            raise ValueError(f"bad {what} item {item!r}: {key!r} given twice")
+        values[key] = _parse_value(raw.strip())
+    return values
+
+
+def _parse_value(raw: str) -> Any:
+    for kind in (int, float):
+        try:
+            return kind(raw)
+        except ValueError:
+            pass
+    lowered = raw.lower()
+    if lowered in ("true", "false"):
+        return lowered == "true"
+    if lowered == "none":
+        return None
+    return raw
+
+
 def reject_unknown_fields(cls: type, values: dict[str, Any], what: str) -> None:
     """Raise ``ValueError`` naming the keys of ``values`` that are not fields of ``cls``."""
     known = {f.name for f in fields(cls)}

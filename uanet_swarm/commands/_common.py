@@ -16,35 +16,10 @@ def add_env_option(parser: argparse.ArgumentParser) -> None:
 
 
 def parse_env_overrides(items: list[str]) -> dict[str, Any]:
-    """``["n_nodes=30", "continuous=true"]`` -> ``{"n_nodes": 30, "continuous": True}``.
+    """``--env`` items -> env settings (:func:`uanet_swarm.config.parse_key_values`)."""
+    from uanet_swarm.config import parse_key_values
 
-    Values become an int, then a float, then a bool (``true``/``false``), then None
-    (``none``), else stay a string. Raises ``ValueError`` naming the first bad item.
-    """
-    overrides: dict[str, Any] = {}
-    for item in items:
-        key, sep, raw = item.partition("=")
-        key = key.strip()
-        if not sep or not key.isidentifier():
-            raise ValueError(f"bad --env item {item!r}: expected key=value")
-        if key in overrides:
-            raise ValueError(f"bad --env item {item!r}: {key!r} given twice")
-        overrides[key] = _convert(raw.strip())
-    return overrides
-
-
-def _convert(raw: str) -> Any:
-    for kind in (int, float):
-        try:
-            return kind(raw)
-        except ValueError:
-            pass
-    lowered = raw.lower()
-    if lowered in ("true", "false"):
-        return lowered == "true"
-    if lowered == "none":
-        return None
-    return raw
+    return parse_key_values(items, "--env")
 
 
 def command_line() -> str:

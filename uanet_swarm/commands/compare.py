@@ -18,7 +18,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--planners", default=DEFAULT_PLANNERS,
                         help="comma-separated registry names (exhaustive, nsga2, fnc-bfs, "
                              "greedy, random, dvin, dvin-te, dvin-tf, ...), module:Class, "
-                             "or dvin@WEIGHTS / dvin-tf@WEIGHTS for weights you trained "
+                             "or dvin@WEIGHTS / dvin-tf@WEIGHTS for weights you trained; "
+                             "options in brackets: 'nsga2[pop_size=96,n_gen=60]' "
                              f"(default: {DEFAULT_PLANNERS})")
     parser.add_argument("--episodes", type=int, default=100,
                         help="episodes per planner (default: 100)")

@@ -13,7 +13,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "record", help="run a policy for one episode and write a video (.mp4 or .gif)")
     parser.add_argument("--policy", default="random",
-                        help="registry name (random, fnc-bfs, dvin, dvin-te, ...) or module:Class "
+                        help="registry name (random, fnc-bfs, dvin, dvin-te, ...), NAME@WEIGHTS, "
+                             "module:Class, with options in brackets: 'nsga2-rh[horizon=10]' "
                              "(default: random)")
     parser.add_argument("--seed", type=int, default=0, help="episode seed (default: 0)")
     parser.add_argument("--split", choices=SPLITS, default=None,
