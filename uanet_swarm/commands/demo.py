@@ -26,8 +26,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--out", type=Path, default=Path("demo.mp4"),
                         help="output video, .mp4 or .gif (default: demo.mp4)")
     parser.add_argument("--policy", default=None,
-                        help="registry name, NAME@WEIGHTS or module:Class (default: dvin, "
-                             "the shipped weights)")
+                        help="registry name, NAME@WEIGHTS or module:Class, options in "
+                             "brackets as 'dvin[temperature=0.5]' (default: dvin, the "
+                             "shipped weights)")
     parser.add_argument("--seed", type=int, default=0, help="test episode seed (default: 0)")
     parser.add_argument("--fps", type=int, default=4, help="frames per second (default: 4)")
     parser.set_defaults(func=run)
