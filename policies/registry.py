@@ -3,7 +3,7 @@
 Built-ins are imported lazily from ``module:attribute`` strings; a user's planner is given
 as ``module:Class`` (anything importable; a class or factory called with keyword options,
 or a ``Policy`` instance), and a trained DVIN as ``dvin@WEIGHTS``. Keyword options follow
-in brackets: ``nsga2[pop_size=40,n_gen=60]``, ``dvin@my.safetensors[temperature=0.5]``.
+in brackets: ``nsga2[pop_size=40,n_gen=60]``, ``dvin-te[lookahead=8]``.
 Plain callables are wrapped in :class:`FunctionPolicy`.
 """
 

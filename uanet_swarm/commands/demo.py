@@ -27,7 +27,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="output video, .mp4 or .gif (default: demo.mp4)")
     parser.add_argument("--policy", default=None,
                         help="registry name, NAME@WEIGHTS or module:Class, options in "
-                             "brackets as 'dvin[temperature=0.5]' (default: dvin, the "
+                             "brackets as 'nsga2-rh[horizon=10]' (default: dvin, the "
                              "shipped weights)")
     parser.add_argument("--seed", type=int, default=0, help="test episode seed (default: 0)")
     parser.add_argument("--fps", type=int, default=4, help="frames per second (default: 4)")
