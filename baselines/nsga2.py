@@ -206,5 +206,7 @@ class NSGA2Policy(WorldPolicy):
 class RecedingNSGA2Policy(NSGA2Policy):
     """``nsga2-rh``: NSGA-II re-planning every step from current positions only."""
 
-    def __init__(self, **options: Any) -> None:
-        super().__init__(receding=True, **options)
+    def __init__(self, pop_size: int | None = None, n_gen: int | None = None,
+                 horizon: int = 6, seed: int = 0, discount: float = 1.0):
+        super().__init__(pop_size, n_gen, receding=True, horizon=horizon, seed=seed,
+                         discount=discount)

@@ -65,9 +65,13 @@ def split_specs(text: str) -> list[str]:
     specs, depth, start = [], 0, 0
     for i, char in enumerate(text):
         depth += {"[": 1, "]": -1}.get(char, 0)
+        if depth < 0 or depth > 1:
+            raise ValueError(f"unbalanced or nested brackets in planners {text!r}")
         if char == "," and depth == 0:
             specs.append(text[start:i])
             start = i + 1
+    if depth:
+        raise ValueError(f"unbalanced brackets in planners {text!r}: a '[' is not closed")
     specs.append(text[start:])
     return [s.strip() for s in specs if s.strip()]
 
@@ -77,12 +81,17 @@ def make_policy(spec: str, **options: Any) -> Policy:
 
     ``NAME@PATH`` builds ``NAME`` from a weights file, ``NAME(PATH)``: e.g.
     ``dvin@runs/dvin/best.safetensors`` (a DVIN you trained) or ``dvin-tf@my.safetensors``.
-    ``SPEC[key=value,...]`` passes keyword options (values read as by ``--env``), e.g.
-    ``nsga2[pop_size=40]``. A policy built from weights or options is named by the whole
-    spec, so it can stand beside ``dvin`` or ``nsga2`` in a table.
+    ``SPEC[key=value,...]`` at the end passes keyword options (values read as by
+    ``--env``), e.g. ``nsga2[pop_size=40]``. A policy built from weights or bracketed
+    options is named by the spec exactly as written, so it can stand beside ``dvin`` or
+    ``nsga2`` in a table.
     """
-    base = spec
-    if spec.endswith("]") and "[" in spec:
+    spec = spec.strip()
+    base, brackets = spec, "[" in spec or "]" in spec
+    if brackets:
+        if not (spec.endswith("]") and spec.count("[") == 1 and spec.count("]") == 1):
+            raise ValueError(f"planner {spec!r}: options go in one pair of brackets at the "
+                             "end, as NAME[key=value,...] or NAME@WEIGHTS[key=value,...]")
         base, _, inside = spec[:-1].partition("[")
         base = base.strip()
         given = parse_key_values([s for s in inside.split(",") if s.strip()],
@@ -104,32 +113,42 @@ def make_policy(spec: str, **options: Any) -> Policy:
                 and "weights" in inspect.signature(factory).parameters):
             raise ValueError(f"planner {spec!r}: {name!r} takes no weights file (the DVIN "
                              "planners dvin and dvin-tf do)")
-        _check_options(spec, factory, options)
-        policy = factory(weights=weights, **options)
+        policy = _call(spec, factory, options, weights=weights)
         policy.name = spec
         return policy
     obj = resolve_target(base)
-    if options:
-        _check_options(spec, obj, options)
     if isinstance(obj, Policy):
+        if brackets or options:  # a shared object: neither configured nor renamed here
+            raise ValueError(f"planner {spec!r} is a ready Policy object; it takes no options")
         policy = obj
     elif isinstance(obj, type) or callable(obj) and options:
-        policy = obj(**options)
+        policy = _call(spec, obj, options)
     else:
         policy = obj
     if not isinstance(policy, Policy):
         if not callable(policy):
             raise ValueError(f"planner {spec!r} is not a Policy or callable: {policy!r}")
         policy = FunctionPolicy(policy, name=spec)
-    if base != spec or getattr(policy, "name", "policy") == "policy":
+    if brackets or getattr(policy, "name", "policy") == "policy":
         policy.name = spec
     return policy
 
 
+def _call(spec: str, factory: Any, options: dict[str, Any], **fixed: Any) -> Any:
+    """``factory(**fixed, **options)``; options it does not take, or values it refuses,
+    are a ``ValueError`` naming ``spec`` (errors of ``fixed`` alone pass unchanged)."""
+    _check_options(spec, factory, options)
+    if not options:
+        return factory(**fixed)
+    try:
+        return factory(**fixed, **options)
+    except (TypeError, ValueError, AttributeError) as err:  # e.g. seed=none, model=x
+        raise ValueError(f"planner {spec!r}: options {options}: {type(err).__name__}: "
+                         f"{err}") from err
+
+
 def _check_options(spec: str, factory: Any, options: dict[str, Any]) -> None:
     """Raise ``ValueError`` naming ``spec`` if ``factory`` does not take ``options``."""
-    if isinstance(factory, Policy):
-        raise ValueError(f"planner {spec!r} is a ready Policy object; it takes no options")
     try:
         params = inspect.signature(factory).parameters
     except (TypeError, ValueError):  # no signature to check: let the call decide

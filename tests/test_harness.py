@@ -171,6 +171,36 @@ def test_planner_options_in_brackets():
     assert isinstance(small, NSGA2Policy) and small.receding
     assert (small.pop_size, small.n_gen) == (4, 2)
     assert make_planners(["random[seed=7]"])[0].seed == 7
+    assert make_planners(["random[]"])[0].name == "random[]"  # named as written
+    rh, = make_planners(["nsga2-rh[pop_size=4]"])
+    assert rh.receding and rh.pop_size == 4
+
+
+def test_planner_options_with_weights_and_keywords():
+    from policies.dvin import DEFAULT_WEIGHTS
+    from policies.registry import make_policy
+
+    spec = f"dvin@{DEFAULT_WEIGHTS}[respect_action_mask=false]"
+    policy = make_policy(spec)
+    assert policy.name == spec and policy.config.respect_action_mask is False
+    assert make_policy("nsga2[pop_size=4]", n_gen=3).n_gen == 3  # both sources merge
+    with pytest.raises(ValueError, match=r"\['pop_size'\] given twice"):
+        make_policy("nsga2[pop_size=4]", pop_size=5)
+    with pytest.raises(ValueError, match=r"unknown option\(s\) \['pop'\]"):
+        make_policy(f"dvin@{DEFAULT_WEIGHTS}[pop=1]")
+
+
+def test_a_ready_policy_object_takes_no_options(monkeypatch):
+    import baselines.heuristics
+    from baselines.heuristics import StayPolicy
+
+    ready = StayPolicy()
+    monkeypatch.setattr(baselines.heuristics, "READY", ready, raising=False)
+    for spec in ("baselines.heuristics:READY[]", "baselines.heuristics:READY[x=1]"):
+        with pytest.raises(ValueError, match="ready Policy object; it takes no options"):
+            make_planners([spec])
+    assert make_planners(["baselines.heuristics:READY"])[0] is ready
+    assert ready.name == "stay"  # not renamed by the refused specs
 
 
 @pytest.mark.parametrize("spec,message", [
@@ -180,10 +210,16 @@ def test_planner_options_in_brackets():
     ("nsga2[pop_size=1]", r"pop_size=1"),
     ("stay[x=1]", r"unknown option\(s\) \['x'\]; it takes \[\]"),
     ("fnc-bfs@w.safetensors", r"takes no weights file"),
+    ("nsga2-rh[pop=3]", r"unknown option\(s\) \['pop'\]"),  # a subclass's own signature
+    ("random[seed=none]", r"planner 'random\[seed=none\]': options \{'seed': None\}"),
+    ("nsga2[pop_size=4][n_gen=2]", r"one pair of brackets at the end"),
+    ("dvin[pop=1]@w.safetensors", r"one pair of brackets at the end"),
+    ("nsga2[pop_size=4,random", r"a '\[' is not closed"),
+    ("nsga2]x,random", r"unbalanced or nested brackets"),
 ])
 def test_bad_planner_options_are_refused_by_name(spec, message):
     with pytest.raises(ValueError, match=message):
-        make_planners([spec])
+        make_planners(spec)  # as --planners gives it: one string
 
 
 def test_write_json_roundtrip(tmp_path):
