@@ -463,8 +463,16 @@ def relay_forecast_data(config: DVINConfig, seeds: Sequence[int] | np.ndarray, s
                          f"({config.env_settings()})")
     cfg = EnvConfig.from_kwargs(**{**(env or {}), "split": "train", "continuous": True,
                                    "n_agents": 1, **config.env_settings()})
-    k = config.vi_iterations
-    inputs, targets, valid = [], [], []
+    k, g = config.vi_iterations, cfg.grid_size
+    if not 1 <= steps <= cfg.max_steps:
+        raise ValueError(f"steps must be in 1..{cfg.max_steps} (the episode's steps), "
+                         f"got {steps}")
+    # every world gives exactly `steps` samples: filled in place, no copy at the end
+    total = len(seeds) * steps
+    inputs = torch.empty((total, config.in_channels, g, g), dtype=torch.float16)
+    targets = torch.zeros((total, k, g, g), dtype=torch.bool)
+    valid = torch.zeros((total, k), dtype=torch.bool)
+    filled = 0
     for first in range(0, len(seeds), 100):
         world = World.from_seeds(cfg, list(seeds[first:first + 100]))
         relays = success_maps(world)  # (B, T, G, G): after steps 1..T
@@ -476,21 +484,20 @@ def relay_forecast_data(config: DVINConfig, seeds: Sequence[int] | np.ndarray, s
             obs = observe_for(world, config)[:, 0] if rows.size or mover is not None else None
             if rows.size:
                 assert obs is not None
-                inputs.append(model_input(obs[rows], config, cfg.threshold).half())
+                end = filled + rows.size
+                inputs[filled:end] = model_input(obs[rows], config, cfg.threshold).half()
                 n = min(k, cfg.max_steps - t)
-                target = np.zeros((rows.size, k, cfg.grid_size, cfg.grid_size), bool)
-                target[:, :n] = relays[rows, t:t + n]
-                ok = np.zeros((rows.size, k), bool)
-                ok[:, :n] = True
-                targets.append(torch.as_tensor(target))
-                valid.append(torch.as_tensor(ok))
+                targets[filled:end, :n] = torch.as_tensor(relays[rows, t:t + n])
+                valid[filled:end, :n] = True
+                filled = end
             actions = np.zeros(world.batch_size, np.int64)
             if mover is not None:
                 assert obs is not None
                 actions = mover.decide(obs, world.fnc, cfg.threshold, world.action_mask()[:, 0],
                                        np.full(world.batch_size, cfg.max_steps - t))
             world.step(actions[:, None])
-    return torch.cat(inputs), torch.cat(targets), torch.cat(valid)
+    assert filled == total
+    return inputs, targets, valid
 
 
 def relay_forecast_loss(model: DVIN, x: torch.Tensor, target: torch.Tensor,
@@ -510,8 +517,8 @@ def train_relay_forecast(model: DVIN, seeds: Sequence[int] | np.ndarray, *, step
     :class:`EnvConfig` settings; default scenario); the training loss of every epoch.
     ``agent_moves``: ``"stay"``, or ``"policy"``: the agent moves by the model's own
     run-time decisions as it is before training. Every random draw comes from ``seed``.
-    The samples stay in memory: about 55 kB per sample at the default grid (5 GB for
-    the CLI's 18000 episodes x 5 steps)."""
+    The samples stay in memory: 53 kB per sample at the default grid (4.6 GiB for the
+    CLI's 18000 episodes x 5 steps), written in place (no second copy at the end)."""
     from tqdm import tqdm
 
     if model.forecaster is None:

@@ -690,6 +690,10 @@ def test_relay_forecast_targets_are_the_replays_relay_maps():
     assert not torch.equal(moved[0][:, 3], x[:, 3])  # channel 3: the agent's cell
     with pytest.raises(ValueError, match="agent_moves"):
         train_relay_forecast(model, [3], agent_moves="random", env=TINY_ENV)
+    for steps in (0, 9):  # more sampled steps than the episode has
+        with pytest.raises(ValueError, match=rf"steps must be in 1..8 .*got {steps}"):
+            relay_forecast_data(model.config, [3], steps, np.random.default_rng(0),
+                                env=TINY_ENV)
 
 
 def test_relay_forecast_training_fits_only_the_forecast_and_lowers_its_loss():
