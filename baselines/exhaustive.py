@@ -512,8 +512,8 @@ class ExhaustivePolicy(WorldPolicy):
         return self._plan
 
     def act(self, observations: Observations, infos: Infos) -> Actions:
-        if self._plan is None:
-            raise RuntimeError("policy 'exhaustive': call reset(env) after env.reset() first")
-        h = self.world.t - self._t0
-        row = self._plan.actions[h] if h < len(self._plan.actions) else None
+        h = self.world.t - self._t0  # before reset(env): WorldPolicy's RuntimeError
+        plan = self._plan
+        assert plan is not None  # made by reset, with the env that self.world reads
+        row = plan.actions[h] if h < len(plan.actions) else None
         return {a: 0 if row is None else int(row[self._index[a]]) for a in observations}
