@@ -517,7 +517,7 @@ def train_relay_forecast(model: DVIN, seeds: Sequence[int] | np.ndarray, *, step
     :class:`EnvConfig` settings; default scenario); the training loss of every epoch.
     ``agent_moves``: ``"stay"``, or ``"policy"``: the agent moves by the model's own
     run-time decisions as it is before training. Every random draw comes from ``seed``.
-    The samples stay in memory: 53 kB per sample at the default grid (4.6 GiB for the
+    The samples stay in memory: 53 kB per sample at the default grid (4.5 GiB for the
     CLI's 18000 episodes x 5 steps), written in place (no second copy at the end)."""
     from tqdm import tqdm
 
