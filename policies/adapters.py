@@ -50,16 +50,22 @@ class SB3Policy(Policy):
         model: a trained ``BaseAlgorithm`` (PPO, A2C, DQN, or sb3-contrib's MaskablePPO).
         obs_key: the observation entry the model was trained on (``"observation"``, the
             (C, G, G) map, as in ``examples/train_sb3_ppo.py``); ``None`` if it was trained on
-            the whole Dict (``MultiInputPolicy``).
+            the whole Dict (``MultiInputPolicy``). By default (``"auto"``) ``None`` when
+            ``model.observation_space`` is a Dict, else ``"observation"``.
         deterministic: the most probable action (True) or a sample.
         use_mask: drop moves that ``action_mask`` forbids (off the map, onto an obstacle)
             before choosing. A model trained without masks then never crashes by a blunder.
     """
 
-    def __init__(self, model: Any, name: str = "sb3", obs_key: str | None = "observation",
+    def __init__(self, model: Any, name: str = "sb3", obs_key: str | None = "auto",
                  deterministic: bool = True, use_mask: bool = True):
         self.model = model
         self.name = name
+        if obs_key == "auto":
+            from gymnasium import spaces
+
+            whole = isinstance(getattr(model, "observation_space", None), spaces.Dict)
+            obs_key = None if whole else "observation"
         self.obs_key = obs_key
         self.deterministic = deterministic
         self.use_mask = use_mask

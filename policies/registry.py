@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import importlib
 import inspect
+import sys
+from pathlib import Path
 from typing import Any
 
 from policies.base import FunctionPolicy, Policy
@@ -52,11 +54,23 @@ def resolve_target(spec: str) -> Any:
     try:
         module = importlib.import_module(module_name)
     except ImportError as err:
-        raise ValueError(f"planner {spec!r}: cannot import module {module_name!r}: {err}") from err
+        raise ValueError(f"planner {spec!r}: cannot import module {module_name!r}: {err}"
+                         f"{_path_hint(module_name)}") from err
     try:
         return getattr(module, attr)
     except AttributeError:
         raise ValueError(f"planner {spec!r}: module {module_name!r} has no {attr!r}") from None
+
+
+def _path_hint(module_name: str) -> str:
+    """A hint when the module is a file here but this directory is not on ``sys.path``
+    (the ``uanet-swarm`` command does not add it, unlike ``python -m``)."""
+    top, here = module_name.split(".")[0], Path.cwd()
+    if not ((here / f"{top}.py").is_file() or (here / top).is_dir()):
+        return ""
+    if here.resolve() in {Path(p or ".").resolve() for p in sys.path}:
+        return ""
+    return " (it is in the current directory, which is not on sys.path: run with PYTHONPATH=.)"
 
 
 def split_specs(text: str) -> list[str]:
@@ -137,7 +151,7 @@ def make_policy(spec: str, **options: Any) -> Policy:
 def _call(spec: str, factory: Any, options: dict[str, Any], **fixed: Any) -> Any:
     """``factory(**fixed, **options)``; options it does not take, or values it refuses,
     are a ``ValueError`` naming ``spec`` (errors of ``fixed`` alone pass unchanged)."""
-    _check_options(spec, factory, options)
+    _check_options(spec, factory, options, fixed)
     if not options:
         return factory(**fixed)
     try:
@@ -147,12 +161,24 @@ def _call(spec: str, factory: Any, options: dict[str, Any], **fixed: Any) -> Any
                          f"{err}") from err
 
 
-def _check_options(spec: str, factory: Any, options: dict[str, Any]) -> None:
-    """Raise ``ValueError`` naming ``spec`` if ``factory`` does not take ``options``."""
+def _check_options(spec: str, factory: Any, options: dict[str, Any],
+                   fixed: dict[str, Any]) -> None:
+    """Raise ``ValueError`` naming ``spec`` if ``factory`` does not take ``options``, or
+    cannot be called with them (a required argument missing)."""
     try:
-        params = inspect.signature(factory).parameters
+        signature = inspect.signature(factory)
     except (TypeError, ValueError):  # no signature to check: let the call decide
         return
+    params = signature.parameters
+    try:
+        signature.bind(**fixed, **options)
+    except TypeError as err:
+        if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()) and \
+                set(options) - set(params):
+            pass  # unknown options: named below, with the ones it takes
+        else:
+            raise ValueError(f"planner {spec!r}: cannot build it: {err} (arguments go in "
+                             "brackets: NAME[key=value,...])") from None
     if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
         return
     known = [n for n, p in params.items() if p.kind in (inspect.Parameter.KEYWORD_ONLY,

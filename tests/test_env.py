@@ -118,6 +118,20 @@ def test_scenarios_are_well_formed():
     assert 0.02 < world.obstacles.mean() < 0.08
 
 
+def test_an_episode_no_draw_can_start_unsolved_warns():
+    """threshold 0: every draw meets it, so after max_reset_tries the episode starts solved,
+    says so, and its first step succeeds whatever the agent does."""
+    small = {"grid_size": 12, "n_nodes": 15, "max_steps": 5, "comm_range": 3.5}
+    cfg = EnvConfig(threshold=0.0, max_reset_tries=3, **small)
+    with pytest.warns(uanet_swarm.StartsSolvedWarning,
+                      match=r"episode 7: FNC .* meets threshold=0.0 after max_reset_tries=3"):
+        episode = uanet_swarm.generate_episode(cfg, 7)
+    env = uanet_swarm.parallel_env(threshold=0.0, max_reset_tries=3, **small)
+    env.reset(options={"episode": episode})
+    _, rewards, terms, _, infos = env.step({"uav_0": 0})
+    assert rewards == {"uav_0": 1.0} and terms["uav_0"] and infos["uav_0"]["outcome"] == "success"
+
+
 def test_test_split_differs_from_train():
     train = World.from_seeds(EnvConfig(split="train"), range(20))
     test = World.from_seeds(EnvConfig(split="test"), range(20))

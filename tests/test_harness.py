@@ -203,6 +203,34 @@ def test_a_ready_policy_object_takes_no_options(monkeypatch):
     assert ready.name == "stay"  # not renamed by the refused specs
 
 
+def test_a_planner_missing_a_required_argument_is_a_named_error(monkeypatch, tmp_path):
+    """A user class that needs constructor arguments: a ValueError naming the spec and the
+    argument (the CLI prints it as an error), fine once the argument is in brackets; a
+    module in the working directory but not on sys.path gets a hint."""
+    import baselines.heuristics
+    from baselines.heuristics import StayPolicy
+
+    class NeedsArg(StayPolicy):
+        def __init__(self, model_path: str):
+            super().__init__()
+            self.model_path = model_path
+
+    monkeypatch.setattr(baselines.heuristics, "NeedsArg", NeedsArg, raising=False)
+    with pytest.raises(ValueError, match=r"planner 'baselines.heuristics:NeedsArg': cannot "
+                       r"build it: missing a required argument: 'model_path'"):
+        make_planners(["baselines.heuristics:NeedsArg"])
+    built, = make_planners(["baselines.heuristics:NeedsArg[model_path=m.zip]"])
+    assert built.model_path == "m.zip"
+
+    (tmp_path / "not_on_path_mod.py").write_text("X = 1\n")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr("sys.path", [p for p in __import__("sys").path if p not in ("", ".")])
+    with pytest.raises(ValueError, match=r"not on sys.path: run with PYTHONPATH=\."):
+        make_planners(["not_on_path_mod:X"])
+    with pytest.raises(ValueError, match=r"No module named 'elsewhere_mod'$"):
+        make_planners(["elsewhere_mod:X"])
+
+
 @pytest.mark.parametrize("spec,message", [
     ("nsga2[pop=3]", r"planner 'nsga2\[pop=3\]': unknown option\(s\) \['pop'\]; it takes"),
     ("nsga2[pop_size]", r"bad planner 'nsga2\[pop_size\]' option item 'pop_size'"),

@@ -243,14 +243,16 @@ def test_maskable_ppo_on_the_gymnasium_view_plays_as_a_planner(torch_threads):
     import torch
     from sb3_contrib import MaskablePPO
 
-    from policies.adapters import SB3Policy
+    from policies.adapters import SB3Policy, as_policy
 
     torch.set_num_threads(1)
     env = gymnasium.make(GYM_ENV_ID, **SMALL)  # MaskablePPO reads env.action_masks()
     model = MaskablePPO("MultiInputPolicy", env, n_steps=128, batch_size=64, n_epochs=2,
                         seed=0, device="cpu")
     model.learn(256)
-    policy = SB3Policy(model, name="maskable-ppo", obs_key=None)  # trained on the whole Dict
+    policy = as_policy(model, name="maskable-ppo")  # trained on the whole Dict: fed it
+    assert isinstance(policy, SB3Policy) and policy.obs_key is None
+    assert SB3Policy(model, obs_key="observation").obs_key == "observation"
     results = compare([policy], episodes=3, seed=0, env_overrides=SMALL)
     assert [e.outcome for e in results.episodes if e.outcome in ("error", "crash")] == []
 

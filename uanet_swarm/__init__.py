@@ -9,7 +9,7 @@ from uanet_swarm.connectivity import DiskLinks, LogDistanceLinks, fnc_field, net
 from uanet_swarm.core import ACTION_DELTAS, ACTION_NAMES, N_ACTIONS
 from uanet_swarm.env import UanetParallelEnv, env, parallel_env, raw_env
 from uanet_swarm.gym_env import GYM_ENV_ID, UanetGymEnv  # registers "UanetSwarm-v0"
-from uanet_swarm.scenario import Episode, generate_episode
+from uanet_swarm.scenario import Episode, StartsSolvedWarning, generate_episode
 from uanet_swarm.world import World
 
 __version__ = "0.1.0"
@@ -23,6 +23,7 @@ __all__ = [
     "EnvConfig",
     "Episode",
     "LogDistanceLinks",
+    "StartsSolvedWarning",
     "UanetGymEnv",
     "UanetParallelEnv",
     "World",

@@ -9,6 +9,7 @@ also keeps their time windows disjoint.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -17,6 +18,10 @@ from uanet_swarm.config import SPLITS, EnvConfig
 from uanet_swarm.connectivity import network_connectivity
 from uanet_swarm.core import reaches_threshold
 from uanet_swarm.mobility import Mobility, MobilityEpisode, check_episode, resolve_mobility
+
+
+class StartsSolvedWarning(UserWarning):
+    """No draw gave a start below the threshold: the episode is solved at t = 0."""
 
 
 @dataclass(frozen=True)
@@ -87,4 +92,8 @@ def generate_episode(config: EnvConfig, seed: int, mobility: Mobility | None = N
         _, fnc = network_connectivity(nodes, config.link_model)
         if not reaches_threshold(fnc, config.threshold):
             break
+    else:
+        warnings.warn(f"episode {seed}: FNC {fnc:.3f} at t = 0 meets threshold="
+                      f"{config.threshold} after max_reset_tries={config.max_reset_tries} "
+                      "draws; it starts solved", StartsSolvedWarning, stacklevel=2)
     return Episode(int(seed), mob, obstacles.reshape(g, g), agent_start, float(fnc))
