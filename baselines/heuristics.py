@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from policies.base import Actions, Infos, Observations, Policy, WorldPolicy
-from uanet_swarm.core import ACTION_DELTAS, FNC_EPS, N_ACTIONS, STAY, king_dilate
+from uanet_swarm.core import ACTION_DELTAS, FNC_EPS, N_ACTIONS, STAY, as_int, king_dilate
 from uanet_swarm.env import UanetParallelEnv
 
 __all__ = ["FncBfsPolicy", "GreedyPolicy", "RandomPolicy", "StayPolicy", "grid_distances"]
@@ -36,7 +36,7 @@ class RandomPolicy(Policy):
     name = "random"
 
     def __init__(self, seed: int = 0):
-        self.seed = int(seed)
+        self.seed = as_int("RandomPolicy seed", seed, minimum=0)
         self._rng = np.random.default_rng(self.seed)
 
     def reset(self, env: UanetParallelEnv) -> None:

@@ -42,7 +42,7 @@ from pymoo.optimize import minimize
 
 from policies.base import Actions, Infos, Observations, WorldPolicy
 from uanet_swarm.config import EnvConfig
-from uanet_swarm.core import N_ACTIONS, STAY
+from uanet_swarm.core import N_ACTIONS, STAY, as_int, as_real
 from uanet_swarm.env import UanetParallelEnv
 from uanet_swarm.mobility import MobilityEpisode
 from uanet_swarm.mobility.forecast import forecast
@@ -154,14 +154,16 @@ class NSGA2Policy(WorldPolicy):
     def __init__(self, pop_size: int | None = None, n_gen: int | None = None,
                  receding: bool = False, horizon: int = 6, seed: int = 0,
                  discount: float = 1.0):
+        if not isinstance(receding, (bool, np.bool_)):
+            raise ValueError(f"NSGA2Policy receding must be a bool, got {receding!r}")
         self.receding = bool(receding)
-        self.pop_size = int(pop_size if pop_size is not None else (12 if receding else 48))
-        self.n_gen = int(n_gen if n_gen is not None else (8 if receding else 30))
-        self.horizon, self.seed, self.discount = int(horizon), int(seed), float(discount)
-        if self.pop_size < 2 or self.n_gen < 1 or self.horizon < 1:
-            raise ValueError(f"NSGA2Policy needs pop_size >= 2, n_gen >= 1, horizon >= 1, "
-                             f"got pop_size={self.pop_size}, n_gen={self.n_gen}, "
-                             f"horizon={self.horizon}")
+        self.pop_size = as_int("NSGA2Policy pop_size", pop_size if pop_size is not None
+                               else (12 if receding else 48), minimum=2)
+        self.n_gen = as_int("NSGA2Policy n_gen", n_gen if n_gen is not None
+                            else (8 if receding else 30), minimum=1)
+        self.horizon = as_int("NSGA2Policy horizon", horizon, minimum=1)
+        self.seed = as_int("NSGA2Policy seed", seed, minimum=0)
+        self.discount = as_real("NSGA2Policy discount", discount, 0.0, 1.0)
         self.privileged = not self.receding
         if self.receding:
             self.name = "nsga2-rh"

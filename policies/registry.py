@@ -156,7 +156,7 @@ def _call(spec: str, factory: Any, options: dict[str, Any], **fixed: Any) -> Any
         return factory(**fixed)
     try:
         return factory(**fixed, **options)
-    except (TypeError, ValueError, AttributeError) as err:  # e.g. seed=none, model=x
+    except (TypeError, ValueError, AttributeError, RuntimeError) as err:  # seed=none, model=x
         raise ValueError(f"planner {spec!r}: options {options}: {type(err).__name__}: "
                          f"{err}") from err
 

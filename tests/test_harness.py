@@ -240,6 +240,10 @@ def test_a_planner_missing_a_required_argument_is_a_named_error(monkeypatch, tmp
     ("fnc-bfs@w.safetensors", r"takes no weights file"),
     ("nsga2-rh[pop=3]", r"unknown option\(s\) \['pop'\]"),  # a subclass's own signature
     ("random[seed=none]", r"planner 'random\[seed=none\]': options \{'seed': None\}"),
+    ("random[seed=1.5]", r"RandomPolicy seed must be an int, got 1.5"),
+    ("nsga2[n_gen=2.5]", r"NSGA2Policy n_gen must be an int, got 2.5"),
+    ("nsga2[discount=nan]", r"NSGA2Policy discount must be in \[0, 1\], got nan"),
+    ("nsga2[receding=1]", r"receding must be a bool, got 1"),
     ("nsga2[pop_size=4][n_gen=2]", r"one pair of brackets at the end"),
     ("dvin[pop=1]@w.safetensors", r"one pair of brackets at the end"),
     ("nsga2[pop_size=4,random", r"a '\[' is not closed"),
@@ -330,6 +334,9 @@ def test_policies_are_asked_only_about_live_agents():
     (["sweep", "--thresholds", "0.9,1.5", "--episodes", "1"], "threshold=1.5"),
     (["compare", "--env", "continuous=no"], "continuous='no'"),
     (["compare", "--env", "mobility=nowhere.npz"], "no such file"),
+    (["sweep", "--weights", __file__, "--csv", "sw/x.csv", "--out", "sw/x.png",
+      "--episodes", "1"], "test_harness.py"),
+    (["record", "--policy", "stay", "--seed", "-1", "--out", "sub/x.gif"], "seed"),
 ])
 def test_cli_errors_name_the_bad_value_before_any_work(argv, needle, capsys, tmp_path,
                                                        monkeypatch):

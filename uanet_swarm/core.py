@@ -41,6 +41,27 @@ def as_action(value: Any) -> int:
     return int(value)
 
 
+def as_int(name: str, value: Any, minimum: int | None = None) -> int:
+    """``value`` as an int (a Python or numpy integer, not a bool, 1.5 or "3"), at least
+    ``minimum``; else a ``ValueError`` naming ``name`` and the value."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        raise ValueError(f"{name} must be an int, got {value!r}")
+    if minimum is not None and value < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def as_real(name: str, value: Any, low: float, high: float) -> float:
+    """``value`` as a finite float in ``[low, high]`` (an int or float, not a bool); else
+    a ``ValueError`` naming ``name`` and the value."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer,
+                                                                       np.floating)):
+        raise ValueError(f"{name} must be a number, got {value!r}")
+    if not low <= float(value) <= high:  # NaN fails too
+        raise ValueError(f"{name} must be in [{low:g}, {high:g}], got {value!r}")
+    return float(value)
+
+
 def king_dilate(mask: np.ndarray) -> np.ndarray:
     """Cells one king move (or stay) from ``mask``: bool ``(..., G, G)``, within the map."""
     out = mask.copy()
