@@ -131,6 +131,28 @@ def test_video_of_a_default_episode_decodes(tmp_path, suffix):
     np.testing.assert_allclose(summary["fnc_per_step"], fnc)
 
 
+@pytest.mark.parametrize("suffix", [".mp4", ".gif"])
+def test_a_failed_recording_keeps_the_old_video_and_leaves_no_folder(tmp_path, suffix):
+    """A policy that fails at step 3: the video already at the path is left as it was (no
+    truncated one in its place, no temporary file beside it), and a path in a new folder
+    leaves no folder behind."""
+    small = {"n_nodes": 16, "grid_size": 16, "comm_range": 4.0, "max_steps": 6}
+    path = tmp_path / f"good{suffix}"
+    record_episode(small, FunctionPolicy(stay_policy), path, seed=1)
+    before = path.read_bytes()
+
+    def fails_at_step_3(observations: dict, infos: dict) -> dict:
+        if next(iter(infos.values()))["step"] == 3:
+            raise RuntimeError("boom")
+        return {agent: 0 for agent in observations}
+
+    for target in (path, tmp_path / "new" / "deeper" / f"x{suffix}"):
+        with pytest.raises(RuntimeError, match="boom"):
+            record_episode(small, FunctionPolicy(fails_at_step_3), target, seed=1)
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == [path.name]
+
+
 def test_video_rejects_an_unknown_format(tmp_path):
     with pytest.raises(ValueError, match="episode.avi"):
         record_episode(None, FunctionPolicy(stay_policy), tmp_path / "episode.avi")

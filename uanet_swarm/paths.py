@@ -42,7 +42,8 @@ def atomic_write(path: str | Path) -> Iterator[Path]:
     is synced). On an error it is removed and ``path`` keeps its previous content. A
     symlink stays a symlink: its target is what gets replaced."""
     path = Path(path).resolve()
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    # the suffix stays last: writers that pick a format by it (ffmpeg, numpy) still can
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
     try:
         yield tmp
         fd = os.open(tmp, os.O_RDONLY)
@@ -55,6 +56,26 @@ def atomic_write(path: str | Path) -> Iterator[Path]:
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+@contextmanager
+def output_file(path: str | Path) -> Iterator[Path]:
+    """:func:`writable_path` and :func:`atomic_write` together, for a file written over a
+    long run: on an error ``path`` keeps its previous content, and the folders made for it
+    are removed again (if still empty)."""
+    path = Path(path)
+    missing = [p for p in (path.parent, *path.parent.parents) if not p.exists()]
+    writable_path(path)
+    try:
+        with atomic_write(path) as tmp:
+            yield tmp
+    except BaseException:
+        for folder in missing:  # deepest first
+            try:
+                folder.rmdir()
+            except OSError:
+                break
+        raise
 
 
 def _sync_folder(folder: Path) -> None:

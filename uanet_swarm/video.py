@@ -21,7 +21,7 @@ import numpy as np
 from policies.base import Policy, decide
 from uanet_swarm.config import EnvConfig
 from uanet_swarm.env import UanetParallelEnv
-from uanet_swarm.paths import writable_path
+from uanet_swarm.paths import output_file
 from uanet_swarm.render import Renderer
 
 VIDEO_SUFFIXES = (".mp4", ".gif")
@@ -42,7 +42,9 @@ def record_episode(
         env_or_config: an env (used as it is, not closed), an :class:`EnvConfig`, a dict
             of env keywords, or None for the defaults.
         policy: a :class:`~policies.base.Policy` or a registry name / ``module:Class``.
-        path: output file, ``.mp4`` or ``.gif``; parent folders are created.
+        path: output file, ``.mp4`` or ``.gif``; parent folders are created. It is
+            replaced only once the episode has been played and written: on an error an
+            existing file keeps its content and no new folder is left behind.
         seed: the episode (``env.reset(seed=seed)``).
         fps: frames per second of the video.
         hold_last: extra copies of the last frame, so the outcome stays on screen.
@@ -67,29 +69,33 @@ def record_episode(
 
         policy = make_policy(policy)
     env, own_env = _as_env(env_or_config)
-    try:  # the output last: a rejected policy or setting leaves no folder behind
+    try:
         renderer = Renderer(env.config, fps=fps, show_field=show_field)
-        writable_path(path)
     except BaseException:
         if own_env:
             env.close()
         raise
     name = getattr(policy, "name", type(policy).__name__)
-    writer = _GifWriter(path, fps) if suffix == ".gif" else _Mp4Writer(path, fps)
     frames, frame, decision_time, fnc_per_step = 0, None, 0.0, []
-    try:
-        for elapsed in play_episode(env, policy, seed):
-            world = env.world
-            assert world is not None  # play_episode yields after env.reset
-            decision_time = elapsed
-            fnc_per_step.append(float(world.fnc[0]))
-            frame = renderer.draw(world, 0, env.episode, caption=f"policy {name}")
-            writer.append_data(frame)
-            frames += 1
-        if frame is not None:
-            frames += writer.hold(frame, hold_last)
+    try:  # written beside path and renamed at the end: a failed run leaves the old file
+        with output_file(path) as tmp:
+            writer = _GifWriter(tmp, fps) if suffix == ".gif" else _Mp4Writer(tmp, fps)
+            try:
+                for elapsed in play_episode(env, policy, seed):
+                    world = env.world
+                    assert world is not None  # play_episode yields after env.reset
+                    decision_time = elapsed
+                    fnc_per_step.append(float(world.fnc[0]))
+                    frame = renderer.draw(world, 0, env.episode, caption=f"policy {name}")
+                    writer.append_data(frame)
+                    frames += 1
+                if frame is not None:
+                    frames += writer.hold(frame, hold_last)
+            except BaseException:
+                writer.abort()
+                raise
+            writer.close()
     finally:
-        writer.close()
         renderer.close()
         if own_env:
             env.close()
@@ -167,6 +173,9 @@ class _Mp4Writer:
     def close(self) -> None:
         self._writer.close()
 
+    def abort(self) -> None:
+        self._writer.close()
+
 
 class _GifWriter:
     def __init__(self, path: Path, fps: int):
@@ -180,6 +189,9 @@ class _GifWriter:
     def hold(self, frame: np.ndarray, extra: int) -> int:
         self.last_ms = self.frame_ms * (1 + extra)
         return 0
+
+    def abort(self) -> None:
+        self.frames.clear()
 
     def close(self) -> None:
         if not self.frames:

@@ -40,12 +40,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _build(args: argparse.Namespace) -> int:
     from uanet_swarm.mobility.adsb import load_reports
     from uanet_swarm.mobility.replay import SHIPPED, build_tracks
-    from uanet_swarm.paths import writable_path
+    from uanet_swarm.paths import atomic_write, writable_path
 
     reports = load_reports(args.source)
     tracks = build_tracks(reports)
     out = writable_path(args.out or SHIPPED)
-    tracks.save(out)
+    with atomic_write(out) as tmp:  # the shipped file by default: never left half written
+        tracks.save(tmp)
     print(f"{len(reports)} reports of {len(reports.icao24_names)} aircraft "
           f"({reports.dropped} dropped) -> {tracks.flight_patterns().size} tracks, cut at "
           f"the split's blocks into {tracks.length.size} pieces of {tracks.uv.shape[0]} "

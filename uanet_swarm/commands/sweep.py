@@ -53,10 +53,10 @@ def run(args: argparse.Namespace) -> int:
     for comm in args.comm_ranges:  # every setting and output checked before any work
         for threshold in args.thresholds:
             EnvConfig(split="test", comm_range=comm, threshold=threshold)
+    torch.set_num_threads(args.threads)
+    policy = DVINPolicy(args.weights, threads=None)  # refused weights leave no folder
     path = writable_path(args.csv)
     writable_path(args.out)
-    torch.set_num_threads(args.threads)
-    policy = DVINPolicy(args.weights, threads=None)
     seeds = range(args.first_seed, args.first_seed + args.episodes)
     results = []
     for comm in args.comm_ranges:
