@@ -72,7 +72,11 @@ class SB3Policy(Policy):
 
     @classmethod
     def load(cls, path: str | Path, algorithm: str = "PPO", **options: Any) -> SB3Policy:
-        """Load a saved model (``model.save(path)``); ``algorithm`` names its SB3 class."""
+        """Load a saved model (``model.save(path)``); ``algorithm`` names its SB3 class.
+
+        SB3's ``.zip`` holds cloudpickled objects, so loading one can run code from the
+        file: load only models you trust. (This project's own weights are safetensors.)
+        """
         import stable_baselines3
 
         algo = getattr(stable_baselines3, algorithm, None)
