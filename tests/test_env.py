@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import json
 import pickle
+import re
+from dataclasses import asdict, replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -365,10 +369,39 @@ def test_bad_seed_or_episode_is_refused_and_the_running_episode_goes_on():
     env.step({"uav_0": 0})
     before = _env_state(env)
     nodes = np.tile(np.array([[[5, 1], [5, 5]]]), (3, 1, 1))  # 2 steps, config has 4
-    for kwargs, match in (({"seed": -1}, "seed"), ({"seed": True}, "seed"),
-                          ({"seed": 1.5}, "seed"), ({"options": {"episode": "x"}}, "Episode"),
-                          ({"options": {"episode": hand_episode(nodes, (6, 3))}},
-                           "episode positions")):
+    good = hand_episode(np.tile(np.array([[[5, 1], [5, 5], [0, 0], [0, 9], [9, 0]]]),
+                                (5, 1, 1)), (6, 3))
+    env.reset(options={"episode": good})  # it fits
+    env.reset(seed=3)
+    env.step({"uav_0": 0})
+    assert _env_state(env) == before
+    mob = good.mobility
+    bad_episodes = [  # (episode, the field the error names)
+        (hand_episode(nodes, (6, 3)), "episode positions"),
+        (replace(good, obstacles=good.obstacles.astype(int)), "obstacles must be a bool"),
+        (replace(good, obstacles=good.obstacles.astype(float)), "obstacles must be a bool"),
+        (replace(good, obstacles=good.obstacles.tolist()), "obstacles must be a bool"),
+        (replace(good, agent_start=good.agent_start.astype(float)), "agent_start must be an int"),
+        (replace(good, mobility=replace(mob, positions=mob.positions.astype(float))),
+         "positions must be an integer"),
+        (replace(good, mobility=replace(mob, handover=np.zeros((2, 2), bool))),
+         r"handover \(2, 2\) != \(5, 5\)"),
+        (replace(good, mobility=replace(mob, handover=mob.handover.astype(int))),
+         "handover must be a bool"),
+        (replace(good, mobility=replace(mob, patterns=np.full(5, 7, np.int8))), "patterns"),
+        (replace(good, seed="abc"), "seed must be a non-negative int, got 'abc'"),
+        (replace(good, seed=-2), "seed must be a non-negative int, got -2"),
+        (replace(good, seed=True), "seed must be a non-negative int, got True"),
+        (replace(good, initial_fnc="0"), "initial_fnc"),
+    ]
+    cases = [({"seed": -1}, "seed"), ({"seed": True}, "seed"), ({"seed": 1.5}, "seed"),
+             ({"seed": -1, "options": {"episode": good}}, "seed"),
+             ({"options": {"episode": "x"}}, "Episode"),
+             ({"options": 5}, "options must be a dict.*got 5"),
+             ({"options": [("episode", good)]}, "options must be a dict"),
+             ({"options": {"epsiode": good}}, r"unknown reset option.*'epsiode'.*\['episode'\]"),
+             ] + [({"options": {"episode": ep}}, match) for ep, match in bad_episodes]
+    for kwargs, match in cases:
         with pytest.raises(ValueError, match=match):
             env.reset(**kwargs)
         assert _env_state(env) == before, kwargs
@@ -436,3 +469,159 @@ def test_too_few_open_cells_for_blocking_agents_is_named():
                                    obstacle_density=0.95, agent_collision="block")
     with pytest.raises(ValueError, match="open cells for n_agents=32"):
         env.reset(seed=0)
+
+
+def _five_node_episode():
+    return hand_episode(np.tile(np.array([[[5, 1], [5, 5], [0, 0], [0, 9], [9, 0]]]),
+                                (5, 1, 1)), (6, 3))
+
+
+def test_seed_with_an_episode_reseeds_the_stream_in_both_views():
+    """reset(seed=5, options={"episode": ep}) replays ep and reseeds the stream: the next
+    seedless reset plays what follows reset(seed=5), in the ParallelEnv and the Gym view;
+    a seedless replay draws nothing from the stream."""
+    from uanet_swarm.gym_env import UanetGymEnv
+
+    ep = _five_node_episode()
+    want = small_env(n_nodes=6)
+    want.reset(seed=5)
+    _, infos = want.reset()
+    follows = infos["uav_0"]["seed"]
+    assert follows != 5
+    env = small_env(n_nodes=6)
+    env.reset(seed=1)
+    env.reset(seed=5, options={"episode": ep})
+    assert env.episode is ep
+    assert env.reset()[1]["uav_0"]["seed"] == follows
+    env.reset(seed=5)
+    env.reset(options={"episode": ep})
+    assert env.reset()[1]["uav_0"]["seed"] == follows
+
+    gym = UanetGymEnv(n_nodes=6, grid_size=10, comm_range=2.0, max_steps=4)
+    gym.reset(seed=1)
+    gym.reset(seed=5, options={"episode": ep})
+    assert gym.swarm.episode is ep
+    assert gym.reset()[1]["seed"] == follows
+    gym.reset(seed=5)
+    gym.reset(options={"episode": ep})
+    assert gym.reset()[1]["seed"] == follows
+
+
+def test_a_refused_gym_reset_changes_nothing():
+    from uanet_swarm.gym_env import UanetGymEnv
+
+    gym = UanetGymEnv(n_nodes=6, grid_size=10, comm_range=2.0, max_steps=4)
+    gym.reset(seed=3)
+    gym.step(0)
+    state = str(gym.np_random.bit_generator.state)
+    bad = replace(_five_node_episode(), obstacles=np.zeros((10, 10), int))
+    for kwargs, match in (({"seed": True}, "seed"), ({"seed": -1}, "seed"),
+                          ({"options": 5}, "options"), ({"options": {"epsiode": 1}}, "epsiode"),
+                          ({"options": {"episode": bad}}, "obstacles")):
+        with pytest.raises(ValueError, match=match):
+            gym.reset(**kwargs)
+        assert str(gym.np_random.bit_generator.state) == state, kwargs
+        assert gym.swarm.world.t == 1 and gym.swarm.episode.seed == 3
+    want = small_env(n_nodes=6)
+    want.reset(seed=3)
+    assert gym.reset()[1]["seed"] == want.reset()[1]["uav_0"]["seed"]  # the stream goes on
+
+
+@pytest.mark.parametrize("make", [uanet_swarm.env, uanet_swarm.raw_env])
+@pytest.mark.parametrize("bad", [True, 42, -1, 1.5, "x", None])
+def test_a_bad_aec_action_is_refused_on_its_own_turn(make, bad):
+    aec = make(n_agents=2)
+    aec.reset(seed=1)
+    for agent in ("uav_0", "uav_1"):
+        with pytest.raises(ValueError, match=rf"'{agent}'.*{re.escape(repr(bad))}"):
+            aec.step(bad)
+        assert aec.agent_selection == agent and aec.unwrapped.world.t == 0
+        aec.step(np.int64(0))  # a valid action goes on
+    assert aec.unwrapped.world.t == 1 and aec.agent_selection == "uav_0"
+
+
+def test_an_ended_aec_agent_takes_none():
+    aec = uanet_swarm.env(n_nodes=4, n_agents=2, grid_size=10, comm_range=1.0, max_steps=4)
+    aec.reset(options={"episode": hand_episode(np.tile(np.array([[[0, 0], [9, 9]]]),
+                                                       (5, 1, 1)), (5, 9), (5, 5))})
+    aec.step(3)  # uav_0 flies off the east edge
+    aec.step(0)
+    assert aec.agent_selection == "uav_0" and aec.terminations["uav_0"]
+    with pytest.raises(ValueError, match="'uav_0' has ended.*None, got 0"):
+        aec.step(0)
+    aec.step(None)
+    assert aec.agent_selection == "uav_1"
+
+
+@pytest.mark.parametrize("bad", [99, -1, "x", 1.5, True])
+def test_actions_for_ended_agents_are_checked_then_ignored(bad):
+    env = uanet_swarm.parallel_env(n_nodes=4, n_agents=2, grid_size=10, comm_range=1.0,
+                                   max_steps=4)
+    nodes = np.tile(np.array([[[0, 0], [9, 9]]]), (5, 1, 1))
+    env.reset(options={"episode": hand_episode(nodes, (5, 9), (5, 5))})
+    env.step({"uav_0": 3, "uav_1": 0})  # uav_0 flies off the east edge
+    assert env.agents == ["uav_1"]
+    w = env.world
+    before = (w.t, w.agent_path.copy(), w.alive.copy())
+    with pytest.raises(ValueError, match=rf"'uav_0'.*{re.escape(repr(bad))}"):
+        env.step({"uav_0": bad, "uav_1": 0})
+    assert_same(before, (w.t, w.agent_path, w.alive))
+    env.step({"uav_0": None, "uav_1": 0})  # None: ignored
+    env.step({"uav_0": 1, "uav_1": 0})  # a valid action: ignored
+    assert w.t == 3 and w.agent_pos[0].tolist() == [[5, 9], [5, 5]]
+
+
+@pytest.mark.parametrize("grid_size", [4, 5, 6])
+def test_synthetic_mobility_on_small_grids(grid_size):
+    from uanet_swarm.mobility import SyntheticMobility, check_episode
+
+    fly_in = SyntheticMobility(pattern_weights=(0, 1, 0, 0))  # the holding circuits
+    for seed in range(50):
+        ep = fly_in.episode(np.random.default_rng(seed), 10, 30, grid_size, "train")
+        check_episode(ep, 10, 30, grid_size, 1)
+    env = uanet_swarm.parallel_env(mobility="synthetic", grid_size=grid_size, n_nodes=6)
+    for seed in range(10):
+        env.reset(seed=seed)
+        while env.agents:
+            env.step({a: 0 for a in env.agents})
+
+
+def test_synthetic_episodes_on_larger_grids_are_unchanged():
+    import hashlib
+
+    from uanet_swarm.mobility import SyntheticMobility
+
+    fly_in = SyntheticMobility(pattern_weights=(0, 1, 0, 0))
+    for g, digest in ((7, "c43ac26f6587af87"), (32, "e5f2a53666bcd6cb")):
+        h = hashlib.sha256()
+        for seed in range(3):
+            ep = fly_in.episode(np.random.default_rng(seed), 20, 40, g, "train")
+            h.update(ep.positions.tobytes())
+            h.update(ep.handover.tobytes())
+        assert h.hexdigest()[:16] == digest, g
+
+
+def test_config_takes_numpy_scalars_as_python_numbers():
+    cfg = EnvConfig(n_nodes=np.int64(20), grid_size=np.int32(16), max_steps=np.int16(9),
+                    comm_range=np.float32(4.5), threshold=np.float64(0.9),
+                    reward_step=np.int64(0), lookahead=(np.int64(2),))
+    assert cfg == EnvConfig(n_nodes=20, grid_size=16, max_steps=9, comm_range=4.5,
+                            threshold=0.9, reward_step=0, lookahead=(2,))
+    assert type(cfg.n_nodes) is int and type(cfg.comm_range) is float
+    assert type(cfg.lookahead[0]) is int and hash(cfg) == hash(cfg.replace())
+    json.dumps({k: v for k, v in asdict(cfg).items() if k != "links"})
+    with pytest.raises(ValueError, match="n_nodes"):
+        EnvConfig(n_nodes=np.bool_(True))
+    with pytest.raises(ValueError, match=r"mobility=.*Path\('paris'\).*no such file"):
+        EnvConfig(mobility=Path("paris"))
+
+
+def test_each_agent_has_its_own_observation_space():
+    env = uanet_swarm.parallel_env(n_agents=2, grid_size=8, n_nodes=6)
+    s0, s1 = env.observation_space("uav_0"), env.observation_space("uav_1")
+    assert s0 is not s1 and s0["observation"] is not s1["observation"] and s0 == s1
+    s0.seed(0)
+    s1.seed(0)
+    a = s0.sample()
+    b = s1.sample()  # s0's draw did not advance s1
+    assert_same(a, b)

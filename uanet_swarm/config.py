@@ -122,8 +122,9 @@ class EnvConfig:
         for name in ("n_nodes", "n_agents", "grid_size", "max_steps", "history",
                      "max_reset_tries"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
                 fail(name, "must be an int")
+            object.__setattr__(self, name, int(value))  # numpy ints: plain, JSON-able
         if self.n_nodes < 2:
             fail("n_nodes", "need at least 2 nodes")
         if not 1 <= self.n_agents <= self.n_nodes:
@@ -138,18 +139,25 @@ class EnvConfig:
             fail("max_reset_tries", "must be >= 1")
         if isinstance(self.lookahead, list):
             object.__setattr__(self, "lookahead", tuple(self.lookahead))
-        elif isinstance(self.lookahead, int) and not isinstance(self.lookahead, bool):
+        elif isinstance(self.lookahead, (int, np.integer)) and not isinstance(self.lookahead,
+                                                                              bool):
             object.__setattr__(self, "lookahead", (self.lookahead,))  # --env lookahead=4
         if not isinstance(self.lookahead, tuple) or not all(
-                isinstance(h, int) and not isinstance(h, bool) and h >= 1
+                isinstance(h, (int, np.integer)) and not isinstance(h, bool) and h >= 1
                 for h in self.lookahead):
             fail("lookahead", "must be a tuple of ints >= 1")
+        object.__setattr__(self, "lookahead", tuple(int(h) for h in self.lookahead))
         if len(set(self.lookahead)) != len(self.lookahead):
             fail("lookahead", "has a repeated step")
         if self.lookahead_source not in LOOKAHEAD_SOURCES:
             fail("lookahead_source", f"must be one of {LOOKAHEAD_SOURCES}")
         for name in ("comm_range", "threshold", "obstacle_density", "reward_success",
                      "reward_crash", "reward_step"):
+            value = getattr(self, name)
+            if isinstance(value, np.integer):  # numpy scalars become Python numbers
+                object.__setattr__(self, name, int(value))
+            elif isinstance(value, np.floating):
+                object.__setattr__(self, name, float(value))
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(
                     value):
@@ -173,8 +181,12 @@ class EnvConfig:
             object.__setattr__(self, name, bool(value))
         if self.links is not None and not isinstance(self.links, LinkModel):
             fail("links", "must implement uanet_swarm.connectivity.LinkModel")
-        if isinstance(self.mobility, (str, Path)):
-            if str(self.mobility) not in MOBILITY_NAMES:
+        if isinstance(self.mobility, Path):  # a path is a file, even Path("paris")
+            if not self.mobility.is_file():
+                fail("mobility", f"no such file (the built-in sources are the strings "
+                                 f"{MOBILITY_NAMES})")
+        elif isinstance(self.mobility, str):
+            if self.mobility not in MOBILITY_NAMES:
                 if not Path(self.mobility).suffix:
                     fail("mobility", f"expected one of {MOBILITY_NAMES}, a file path or a "
                                      "Mobility object")

@@ -2,11 +2,13 @@
 
 ``parallel_env(**config)`` is the native :class:`pettingzoo.ParallelEnv`; ``env(**config)``
 the AEC version (``parallel_to_aec`` with PettingZoo's usual wrappers); ``raw_env`` the
-AEC version without wrappers. Keywords are the fields of :class:`EnvConfig`.
+AEC version without them. Both check each action on its own turn. Keywords are the fields
+of :class:`EnvConfig`.
 """
 
 from __future__ import annotations
 
+import copy
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -15,13 +17,13 @@ from gymnasium.logger import warn
 from gymnasium.utils import EzPickle
 from pettingzoo import AECEnv, ParallelEnv
 from pettingzoo.utils import wrappers
-from pettingzoo.utils.conversions import parallel_to_aec
+from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 
 from uanet_swarm.config import EnvConfig
 from uanet_swarm.core import N_ACTIONS, as_action
 from uanet_swarm.mobility import resolve_mobility
 from uanet_swarm.observation import channel_names, observe
-from uanet_swarm.scenario import Episode, check_episode_fits, generate_episode
+from uanet_swarm.scenario import Episode, check_episode_fits, check_seed, generate_episode
 from uanet_swarm.world import World
 
 if TYPE_CHECKING:
@@ -56,11 +58,11 @@ class UanetParallelEnv(ParallelEnv, EzPickle):
         self._index = {name: i for i, name in enumerate(self.possible_agents)}
         self.channels = channel_names(self.config)
         high = 1.0
-        obs_space = spaces.Dict({
+        # one space object per agent: seeding or sampling one leaves the others alone
+        self._observation_spaces = {a: spaces.Dict({
             "observation": spaces.Box(0.0, high, (len(self.channels), g, g), np.float32),
             "action_mask": spaces.Box(0, 1, (N_ACTIONS,), np.int8),
-        })
-        self._observation_spaces = {a: obs_space for a in self.possible_agents}
+        }) for a in self.possible_agents}
         self._action_spaces = {a: spaces.Discrete(N_ACTIONS) for a in self.possible_agents}
         self.agents: list[str] = []
         self.world: World | None = None
@@ -77,28 +79,29 @@ class UanetParallelEnv(ParallelEnv, EzPickle):
     # --- episode -----------------------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict | None = None
               ) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, dict]]:
-        """Start the episode of ``seed``; with no seed, the next one of the seeded stream."""
-        episode = (options or {}).get("episode")
+        """Start the episode of ``seed``; with no seed, the next one of the seeded stream.
+
+        ``options={"episode": ep}`` replays ``ep`` instead (a ``seed`` given with it still
+        reseeds the stream). Everything is checked and built before any attribute changes,
+        so a refused reset leaves the running episode as it was.
+        """
+        episode = episode_option(options)
+        if seed is not None:
+            stream = np.random.default_rng(check_seed(seed))
+        elif self._seed_stream is not None:
+            stream = copy.deepcopy(self._seed_stream)  # advanced only if the reset succeeds
+        else:
+            stream = np.random.default_rng()
         if episode is not None:
-            if not isinstance(episode, Episode):
-                raise ValueError(f"options['episode'] must be an Episode, got {episode!r}")
             check_episode_fits(episode, self.config, self.mobility)
         else:
-            if seed is not None:
-                if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-                    raise ValueError(f"seed must be a non-negative int, got {seed!r}")
-                self._seed_stream = np.random.default_rng(int(seed))
-                episode_seed = int(seed)
-            else:
-                if self._seed_stream is None:
-                    self._seed_stream = np.random.default_rng()
-                episode_seed = int(self._seed_stream.integers(2**31 - 1))
+            episode_seed = int(seed) if seed is not None else int(stream.integers(2**31 - 1))
             episode = generate_episode(self.config, episode_seed, self.mobility)
-        self.episode = episode
-        self.world = World(self.config, [episode], max_speed=self.mobility.max_speed)
-        self.agents = list(self.possible_agents)
-        observations = self._observations(self.agents)
-        infos = self._infos(self.agents, {a: "running" for a in self.agents})
+        world = World(self.config, [episode], max_speed=self.mobility.max_speed)
+        agents = list(self.possible_agents)
+        observations = self._observations(world, agents)
+        infos = self._infos(world, episode, agents, {a: "running" for a in agents})
+        self._seed_stream, self.episode, self.world, self.agents = stream, episode, world, agents
         if self.render_mode == "human":
             self.render()
         return observations, infos
@@ -118,24 +121,24 @@ class UanetParallelEnv(ParallelEnv, EzPickle):
         rewards = {a: float(rewards_b[0, i]) for a, i in zip(acting, idx)}
         terminations = {a: bool(term_b[0, i]) for a, i in zip(acting, idx)}
         truncations = {a: bool(trunc_b[0, i]) for a, i in zip(acting, idx)}
-        observations = self._observations(acting)
-        world_outcome = self.world.outcome(0)
-        outcomes = {}
-        for a, i in zip(acting, idx):
-            if not self.world.alive[0, i]:
-                outcomes[a] = "crash"
-            elif world_outcome == "crash":
-                outcomes[a] = "timeout"
-            else:
-                outcomes[a] = world_outcome
-        infos = self._infos(acting, outcomes)
+        world, episode = self._running()
+        observations = self._observations(world, acting)
+        # a live agent means the world's outcome is not "crash" (that needs none alive)
+        world_outcome = world.outcome(0)
+        outcomes = {a: world_outcome if world.alive[0, i] else "crash"
+                    for a, i in zip(acting, idx)}
+        infos = self._infos(world, episode, acting, outcomes)
         self.agents = [a for a in acting if not (terminations[a] or truncations[a])]
         if self.render_mode == "human":
             self.render()
         return observations, rewards, terminations, truncations, infos
 
     def _validate(self, actions: dict[str, Any]) -> np.ndarray:
-        """Check every action before any state changes; return the (k,) action array."""
+        """Check every action before any state changes; return the (k,) action array.
+
+        Live agents need a valid action. For an agent that has ended, None is ignored and
+        any other value is checked like a live agent's, then ignored.
+        """
         if not isinstance(actions, dict):
             raise ValueError(f"actions must be a dict agent -> action, got {type(actions)}")
         unknown = [a for a in actions if a not in self._index]
@@ -146,6 +149,10 @@ class UanetParallelEnv(ParallelEnv, EzPickle):
             if agent not in actions:
                 raise ValueError(f"no action for live agent {agent!r}")
             chosen[self._index[agent]] = _as_action(agent, actions[agent])
+        live = set(self.agents)
+        for agent, value in actions.items():
+            if agent not in live and value is not None:
+                _as_action(agent, value, " (it has ended: pass None or a valid action)")
         return chosen
 
     def _running(self) -> tuple[World, Episode]:
@@ -154,15 +161,15 @@ class UanetParallelEnv(ParallelEnv, EzPickle):
             raise RuntimeError("call reset() first")
         return self.world, self.episode
 
-    def _observations(self, agents: list[str]) -> dict[str, dict[str, np.ndarray]]:
-        world, _ = self._running()
+    def _observations(self, world: World, agents: list[str]
+                      ) -> dict[str, dict[str, np.ndarray]]:
         obs = observe(world)[0]
         mask = world.action_mask()[0]
         return {a: {"observation": obs[self._index[a]], "action_mask": mask[self._index[a]]}
                 for a in agents}
 
-    def _infos(self, agents: list[str], outcomes: dict[str, str]) -> dict[str, dict]:
-        w, episode = self._running()
+    def _infos(self, w: World, episode: Episode, agents: list[str], outcomes: dict[str, str]
+               ) -> dict[str, dict]:
         common = {
             "fnc": float(w.fnc[0]),
             "step": w.t,
@@ -193,11 +200,34 @@ class UanetParallelEnv(ParallelEnv, EzPickle):
             self._renderer = None
 
 
-def _as_action(agent: str, value: Any) -> int:
+#: The keys ``reset(options=...)`` understands.
+RESET_OPTIONS = ("episode",)
+#: Keys accepted and ignored: PettingZoo's API tests probe ``reset(options={"options": 1})``.
+IGNORED_RESET_OPTIONS = ("options",)
+
+
+def episode_option(options: Any) -> Episode | None:
+    """The ``Episode`` of ``reset(options=...)`` (None: draw one), or ``ValueError`` naming a
+    non-dict ``options``, an unknown key or a value that is not an ``Episode``."""
+    if options is None:
+        return None
+    if not isinstance(options, dict):
+        raise ValueError(f"options must be a dict (or None), got {options!r}")
+    unknown = sorted(map(repr, set(options) - set(RESET_OPTIONS) - set(IGNORED_RESET_OPTIONS)))
+    if unknown:
+        raise ValueError(f"unknown reset option(s) {', '.join(unknown)}; known: "
+                         f"{list(RESET_OPTIONS)}")
+    episode = options.get("episode")
+    if episode is not None and not isinstance(episode, Episode):
+        raise ValueError(f"options['episode'] must be an Episode, got {episode!r}")
+    return episode
+
+
+def _as_action(agent: str, value: Any, note: str = "") -> int:
     try:
         return as_action(value)
     except ValueError as err:
-        raise ValueError(f"action for {agent!r}: {err}") from None
+        raise ValueError(f"action for {agent!r}{note}: {err}") from None
 
 
 def parallel_env(**kwargs: Any) -> UanetParallelEnv:
@@ -205,13 +235,31 @@ def parallel_env(**kwargs: Any) -> UanetParallelEnv:
     return UanetParallelEnv(**kwargs)
 
 
+class _CheckedActions(wrappers.BaseWrapper):
+    """Checks each AEC action on its own turn, as the ParallelEnv does (``as_action``),
+    before it is stored: a bad one is a ``ValueError`` naming the agent and value, and the
+    turn stays with that agent, so the env goes on once it is given a valid action."""
+
+    def step(self, action: Any) -> None:
+        agent = self.agent_selection
+        if self.terminations[agent] or self.truncations[agent]:
+            if action is not None:
+                raise ValueError(f"{agent!r} has ended: its step takes None, got {action!r}")
+        else:
+            action = _as_action(agent, action)
+        super().step(action)
+
+
 def raw_env(**kwargs: Any) -> AECEnv:
-    """The AEC version as ``parallel_to_aec`` gives it (with only its own order check)."""
-    return parallel_to_aec(UanetParallelEnv(**kwargs))
+    """The AEC version as ``parallel_to_aec`` gives it (with only its own order check), each
+    action checked on its own turn."""
+    base = parallel_to_aec_wrapper(UanetParallelEnv(**kwargs))
+    return wrappers.OrderEnforcingWrapper(_CheckedActions(base))
 
 
 def env(**kwargs: Any) -> AECEnv:
-    """The AEC version with PettingZoo's usual wrappers (bounds and order checks)."""
-    aec = raw_env(**kwargs)
-    aec = wrappers.AssertOutOfBoundsWrapper(aec)
-    return wrappers.OrderEnforcingWrapper(aec)
+    """The AEC version with PettingZoo's usual wrappers (bounds and order checks); our own
+    action check comes first, so a bad action's error names it."""
+    base = parallel_to_aec_wrapper(UanetParallelEnv(**kwargs))
+    aec = wrappers.AssertOutOfBoundsWrapper(base)
+    return wrappers.OrderEnforcingWrapper(_CheckedActions(aec))

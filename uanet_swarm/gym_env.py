@@ -9,12 +9,14 @@ the ParallelEnv does). Keywords are the fields of :class:`EnvConfig`.
 
 from __future__ import annotations
 
+import copy
 from typing import Any
 
 import gymnasium
 import numpy as np
 
-from uanet_swarm.env import UanetParallelEnv
+from uanet_swarm.env import UanetParallelEnv, episode_option
+from uanet_swarm.scenario import check_seed
 
 GYM_ENV_ID = "UanetSwarm-v0"
 _AGENT = "uav_0"
@@ -40,11 +42,22 @@ class UanetGymEnv(gymnasium.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None
               ) -> tuple[dict[str, np.ndarray], dict]:
+        """As the ParallelEnv's ``reset``: a ``seed`` reseeds the stream (with
+        ``options={"episode": ep}`` too), and a refused reset changes nothing."""
+        episode = episode_option(options)
+        seed = check_seed(seed) if seed is not None else None
+        saved = (copy.deepcopy(self._np_random), self._np_random_seed)
         super().reset(seed=seed)
         # One RNG: a seedless reset draws the episode seed from np_random, which Gymnasium
-        # seeds like the ParallelEnv's stream (default_rng(seed)), so both play the same list.
-        episode_seed = seed if seed is not None else int(self.np_random.integers(2**31 - 1))
-        observations, infos = self.swarm.reset(seed=episode_seed, options=options)
+        # seeds like the ParallelEnv's stream (default_rng(seed)), so both play the same list;
+        # a replayed episode draws nothing, as in the ParallelEnv.
+        if seed is None and episode is None:
+            seed = int(self.np_random.integers(2**31 - 1))
+        try:
+            observations, infos = self.swarm.reset(seed=seed, options=options)
+        except BaseException:
+            self._np_random, self._np_random_seed = saved
+            raise
         return observations[_AGENT], infos[_AGENT]
 
     def step(self, action: Any) -> tuple[dict[str, np.ndarray], float, bool, bool, dict]:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -43,24 +44,45 @@ class Episode:
     initial_fnc: float
 
 
+def check_seed(seed: Any, what: str = "seed") -> int:
+    """``seed`` as a Python int, or ``ValueError`` naming it (non-negative ints only, no
+    bools)."""
+    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"{what} must be a non-negative int, got {seed!r}")
+    return int(seed)
+
+
 def episode_rng(seed: int, split: str) -> np.random.Generator:
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be a non-negative int, got {seed!r}")
-    return np.random.default_rng(np.random.SeedSequence(int(seed),
+    return np.random.default_rng(np.random.SeedSequence(check_seed(seed),
                                                         spawn_key=(SPLITS.index(split),)))
 
 
 def check_episode_fits(episode: Episode, config: EnvConfig, mobility: Mobility) -> None:
-    """Raise ``ValueError`` unless ``episode`` can be replayed under ``config``."""
+    """Raise ``ValueError``, naming the field, unless ``episode`` can be replayed under
+    ``config`` (dtypes and shapes included)."""
     g, k = config.grid_size, config.n_agents
+    if not isinstance(episode, Episode):
+        raise ValueError(f"expected an Episode, got {episode!r}")
+    check_seed(episode.seed, "episode seed")
+    fnc = episode.initial_fnc
+    if isinstance(fnc, (bool, np.bool_)) or not isinstance(fnc, (int, float, np.number)) or \
+            not 0.0 <= float(fnc) <= 1.0:
+        raise ValueError(f"episode initial_fnc must be a number in [0, 1], got {fnc!r}")
     check_episode(episode.mobility, config.n_nodes - k, config.max_steps, g,
                   getattr(mobility, "max_speed", 1))
-    if episode.obstacles.shape != (g, g):
-        raise ValueError(f"episode obstacles {episode.obstacles.shape} != {(g, g)}")
-    start = np.asarray(episode.agent_start)
+    obstacles = episode.obstacles
+    if not isinstance(obstacles, np.ndarray) or obstacles.dtype != bool:
+        got = obstacles.dtype if isinstance(obstacles, np.ndarray) else type(obstacles).__name__
+        raise ValueError(f"episode obstacles must be a bool array, got {got}")
+    if obstacles.shape != (g, g):
+        raise ValueError(f"episode obstacles {obstacles.shape} != {(g, g)}")
+    start = episode.agent_start
+    if not isinstance(start, np.ndarray) or start.dtype.kind not in "iu":
+        got = start.dtype if isinstance(start, np.ndarray) else type(start).__name__
+        raise ValueError(f"episode agent_start must be an integer array, got {got}")
     if start.shape != (k, 2) or start.min() < 0 or start.max() >= g:
         raise ValueError(f"episode agent_start {start.tolist()} is not {k} cells in the map")
-    if episode.obstacles[start[:, 0], start[:, 1]].any():
+    if obstacles[start[:, 0], start[:, 1]].any():
         raise ValueError(f"an agent starts on an obstacle: {start.tolist()}")
 
 

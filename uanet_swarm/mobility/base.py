@@ -43,6 +43,9 @@ class MobilityEpisode:
 
     def __post_init__(self) -> None:
         pos = self.positions
+        if not isinstance(pos, np.ndarray) or not isinstance(self.patterns, np.ndarray):
+            raise ValueError(f"positions and patterns must be numpy arrays, got "
+                             f"{type(pos).__name__} and {type(self.patterns).__name__}")
         if pos.ndim != 3 or pos.shape[2] != 2:
             raise ValueError(f"positions must be (n_steps+1, n_nodes, 2), got {pos.shape}")
         if self.patterns.shape != (pos.shape[1],):
@@ -81,13 +84,37 @@ class Mobility(Protocol):
 
 def check_episode(ep: MobilityEpisode, n_nodes: int, n_steps: int, grid_size: int,
                   max_speed: int) -> None:
-    """Raise ``ValueError`` unless ``ep`` honours the trajectory interface."""
+    """Raise ``ValueError`` unless ``ep`` honours the trajectory interface (shapes, dtypes,
+    cells in the map, speed); the message names the field."""
+    if not isinstance(ep, MobilityEpisode):
+        raise ValueError(f"episode mobility must be a MobilityEpisode, got {type(ep).__name__}")
     pos = ep.positions
-    if pos.shape != (n_steps + 1, n_nodes, 2):
-        raise ValueError(f"episode positions {pos.shape} != {(n_steps + 1, n_nodes, 2)}")
+    _check_array("positions", pos, "iu", (n_steps + 1, n_nodes, 2))
+    _check_array("patterns", ep.patterns, "iu", (n_nodes,))
+    if ep.patterns.size and (ep.patterns.min() < 0 or ep.patterns.max() >= len(PATTERNS)):
+        raise ValueError(f"episode patterns must index PATTERNS (0..{len(PATTERNS) - 1}), got "
+                         f"{np.unique(ep.patterns).tolist()}")
+    _check_array("handover", ep.handover, "b", (n_steps + 1, n_nodes))
+    airports = ep.airports
+    _check_array("airports", airports, "iu", None)
+    if airports.ndim != 2 or airports.shape[1] != 2:
+        raise ValueError(f"episode airports must be (n_airports, 2), got {airports.shape}")
     if pos.size and (pos.min() < 0 or pos.max() >= grid_size):
         raise ValueError(f"episode leaves the {grid_size}x{grid_size} map")
+    if airports.size and (airports.min() < 0 or airports.max() >= grid_size):
+        raise ValueError(f"episode airports {airports.tolist()} leave the "
+                         f"{grid_size}x{grid_size} map")
     step = np.abs(np.diff(pos.astype(np.int32), axis=0)).max(axis=2, initial=0)
     jumps = step > max_speed
     if pos.size and np.any(jumps & ~ep.handover[1:]):
         raise ValueError(f"a node moves more than max_speed={max_speed} cells in one step")
+
+
+def _check_array(name: str, value: object, kinds: str, shape: tuple[int, ...] | None) -> None:
+    """``value`` must be a numpy array of a dtype kind in ``kinds`` (and ``shape``)."""
+    what = {"iu": "an integer", "b": "a bool"}[kinds]
+    if not isinstance(value, np.ndarray) or value.dtype.kind not in kinds:
+        got = value.dtype if isinstance(value, np.ndarray) else type(value).__name__
+        raise ValueError(f"episode {name} must be {what} array, got {got}")
+    if shape is not None and value.shape != shape:
+        raise ValueError(f"episode {name} {value.shape} != {shape}")

@@ -104,8 +104,11 @@ class SyntheticMobility:
             return [(a, a, 1), _line(a, (0, col))]
         if pattern == 1:  # fly in, hold near the airport, fly out
             s = g // 6
-            hold = tuple(min(max(x + d.integer(-s, s + 1), 3), g - 4) for x in airport)
-            radius = d.integer(2, 4)
+            # the circuit (radius up to 3, less on grids under 7 cells) stays in the map
+            edge = min(3, (g - 1) // 2)
+            hold = tuple(min(max(x + d.integer(-s, s + 1), edge), g - 1 - edge)
+                         for x in airport)
+            radius = min(d.integer(2, 4), edge)
             corners = [(hold[0] + radius * dr, hold[1] + radius * dc) for dr, dc in _LOOP]
             entry = d.edge_point(g)
             loop = [_line(corners[i], corners[i + 1]) for i in range(8)]
