@@ -28,7 +28,9 @@ JSON written by :func:`write_json` (``schema`` = ``"uanet-swarm/compare/1"``)::
       "episodes": [           # one record per (planner, episode), see EPISODE_FIELDS
         {"planner", "index", "seed", "outcome" ("success"|"crash"|"timeout"|"error"),
          "steps", "success_step" (null unless success), "final_fnc", "peak_fnc",
-         "initial_fnc", "planner_s", "wall_s", "decisions", "error" (null or message)}
+         "initial_fnc", "planner_s", "wall_s", "decisions",
+         "crashed_agents" (a success can have some: the others connected without them),
+         "error" (null or message)}
       ]
     }
 """
@@ -52,7 +54,7 @@ from uanet_swarm.config import EnvConfig
 from uanet_swarm.env import UanetParallelEnv
 from uanet_swarm.paths import atomic_write
 from uanet_swarm.paths import writable_path as check_writable
-from uanet_swarm.scenario import Episode, generate_episode
+from uanet_swarm.scenario import Episode, check_seed, generate_episode
 
 __all__ = [
     "EPISODE_FIELDS",
@@ -89,6 +91,7 @@ class EpisodeResult:
     planner_s: float
     wall_s: float
     decisions: int
+    crashed_agents: int = 0
     error: str | None = None
 
 
@@ -229,8 +232,10 @@ def compare(planners: Sequence[str | Policy] | str, episodes: int, seed: int = 0
     if isinstance(episodes, bool) or not isinstance(episodes, (int, np.integer)) or \
             episodes <= 0:
         raise ValueError(f"episodes must be a positive int, got {episodes!r}")
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be a non-negative int, got {seed!r}")
+    check_seed(seed)
+    if progress is not None and not callable(progress):
+        raise ValueError(f"progress must be a callable (e.g. a tqdm bar's update) or None, "
+                         f"got {progress!r}")
     overrides = dict(env_overrides or {})
     if "split" in overrides and overrides["split"] != split:
         raise ValueError(f"split given twice: {split!r} and env split={overrides['split']!r}")
@@ -290,7 +295,8 @@ def _play(env: UanetParallelEnv, policy: Policy, episode: Episode,
         steps=int(world.t), success_step=first, final_fnc=float(world.fnc[0]),
         peak_fnc=peak if math.isfinite(peak) else float(episode.initial_fnc),
         initial_fnc=float(episode.initial_fnc), planner_s=planner_s,
-        wall_s=time.perf_counter() - start, decisions=decisions, error=error)
+        wall_s=time.perf_counter() - start, decisions=decisions,
+        crashed_agents=int((~world.alive[0]).sum()), error=error)
 
 
 def mcnemar(a: Sequence[bool] | np.ndarray, b: Sequence[bool] | np.ndarray

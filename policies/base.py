@@ -99,9 +99,12 @@ def checked_actions(policy: Policy, observations: Observations, infos: Infos) ->
     if not isinstance(actions, dict):
         raise PolicyError(f"policy {name!r} returned {type(actions).__name__}, expected a dict "
                           f"agent -> action")
-    wrong = sorted(set(actions) ^ set(observations))
-    if wrong:
-        raise PolicyError(f"policy {name!r} answered for the wrong agents: {wrong} "
+    missing, extra = sorted(set(observations) - set(actions)), sorted(set(actions) -
+                                                                       set(observations))
+    if missing or extra:
+        parts = ([f"no action for live agent(s) {missing}"] if missing else []) + \
+                ([f"actions for agent(s) not live {extra}"] if extra else [])
+        raise PolicyError(f"policy {name!r} answered for the wrong agents: {'; '.join(parts)} "
                           f"(live agents: {sorted(observations)})")
     out = {}
     for agent, action in actions.items():

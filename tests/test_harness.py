@@ -108,7 +108,8 @@ def test_failing_planners_are_recorded_and_comparison_continues():
     res = compare([Raising(), BadAction(), WrongAgent(), RaisingReset(), "greedy"],
                   episodes=2, seed=0, env_overrides=SMALL)
     for name, needle in [("raising", "planner exploded"), ("bad-action", "invalid action"),
-                         ("wrong-agent", "wrong agents"), ("raising-reset", "no map")]:
+                         ("wrong-agent", "no action for live agent(s) ['uav_0']; actions "
+                          "for agent(s) not live ['uav_99']"), ("raising-reset", "no map")]:
         runs = res.by_planner(name)
         assert [e.outcome for e in runs] == ["error", "error"]
         assert all(needle in e.error and name in e.error for e in runs)
@@ -130,6 +131,7 @@ def test_failing_planners_are_recorded_and_comparison_continues():
     ({"planners": ["greedy", "greedy"]}, ValueError, "more than once"),
     ({"planners": ["greedy"], "env_overrides": {"grid_size": 2}}, ValueError, "grid_size"),
     ({"planners": ["greedy"], "env_overrides": {"nope": 1}}, ValueError, "unknown env"),
+    ({"planners": ["greedy"], "progress": False}, ValueError, "progress must be a callable"),
 ])
 def test_bad_input_fails_before_any_work(kwargs, error, match):
     counter = Counting()
@@ -248,6 +250,8 @@ def test_a_planner_missing_a_required_argument_is_a_named_error(monkeypatch, tmp
     ("dvin[pop=1]@w.safetensors", r"one pair of brackets at the end"),
     ("nsga2[pop_size=4,random", r"a '\[' is not closed"),
     ("nsga2]x,random", r"unbalanced or nested brackets"),
+    (":Foo", r"planner ':Foo': expected 'module:attribute', with both parts"),
+    ("baselines.heuristics:", r"with both parts"),
 ])
 def test_bad_planner_options_are_refused_by_name(spec, message):
     with pytest.raises(ValueError, match=message):
@@ -278,6 +282,18 @@ def test_cli_compare(tmp_path, capsys):
     assert "success %" in printed and "fnc-bfs" in printed
     data = json.loads(out.read_text())
     assert data["config"]["max_steps"] == 4 and data["env"]["grid_size"] == 12
+
+
+def test_cli_compare_counts_episodes_that_start_solved(capsys):
+    """One line with their count instead of a warning per episode (threshold 0: all)."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # none may escape
+        assert main(["compare", "--no-progress", "--planners", "stay", "--episodes", "3",
+                     "--env", "threshold=0", *sum((["--env", f"{k}={v}"] for k, v in
+                                                   SMALL.items()), [])]) == 0
+    assert "3 of 3 episodes start solved" in capsys.readouterr().out
 
 
 def test_cli_compare_takes_planner_options(capsys):
@@ -318,9 +334,13 @@ class _CrashFirst(Policy):
 def test_policies_are_asked_only_about_live_agents():
     from baselines.harness import compare
 
-    results = compare([_CrashFirst()], episodes=3, env_overrides={"n_agents": 2})
+    results = compare([_CrashFirst(), "stay"], episodes=3, env_overrides={"n_agents": 2})
     assert all(e.error is None for e in results.episodes)
     assert all(e.outcome != "error" for e in results.episodes)
+    # each record counts the agents that crashed, whatever the world's outcome (all three
+    # time out): uav_0 leaves the map in episodes 0 and 1, not within 20 steps in 2
+    assert [e.crashed_agents for e in results.episodes if e.planner == "crash-first"] == [1, 1, 0]
+    assert [e.crashed_agents for e in results.episodes if e.planner == "stay"] == [0, 0, 0]
 
 
 @pytest.mark.parametrize("argv, needle", [
@@ -329,6 +349,8 @@ def test_policies_are_asked_only_about_live_agents():
     (["demo", "--out", f"{__file__}/x.mp4"], "a file stands where its folder should be"),
     (["plot", "value-map", "--step", "-1"], "--step must be in 0..20"),
     (["plot", "mobility", "--grid-size", "0"], "--grid-size must be >= 4, got 0"),
+    (["data", "stats", "--n-steps", "-3"], "--n-steps must be >= 1, got -3"),
+    (["data", "stats", "--solvable", "-5"], "--solvable must be >= 0, got -5"),
     (["plot", "mobility", "--tracks", __file__], "not a replay dataset"),
     (["plot", "loss", "--log", __file__], "not a training log.csv"),
     (["sweep", "--thresholds", "0.9,1.5", "--episodes", "1"], "threshold=1.5"),

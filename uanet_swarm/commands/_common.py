@@ -5,6 +5,9 @@ from __future__ import annotations
 import argparse
 import shlex
 import sys
+import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 
@@ -20,6 +23,31 @@ def parse_env_overrides(items: list[str]) -> dict[str, Any]:
     from uanet_swarm.config import parse_key_values
 
     return parse_key_values(items, "--env")
+
+
+@contextmanager
+def solved_starts() -> Iterator[list[warnings.WarningMessage]]:
+    """Collect the :class:`~uanet_swarm.StartsSolvedWarning` s of the block (one per episode
+    that starts solved) instead of printing each; a command prints their count."""
+    from uanet_swarm.scenario import StartsSolvedWarning
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", StartsSolvedWarning)
+        found: list[warnings.WarningMessage] = []
+        yield found
+    for w in caught:
+        if issubclass(w.category, StartsSolvedWarning):
+            found.append(w)
+        else:  # anything else as it would have been shown
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+
+
+def solved_note(found: list[warnings.WarningMessage], episodes: int) -> str:
+    """`` (N of M episodes start solved: no start below the threshold)`` or ``""``."""
+    if not found:
+        return ""
+    return (f" ({len(found)} of {episodes} episodes start solved: no draw gave a start "
+            "below the threshold)")
 
 
 def command_line() -> str:

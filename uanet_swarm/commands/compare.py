@@ -5,7 +5,12 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from uanet_swarm.commands._common import add_env_option, parse_env_overrides
+from uanet_swarm.commands._common import (
+    add_env_option,
+    parse_env_overrides,
+    solved_note,
+    solved_starts,
+)
 from uanet_swarm.config import SPLITS
 
 DEFAULT_PLANNERS = "exhaustive,nsga2,fnc-bfs,greedy,random"
@@ -68,10 +73,12 @@ def run(args: argparse.Namespace) -> int:
     if args.json is not None:
         check_writable(args.json)
     with tqdm(total=args.episodes * len(planners), desc="compare", unit="run",
-              disable=args.no_progress) as bar:
+              disable=args.no_progress) as bar, solved_starts() as solved:
         results = compare(planners, args.episodes, args.seed, split, env_settings,
                           progress=bar.update, json_path=args.json)
     print(format_table(results))
+    if solved:
+        print(solved_note(solved, args.episodes).strip(" ()"))
     if args.versus is not None:
         print(format_paired(results, args.versus))
     if args.json is not None:

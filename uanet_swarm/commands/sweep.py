@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import argparse
 
+from uanet_swarm.commands._common import solved_note, solved_starts
+
 
 def _floats(text: str) -> list[float]:
     try:
@@ -62,12 +64,14 @@ def run(args: argparse.Namespace) -> int:
     for comm in args.comm_ranges:
         for threshold in args.thresholds:
             config = EnvConfig(split="test", comm_range=comm, threshold=threshold)
-            ev = evaluate(policy, config, seeds)
+            with solved_starts() as solved:
+                ev = evaluate(policy, config, seeds)
             results.append({"comm_range": comm, "threshold": threshold,
                             "success_rate": ev.success_rate, "mean_steps": ev.mean_steps,
                             "episodes": args.episodes})
             print(f"comm_range={comm:g} threshold={threshold:g} "
-                  f"success={100 * ev.success_rate:.1f}% steps={ev.mean_steps:.1f}")
+                  f"success={100 * ev.success_rate:.1f}% steps={ev.mean_steps:.1f}"
+                  f"{solved_note(solved, args.episodes)}")
     with atomic_write(path) as tmp, tmp.open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(results[0]))
         writer.writeheader()
