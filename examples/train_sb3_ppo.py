@@ -76,9 +76,11 @@ class SB3View(BaseParallelWrapper):
 
     def reset(self, seed: int | None = None, options: dict | None = None
               ) -> tuple[dict, dict]:
-        observations, infos = self.env.reset(seed=seed, options=options)
+        observations, _ = self.env.reset(seed=seed, options=options)
         self.agents = list(self.env.possible_agents)
-        return {a: o["observation"] for a, o in observations.items()}, infos
+        # empty reset infos: SuperSuit's auto-reset merges them over the last step's, which
+        # would hide the ended episode's outcome, step and FNC from SB3 callbacks
+        return {a: o["observation"] for a, o in observations.items()}, {a: {} for a in self.agents}
 
     def step(self, actions: dict[str, int]) -> tuple[dict, dict, dict, dict, dict]:
         live = {a: actions[a] for a in self.env.agents}

@@ -79,12 +79,24 @@ class SB3Policy(Policy):
         """
         import stable_baselines3
 
-        algo = getattr(stable_baselines3, algorithm, None)
-        if algo is None:
+        from stable_baselines3.common.base_class import BaseAlgorithm
+
+        modules = [stable_baselines3]
+        try:
             import sb3_contrib
 
-            algo = getattr(sb3_contrib, algorithm)
-        return cls(algo.load(str(path), device="cpu"), **options)
+            modules.append(sb3_contrib)
+        except ImportError:
+            pass
+        known = {name: obj for module in modules for name in dir(module)
+                 if isinstance(obj := getattr(module, name), type)
+                 and issubclass(obj, BaseAlgorithm)}
+        if algorithm not in known:
+            raise ValueError(f"unknown SB3 algorithm {algorithm!r}; known: {sorted(known)}")
+        file = Path(path)
+        if not file.is_file() and not file.with_name(file.name + ".zip").is_file():
+            raise FileNotFoundError(f"no SB3 model at {str(path)!r}")
+        return cls(known[algorithm].load(str(path), device="cpu"), **options)
 
     def act(self, observations: Observations, infos: Infos) -> Actions:
         agents = list(observations)

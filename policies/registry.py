@@ -51,6 +51,8 @@ def resolve_target(spec: str) -> Any:
         raise ValueError(f"unknown planner {spec!r}: known {available_policies()} or "
                          f"'module:Class'")
     module_name, _, attr = target.partition(":")
+    if not module_name or not attr:
+        raise ValueError(f"planner {spec!r}: expected 'module:attribute', with both parts")
     try:
         module = importlib.import_module(module_name)
     except ImportError as err:

@@ -124,8 +124,8 @@ def test_empty_list_loads_nothing(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("field,value,why", [
     ("latitude", "north", "not a number"),
-    ("longitude", 181.0, "outside"),
-    ("latitude", -90.5, "outside"),
+    ("longitude", 181.0, "181.0 is outside [-180, 180]"),
+    ("latitude", -90.5, "-90.5 is outside [-90, 90]"),
     ("altitude", [1, 2], "expected a number"),
     ("latitude", True, "expected a number"),
     ("timestamp", "yesterday", "ISO 8601"),

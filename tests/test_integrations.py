@@ -213,6 +213,22 @@ def test_sb3_view_keeps_crashed_agents_until_the_episode_ends(user_path):
     assert all(term[a] or trunc[a] for a in env.possible_agents)  # one end for all slots
 
 
+def test_sb3_vector_env_keeps_the_ended_episodes_infos(user_path):
+    """At an episode's end SB3 sees that episode's infos (outcome, step), not the next
+    episode's reset infos that SuperSuit's auto-reset would merge over them."""
+    pytest.importorskip("supersuit")
+    sb3_example = example("train_sb3_ppo")
+    venv = sb3_example.make_vec_env(sb3_example.Args(copies=1))
+    venv.reset()
+    ended = []
+    for _ in range(3 * 20):
+        _, _, dones, infos = venv.step(np.zeros(venv.num_envs, int))
+        ended += [info for done, info in zip(dones, infos) if done]
+    assert ended and all(i["outcome"] in ("success", "timeout", "crash") for i in ended)
+    assert all(i["step"] >= 1 and "terminal_observation" in i for i in ended)
+    venv.close()
+
+
 def test_sb3_ppo_trains_through_supersuit_and_plays_in_compare(user_path, torch_threads):
     pytest.importorskip("stable_baselines3")
     pytest.importorskip("supersuit")
@@ -236,6 +252,17 @@ def test_sb3_ppo_trains_through_supersuit_and_plays_in_compare(user_path, torch_
     report = run_compare(user_path, "my_ppo:policy", 2, *other)
     assert rows(report)["ppo"]["errors"] == 2
     assert "'ppo'" in report["episodes"][0]["error"]
+
+
+def test_sb3_load_names_a_missing_file_and_an_unknown_algorithm(tmp_path):
+    pytest.importorskip("stable_baselines3")
+    from policies.adapters import SB3Policy
+
+    with pytest.raises(FileNotFoundError, match=r"no SB3 model at '.*nope.zip'"):
+        SB3Policy.load(tmp_path / "nope.zip")
+    (tmp_path / "m.zip").write_bytes(b"")
+    with pytest.raises(ValueError, match=r"unknown SB3 algorithm 'XYZ'; known: \[.*'PPO'"):
+        SB3Policy.load(tmp_path / "m.zip", algorithm="XYZ")
 
 
 def test_maskable_ppo_on_the_gymnasium_view_plays_as_a_planner(torch_threads):

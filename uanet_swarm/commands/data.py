@@ -62,6 +62,10 @@ def _stats(args: argparse.Namespace) -> int:
     from uanet_swarm.mobility.base import SPLITS as splits
     from uanet_swarm.mobility.replay import SHIPPED, ReplayMobility, ReplayTracks
 
+    for flag, value, least in (("--n-nodes", args.n_nodes, 1), ("--n-steps", args.n_steps, 1),
+                               ("--solvable", args.solvable, 0)):
+        if value < least:
+            raise ValueError(f"{flag} must be >= {least}, got {value}")
     tracks = ReplayTracks.load(args.tracks or SHIPPED)
     mob = ReplayMobility(tracks)
     cfg = tracks.config

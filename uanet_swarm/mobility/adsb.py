@@ -303,7 +303,7 @@ class _Builder:
             bad = np.flatnonzero(np.abs(cols[c]) > lim)  # NaN compares False: a null
             if bad.size:
                 raise self.fail(start + int(bad[0]), c,
-                                f"{cols[c][bad[0]]!r} is outside [-{lim:g}, {lim:g}]")
+                                f"{float(cols[c][bad[0]])!r} is outside [-{lim:g}, {lim:g}]")
         onground = self._bools(start, [r.get("onground") for r in records])
         icao = [r["icao24"] for r in records]
         keep = ~(np.isnan(cols["timestamp"]) | np.isnan(cols["latitude"])
