@@ -136,6 +136,36 @@ def test_an_episode_no_draw_can_start_unsolved_warns():
     assert rewards == {"uav_0": 1.0} and terms["uav_0"] and infos["uav_0"]["outcome"] == "success"
 
 
+def test_state_is_the_whole_swarm_for_a_centralised_critic():
+    """state(): obstacles, replayed nodes and each live agent's cell, read back from the
+    episode's own arrays; a crashed agent's channel empties."""
+    env = uanet_swarm.parallel_env(n_agents=2)
+    for seed in range(30):  # an episode where uav_0 can crash at once
+        obs, _ = env.reset(seed=seed)
+        if not obs["uav_0"]["action_mask"].all():
+            break
+    assert env.state_channels == ["obstacles", "replayed", "uav_0", "uav_1"]
+    episode = env.episode
+    for t in range(3):
+        state = env.state()
+        assert env.state_space.contains(state)
+        np.testing.assert_array_equal(state[0], episode.obstacles)
+        replayed = np.zeros_like(episode.obstacles)
+        cells = episode.mobility.positions[t]
+        replayed[cells[:, 0], cells[:, 1]] = True
+        np.testing.assert_array_equal(state[1], replayed)
+        for i, agent in enumerate(env.possible_agents):
+            expected = np.zeros_like(episode.obstacles)
+            if agent in env.agents:
+                r, c = env.world.agent_pos[0, i]
+                expected[r, c] = True
+            np.testing.assert_array_equal(state[2 + i], expected)
+        blunder = int(np.flatnonzero(obs["uav_0"]["action_mask"] == 0)[0]) if t == 0 else 0
+        actions = {a: (blunder if a == "uav_0" else 0) for a in env.agents}
+        obs, *_ = env.step(actions)
+    assert "uav_0" not in env.agents and not env.state()[2].any()
+
+
 def test_test_split_differs_from_train():
     train = World.from_seeds(EnvConfig(split="train"), range(20))
     test = World.from_seeds(EnvConfig(split="test"), range(20))

@@ -322,6 +322,23 @@ def test_torchrl_rollout_through_pettingzoo_wrapper(user_path):
 
 
 @pytest.mark.filterwarnings("ignore:PettingZoo in TorchRL is tested:UserWarning")
+def test_torchrl_wrapper_returns_the_global_state(user_path):
+    pytest.importorskip("torchrl")
+    import torch
+    from torchrl.envs import PettingZooWrapper
+
+    torchrl_example = example("torchrl_rollout")
+    swarm = torchrl_example.NumericInfos(uanet_swarm.parallel_env(n_agents=2, **SMALL))
+    wrapped = PettingZooWrapper(swarm, use_mask=True, done_on_any=False, seed=4,
+                                categorical_actions=True, return_state=True)
+    td = wrapped.reset()
+    assert torch.equal(td["state"], torch.from_numpy(swarm.unwrapped.state()))
+    td = wrapped.rand_step(td)
+    assert torch.equal(td["next", "state"], torch.from_numpy(swarm.unwrapped.state()))
+    assert tuple(td["state"].shape) == (4, SMALL["grid_size"], SMALL["grid_size"])
+
+
+@pytest.mark.filterwarnings("ignore:PettingZoo in TorchRL is tested:UserWarning")
 def test_torchrl_policy_sees_what_the_wrapper_gives(user_path):
     pytest.importorskip("torchrl")
     import torch

@@ -22,7 +22,7 @@ from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 from uanet_swarm.config import EnvConfig
 from uanet_swarm.core import N_ACTIONS, as_action
 from uanet_swarm.mobility import resolve_mobility
-from uanet_swarm.observation import channel_names, observe
+from uanet_swarm.observation import channel_names, global_state, observe, state_channel_names
 from uanet_swarm.scenario import Episode, check_episode_fits, check_seed, generate_episode
 from uanet_swarm.world import World
 
@@ -64,11 +64,19 @@ class UanetParallelEnv(ParallelEnv, EzPickle):
             "action_mask": spaces.Box(0, 1, (N_ACTIONS,), np.int8),
         }) for a in self.possible_agents}
         self._action_spaces = {a: spaces.Discrete(N_ACTIONS) for a in self.possible_agents}
+        self.state_channels = state_channel_names(self.config)
+        self.state_space = spaces.Box(0.0, 1.0, (len(self.state_channels), g, g), np.float32)
         self.agents: list[str] = []
         self.world: World | None = None
         self.episode: Episode | None = None
         self._seed_stream: np.random.Generator | None = None
         self._renderer: Renderer | None = None
+
+    def state(self) -> np.ndarray:
+        """The global state for centralised critics (MAPPO, QMIX): float32 ``(2 + k, G, G)``,
+        channels ``state_channels`` (obstacles, replayed nodes, each agent's cell)."""
+        world, _ = self._running()
+        return global_state(world)[0]
 
     def observation_space(self, agent: str) -> spaces.Space:
         return self._observation_spaces[agent]

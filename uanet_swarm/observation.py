@@ -77,5 +77,26 @@ def observe(world: World) -> np.ndarray:
     return obs.reshape(b, k, c, g, g)
 
 
+def state_channel_names(config: EnvConfig) -> list[str]:
+    """Channels of :func:`global_state`: ``obstacles``, ``replayed`` (cells holding a
+    replayed node) and ``uav_i`` (agent i's cell, empty once it has crashed)."""
+    return ["obstacles", "replayed", *(f"uav_{i}" for i in range(config.n_agents))]
+
+
+def global_state(world: World) -> np.ndarray:
+    """float32 ``(B, 2 + k, G, G)``: the whole swarm of every world, for a centralised
+    critic (PettingZoo's ``state()``); channels :func:`state_channel_names`."""
+    cfg = world.config
+    b, k, g = world.batch_size, cfg.n_agents, cfg.grid_size
+    state = np.zeros((b, 2 + k, g * g), np.float32)
+    state[:, 0] = world.obstacles.reshape(b, g * g)
+    now = _flat_cells(world.node_positions(), g)  # (B, n), agents first
+    rows = np.arange(b)[:, None]
+    state[rows, 1, now[:, k:]] = 1.0
+    wb, wa = np.nonzero(world.alive)
+    state[wb, 2 + wa, now[wb, wa]] = 1.0
+    return state.reshape(b, 2 + k, g, g)
+
+
 def _flat_cells(positions: np.ndarray, g: int) -> np.ndarray:
     return positions[..., 0].astype(np.intp) * g + positions[..., 1]
