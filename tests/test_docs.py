@@ -62,7 +62,7 @@ def test_the_record_episode_example_shows_what_it_returns(tmp_path, monkeypatch)
     monkeypatch.chdir(tmp_path)
     summary = record_episode({"split": "test"}, "fnc-bfs", "episode.mp4", seed=0, fps=4)
     assert set(summary) == set(shown)
-    for key in ("policy", "seed", "split", "outcome", "steps", "frames", "path"):
+    for key in ("policy", "seed", "split", "outcome", "steps", "steps_above", "frames", "path"):
         assert summary[key] == shown[key], key
     for key in ("initial_fnc", "fnc"):
         assert round(summary[key], 2) == shown[key], key

@@ -177,6 +177,7 @@ def test_record_command(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert rc == 0 and out.is_file()
     assert "outcome:" in printed and "FNC per step:" in printed
+    assert "at threshold:  " in printed and " of " in printed
     assert main(["record", "--policy", STAY, "--out", str(out), "--env", "n_nodes"]) == 2
     assert "'n_nodes'" in capsys.readouterr().err
 

@@ -52,8 +52,10 @@ def record_episode(
 
     Returns:
         ``{"policy", "seed", "split", "outcome", "steps", "initial_fnc", "fnc",
-        "fnc_per_step", "frames", "decision_time_s", "decision_time_per_step_s", "path"}``;
-        ``fnc_per_step[t]`` is the FNC after ``t`` steps, ``decision_time_s`` the total
+        "fnc_per_step", "steps_above", "frames", "decision_time_s",
+        "decision_time_per_step_s", "path"}``; ``fnc_per_step[t]`` is the FNC after ``t``
+        steps, ``steps_above`` the steps that ended at/above the threshold (in continuous
+        mode, how long the swarm stayed connected), ``decision_time_s`` the total
         time spent in ``policy.act``.
     """
     path = Path(path)
@@ -111,6 +113,7 @@ def record_episode(
         "initial_fnc": fnc_per_step[0],
         "fnc": fnc_per_step[-1],
         "fnc_per_step": fnc_per_step,
+        "steps_above": int(world.steps_above[0]),
         "frames": frames,
         "decision_time_s": decision_time,
         "decision_time_per_step_s": decision_time / max(steps, 1),

@@ -50,6 +50,7 @@ def print_summary(summary: dict) -> None:
     print(f"outcome:       {summary['outcome']} after {summary['steps']} steps")
     print(f"FNC:           {summary['initial_fnc']:.3f} -> {summary['fnc']:.3f}")
     print(f"FNC per step:  {fnc}")
+    print(f"at threshold:  {summary['steps_above']} of {summary['steps']} steps")
     print(f"decision time: {summary['decision_time_s'] * 1e3:.1f} ms in all, "
           f"{summary['decision_time_per_step_s'] * 1e3:.2f} ms per step")
     print(f"video:         {summary['path']} ({summary['frames']} frames)")
