@@ -78,7 +78,6 @@ class SB3Policy(Policy):
         file: load only models you trust. (This project's own weights are safetensors.)
         """
         import stable_baselines3
-
         from stable_baselines3.common.base_class import BaseAlgorithm
 
         modules = [stable_baselines3]

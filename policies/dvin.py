@@ -42,6 +42,8 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
+import math
+import numbers
 import os
 import time
 from dataclasses import asdict, dataclass
@@ -72,8 +74,21 @@ _VI_CHUNK = 16  # samples per pass: small tensors stay in cache (about 2x faster
 INITS = ("random", "relay")
 
 
+#: Upper bounds of :class:`DVINConfig`'s sizes (``lookahead``: its number of steps), far
+#: above any useful model, so that a checkpoint's config cannot make loading allocate
+#: gigabytes or build for ever: 4096 channels, a 9x9 kernel, 10000 value iterations.
+MAX_SIZES = {"vi_iterations": 10_000, "hidden_channels": 4096, "hidden_kernel": 9,
+             "history": 64, "lookahead": 64, "forecast_hidden": 1024}
+
+
 class CheckpointError(ValueError):
     """A file is not a readable DVIN checkpoint (corrupted, foreign or mismatched)."""
+
+
+def is_finite_real(value: Any) -> bool:
+    """``value`` is a finite real number (an int or float, not a bool)."""
+    return (isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
+            and math.isfinite(value))
 
 
 @dataclass(frozen=True)
@@ -149,6 +164,10 @@ class DVINConfig:
     can crash; training follows the paper and explores every action)."""
 
     def __post_init__(self) -> None:
+        """Check every field's type and range (a checkpoint's config is checked here
+        before any model is built): ints are ints (not bools), bools are bools, floats are
+        finite real numbers, and the sizes have generous upper bounds (``MAX_SIZES``) so
+        that no file can make loading allocate absurdly or run for ever."""
         def fail(name: str, why: str) -> None:
             raise ValueError(f"invalid DVINConfig.{name}={getattr(self, name)!r}: {why}")
 
@@ -157,6 +176,8 @@ class DVINConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int):
                 fail(name, "must be an int")
+            if value > MAX_SIZES[name]:
+                fail(name, f"must be <= {MAX_SIZES[name]}")
         if self.vi_iterations < 1:
             fail("vi_iterations", "must be >= 1")
         if self.hidden_channels < 1:
@@ -165,11 +186,20 @@ class DVINConfig:
             fail("hidden_kernel", "must be a positive odd int")
         if self.history < 0:
             fail("history", "must be >= 0")
-        for name in ("fnc_field", "coords", "time_expanded"):
+        for name in ("fnc_field", "coords", "time_expanded", "respect_action_mask"):
             if not isinstance(getattr(self, name), bool):
                 fail(name, "must be a bool")
+        for name in ("out_of_map_value", "prior_discount", "prior_fnc_weight",
+                     "relay_forecast", "temperature"):
+            if not is_finite_real(getattr(self, name)):
+                fail(name, "must be a finite real number")
+        for name in ("init", "lookahead_source"):
+            if not isinstance(getattr(self, name), str):
+                fail(name, "must be a str")
         if isinstance(self.lookahead, list):  # from a checkpoint's JSON
             object.__setattr__(self, "lookahead", tuple(self.lookahead))
+        if isinstance(self.lookahead, tuple) and len(self.lookahead) > MAX_SIZES["lookahead"]:
+            fail("lookahead", f"must have <= {MAX_SIZES['lookahead']} steps")
         try:  # the same rules as the env's
             EnvConfig(lookahead=self.lookahead, lookahead_source=self.lookahead_source)
         except ValueError as err:
@@ -187,7 +217,7 @@ class DVINConfig:
                  f"{2 + self.time_expanded} hidden channels")
         if self.forecast_hidden < 1:
             fail("forecast_hidden", "must be >= 1")
-        if isinstance(self.relay_forecast, bool) or not 0.0 <= self.relay_forecast <= 1.0:
+        if not 0.0 <= self.relay_forecast <= 1.0:
             fail("relay_forecast", "must be in [0, 1]")
         if self.relay_forecast and not self.time_expanded:
             fail("relay_forecast", "the relay forecast enters the time-expanded module's "
@@ -196,6 +226,8 @@ class DVINConfig:
             fail("prior_fnc_weight", "must be in [0, 1]")
         if not self.temperature > 0:
             fail("temperature", "must be > 0")
+        if not 0.0 <= self.prior_discount <= 1.0:
+            fail("prior_discount", "must be in [0, 1]")
 
     @property
     def env_channels(self) -> int:
@@ -648,19 +680,24 @@ def _allowed_values(q: torch.Tensor, config: DVINConfig,
 def save_checkpoint(path: str | Path, model: DVIN, extra_tensors: dict[str, torch.Tensor]
                     | None = None, metadata: dict[str, Any] | None = None) -> None:
     """Write ``model`` (and e.g. optimizer state) atomically (``uanet_swarm.paths.atomic_write``):
-    a crash mid-write leaves the previous file at ``path`` untouched.
+    a crash mid-write leaves the previous file at ``path`` untouched, and so does a
+    tensor with non-finite values (a diverged run), refused with a ``ValueError``.
     """
     from safetensors.torch import save_file
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in
                model.state_dict().items()}
     for key, value in (extra_tensors or {}).items():
         tensors[key] = value.detach().cpu().contiguous()
+    bad = nonfinite_tensor(tensors)
+    if bad is not None:
+        raise ValueError(f"training diverged: tensor {bad} has non-finite values; {path} "
+                         "is not written (the last good file there, if any, is kept)")
     reserved = sorted(set(metadata or {}) & set(_RESERVED_METADATA))
     if reserved:
         raise ValueError(f"metadata keys {reserved} are written by save_checkpoint itself")
+    path.parent.mkdir(parents=True, exist_ok=True)
     header = {k: v if isinstance(v, str) else json.dumps(v)
               for k, v in (metadata or {}).items()}
     header.update({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
@@ -669,6 +706,12 @@ def save_checkpoint(path: str | Path, model: DVIN, extra_tensors: dict[str, torc
     with atomic_write(path) as tmp:
         save_file(tensors, str(tmp), metadata=header)
         os.chmod(tmp, 0o644)
+
+
+def nonfinite_tensor(tensors: dict[str, torch.Tensor]) -> str | None:
+    """The name of the first tensor (in name order) with a NaN or infinite value, or None."""
+    return next((k for k in sorted(tensors) if tensors[k].is_floating_point()
+                 and not bool(torch.isfinite(tensors[k]).all())), None)
 
 
 def checkpoint_digest(tensors: dict[str, torch.Tensor], metadata: dict[str, str]) -> str:
@@ -738,15 +781,20 @@ def load_checkpoint(path: str | Path) -> tuple[DVIN, dict[str, str]]:
 
 
 def check_model_tensors(path: str | Path, model: DVIN, found: dict[str, torch.Tensor]) -> None:
-    """Raise :class:`CheckpointError` unless ``found`` is a full, finite state of ``model``."""
-    expected = {k: v.shape for k, v in model.state_dict().items()}
+    """Raise :class:`CheckpointError` unless ``found`` is a full, finite state of ``model``,
+    each tensor of the model's own shape and dtype (float32, as :func:`save_checkpoint`
+    writes it)."""
+    expected = model.state_dict()
     if set(found) != set(expected):
         raise CheckpointError(f"{path}: model tensors {sorted(found)} do not match a DVIN "
                               f"with this config ({sorted(expected)})")
-    for key, shape in expected.items():
-        if found[key].shape != shape:
+    for key, want in expected.items():
+        if found[key].shape != want.shape:
             raise CheckpointError(f"{path}: tensor {key} has shape {tuple(found[key].shape)}, "
-                                  f"expected {tuple(shape)}")
+                                  f"expected {tuple(want.shape)}")
+        if found[key].dtype != want.dtype:
+            raise CheckpointError(f"{path}: tensor {key} has dtype {found[key].dtype}, "
+                                  f"expected {want.dtype}")
         if not torch.isfinite(found[key]).all():
             raise CheckpointError(f"{path}: tensor {key} has non-finite values")
 
@@ -771,6 +819,10 @@ class DVINPolicy(Policy):
         One thread by default: a decision for a few agents is small, and two threads
         contending with the simulator on a 2-core machine were 20x slower on average
         (83 vs 3.8 ms per decision, measured on this project's VM)."""
+        if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int)
+                                    or threads < 1):
+            raise ValueError(f"invalid DVINPolicy threads={threads!r}: must be None or an "
+                             "int >= 1")
         if model is None:
             model, self.metadata = load_checkpoint(weights or DEFAULT_WEIGHTS)
         else:

@@ -38,7 +38,9 @@ from policies.dvin import (
     DVINPolicy,
     agent_cells,
     check_model_tensors,
+    is_finite_real,
     model_input,
+    nonfinite_tensor,
     observe_for,
     read_checkpoint,
     save_checkpoint,
@@ -121,6 +123,14 @@ class TrainConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int):
                 fail(name, "must be an int")
+        for name in ("gamma", "epsilon", "lr", "imitation_tau", "fnc_shaping",
+                     "max_grad_norm"):
+            value = getattr(self, name)
+            if not (is_finite_real(value) or name == "max_grad_norm" and value == math.inf):
+                fail(name, "must be a finite real number" + (
+                    " (or math.inf: no clipping)" if name == "max_grad_norm" else ""))
+        if not isinstance(self.targets, str):
+            fail("targets", "must be a str")
         if not isinstance(self.dvin, DVINConfig):
             fail("dvin", "must be a DVINConfig")
         if not isinstance(self.env, dict):
@@ -523,6 +533,8 @@ def train_relay_forecast(model: DVIN, seeds: Sequence[int] | np.ndarray, *, step
 
     if model.forecaster is None:
         raise ValueError("the model has no relay forecast: set DVINConfig.relay_forecast > 0")
+    if not (is_finite_real(lr) and lr > 0):
+        raise ValueError(f"invalid lr={lr!r}: must be a finite number > 0")
     if agent_moves not in AGENT_MOVES:
         raise ValueError(f"agent_moves must be one of {AGENT_MOVES}, got {agent_moves!r}")
     torch.manual_seed(seed)
@@ -566,22 +578,35 @@ def save_training_checkpoint(path: Path, model: DVIN, optimizer: torch.optim.Opt
 
 def load_training_checkpoint(path: Path, model: DVIN,
                              optimizer: torch.optim.Optimizer) -> dict[str, Any]:
-    """Restore model and Adam state in place from ``path``; returns its metadata (parsed)."""
+    """Restore model and Adam state in place from ``path``; returns its metadata (parsed).
+
+    Everything is checked first (the file, the epoch: an int >= 0, the model's tensors,
+    the optimizer's groups and each state tensor's name, shape, dtype and finiteness);
+    a bad file raises :class:`CheckpointError` naming it and changes nothing."""
     tensors, metadata = read_checkpoint(path)
     try:
         groups = json.loads(metadata["param_groups"])
-        epoch = int(json.loads(metadata["epoch"]))
+        epoch = json.loads(metadata["epoch"])
         train_config = json.loads(metadata["train_config"])
     except (KeyError, TypeError, ValueError) as err:
         raise CheckpointError(f"{path} is a DVIN weights file, not a training checkpoint "
                               f"(missing {err})") from err
+    if isinstance(epoch, bool) or not isinstance(epoch, int) or epoch < 0:
+        raise CheckpointError(f"{path}: bad training checkpoint epoch {epoch!r} (expected "
+                              "an int >= 0)")
     model_state = {k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")}
     state: dict[int, dict[str, torch.Tensor]] = {}
     for key, value in tensors.items():
         if key.startswith("optim."):
-            _, idx, name = key.split(".", 2)
+            idx, _, name = key[len("optim."):].partition(".")
+            if not (idx.isdigit() and idx.isascii() and name):
+                raise CheckpointError(f"{path}: bad optimizer tensor name {key!r} (expected "
+                                      "optim.<parameter index>.<state name>)")
             state.setdefault(int(idx), {})[name] = value
+        elif not key.startswith("model."):
+            raise CheckpointError(f"{path}: unexpected tensor {key!r} in a training checkpoint")
     check_model_tensors(path, model, model_state)
+    _check_optimizer_state(path, optimizer, groups, state)
     try:  # the optimizer checks its groups before it changes anything
         optimizer.load_state_dict({"state": state, "param_groups": groups})
     except (RuntimeError, ValueError, KeyError) as err:
@@ -590,11 +615,76 @@ def load_training_checkpoint(path: Path, model: DVIN,
     return {"epoch": epoch, "train_config": train_config}
 
 
+def _check_optimizer_state(path: Path, optimizer: torch.optim.Optimizer, groups: Any,
+                           state: dict[int, dict[str, torch.Tensor]]) -> None:
+    """Raise :class:`CheckpointError` unless ``groups`` and ``state`` (a saved optimizer's
+    ``state_dict``) fit ``optimizer``: the same groups of parameters, finite settings,
+    and per parameter (if it has state) a whole, finite ``step`` >= 0 and, for the other
+    slots, finite tensors of the parameter's shape and dtype (for Adam: exactly its
+    ``exp_avg``, ``exp_avg_sq`` and, with ``amsgrad``, ``max_exp_avg_sq``)."""
+    def unfit(why: str) -> CheckpointError:
+        return CheckpointError(f"{path} does not fit this optimizer: {why}")
+
+    current = optimizer.param_groups
+    if not (isinstance(groups, list) and len(groups) == len(current) and all(
+            isinstance(g, dict) and isinstance(g.get("params"), list) for g in groups)):
+        raise unfit(f"param_groups must be {len(current)} group(s) with a params list")
+    params: dict[int, tuple[torch.Tensor, dict[str, Any]]] = {}
+    for saved, group in zip(groups, current):
+        if len(saved["params"]) != len(group["params"]):
+            raise unfit(f"a parameter group of {len(saved['params'])} parameters, the "
+                        f"optimizer's has {len(group['params'])}")
+        for key, value in saved.items():
+            if key != "params" and not _same_kind(value, group.get(key)):
+                raise unfit(f"param_groups setting {key}={value!r} (the optimizer's: "
+                            f"{group.get(key)!r})")
+        for i, param in zip(saved["params"], group["params"]):
+            if isinstance(i, bool) or not isinstance(i, int) or i in params:
+                raise unfit(f"bad or repeated parameter index {i!r} in param_groups")
+            params[i] = (param, saved)
+    for i in sorted(state):
+        slots, where = state[i], f"optimizer state of parameter {i}"
+        if i not in params:
+            raise unfit(f"{where}: no such parameter in param_groups")
+        param, group = params[i]
+        if isinstance(optimizer, torch.optim.Adam):
+            names = {"step", "exp_avg", "exp_avg_sq"} | (
+                {"max_exp_avg_sq"} if group.get("amsgrad") else set())
+            if set(slots) != names:
+                raise unfit(f"{where} has {sorted(slots)}, expected {sorted(names)}")
+        for name, value in slots.items():
+            if name == "step":
+                if (value.shape != () or value.dtype not in (torch.float32, torch.float64)
+                        or not (math.isfinite(value.item()) and value.item() >= 0
+                                and value.item() == int(value.item()))):
+                    raise CheckpointError(f"{path}: {where}: step {value!r} is not a whole "
+                                          "number >= 0 (a float scalar)")
+            elif value.shape != param.shape or value.dtype != param.dtype:
+                raise CheckpointError(f"{path}: {where}: {name} has shape "
+                                      f"{tuple(value.shape)} and dtype {value.dtype}, "
+                                      f"expected {tuple(param.shape)} and {param.dtype}")
+            elif not torch.isfinite(value).all():
+                raise CheckpointError(f"{path}: {where}: {name} has non-finite values")
+
+
+def _same_kind(saved: Any, current: Any) -> bool:
+    """A saved optimizer setting is of the current one's kind: a bool for a bool, a finite
+    real number for a number, a list of as many for a list; else a plain finite value."""
+    if isinstance(current, bool):
+        return isinstance(saved, bool)
+    if is_finite_real(current) or isinstance(current, float):
+        return is_finite_real(saved)
+    if isinstance(current, (list, tuple)):
+        return isinstance(saved, list) and len(saved) == len(current) and all(
+            _same_kind(a, b) for a, b in zip(saved, current))
+    return saved is None or isinstance(saved, (bool, str)) or is_finite_real(saved)
+
+
 # --- the run ---------------------------------------------------------------------------
 def check_run_folder(out_dir: str | Path, config: TrainConfig, resume: bool) -> None:
     """Raise before any work (and before the folder is made) if ``train`` could not start
-    in ``out_dir``: nothing to resume, a resume with other settings, or a run that a fresh
-    start would overwrite (its checkpoint, best weights or log rows)."""
+    in ``out_dir``: nothing to resume, a resume with other settings or a damaged log, or a
+    run that a fresh start would overwrite (its checkpoint, best weights or log rows)."""
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise NotADirectoryError(f"run folder {str(out)!r} is a file")
@@ -603,6 +693,8 @@ def check_run_folder(out_dir: str | Path, config: TrainConfig, resume: bool) -> 
         if not ckpt.exists():
             raise FileNotFoundError(f"nothing to resume: no {ckpt}")
         _check_resumable(ckpt, config)
+        if (out / "log.csv").exists():
+            read_log(out / "log.csv")  # every column, every value a number, or it names both
     elif ckpt.exists() or (out / "best.safetensors").exists() or _read_log(out / "log.csv"):
         raise ValueError(f"{out} already holds a run (checkpoint, best weights or log); "
                          "resume it (--resume), choose another --out, or delete it first")
@@ -693,6 +785,12 @@ def train(config: TrainConfig, out_dir: str | Path, *, resume: bool = False,
             successes.append(data.success.mean())
             bar.set_postfix(loss=f"{loss:.3f}", reward=f"{rewards[-1]:.3f}",
                             success=f"{successes[-1]:.2f}")
+        bad = nonfinite_tensor({**{f"model.{k}": v for k, v in model.state_dict().items()},
+                                **optimizer_tensors(optimizer)[0]})
+        if bad is not None:  # no log row, no checkpoint: the last good epoch stays the last
+            raise ValueError(f"training diverged in epoch {epoch + 1}: tensor {bad} has "
+                             f"non-finite values; {ckpt} (the last good checkpoint, if "
+                             "any) is kept")
         model.eval()
         ev = None
         if config.eval_episodes:
@@ -733,10 +831,28 @@ def export_weights(checkpoint: str | Path, weights: str | Path, command: str = "
     return save_weights(weights, model, info)
 
 
+def check_weights_path(weights: str | Path, run_dir: str | Path | None = None) -> Path:
+    """``weights`` as a ``Path`` if it may be written by :func:`save_weights`, else a
+    ``ValueError`` naming it: it must end in ``.safetensors`` (its JSON sidecar
+    ``weights.with_suffix(".json")`` must be another file), and must not be the resumable
+    checkpoint of the run in ``run_dir``."""
+    path = Path(weights)
+    if path.suffix != ".safetensors":
+        raise ValueError(f"weights path {str(weights)!r} must end in .safetensors (its JSON "
+                         f"sidecar is {str(path.with_suffix('.json'))!r})")
+    if run_dir is not None:
+        ckpt = Path(run_dir) / "checkpoint.safetensors"
+        if path.resolve() == ckpt.resolve():
+            raise ValueError(f"weights path {str(weights)!r} is the run's resumable "
+                             f"checkpoint {str(ckpt)!r}: export somewhere else")
+    return path
+
+
 def save_weights(weights: str | Path, model: DVIN, info: dict[str, Any]) -> Path:
     """``weights`` (safetensors, ``info`` in its metadata) and the JSON sidecar
-    ``weights.with_suffix(".json")``: the model's config and ``info``, written atomically."""
-    weights = Path(weights)
+    ``weights.with_suffix(".json")``: the model's config and ``info``, written atomically.
+    A path not ending in ``.safetensors`` is refused (:func:`check_weights_path`)."""
+    weights = check_weights_path(weights)
     save_checkpoint(weights, model, metadata=info)
     sidecar = weights.with_suffix(".json")
     with atomic_write(sidecar) as tmp:

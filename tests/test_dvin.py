@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import json
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -846,3 +847,295 @@ def test_run_time_action_is_the_best_allowed_one_whatever_the_temperature(tau):
     probs = action_probabilities(q, config, mask)
     assert torch.isfinite(probs).all() and probs[0, 3] == 0
     assert probs.sum().item() == pytest.approx(1.0)
+
+
+# --- bad input is refused before anything changes ---------------------------------------
+def _tree(folder) -> dict:
+    return {str(f.relative_to(folder)): f.read_bytes() for f in sorted(folder.rglob("*"))
+            if f.is_file()}
+
+
+def test_an_export_path_that_is_its_own_sidecar_or_the_runs_checkpoint_is_refused(
+        tmp_path, capsys):
+    from policies.train import check_weights_path, save_weights
+    from uanet_swarm.cli import main
+
+    model = DVIN(DVINConfig(hidden_channels=8))
+    for bad in ("w.json", "w", "w.pt"):
+        with pytest.raises(ValueError, match=f"{bad}.*must end in .safetensors"):
+            save_weights(tmp_path / bad, model, {})
+    assert list(tmp_path.iterdir()) == []  # nothing written
+    save_weights(tmp_path / "w.safetensors", model, {"command": "x"})  # the control
+    assert load_checkpoint(tmp_path / "w.safetensors")[0].config == model.config
+    assert json.loads((tmp_path / "w.json").read_text())["command"] == "x"
+    run = tmp_path / "run"
+    before = _tree(tmp_path)
+    for argv, match in (
+            (["train", "--export", str(tmp_path / "W.json")], "W.json' must end in"),
+            (["train", "--export", str(run / "checkpoint.safetensors")],
+             "run/checkpoint.safetensors' is the run's resumable checkpoint"),
+            (["train-forecast", "--episodes", "1"], "run' must end in .safetensors")):
+        # refused up front: the run would take seconds and write run/
+        assert main([*argv, "--out", str(run), "--epochs", "1", "--no-progress"]) == 2
+        assert match in capsys.readouterr().err
+        assert _tree(tmp_path) == before and not run.exists()
+    (tmp_path / "link.safetensors").symlink_to(run / "checkpoint.safetensors")
+    with pytest.raises(ValueError, match="resumable checkpoint"):  # a link to it too
+        check_weights_path(tmp_path / "link.safetensors", run)
+    assert check_weights_path(run / "best.safetensors", run).name == "best.safetensors"
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["train", "--lr", "inf"], "lr=inf"),
+    (["train", "--lr", "nan"], "lr=nan"),
+    (["train", "--fnc-shaping", "inf"], "fnc_shaping=inf"),
+    (["train", "--gamma", "nan"], "gamma=nan"),
+    (["train", "--max-grad-norm", "nan"], "max_grad_norm=nan"),
+    (["train", "--fnc-field", "--init", "relay", "--prior-discount", "nan"],
+     "prior_discount=nan"),
+    (["train", "--fnc-field", "--init", "relay", "--prior-discount", "inf"],
+     "prior_discount=inf"),
+    (["train-forecast", "--lr", "inf"], "--lr must be a finite number > 0, got inf"),
+    (["train-forecast", "--fnc-weight", "nan"], "prior_fnc_weight=nan"),
+])
+def test_non_finite_settings_are_refused_before_any_work(tmp_path, capsys, argv, match):
+    from uanet_swarm.cli import main
+
+    small = (["--out", str(tmp_path / "w.safetensors"), "--episodes", "2", "--epochs", "1"]
+             if argv[0] == "train-forecast" else
+             ["--out", str(tmp_path / "run"), "--epochs", "1", "--episodes-per-epoch", "2",
+              "--eval-episodes", "0", "--vi-iterations", "2", "--hidden-channels", "4"])
+    assert main([*argv, *small, "--no-progress"]) == 2  # seconds if it were not refused
+    assert match in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_train_config_floats_must_be_finite_numbers_but_no_clipping_is_allowed():
+    for name in ("gamma", "epsilon", "lr", "imitation_tau", "fnc_shaping", "max_grad_norm"):
+        for bad in (math.nan, "0.1", True, None):
+            with pytest.raises(ValueError, match=f"TrainConfig.{name}="):
+                tiny_config(**{name: bad})
+    for name in ("lr", "imitation_tau", "fnc_shaping"):
+        with pytest.raises(ValueError, match=f"TrainConfig.{name}=inf"):
+            tiny_config(**{name: math.inf})
+    assert tiny_config(max_grad_norm=math.inf).max_grad_norm == math.inf  # no clipping
+    from policies.dvin import time_expanded_prior
+    from policies.train import train_relay_forecast
+
+    with pytest.raises(ValueError, match="lr=inf"):  # before its samples are drawn
+        train_relay_forecast(time_expanded_prior(relay_forecast=0.01), range(1),
+                             lr=math.inf, progress=False)
+
+
+def test_a_diverged_model_is_never_saved_over_the_last_good_checkpoint(tmp_path):
+    from policies.train import save_weights
+
+    path = tmp_path / "w.safetensors"
+    model = DVIN(DVINConfig(hidden_channels=8))
+    save_checkpoint(path, model)
+    good = path.read_bytes()
+    with torch.no_grad():
+        model.reward.bias.fill_(float("nan"))
+    with pytest.raises(ValueError, match="diverged: tensor model.reward.bias has non-finite"):
+        save_checkpoint(path, model)
+    with pytest.raises(ValueError, match="diverged: tensor optim.0.exp_avg has non-finite"):
+        save_checkpoint(path, DVIN(DVINConfig(hidden_channels=8)),
+                        {"optim.0.exp_avg": torch.tensor([1.0, math.inf])})
+    with pytest.raises(ValueError, match="diverged"):
+        save_weights(path, model, {})
+    assert path.read_bytes() == good and sorted(f.name for f in tmp_path.iterdir()) == [
+        "w.safetensors"]
+
+
+def test_a_diverging_run_stops_with_the_last_good_epoch_kept(tmp_path, monkeypatch):
+    """An epoch that ends with non-finite weights writes no log row and no checkpoint."""
+    import policies.train as train_module
+
+    train(tiny_config(), tmp_path, progress=False)
+    before = _tree(tmp_path)
+    real_step = torch.optim.Adam.step
+
+    def diverge(self, *args, **kwargs):
+        out = real_step(self, *args, **kwargs)
+        with torch.no_grad():
+            self.param_groups[0]["params"][0].fill_(float("inf"))
+        return out
+
+    monkeypatch.setattr(torch.optim.Adam, "step", diverge)
+    with pytest.raises(ValueError, match=r"diverged in epoch 2: tensor model\..* non-finite.*"
+                                         "checkpoint.safetensors"):
+        train_module.train(tiny_config(epochs=2), tmp_path, resume=True, progress=False)
+    assert _tree(tmp_path) == before
+
+
+def _rewrite(path, edit) -> None:
+    """Rewrite the checkpoint at ``path`` with its tensors and metadata changed in place by
+    ``edit(tensors, metadata)``, and a correct SHA-256 (only the checks can refuse it)."""
+    from safetensors.torch import save_file
+
+    from policies.dvin import checkpoint_digest
+
+    tensors, metadata = read_checkpoint(path)
+    edit(tensors, metadata)
+    metadata["sha256"] = checkpoint_digest(tensors, metadata)
+    save_file(tensors, str(path), metadata=metadata)
+
+
+def _training_checkpoint(path, model, optimizer, epoch=0, edit=None):
+    """A training checkpoint of ``model`` and ``optimizer``, its optimizer tensors and
+    metadata changed by ``edit(tensors, metadata)``, with a correct SHA-256."""
+    from policies.train import save_training_checkpoint
+
+    save_training_checkpoint(path, model, optimizer, tiny_config(), epoch)
+    if edit is not None:
+        _rewrite(path, edit)
+    return path
+
+
+def test_a_bad_optimizer_state_or_epoch_is_refused_before_anything_changes(tmp_path):
+    torch.manual_seed(0)
+    source = DVIN(DVINConfig(hidden_channels=8))
+    optimizer = torch.optim.Adam(source.parameters())
+    source(torch.rand(2, source.config.in_channels, 8, 8)).sum().backward()
+    optimizer.step()
+    first = next(k for k in read_checkpoint(_training_checkpoint(
+        tmp_path / "probe.safetensors", source, optimizer))[0] if k.endswith(".exp_avg"))
+    idx = first.split(".")[1]
+
+    def setting(key, value):
+        return lambda t, m: m.update({key: json.dumps(value)})
+
+    def groups(change):
+        def edit(t, m):
+            g = json.loads(m["param_groups"])
+            change(g[0])
+            m["param_groups"] = json.dumps(g)
+        return edit
+
+    cases = {
+        "step NaN": (lambda t, m: t.update({f"optim.{idx}.step": torch.tensor(math.nan)}),
+                     f"parameter {idx}: step"),
+        "step -1": (lambda t, m: t.update({f"optim.{idx}.step": torch.tensor(-1.0)}),
+                    "step"),
+        "step 1.5": (lambda t, m: t.update({f"optim.{idx}.step": torch.tensor(1.5)}),
+                     "whole number"),
+        "exp_avg shape": (lambda t, m: t.update({first: torch.zeros(3)}), "exp_avg has shape"),
+        "exp_avg dtype": (lambda t, m: t.update({first: t[first].double()}), "float64"),
+        "exp_avg inf": (lambda t, m: t[first].view(-1).__setitem__(0, math.inf),
+                        "exp_avg has non-finite"),
+        "bad name": (lambda t, m: t.update({"optim.x.y": torch.zeros(1)}),
+                     "bad optimizer tensor name 'optim.x.y'"),
+        "no name": (lambda t, m: t.update({"optim.0": torch.zeros(1)}), "'optim.0'"),
+        "no param": (lambda t, m: t.update({"optim.99.step": torch.tensor(1.0)}),
+                     "parameter 99"),
+        "missing slot": (lambda t, m: t.pop(first), "expected \\['exp_avg'"),
+        "extra slot": (lambda t, m: t.update({f"optim.{idx}.junk": torch.zeros(1)}), "junk"),
+        "stray tensor": (lambda t, m: t.update({"junk": torch.zeros(1)}), "unexpected tensor"),
+        "epoch -5": (setting("epoch", -5), "epoch -5"),
+        "epoch 1.7": (setting("epoch", 1.7), "epoch 1.7"),
+        "epoch true": (setting("epoch", True), "epoch True"),
+        "lr nan": (groups(lambda g: g.update(lr=math.nan)), "setting lr=nan"),
+        "lr str": (groups(lambda g: g.update(lr="0.1")), "setting lr='0.1'"),
+        "betas": (groups(lambda g: g.update(betas=[0.9])), "setting betas"),
+        "groups": (setting("param_groups", {"params": []}), "param_groups must be"),
+    }
+    torch.manual_seed(1)
+    target = DVIN(DVINConfig(hidden_channels=8))
+    target_opt = torch.optim.Adam(target.parameters())
+    weights, adam = _weights(target), _adam_state(target_opt)
+    for name, (edit, match) in cases.items():
+        bad = _training_checkpoint(tmp_path / f"{name}.safetensors", source, optimizer,
+                                   3, edit)
+        with pytest.raises(CheckpointError, match=f"{bad.name}.*{match}"):
+            load_training_checkpoint(bad, target, target_opt)
+        assert all(torch.equal(weights[k], v) for k, v in target.state_dict().items()), name
+        assert _same_state(adam, _adam_state(target_opt)), name
+    good = _training_checkpoint(tmp_path / "good.safetensors", source, optimizer, 3)
+    assert load_training_checkpoint(good, target, target_opt)["epoch"] == 3  # the control
+
+
+def test_a_resume_with_a_bad_epoch_or_log_changes_no_file(tmp_path):
+    from policies.train import CSV_FIELDS
+
+    run = tmp_path / "run"
+    train(tiny_config(), run, progress=False)
+    train(tiny_config(epochs=2), run, resume=True, progress=False)
+    ckpt, log = run / "checkpoint.safetensors", run / "log.csv"
+    good_ckpt, good_log = ckpt.read_bytes(), log.read_text()
+    _rewrite(ckpt, lambda t, m: m.update(epoch="-5"))  # with a correct digest
+    before = _tree(run)
+    with pytest.raises(CheckpointError, match="checkpoint.safetensors: bad training "
+                                              "checkpoint epoch -5"):
+        train(tiny_config(epochs=3), run, resume=True, progress=False)
+    assert _tree(run) == before  # log.csv's rows are all there
+    ckpt.write_bytes(good_ckpt)
+    header, *rows = good_log.splitlines()
+    assert header.split(",") == list(CSV_FIELDS)
+    drop = CSV_FIELDS.index("eval_success_rate")
+    no_column = [",".join(c for i, c in enumerate(r.split(",")) if i != drop)
+                 for r in [header, *rows]]
+    cells = rows[0].split(",")
+    cells[CSV_FIELDS.index("loss")] = "abc"
+    not_a_number = [header, ",".join(cells), *rows[1:]]
+    for lines, match in ((no_column, "no column.*eval_success_rate"), (not_a_number, "abc")):
+        log.write_text("\n".join(lines) + "\n")
+        before = _tree(run)
+        with pytest.raises(ValueError, match=rf"log\.csv: not a training log.*{match}"):
+            train(tiny_config(epochs=3), run, resume=True, progress=False)
+        assert _tree(run) == before, match
+
+
+@pytest.mark.parametrize("field, value, match", [
+    ("out_of_map_value", "y", "finite real"), ("out_of_map_value", math.nan, "finite real"),
+    ("prior_discount", math.nan, "finite real"), ("prior_discount", 1.5, r"\[0, 1\]"),
+    ("temperature", math.inf, "finite real"), ("relay_forecast", "0.1", "finite real"),
+    ("prior_fnc_weight", None, "finite real"), ("respect_action_mask", "maybe", "bool"),
+    ("respect_action_mask", 1, "bool"), ("fnc_field", 1, "bool"),
+    ("vi_iterations", 10_001, "<= 10000"), ("hidden_channels", 4097, "<= 4096"),
+    ("hidden_kernel", 11, "<= 9"), ("history", 65, "<= 64"), ("forecast_hidden", 1025, "<= 1024"),
+    ("lookahead", tuple(range(1, 66)), "<= 64 steps"), ("vi_iterations", True, "an int"),
+    ("init", ["relay"], "a str"),
+])
+def test_every_dvin_config_field_is_type_and_range_checked_also_in_a_checkpoint(
+        tmp_path, field, value, match):
+    with pytest.raises(ValueError, match=f"DVINConfig.{field}=.*{match}"):
+        DVINConfig(**{field: value})
+    path = tmp_path / "w.safetensors"  # a checkpoint with a correct digest
+    save_checkpoint(path, DVIN(DVINConfig(hidden_channels=8)))
+
+    def edit(tensors, metadata):
+        config = json.loads(metadata["dvin_config"])
+        config[field] = list(value) if isinstance(value, tuple) else value
+        metadata["dvin_config"] = json.dumps(config)
+
+    _rewrite(path, edit)
+    with pytest.raises(CheckpointError, match=f"w.safetensors: bad .*dvin_config.*{field}"):
+        load_checkpoint(path)
+    assert DVINConfig(out_of_map_value=-1, prior_discount=np.float32(0.5)).history == 0
+
+
+def test_checkpoint_tensors_must_have_the_models_dtype(tmp_path):
+    path = tmp_path / "w.safetensors"
+    for dtype in (torch.float64, torch.int64, torch.float16):
+        save_checkpoint(path, DVIN(DVINConfig(hidden_channels=8)))
+        _rewrite(path, lambda t, m, d=dtype: t.update(
+            {"model.vi.weight": t["model.vi.weight"].to(d)}))
+        with pytest.raises(CheckpointError, match=f"w.safetensors: tensor vi.weight has "
+                                                  f"dtype {dtype}, expected torch.float32"):
+            load_checkpoint(path)
+
+
+def test_dvin_policy_threads_and_options_are_checked_before_anything_changes():
+    from policies.registry import make_policy
+
+    model = DVIN(DVINConfig(hidden_channels=8))
+    threads = torch.get_num_threads()
+    for bad in (0, -1, 1.5, True, "2"):
+        with pytest.raises(ValueError, match=f"threads={bad!r}"):
+            DVINPolicy(model=model, threads=bad)
+    with pytest.raises(ValueError, match="threads=0"):
+        make_policy("dvin[threads=0]")
+    with pytest.raises(ValueError, match="respect_action_mask='maybe'"):
+        make_policy("dvin[respect_action_mask=maybe]")
+    assert torch.get_num_threads() == threads
+    assert DVINPolicy(model=model, threads=None).config.respect_action_mask is True

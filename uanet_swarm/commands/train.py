@@ -78,7 +78,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="time-expanded relay prior: reward per unit of FNC on cells that "
                         "do not reach the threshold (breaks ties towards higher FNC)")
     p.add_argument("--export", metavar="WEIGHTS",
-                   help="after training, write OUT/best.safetensors to WEIGHTS (+ .json)")
+                   help="after training, write OUT/best.safetensors to WEIGHTS "
+                        "(.safetensors, + a .json sidecar)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -97,7 +98,13 @@ def _steps(text: str) -> list[int]:
 
 def run(args: argparse.Namespace) -> int:
     from policies.dvin import DVINConfig
-    from policies.train import TrainConfig, check_run_folder, export_weights, train
+    from policies.train import (
+        TrainConfig,
+        check_run_folder,
+        check_weights_path,
+        export_weights,
+        train,
+    )
 
     config = TrainConfig(
         dvin=DVINConfig(vi_iterations=args.vi_iterations, hidden_channels=args.hidden_channels,
@@ -116,6 +123,8 @@ def run(args: argparse.Namespace) -> int:
         train_episodes=args.train_episodes,
         eval_episodes=args.eval_episodes, n_agents=args.n_agents, threads=args.threads,
     )
+    if args.export:  # .safetensors (not its own .json sidecar), not the run's checkpoint
+        check_weights_path(args.export, args.out)
     check_run_folder(args.out, config, args.resume)  # before the export's folder is made
     if args.export:
         writable_path(args.export), writable_path(Path(args.export).with_suffix(".json"))

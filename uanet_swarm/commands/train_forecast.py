@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 
 from uanet_swarm.commands._common import command_line
 from uanet_swarm.paths import writable_path
@@ -39,12 +40,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
     import torch
 
     from policies.dvin import time_expanded_prior
-    from policies.train import save_weights, train_relay_forecast
+    from policies.train import check_weights_path, save_weights, train_relay_forecast
 
     for name in ("episodes", "epochs", "batch", "hidden", "threads"):
         if getattr(args, name) < 1:
@@ -54,19 +53,17 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--{name} must be >= 0, got {getattr(args, name)}")
     if not 1 <= args.steps <= 20:
         raise ValueError(f"--steps must be in 1..20 (the episode's steps), got {args.steps}")
-    if not args.lr > 0:
-        raise ValueError(f"--lr must be > 0, got {args.lr}")
+    if not (math.isfinite(args.lr) and args.lr > 0):
+        raise ValueError(f"--lr must be a finite number > 0, got {args.lr}")
     if not 0 < args.weight <= 1:
         raise ValueError(f"--weight must be in (0, 1], got {args.weight}")
-    out = Path(args.out)
-    if out.suffix != ".safetensors":
-        raise ValueError(f"--out must end in .safetensors, got {args.out!r}")
-    writable_path(out), writable_path(out.with_suffix(".json"))  # before the long run
+    out = check_weights_path(args.out)  # a .safetensors path, not its own sidecar
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)  # the forecast's initial weights
     model = time_expanded_prior(args.lookahead, fnc_weight=args.fnc_weight,
                                 history=args.history, relay_forecast=args.weight,
-                                forecast_hidden=args.hidden)
+                                forecast_hidden=args.hidden)  # checks the model's settings
+    writable_path(out), writable_path(out.with_suffix(".json"))  # before the long run
     losses = train_relay_forecast(model, range(args.episodes), steps=args.steps,
                                   epochs=args.epochs, batch=args.batch, lr=args.lr,
                                   seed=args.seed, agent_moves=args.agent_moves,
