@@ -57,7 +57,7 @@ from torch import nn
 
 from policies.base import Actions, Infos, Observations, Policy
 from uanet_swarm.config import EnvConfig, reject_unknown_fields
-from uanet_swarm.core import ACTION_DELTAS, N_ACTIONS, STAY, reaches_threshold
+from uanet_swarm.core import ACTION_DELTAS, N_ACTIONS, STAY, as_int, reaches_threshold
 from uanet_swarm.paths import atomic_write
 
 #: ``format`` key of every DVIN checkpoint's safetensors metadata.
@@ -938,9 +938,10 @@ def time_expanded_prior(lookahead: int = 4, source: str = "forecast",
     all of them the prior's, so the model is the same on every machine. ``history``:
     past node positions in the input (read only by a relay forecast); ``relay_forecast``:
     its weight and ``forecast_hidden`` its channels (the forecast starts untrained:
-    ``policies.train.train_relay_forecast``)."""
+    ``policies.train.train_relay_forecast``); ``lookahead=0``: the present only."""
+    steps = as_int("time_expanded_prior lookahead", lookahead, minimum=0)
     return DVIN(DVINConfig(vi_iterations=horizon, hidden_channels=3, fnc_field=True,
-                           time_expanded=True, lookahead=tuple(range(1, lookahead + 1)),
+                           time_expanded=True, lookahead=tuple(range(1, steps + 1)),
                            lookahead_source=source, init="relay", prior_discount=0.99,
                            prior_fnc_weight=fnc_weight, history=history,
                            relay_forecast=relay_forecast, forecast_hidden=forecast_hidden))

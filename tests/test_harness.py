@@ -246,6 +246,7 @@ def test_a_planner_missing_a_required_argument_is_a_named_error(monkeypatch, tmp
     ("nsga2[n_gen=2.5]", r"NSGA2Policy n_gen must be an int, got 2.5"),
     ("nsga2[discount=nan]", r"NSGA2Policy discount must be in \[0, 1\], got nan"),
     ("nsga2[receding=1]", r"receding must be a bool, got 1"),
+    ("dvin-te[lookahead=-1]", r"lookahead must be >= 0, got -1"),
     ("nsga2[pop_size=4][n_gen=2]", r"one pair of brackets at the end"),
     ("dvin[pop=1]@w.safetensors", r"one pair of brackets at the end"),
     ("nsga2[pop_size=4,random", r"a '\[' is not closed"),
