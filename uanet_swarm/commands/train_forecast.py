@@ -18,8 +18,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "prior, and write it as a weights file (safetensors + JSON sidecar).")
     p.add_argument("--out", required=True, help="weights file to write (.safetensors)")
     p.add_argument("--episodes", type=int, default=18000,
-                   help="training-split episodes; the default takes about 23 min and 5 GB "
-                        "of memory on a 2-core CPU")
+                   help="training-split episodes (default: 18000, about 23 min and 5 GB "
+                        "of memory on a 2-core CPU)")
     p.add_argument("--steps", type=int, default=5, help="sampled steps per episode")
     p.add_argument("--epochs", type=int, default=12)
     p.add_argument("--batch", type=int, default=64)
