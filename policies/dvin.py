@@ -46,6 +46,7 @@ import math
 import numbers
 import os
 import time
+import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -752,7 +753,11 @@ def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str
     if version not in (CHECKPOINT_VERSION, *_LEGACY_VERSIONS):
         raise CheckpointError(f"{path}: unsupported DVIN checkpoint version {version!r} "
                               f"(expected {CHECKPOINT_VERSION} or {_LEGACY_VERSIONS})")
-    if version == CHECKPOINT_VERSION:
+    if version != CHECKPOINT_VERSION:
+        warnings.warn(f"{path}: a version {version} checkpoint, written before checksums, "
+                      "is loaded without its SHA-256 check; save it again to add one",
+                      stacklevel=3)
+    else:
         stored, found = metadata.get("sha256", ""), checkpoint_digest(tensors, metadata)
         if stored != found:
             raise CheckpointError(f"{path}: SHA-256 of the contents {found[:12]}... differs "

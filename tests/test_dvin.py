@@ -218,6 +218,7 @@ def test_a_crash_mid_write_leaves_the_last_good_checkpoint(tmp_path, monkeypatch
     assert [f.name for f in tmp_path.iterdir()] == ["w.safetensors"]  # no temp file left
 
 
+@pytest.mark.filterwarnings("ignore:.*version 1 checkpoint:UserWarning")  # the shape fixture
 def test_corrupted_or_foreign_checkpoints_are_refused(tmp_path):
     from safetensors.torch import save_file
 
@@ -249,7 +250,8 @@ def test_corrupted_or_foreign_checkpoints_are_refused(tmp_path):
                                                     if k != "sha256"})
     legacy = tmp_path / "legacy.safetensors"  # version 1 (before the digest): loads
     save_file(tensors_good, str(legacy), metadata={**metadata, "version": "1", "sha256": ""})
-    assert DVINPolicy(legacy).config == model.config
+    with pytest.warns(UserWarning, match="version 1 checkpoint.*without its SHA-256 check"):
+        assert DVINPolicy(legacy).config == model.config
     with pytest.raises(ValueError, match="sha256"):
         save_checkpoint(tmp_path / "x.safetensors", model, metadata={"sha256": "0" * 64})
     for bad, match in ((truncated, "corrupted"), (garbage, "corrupted"),
