@@ -28,9 +28,9 @@ JSON written by :func:`write_json` (``schema`` = ``"uanet-swarm/compare/1"``)::
       "episodes": [           # one record per (planner, episode), see EPISODE_FIELDS
         {"planner", "index", "seed", "outcome" ("success"|"crash"|"timeout"|"error"),
          "steps", "success_step" (null unless success), "final_fnc", "peak_fnc",
-         "initial_fnc", "planner_s", "wall_s", "decisions",
-         "crashed_agents" (a success can have some: the others connected without them),
-         "error" (null or message)}
+         "initial_fnc", "planner_s", "wall_s", "decisions", "error" (null or message),
+         "crashed_agents" (a success can have some: the others connected without them;
+         added to schema 1 later, absent from older files)}
       ]
     }
 """
@@ -91,8 +91,8 @@ class EpisodeResult:
     planner_s: float
     wall_s: float
     decisions: int
-    crashed_agents: int = 0
     error: str | None = None
+    crashed_agents: int = 0
 
 
 EPISODE_FIELDS = tuple(f.name for f in fields(EpisodeResult))
@@ -295,8 +295,8 @@ def _play(env: UanetParallelEnv, policy: Policy, episode: Episode,
         steps=int(world.t), success_step=first, final_fnc=float(world.fnc[0]),
         peak_fnc=peak if math.isfinite(peak) else float(episode.initial_fnc),
         initial_fnc=float(episode.initial_fnc), planner_s=planner_s,
-        wall_s=time.perf_counter() - start, decisions=decisions,
-        crashed_agents=int((~world.alive[0]).sum()), error=error)
+        wall_s=time.perf_counter() - start, decisions=decisions, error=error,
+        crashed_agents=int((~world.alive[0]).sum()))
 
 
 def mcnemar(a: Sequence[bool] | np.ndarray, b: Sequence[bool] | np.ndarray

@@ -151,8 +151,9 @@ def make_policy(spec: str, **options: Any) -> Policy:
 
 
 def _call(spec: str, factory: Any, options: dict[str, Any], **fixed: Any) -> Any:
-    """``factory(**fixed, **options)``; options it does not take, or values it refuses,
-    are a ``ValueError`` naming ``spec`` (errors of ``fixed`` alone pass unchanged)."""
+    """``factory(**fixed, **options)``; options it does not take, a required argument
+    missing, or values it refuses are a ``ValueError`` naming ``spec`` (with no options,
+    errors of the call itself, e.g. a damaged weights file, pass unchanged)."""
     _check_options(spec, factory, options, fixed)
     if not options:
         return factory(**fixed)

@@ -252,9 +252,16 @@ def test_rollout_counts_crashes_and_success():
     assert out.crashes[1] == 1 and out.steps[1] == NSGA_CFG.max_steps + 1  # never succeeded
 
 
-def test_nsga2_bad_settings():
-    with pytest.raises(ValueError):
-        NSGA2Policy(pop_size=1)
+@pytest.mark.parametrize("kwargs, message", [
+    ({"pop_size": 1}, "pop_size must be >= 2, got 1"),
+    ({"n_gen": 0}, "n_gen must be >= 1, got 0"),
+    ({"horizon": 2.5}, "horizon must be an int, got 2.5"),
+    ({"seed": -1}, "seed must be >= 0, got -1"),
+    ({"discount": 1.5}, r"discount must be in \[0, 1\], got 1.5"),
+])
+def test_nsga2_bad_settings(kwargs, message):
+    with pytest.raises(ValueError, match=f"NSGA2Policy {message}"):
+        NSGA2Policy(**kwargs)
 
 
 # --- heuristics -------------------------------------------------------------------------

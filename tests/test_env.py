@@ -577,10 +577,43 @@ def test_an_ended_aec_agent_takes_none():
     aec.step(3)  # uav_0 flies off the east edge
     aec.step(0)
     assert aec.agent_selection == "uav_0" and aec.terminations["uav_0"]
-    with pytest.raises(ValueError, match="'uav_0' has ended.*None, got 0"):
+    with pytest.raises(ValueError, match=r"'uav_0' \(it has ended: its turn takes None\): got 0"):
         aec.step(0)
     aec.step(None)
     assert aec.agent_selection == "uav_1"
+
+
+def test_a_custom_mobility_may_label_patterns_with_floats_and_give_empty_airports():
+    """The stricter episode checks keep user Mobility sources working: patterns are labels
+    (whole numbers of any dtype), and any empty airports array means none."""
+    class Still:
+        max_speed = 1
+
+        def __init__(self, airports: np.ndarray):
+            self.airports = airports
+
+        def episode(self, rng, n_nodes, n_steps, grid_size, split):
+            cells = rng.integers(0, grid_size, (1, n_nodes, 2)).repeat(n_steps + 1, 0)
+            return MobilityEpisode(cells.astype(np.int16), np.zeros(n_nodes, float),
+                                   airports=self.airports)
+
+    for airports in (np.empty((0, 2)), np.zeros((0,), int)):
+        env = uanet_swarm.parallel_env(mobility=Still(airports), n_nodes=20, grid_size=16)
+        env.reset(seed=0)
+        env.step({"uav_0": 0})
+    bad = Still(np.zeros((0, 2), np.int16))
+    bad.episode = lambda *a: MobilityEpisode(np.zeros((21, 19, 2), np.int16),
+                                             np.full(19, 0.5))
+    with pytest.raises(ValueError, match="patterns must index PATTERNS"):
+        uanet_swarm.parallel_env(mobility=bad, n_nodes=20, grid_size=16).reset(seed=0)
+
+
+def test_aec_to_parallel_of_the_raw_env_is_the_native_parallel_env():
+    """The action check lives in a parallel_to_aec subclass, so PettingZoo's round trip
+    still unwraps to the ParallelEnv itself (no slower AEC-to-parallel shim)."""
+    from pettingzoo.utils.conversions import aec_to_parallel
+
+    assert type(aec_to_parallel(uanet_swarm.raw_env(n_agents=2))) is uanet_swarm.UanetParallelEnv
 
 
 @pytest.mark.parametrize("bad", [99, -1, "x", 1.5, True])

@@ -237,7 +237,7 @@ def test_a_planner_missing_a_required_argument_is_a_named_error(monkeypatch, tmp
     ("nsga2[pop=3]", r"planner 'nsga2\[pop=3\]': unknown option\(s\) \['pop'\]; it takes"),
     ("nsga2[pop_size]", r"bad planner 'nsga2\[pop_size\]' option item 'pop_size'"),
     ("random[seed=1,seed=2]", r"'seed' given twice"),
-    ("nsga2[pop_size=1]", r"pop_size=1"),
+    ("nsga2[pop_size=1]", r"NSGA2Policy pop_size must be >= 2, got 1"),
     ("stay[x=1]", r"unknown option\(s\) \['x'\]; it takes \[\]"),
     ("fnc-bfs@w.safetensors", r"takes no weights file"),
     ("nsga2-rh[pop=3]", r"unknown option\(s\) \['pop'\]"),  # a subclass's own signature
@@ -351,6 +351,7 @@ def test_policies_are_asked_only_about_live_agents():
     (["plot", "value-map", "--step", "-1"], "--step must be in 0..20"),
     (["plot", "mobility", "--grid-size", "0"], "--grid-size must be >= 4, got 0"),
     (["data", "stats", "--n-steps", "-3"], "--n-steps must be >= 1, got -3"),
+    (["data", "build", "--from", __file__, "--out", "tracks"], "--out 'tracks' must end in"),
     (["data", "stats", "--solvable", "-5"], "--solvable must be >= 0, got -5"),
     (["plot", "mobility", "--tracks", __file__], "not a replay dataset"),
     (["plot", "loss", "--log", __file__], "not a training log.csv"),

@@ -146,11 +146,14 @@ def test_a_failed_recording_keeps_the_old_video_and_leaves_no_folder(tmp_path, s
             raise RuntimeError("boom")
         return {agent: 0 for agent in observations}
 
-    for target in (path, tmp_path / "new" / "deeper" / f"x{suffix}"):
+    (tmp_path / "videos").mkdir()  # a folder that was there stays, even reached by ".."
+    for target in (path, tmp_path / "new" / "deeper" / f"x{suffix}",
+                   tmp_path / "nonexist" / ".." / "videos" / f"x{suffix}"):
         with pytest.raises(RuntimeError, match="boom"):
             record_episode(small, FunctionPolicy(fails_at_step_3), target, seed=1)
     assert path.read_bytes() == before
-    assert sorted(p.name for p in tmp_path.iterdir()) == [path.name]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [path.name, "videos"]
+    assert not any((tmp_path / "videos").iterdir())
 
 
 def test_video_rejects_an_unknown_format(tmp_path):

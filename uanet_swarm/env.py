@@ -8,7 +8,6 @@ of :class:`EnvConfig`.
 
 from __future__ import annotations
 
-import copy
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -94,21 +93,28 @@ class UanetParallelEnv(ParallelEnv, EzPickle):
         so a refused reset leaves the running episode as it was.
         """
         episode = episode_option(options)
+        stream, state = self._seed_stream, None
         if seed is not None:
             stream = np.random.default_rng(check_seed(seed))
-        elif self._seed_stream is not None:
-            stream = copy.deepcopy(self._seed_stream)  # advanced only if the reset succeeds
-        else:
+        elif stream is None:
             stream = np.random.default_rng()
-        if episode is not None:
-            check_episode_fits(episode, self.config, self.mobility)
-        else:
-            episode_seed = int(seed) if seed is not None else int(stream.integers(2**31 - 1))
-            episode = generate_episode(self.config, episode_seed, self.mobility)
-        world = World(self.config, [episode], max_speed=self.mobility.max_speed)
-        agents = list(self.possible_agents)
-        observations = self._observations(world, agents)
-        infos = self._infos(world, episode, agents, {a: "running" for a in agents})
+        elif episode is None:
+            state = stream.bit_generator.state  # put back if this reset fails
+        try:
+            if episode is not None:
+                check_episode_fits(episode, self.config, self.mobility)
+            else:
+                episode_seed = int(seed) if seed is not None else int(
+                    stream.integers(2**31 - 1))
+                episode = generate_episode(self.config, episode_seed, self.mobility)
+            world = World(self.config, [episode], max_speed=self.mobility.max_speed)
+            agents = list(self.possible_agents)
+            observations = self._observations(world, agents)
+            infos = self._infos(world, episode, agents, {a: "running" for a in agents})
+        except BaseException:
+            if state is not None:
+                stream.bit_generator.state = state
+            raise
         self._seed_stream, self.episode, self.world, self.agents = stream, episode, world, agents
         if self.render_mode == "human":
             self.render()
@@ -243,31 +249,44 @@ def parallel_env(**kwargs: Any) -> UanetParallelEnv:
     return UanetParallelEnv(**kwargs)
 
 
-class _CheckedActions(wrappers.BaseWrapper):
-    """Checks each AEC action on its own turn, as the ParallelEnv does (``as_action``),
-    before it is stored: a bad one is a ``ValueError`` naming the agent and value, and the
-    turn stays with that agent, so the env goes on once it is given a valid action."""
+def _check_turn(aec: Any, action: Any) -> int | None:
+    """An AEC turn's action checked as the ParallelEnv checks it (``as_action``), before
+    it is stored: an ended agent's turn takes None."""
+    agent = aec.agent_selection
+    if aec.terminations[agent] or aec.truncations[agent]:
+        if action is not None:
+            raise ValueError(f"action for {agent!r} (it has ended: its turn takes None): got "
+                             f"{action!r}")
+        return None
+    return _as_action(agent, action)
+
+
+class _CheckedParallelToAEC(parallel_to_aec_wrapper):
+    """``parallel_to_aec`` checking each action on its own turn (:func:`_check_turn`): a bad
+    one is a ``ValueError`` naming the agent and value, and the turn stays with that agent.
+    A subclass rather than a wrapper, so ``aec_to_parallel`` still unwraps it to the
+    native ParallelEnv."""
 
     def step(self, action: Any) -> None:
-        agent = self.agent_selection
-        if self.terminations[agent] or self.truncations[agent]:
-            if action is not None:
-                raise ValueError(f"{agent!r} has ended: its step takes None, got {action!r}")
-        else:
-            action = _as_action(agent, action)
-        super().step(action)
+        super().step(_check_turn(self, action))
+
+
+class _CheckedActions(wrappers.BaseWrapper):
+    """The same check in front of PettingZoo's ``AssertOutOfBoundsWrapper``, whose own
+    message does not name the value."""
+
+    def step(self, action: Any) -> None:
+        super().step(_check_turn(self, action))
 
 
 def raw_env(**kwargs: Any) -> AECEnv:
     """The AEC version as ``parallel_to_aec`` gives it (with only its own order check), each
     action checked on its own turn."""
-    base = parallel_to_aec_wrapper(UanetParallelEnv(**kwargs))
-    return wrappers.OrderEnforcingWrapper(_CheckedActions(base))
+    return wrappers.OrderEnforcingWrapper(_CheckedParallelToAEC(UanetParallelEnv(**kwargs)))
 
 
 def env(**kwargs: Any) -> AECEnv:
     """The AEC version with PettingZoo's usual wrappers (bounds and order checks); our own
     action check comes first, so a bad action's error names it."""
-    base = parallel_to_aec_wrapper(UanetParallelEnv(**kwargs))
-    aec = wrappers.AssertOutOfBoundsWrapper(base)
+    aec = wrappers.AssertOutOfBoundsWrapper(_CheckedParallelToAEC(UanetParallelEnv(**kwargs)))
     return wrappers.OrderEnforcingWrapper(_CheckedActions(aec))

@@ -9,7 +9,6 @@ the ParallelEnv does). Keywords are the fields of :class:`EnvConfig`.
 
 from __future__ import annotations
 
-import copy
 from typing import Any
 
 import gymnasium
@@ -46,7 +45,8 @@ class UanetGymEnv(gymnasium.Env):
         ``options={"episode": ep}`` too), and a refused reset changes nothing."""
         episode = episode_option(options)
         seed = check_seed(seed) if seed is not None else None
-        saved = (copy.deepcopy(self._np_random), self._np_random_seed)
+        old_rng, old_seed = self._np_random, self._np_random_seed
+        old_state = old_rng.bit_generator.state if old_rng is not None else None
         super().reset(seed=seed)
         # One RNG: a seedless reset draws the episode seed from np_random, which Gymnasium
         # seeds like the ParallelEnv's stream (default_rng(seed)), so both play the same list;
@@ -55,8 +55,10 @@ class UanetGymEnv(gymnasium.Env):
             seed = int(self.np_random.integers(2**31 - 1))
         try:
             observations, infos = self.swarm.reset(seed=seed, options=options)
-        except BaseException:
-            self._np_random, self._np_random_seed = saved
+        except BaseException:  # the generator as it was, where it was
+            if old_rng is not None:
+                old_rng.bit_generator.state = old_state
+            self._np_random, self._np_random_seed = old_rng, old_seed
             raise
         return observations[_AGENT], infos[_AGENT]
 

@@ -64,17 +64,19 @@ def output_file(path: str | Path) -> Iterator[Path]:
     long run: on an error ``path`` keeps its previous content, and the folders made for it
     are removed again (if still empty)."""
     path = Path(path)
-    missing = [p for p in (path.parent, *path.parent.parents) if not p.exists()]
+    # the real folders (symlinks and ".." resolved) that do not exist yet, deepest first
+    missing = sorted({q.resolve() for q in (path.parent, *path.parent.parents)
+                      if not q.resolve().exists()}, key=lambda q: len(q.parts), reverse=True)
     writable_path(path)
     try:
         with atomic_write(path) as tmp:
             yield tmp
     except BaseException:
-        for folder in missing:  # deepest first
+        for folder in missing:
             try:
-                folder.rmdir()
+                folder.rmdir()  # only if still empty
             except OSError:
-                break
+                pass
         raise
 
 

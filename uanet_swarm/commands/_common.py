@@ -28,18 +28,24 @@ def parse_env_overrides(items: list[str]) -> dict[str, Any]:
 @contextmanager
 def solved_starts() -> Iterator[list[warnings.WarningMessage]]:
     """Collect the :class:`~uanet_swarm.StartsSolvedWarning` s of the block (one per episode
-    that starts solved) instead of printing each; a command prints their count."""
+    that starts solved) instead of printing each, so a command can print their count;
+    every other warning goes on as it would have, when it is raised."""
     from uanet_swarm.scenario import StartsSolvedWarning
 
-    with warnings.catch_warnings(record=True) as caught:
+    found: list[warnings.WarningMessage] = []
+    with warnings.catch_warnings():  # restores the filters and showwarning at the end
+        shown = warnings.showwarning
+
+        def collect(message: Warning | str, category: type[Warning], filename: str,
+                    lineno: int, file: Any = None, line: str | None = None) -> None:
+            if issubclass(category, StartsSolvedWarning):
+                found.append(warnings.WarningMessage(message, category, filename, lineno))
+            else:
+                shown(message, category, filename, lineno, file, line)
+
         warnings.simplefilter("always", StartsSolvedWarning)
-        found: list[warnings.WarningMessage] = []
+        warnings.showwarning = collect
         yield found
-    for w in caught:
-        if issubclass(w.category, StartsSolvedWarning):
-            found.append(w)
-        else:  # anything else as it would have been shown
-            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
 
 
 def solved_note(found: list[warnings.WarningMessage], episodes: int) -> str:

@@ -42,6 +42,8 @@ def _build(args: argparse.Namespace) -> int:
     from uanet_swarm.mobility.replay import SHIPPED, build_tracks
     from uanet_swarm.paths import atomic_write, writable_path
 
+    if args.out is not None and args.out.suffix != ".npz":
+        raise ValueError(f"--out {str(args.out)!r} must end in .npz")
     reports = load_reports(args.source)
     tracks = build_tracks(reports)
     out = writable_path(args.out or SHIPPED)
