@@ -56,7 +56,7 @@ class UanetGymEnv(gymnasium.Env):
         try:
             observations, infos = self.swarm.reset(seed=seed, options=options)
         except BaseException:  # the generator as it was, where it was
-            if old_rng is not None:
+            if old_rng is not None and old_state is not None:
                 old_rng.bit_generator.state = old_state
             self._np_random, self._np_random_seed = old_rng, old_seed
             raise
