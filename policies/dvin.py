@@ -175,8 +175,9 @@ class DVINConfig:
         for name in ("vi_iterations", "hidden_channels", "hidden_kernel", "history",
                      "forecast_hidden"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int):
+            if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
                 fail(name, "must be an int")
+            object.__setattr__(self, name, int(value))  # numpy ints: plain, JSON-able
             if value > MAX_SIZES[name]:
                 fail(name, f"must be <= {MAX_SIZES[name]}")
         if self.vi_iterations < 1:
@@ -194,6 +195,7 @@ class DVINConfig:
                      "relay_forecast", "temperature"):
             if not is_finite_real(getattr(self, name)):
                 fail(name, "must be a finite real number")
+            object.__setattr__(self, name, float(getattr(self, name)))  # numpy floats too
         for name in ("init", "lookahead_source"):
             if not isinstance(getattr(self, name), str):
                 fail(name, "must be a str")
@@ -824,7 +826,8 @@ class DVINPolicy(Policy):
         One thread by default: a decision for a few agents is small, and two threads
         contending with the simulator on a 2-core machine were 20x slower on average
         (83 vs 3.8 ms per decision, measured on this project's VM)."""
-        if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int)
+        if threads is not None and (isinstance(threads, (bool, np.bool_))
+                                    or not isinstance(threads, (int, np.integer))
                                     or threads < 1):
             raise ValueError(f"invalid DVINPolicy threads={threads!r}: must be None or an "
                              "int >= 1")

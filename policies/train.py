@@ -121,14 +121,16 @@ class TrainConfig:
         for name in ("epochs", "episodes_per_epoch", "batch_worlds", "seed", "train_episodes",
                      "eval_episodes", "n_agents", "threads"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int):
+            if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
                 fail(name, "must be an int")
+            object.__setattr__(self, name, int(value))  # numpy ints: plain, JSON-able
         for name in ("gamma", "epsilon", "lr", "imitation_tau", "fnc_shaping",
                      "max_grad_norm"):
             value = getattr(self, name)
             if not (is_finite_real(value) or name == "max_grad_norm" and value == math.inf):
                 fail(name, "must be a finite real number" + (
                     " (or math.inf: no clipping)" if name == "max_grad_norm" else ""))
+            object.__setattr__(self, name, float(value))
         if not isinstance(self.targets, str):
             fail("targets", "must be a str")
         if not isinstance(self.dvin, DVINConfig):

@@ -1141,3 +1141,18 @@ def test_dvin_policy_threads_and_options_are_checked_before_anything_changes():
         make_policy("dvin[respect_action_mask=maybe]")
     assert torch.get_num_threads() == threads
     assert DVINPolicy(model=model, threads=None).config.respect_action_mask is True
+
+
+def test_configs_take_numpy_scalars_as_python_numbers():
+    """As EnvConfig does: numpy ints and floats (e.g. from a sweep's np.arange) are taken
+    and stored as Python numbers, so the config still goes into a checkpoint's JSON."""
+    dvin = DVINConfig(vi_iterations=np.int64(12), temperature=np.float32(0.5))
+    assert type(dvin.vi_iterations) is int and type(dvin.temperature) is float
+    assert json.loads(json.dumps(dvin.__dict__, default=list))["vi_iterations"] == 12
+    cfg = TrainConfig(epochs=np.int32(2), lr=np.float64(1e-3), dvin=dvin)
+    assert type(cfg.epochs) is int and type(cfg.lr) is float
+    with pytest.raises(ValueError, match=r"vi_iterations=np.True_: must be an int"):
+        DVINConfig(vi_iterations=np.bool_(True))
+    from policies.dvin import DEFAULT_WEIGHTS
+
+    assert DVINPolicy(threads=np.int64(1)).config == load_checkpoint(DEFAULT_WEIGHTS)[0].config
