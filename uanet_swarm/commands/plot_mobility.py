@@ -17,7 +17,9 @@ TITLES = ("(a) straight through", "(b) flies in, no landing", "(c) flies in and 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("mobility", help="replayed flight tracks coloured by pattern "
                                                "(Fig. 4 as data)")
-    p.add_argument("--out", type=Path, default=Path("mobility.png"), help="PNG to write")
+    p.add_argument("--out", type=Path, default=Path("figures/fig4_mobility.png"),
+                   help="PNG to write (default: figures/fig4_mobility.png, beside the other "
+                        "figures)")
     p.add_argument("--tracks", type=Path, default=None,
                    help="a built .npz (default: the shipped Paris replay)")
     p.add_argument("--grid-size", type=int, default=32, help="cells per side")
