@@ -37,8 +37,8 @@ def _plot(args: argparse.Namespace) -> int:
 
     if args.grid_size < 4:  # as EnvConfig.grid_size
         raise ValueError(f"--grid-size must be >= 4, got {args.grid_size}")
+    tracks = ReplayTracks.load(args.tracks or SHIPPED)  # a refused file makes no folder
     writable_path(args.out)
-    tracks = ReplayTracks.load(args.tracks or SHIPPED)
     g = args.grid_size
     cfg = tracks.config
     fig, axes = plt.subplots(2, 2, figsize=(9, 9), sharex=True, sharey=True)
