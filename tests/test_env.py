@@ -128,8 +128,11 @@ def test_an_episode_no_draw_can_start_unsolved_warns():
     small = {"grid_size": 12, "n_nodes": 15, "max_steps": 5, "comm_range": 3.5}
     cfg = EnvConfig(threshold=0.0, max_reset_tries=3, **small)
     with pytest.warns(uanet_swarm.StartsSolvedWarning,
-                      match=r"episode 7: FNC .* meets threshold=0.0 after max_reset_tries=3"):
+                      match=r"starts solved: no draw in max_reset_tries=3 gave FNC at t = 0 "
+                            r"below threshold=0.0") as caught:
         episode = uanet_swarm.generate_episode(cfg, 7)
+    warning = caught[0].message
+    assert (warning.seed, warning.fnc) == (7, episode.initial_fnc)  # which episode, how
     env = uanet_swarm.parallel_env(threshold=0.0, max_reset_tries=3, **small)
     env.reset(options={"episode": episode})
     _, rewards, terms, _, infos = env.step({"uav_0": 0})

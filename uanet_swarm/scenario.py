@@ -22,7 +22,18 @@ from uanet_swarm.mobility import Mobility, MobilityEpisode, check_episode, resol
 
 
 class StartsSolvedWarning(UserWarning):
-    """No draw gave a start below the threshold: the episode is solved at t = 0."""
+    """No draw gave a start below the threshold: the episode is solved at t = 0.
+
+    The message names the settings, not the episode, so Python's default filter shows it
+    once per setting, not once per episode; ``seed`` and ``fnc`` say which and how."""
+
+    def __init__(self, seed: int, fnc: float, config: EnvConfig):
+        super().__init__(f"an episode starts solved: no draw in max_reset_tries="
+                         f"{config.max_reset_tries} gave FNC at t = 0 below threshold="
+                         f"{config.threshold} (comm_range={config.comm_range}, n_nodes="
+                         f"{config.n_nodes}, grid_size={config.grid_size}); the warning's "
+                         "seed and fnc name the episode")
+        self.seed, self.fnc = int(seed), fnc
 
 
 @dataclass(frozen=True)
@@ -115,7 +126,5 @@ def generate_episode(config: EnvConfig, seed: int, mobility: Mobility | None = N
         if not reaches_threshold(fnc, config.threshold):
             break
     else:
-        warnings.warn(f"episode {seed}: FNC {fnc:.3f} at t = 0 meets threshold="
-                      f"{config.threshold} after max_reset_tries={config.max_reset_tries} "
-                      "draws; it starts solved", StartsSolvedWarning, stacklevel=2)
+        warnings.warn(StartsSolvedWarning(seed, float(fnc), config), stacklevel=2)
     return Episode(int(seed), mob, obstacles.reshape(g, g), agent_start, float(fnc))
