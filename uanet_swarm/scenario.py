@@ -27,13 +27,18 @@ class StartsSolvedWarning(UserWarning):
     The message names the settings, not the episode, so Python's default filter shows it
     once per setting, not once per episode; ``seed`` and ``fnc`` say which and how."""
 
-    def __init__(self, seed: int, fnc: float, config: EnvConfig):
-        super().__init__(f"an episode starts solved: no draw in max_reset_tries="
-                         f"{config.max_reset_tries} gave FNC at t = 0 below threshold="
-                         f"{config.threshold} (comm_range={config.comm_range}, n_nodes="
-                         f"{config.n_nodes}, grid_size={config.grid_size}); the warning's "
-                         "seed and fnc name the episode")
-        self.seed, self.fnc = int(seed), fnc
+    seed: int
+    fnc: float
+
+    @classmethod
+    def of(cls, seed: int, fnc: float, config: EnvConfig) -> StartsSolvedWarning:
+        warning = cls(f"an episode starts solved: no draw in max_reset_tries="
+                      f"{config.max_reset_tries} gave FNC at t = 0 below threshold="
+                      f"{config.threshold} (comm_range={config.comm_range}, n_nodes="
+                      f"{config.n_nodes}, grid_size={config.grid_size}); the warning's "
+                      "seed and fnc name the episode")
+        warning.seed, warning.fnc = int(seed), float(fnc)  # kept by pickle (__dict__)
+        return warning
 
 
 @dataclass(frozen=True)
@@ -126,5 +131,5 @@ def generate_episode(config: EnvConfig, seed: int, mobility: Mobility | None = N
         if not reaches_threshold(fnc, config.threshold):
             break
     else:
-        warnings.warn(StartsSolvedWarning(seed, float(fnc), config), stacklevel=2)
+        warnings.warn(StartsSolvedWarning.of(seed, fnc, config), stacklevel=2)
     return Episode(int(seed), mob, obstacles.reshape(g, g), agent_start, float(fnc))
