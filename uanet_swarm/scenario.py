@@ -131,5 +131,5 @@ def generate_episode(config: EnvConfig, seed: int, mobility: Mobility | None = N
         if not reaches_threshold(fnc, config.threshold):
             break
     else:
-        warnings.warn(StartsSolvedWarning.of(seed, fnc, config), stacklevel=2)
+        warnings.warn(StartsSolvedWarning.of(seed, float(fnc), config), stacklevel=2)
     return Episode(int(seed), mob, obstacles.reshape(g, g), agent_start, float(fnc))
