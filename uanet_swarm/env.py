@@ -288,5 +288,5 @@ def raw_env(**kwargs: Any) -> AECEnv:
 def env(**kwargs: Any) -> AECEnv:
     """The AEC version with PettingZoo's usual wrappers (bounds and order checks); our own
     action check comes first, so a bad action's error names it."""
-    aec = wrappers.AssertOutOfBoundsWrapper(_CheckedParallelToAEC(UanetParallelEnv(**kwargs)))
-    return wrappers.OrderEnforcingWrapper(_CheckedActions(aec))
+    aec = wrappers.AssertOutOfBoundsWrapper(parallel_to_aec_wrapper(UanetParallelEnv(**kwargs)))
+    return wrappers.OrderEnforcingWrapper(_CheckedActions(aec))  # checked once, outermost

@@ -19,6 +19,7 @@ from uanet_swarm.config import SPLITS, EnvConfig
 from uanet_swarm.connectivity import network_connectivity
 from uanet_swarm.core import reaches_threshold
 from uanet_swarm.mobility import Mobility, MobilityEpisode, check_episode, resolve_mobility
+from uanet_swarm.mobility.base import check_array
 
 
 class StartsSolvedWarning(UserWarning):
@@ -86,16 +87,9 @@ def check_episode_fits(episode: Episode, config: EnvConfig, mobility: Mobility) 
         raise ValueError(f"episode initial_fnc must be a number in [0, 1], got {fnc!r}")
     check_episode(episode.mobility, config.n_nodes - k, config.max_steps, g,
                   getattr(mobility, "max_speed", 1))
-    obstacles = episode.obstacles
-    if not isinstance(obstacles, np.ndarray) or obstacles.dtype != bool:
-        got = obstacles.dtype if isinstance(obstacles, np.ndarray) else type(obstacles).__name__
-        raise ValueError(f"episode obstacles must be a bool array, got {got}")
-    if obstacles.shape != (g, g):
-        raise ValueError(f"episode obstacles {obstacles.shape} != {(g, g)}")
-    start = episode.agent_start
-    if not isinstance(start, np.ndarray) or start.dtype.kind not in "iu":
-        got = start.dtype if isinstance(start, np.ndarray) else type(start).__name__
-        raise ValueError(f"episode agent_start must be an integer array, got {got}")
+    obstacles, start = episode.obstacles, episode.agent_start
+    check_array("obstacles", obstacles, "b", (g, g))
+    check_array("agent_start", start, "iu", None)
     if start.shape != (k, 2) or start.min() < 0 or start.max() >= g:
         raise ValueError(f"episode agent_start {start.tolist()} is not {k} cells in the map")
     if obstacles[start[:, 0], start[:, 1]].any():

@@ -89,19 +89,19 @@ def check_episode(ep: MobilityEpisode, n_nodes: int, n_steps: int, grid_size: in
     if not isinstance(ep, MobilityEpisode):
         raise ValueError(f"episode mobility must be a MobilityEpisode, got {type(ep).__name__}")
     pos = ep.positions
-    _check_array("positions", pos, "iu", (n_steps + 1, n_nodes, 2))
+    check_array("positions", pos, "iu", (n_steps + 1, n_nodes, 2))
     # labels only (colours, statistics): any whole numbers that index PATTERNS
-    _check_array("patterns", ep.patterns, "iuf", (n_nodes,))
+    check_array("patterns", ep.patterns, "iuf", (n_nodes,))
     labels = ep.patterns
     if labels.size and (not np.array_equal(labels, np.round(labels)) or labels.min() < 0
                         or labels.max() >= len(PATTERNS)):
         raise ValueError(f"episode patterns must index PATTERNS (0..{len(PATTERNS) - 1}), got "
                          f"{np.unique(labels).tolist()}")
-    _check_array("handover", ep.handover, "b", (n_steps + 1, n_nodes))
+    check_array("handover", ep.handover, "b", (n_steps + 1, n_nodes))
     airports = ep.airports
     if isinstance(airports, np.ndarray) and airports.size == 0:
         airports = np.zeros((0, 2), np.int16)  # none, whatever the empty array's shape
-    _check_array("airports", airports, "iu", None)
+    check_array("airports", airports, "iu", None)
     if airports.ndim != 2 or airports.shape[1] != 2:
         raise ValueError(f"episode airports must be (n_airports, 2), got {airports.shape}")
     if pos.size and (pos.min() < 0 or pos.max() >= grid_size):
@@ -115,8 +115,9 @@ def check_episode(ep: MobilityEpisode, n_nodes: int, n_steps: int, grid_size: in
         raise ValueError(f"a node moves more than max_speed={max_speed} cells in one step")
 
 
-def _check_array(name: str, value: object, kinds: str, shape: tuple[int, ...] | None) -> None:
-    """``value`` must be a numpy array of a dtype kind in ``kinds`` (and ``shape``)."""
+def check_array(name: str, value: object, kinds: str, shape: tuple[int, ...] | None) -> None:
+    """``value`` must be a numpy array of a dtype kind in ``kinds`` (and ``shape``), else a
+    ``ValueError`` naming the episode field ``name``."""
     what = {"iu": "an integer", "iuf": "a numeric", "b": "a bool"}[kinds]
     if not isinstance(value, np.ndarray) or value.dtype.kind not in kinds:
         got = value.dtype if isinstance(value, np.ndarray) else type(value).__name__
