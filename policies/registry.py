@@ -173,20 +173,15 @@ def _check_options(spec: str, factory: Any, options: dict[str, Any],
     except (TypeError, ValueError):  # no signature to check: let the call decide
         return
     params = signature.parameters
+    takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
+    if not takes_any and set(options) - set(params):
+        known = [n for n, p in params.items() if p.kind in (
+            inspect.Parameter.KEYWORD_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)]
+        raise ValueError(f"planner {spec!r}: unknown option(s) "
+                         f"{sorted(set(options) - set(known))}; it takes "
+                         f"{[n for n in known if n != 'weights']}")
     try:
         signature.bind(**fixed, **options)
     except TypeError as err:
-        if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()) and \
-                set(options) - set(params):
-            pass  # unknown options: named below, with the ones it takes
-        else:
-            raise ValueError(f"planner {spec!r}: cannot build it: {err} (arguments go in "
-                             "brackets: NAME[key=value,...])") from None
-    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
-        return
-    known = [n for n, p in params.items() if p.kind in (inspect.Parameter.KEYWORD_ONLY,
-                                                         inspect.Parameter.POSITIONAL_OR_KEYWORD)]
-    unknown = sorted(set(options) - set(known))
-    if unknown:
-        raise ValueError(f"planner {spec!r}: unknown option(s) {unknown}; it takes "
-                         f"{[n for n in known if n != 'weights']}")
+        raise ValueError(f"planner {spec!r}: cannot build it: {err} (arguments go in "
+                         "brackets: NAME[key=value,...])") from None

@@ -49,11 +49,12 @@ def solved_starts() -> Iterator[list[warnings.WarningMessage]]:
 
 
 def solved_note(found: list[warnings.WarningMessage], episodes: int) -> str:
-    """`` (N of M episodes start solved: no start below the threshold)`` or ``""``."""
+    """``N of M episodes start solved: no draw gave a start below the threshold``, or
+    ``""`` when none did."""
     if not found:
         return ""
-    return (f" ({len(found)} of {episodes} episodes start solved: no draw gave a start "
-            "below the threshold)")
+    return (f"{len(found)} of {episodes} episodes start solved: no draw gave a start "
+            "below the threshold")
 
 
 def command_line() -> str:

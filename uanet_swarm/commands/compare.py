@@ -78,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
                           progress=bar.update, json_path=args.json)
     print(format_table(results))
     if solved:
-        print(solved_note(solved, args.episodes).strip(" ()"))
+        print(solved_note(solved, args.episodes))
     if args.versus is not None:
         print(format_paired(results, args.versus))
     if args.json is not None:

@@ -69,9 +69,10 @@ def run(args: argparse.Namespace) -> int:
             results.append({"comm_range": comm, "threshold": threshold,
                             "success_rate": ev.success_rate, "mean_steps": ev.mean_steps,
                             "episodes": args.episodes})
+            note = solved_note(solved, args.episodes)
             print(f"comm_range={comm:g} threshold={threshold:g} "
                   f"success={100 * ev.success_rate:.1f}% steps={ev.mean_steps:.1f}"
-                  f"{solved_note(solved, args.episodes)}")
+                  f"{f' ({note})' if note else ''}")
     with atomic_write(path) as tmp, tmp.open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(results[0]))
         writer.writeheader()
