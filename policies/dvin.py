@@ -42,8 +42,6 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
-import math
-import numbers
 import os
 import time
 import warnings
@@ -58,7 +56,14 @@ from torch import nn
 
 from policies.base import Actions, Infos, Observations, Policy
 from uanet_swarm.config import EnvConfig, reject_unknown_fields
-from uanet_swarm.core import ACTION_DELTAS, N_ACTIONS, STAY, as_int, reaches_threshold
+from uanet_swarm.core import (
+    ACTION_DELTAS,
+    N_ACTIONS,
+    STAY,
+    as_int,
+    is_finite_real,
+    reaches_threshold,
+)
 from uanet_swarm.paths import atomic_write
 
 #: ``format`` key of every DVIN checkpoint's safetensors metadata.
@@ -84,12 +89,6 @@ MAX_SIZES = {"vi_iterations": 10_000, "hidden_channels": 4096, "hidden_kernel": 
 
 class CheckpointError(ValueError):
     """A file is not a readable DVIN checkpoint (corrupted, foreign or mismatched)."""
-
-
-def is_finite_real(value: Any) -> bool:
-    """``value`` is a finite real number (an int or float, not a bool)."""
-    return (isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
-            and math.isfinite(value))
 
 
 @dataclass(frozen=True)

@@ -38,7 +38,6 @@ from policies.dvin import (
     DVINPolicy,
     agent_cells,
     check_model_tensors,
-    is_finite_real,
     model_input,
     nonfinite_tensor,
     observe_for,
@@ -47,7 +46,7 @@ from policies.dvin import (
     select_actions,
 )
 from uanet_swarm.config import EnvConfig, reject_unknown_fields
-from uanet_swarm.core import reaches_threshold
+from uanet_swarm.core import is_finite_real, reaches_threshold
 from uanet_swarm.paths import atomic_write
 from uanet_swarm.world import World
 
