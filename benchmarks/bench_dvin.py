@@ -5,7 +5,8 @@
 
 Decision time is the run-time Algorithm 1 (model input, K value iterations (40 in the
 paper's module; with the time-expanded module one per step left, here a whole episode's),
-reading ``poss``, the masked softmax of Eq. 8) for a batch of agent observations; building the
+reading ``poss``, the most probable action of the masked Eq. 8, i.e. the argmax of the
+masked values: the softmax itself is not computed) for a batch of agent observations; building the
 observation (the env's job, including the FNC field when the model reads it) is timed
 separately. Success is over test-split seeds ``0..episodes-1``, the episodes
 ``uanet-swarm compare`` uses.

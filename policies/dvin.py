@@ -14,8 +14,9 @@ Data flow of one decision, for every agent of every world at once::
 The "concatenate the observation map with the connectivity goal map" step of Fig. 2 is
 the channel stack of :func:`uanet_swarm.observation.observe`, whose channel 2 is the goal
 map. With ``fnc_field=True`` the env's FNC-field channel is fed as two channels relative
-to the threshold: ``relay`` (1 where a relay would reach the threshold now: the exact
-one-step look-ahead of the success reward) and ``fnc_gap`` (field minus threshold).
+to the threshold: ``relay`` (1 where a relay would reach the threshold with the nodes
+where they are now; they move during the step, so this forecasts the success reward, it
+does not equal it) and ``fnc_gap`` (field minus threshold).
 Because both are relative to the threshold, one trained model serves every threshold.
 Look-ahead fields (``lookahead``: the FNC field with the replayed nodes h steps ahead,
 forecast from their past, or the replay's truth for a privileged diagnostic) are fed the
@@ -133,7 +134,7 @@ class DVINConfig:
     init: str = "random"
     """Initial weights: ``"random"`` (PyTorch's default), or ``"relay"`` (needs
     ``fnc_field``): the VI kernels are the grid's deterministic moves (``move_kernels``,
-    discount ``prior_discount``) and the reward map is the one-step look-ahead
+    discount ``prior_discount``) and the reward map is read off the present FNC field,
     ``R = relay + (fnc_field - threshold) - 0.05``; the other hidden channels start random
     with zero reward weight. Training then starts from a relay-seeking planner."""
     prior_discount: float = 0.7

@@ -75,7 +75,8 @@ class EnvConfig:
     threshold: float = 1.0
     """FNC at or above which the episode succeeds (paper: 100 %)."""
     max_steps: int = 20
-    """Truncation after this many steps (paper: about 16-17 steps per episode)."""
+    """Truncation after this many steps (our choice: the paper gives no limit, only mean
+    episode lengths of 17 steps in training and 16 in testing)."""
     obstacle_density: float = 0.05
     """Share of the cells no replayed node uses that become obstacles."""
     mobility: Any = "paris"
