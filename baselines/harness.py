@@ -48,6 +48,7 @@ from typing import Any
 
 import numpy as np
 
+from policies.adapters import as_policy
 from policies.base import Policy, PolicyError, decide
 from policies.registry import make_policy, split_specs
 from uanet_swarm.config import EnvConfig
@@ -194,16 +195,18 @@ def _jsonable(value: Any) -> Any:
 
 
 # --- validation before any work (and check_writable: uanet_swarm.paths) ----------------
-def make_planners(specs: Sequence[str | Policy]) -> list[Policy]:
-    """Policies from registry names, ``module:Class`` specs or Policy objects.
+def make_planners(specs: Sequence[Any]) -> list[Policy]:
+    """Policies from registry names, ``module:Class`` specs, Policy objects, or what
+    :func:`policies.adapters.as_policy` takes (a callable, an SB3 model, a TorchRL module).
 
-    Raises ``ValueError`` for an unknown name, an empty list or two planners of one name.
+    Raises ``ValueError`` for an unknown name, a class (pass an instance), anything else
+    that is not a planner, an empty list or two planners of one name.
     """
     if isinstance(specs, str):
         specs = split_specs(specs)
     if not specs:
         raise ValueError("no planners given")
-    planners = [s if isinstance(s, Policy) else make_policy(s) for s in specs]
+    planners = [_planner(s) for s in specs]
     names = [p.name for p in planners]
     twice = sorted({n for n in names if names.count(n) > 1})
     if twice:
@@ -211,15 +214,28 @@ def make_planners(specs: Sequence[str | Policy]) -> list[Policy]:
     return planners
 
 
+def _planner(spec: Any) -> Policy:
+    if isinstance(spec, str):
+        return make_policy(spec)
+    if isinstance(spec, type):
+        raise ValueError(f"planner {spec.__name__} is a class: pass an instance "
+                         f"({spec.__name__}()) or its spec '{spec.__module__}:{spec.__name__}'")
+    try:
+        return as_policy(spec)
+    except TypeError as err:
+        raise ValueError(f"planner {spec!r}: {err}") from None
+
+
 # --- the comparison ---------------------------------------------------------------------
-def compare(planners: Sequence[str | Policy] | str, episodes: int, seed: int = 0,
+def compare(planners: Sequence[Any] | str, episodes: int, seed: int = 0,
             split: str = "test", env_overrides: dict[str, Any] | None = None,
             progress: Callable[[int], None] | None = None,
             json_path: str | Path | None = None) -> ComparisonResults:
     """Play every planner on episodes ``seed .. seed + episodes - 1`` of ``split``.
 
     Args:
-        planners: names / specs / Policy objects (or one comma-separated string).
+        planners: names / specs / Policy objects / callables, SB3 models or TorchRL
+            modules (:func:`policies.adapters.as_policy`), or one comma-separated string.
         episodes: how many episodes (> 0).
         seed: seed of the first episode (>= 0).
         split: "train" or "test".

@@ -33,10 +33,25 @@ _BUILTINS: dict[str, str] = {
 }
 
 
+_BUILT_IN_NAMES = frozenset(_BUILTINS)
+_NOT_IN_NAMES = set(",[]@: \t\n")  # what a --planners spec would read differently
+
+
 def register_policy(name: str, target: str) -> None:
-    """Register ``name`` -> ``"module:attribute"``."""
-    if ":" not in target:
-        raise ValueError(f"target must be 'module:attribute', got {target!r}")
+    """Register ``name`` -> ``"module:attribute"``, so ``--planners name`` works.
+
+    Raises ``ValueError`` for a built-in name (a table row would show another planner
+    under it), a name ``--planners`` cannot read (empty, or with ``, [ ] @ :`` or
+    spaces), or a target that is not a ``"module:attribute"`` string. Registering one of
+    your own names again replaces it.
+    """
+    if not isinstance(name, str) or not name or _NOT_IN_NAMES & set(name):
+        raise ValueError(f"planner name must be a non-empty string without spaces or any "
+                         f"of ', [ ] @ :', got {name!r}")
+    if name in _BUILT_IN_NAMES:
+        raise ValueError(f"planner name {name!r} is a built-in planner; choose another name")
+    if not isinstance(target, str) or not all(target.partition(":")[::2]):
+        raise ValueError(f"target must be a 'module:attribute' string, got {target!r}")
     _BUILTINS[name] = target
 
 
@@ -143,7 +158,9 @@ def make_policy(spec: str, **options: Any) -> Policy:
         policy = obj
     if not isinstance(policy, Policy):
         if not callable(policy):
-            raise ValueError(f"planner {spec!r} is not a Policy or callable: {policy!r}")
+            raise ValueError(f"planner {spec!r} gave a {type(policy).__name__}, which is "
+                             f"neither a Policy (subclass policies.Policy, define act) nor "
+                             f"a callable f(observations, infos) -> actions")
         policy = FunctionPolicy(policy, name=spec)
     if brackets or getattr(policy, "name", "policy") == "policy":
         policy.name = spec

@@ -432,3 +432,74 @@ def test_cli_compare_versus_prints_the_paired_test(capsys):
                                                               for k, v in SMALL.items()), [])]) == 0
     out = capsys.readouterr().out
     assert "paired against stay" in out and "  greedy: " in out and "  stay:" not in out
+
+
+def test_cli_compare_exits_1_when_a_run_ended_in_an_error(tmp_path, monkeypatch, capsys):
+    """The table and JSON are still written; the exit status tells a CI job."""
+    (tmp_path / "failing_planner.py").write_text(
+        "from policies import Policy\n"
+        "class Raises(Policy):\n"
+        "    def act(self, observations, infos):\n"
+        "        raise RuntimeError('planner exploded')\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    out = tmp_path / "c.json"
+    assert main(["compare", "--no-progress", "--planners", "failing_planner:Raises,stay",
+                 "--episodes", "2", "--json", str(out),
+                 *sum((["--env", f"{k}={v}"] for k, v in SMALL.items()), [])]) == 1
+    captured = capsys.readouterr()
+    assert "planner exploded" in captured.out
+    assert "2 of 4 runs ended in an error" in captured.err
+    assert [e["outcome"] for e in json.loads(out.read_text())["episodes"]].count("error") == 2
+
+
+def test_compare_takes_functions_and_names_a_class_or_a_non_planner():
+    def stays(observations):
+        return {a: 0 for a in observations}
+
+    res = compare([stays, "stay"], episodes=2, env_overrides=SMALL)
+    rows = {r["planner"]: r for r in res.summary}
+    assert rows["stays"]["success_rate"] == rows["stay"]["success_rate"]
+    assert rows["stays"]["errors"] == 0
+    with pytest.raises(ValueError, match=r"planner Counting is a class: pass an instance "
+                                         r"\(Counting\(\)\)"):
+        compare([Counting, "stay"], episodes=1, env_overrides=SMALL)
+    with pytest.raises(ValueError, match="planner 42: cannot make a policy from int"):
+        compare([42], episodes=1, env_overrides=SMALL)
+
+
+@pytest.mark.parametrize(("name", "target", "match"), [
+    ("greedy", "tests.test_harness:Counting", "'greedy' is a built-in planner"),
+    ("exhaustive", "tests.test_harness:Counting", "'exhaustive' is a built-in planner"),
+    ("a,b", "tests.test_harness:Counting", "got 'a,b'"),
+    ("x[1]", "tests.test_harness:Counting", r"got 'x\[1\]'"),
+    ("", "tests.test_harness:Counting", "got ''"),
+    ("my planner", "tests.test_harness:Counting", "got 'my planner'"),
+    ("mine", Counting, "must be a 'module:attribute' string, got <class"),
+    ("mine", "tests.test_harness:", "got 'tests.test_harness:'"),
+])
+def test_register_policy_refuses_built_in_and_unreadable_names(name, target, match):
+    from policies.registry import available_policies, register_policy
+
+    before = available_policies()
+    with pytest.raises(ValueError, match=match):
+        register_policy(name, target)
+    assert available_policies() == before
+
+
+def test_a_registered_name_is_a_planner():
+    from policies.registry import _BUILTINS, register_policy
+
+    try:
+        register_policy("counting-mine", "tests.test_harness:Counting")
+        register_policy("counting-mine", "tests.test_harness:Counting")  # yours: replaced
+        assert [p.name for p in make_planners("counting-mine,stay")] == ["counting", "stay"]
+    finally:
+        _BUILTINS.pop("counting-mine", None)
+
+
+def test_a_spec_that_gives_no_planner_names_its_type(tmp_path, monkeypatch):
+    (tmp_path / "not_a_planner.py").write_text("class Thing:\n    pass\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    with pytest.raises(ValueError, match="planner 'not_a_planner:Thing' gave a Thing, which "
+                                         "is neither a Policy"):
+        make_planners("not_a_planner:Thing")

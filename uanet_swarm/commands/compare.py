@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from uanet_swarm.commands._common import (
@@ -83,4 +84,9 @@ def run(args: argparse.Namespace) -> int:
         print(format_paired(results, args.versus))
     if args.json is not None:
         print(f"wrote {args.json}")
+    failed = [e for e in results.episodes if e.outcome == "error"]
+    if failed:  # a CI job running a user's planner must notice
+        print(f"error: {len(failed)} of {len(results.episodes)} runs ended in an error "
+              f"(above); exit status 1", file=sys.stderr)
+        return 1
     return 0
