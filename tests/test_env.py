@@ -691,3 +691,21 @@ def test_each_agent_has_its_own_observation_space():
     a = s0.sample()
     b = s1.sample()  # s0's draw did not advance s1
     assert_same(a, b)
+
+
+def test_env_items_take_a_tuple_as_comma_separated_ints():
+    from uanet_swarm.config import parse_key_values
+
+    values = parse_key_values(["lookahead=2,4", "grid_size=12", "mobility=a,b"], "--env")
+    assert values == {"lookahead": (2, 4), "grid_size": 12, "mobility": "a,b"}
+    assert EnvConfig.from_kwargs(lookahead=values["lookahead"]).lookahead == (2, 4)
+    with pytest.raises(ValueError, match="invalid lookahead=.*must be a tuple of ints >= 1"):
+        EnvConfig.from_kwargs(**parse_key_values(["lookahead=2,-1"], "--env"))
+
+
+def test_space_dicts_are_the_per_agent_spaces():
+    env = uanet_swarm.parallel_env(n_agents=3)
+    assert list(env.observation_spaces) == list(env.action_spaces) == env.possible_agents
+    for agent in env.possible_agents:
+        assert env.observation_spaces[agent] is env.observation_space(agent)
+        assert env.action_spaces[agent] is env.action_space(agent)

@@ -58,11 +58,11 @@ class UanetParallelEnv(ParallelEnv, EzPickle):
         self.channels = channel_names(self.config)
         high = 1.0
         # one space object per agent: seeding or sampling one leaves the others alone
-        self._observation_spaces = {a: spaces.Dict({
+        self.observation_spaces = {a: spaces.Dict({
             "observation": spaces.Box(0.0, high, (len(self.channels), g, g), np.float32),
             "action_mask": spaces.Box(0, 1, (N_ACTIONS,), np.int8),
         }) for a in self.possible_agents}
-        self._action_spaces = {a: spaces.Discrete(N_ACTIONS) for a in self.possible_agents}
+        self.action_spaces = {a: spaces.Discrete(N_ACTIONS) for a in self.possible_agents}
         self.state_channels = state_channel_names(self.config)
         self.state_space = spaces.Box(0.0, 1.0, (len(self.state_channels), g, g), np.float32)
         self.agents: list[str] = []
@@ -78,10 +78,10 @@ class UanetParallelEnv(ParallelEnv, EzPickle):
         return global_state(world)[0]
 
     def observation_space(self, agent: str) -> spaces.Space:
-        return self._observation_spaces[agent]
+        return self.observation_spaces[agent]
 
     def action_space(self, agent: str) -> spaces.Space:
-        return self._action_spaces[agent]
+        return self.action_spaces[agent]
 
     # --- episode -----------------------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict | None = None
