@@ -12,9 +12,9 @@ What the wrapper needs told:
   entry is stacked over agents: ``("uav", "observation", "observation")`` is ``(k, C, G, G)``;
   the Dict's ``action_mask`` becomes ``("uav", "action_mask")`` bool ``(k, 9)``;
 - fixed, numeric info keys: the wrapper turns every info entry into a tensor whose spec it
-  fixes at construction. :class:`NumericInfos` replaces the ``outcome`` string by its index in
-  :data:`uanet_swarm.core.OUTCOMES`; the other infos (``fnc``, ``nc``, ``step`` ...) are
-  numbers already and are present at every step.
+  fixes at construction. :class:`uanet_swarm.wrappers.NumericInfos` replaces the
+  ``outcome`` string by its index in :data:`uanet_swarm.core.OUTCOMES`; the other infos
+  (``fnc``, ``nc``, ``step`` ...) are numbers already and are present at every step.
 
 The policy is a shared-parameter ``MultiAgentMLP`` with a ``MaskedCategorical`` head, so it
 never picks a masked move. Run ``python examples/torchrl_rollout.py --steps 50``.
@@ -25,29 +25,10 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from pettingzoo.utils.wrappers import BaseParallelWrapper
-
 import uanet_swarm
-from uanet_swarm.core import OUTCOMES
+from uanet_swarm.wrappers import NumericInfos
 
 GROUP = "uav"
-
-
-class NumericInfos(BaseParallelWrapper):
-    """The swarm with ``infos[agent]["outcome"]`` as an index into ``OUTCOMES``."""
-
-    def reset(self, seed: int | None = None, options: dict | None = None
-              ) -> tuple[dict, dict]:
-        observations, infos = self.env.reset(seed=seed, options=options)
-        return observations, _numeric(infos)
-
-    def step(self, actions: dict[str, int]) -> tuple[dict, dict, dict, dict, dict]:
-        *out, infos = self.env.step(actions)
-        return (*out, _numeric(infos))
-
-
-def _numeric(infos: dict) -> dict:
-    return {a: {**info, "outcome": OUTCOMES.index(info["outcome"])} for a, info in infos.items()}
 
 
 def make_env(seed: int = 0, **config: Any) -> Any:

@@ -7,7 +7,7 @@ The PettingZoo SB3 tutorial's recipe, on the unmodified ParallelEnv:
 
 Every agent becomes one slot of the vector env and all agents share one network
 (parameter sharing). Two things SB3 cannot take as the env gives them, fixed by
-:class:`SB3View`:
+:class:`uanet_swarm.wrappers.SB3View`:
 
 - the observation is a Dict (map + action mask); SB3's ``MlpPolicy`` wants a Box, so the
   view keeps the ``(C, G, G)`` map. The mask is applied at play time by
@@ -34,10 +34,8 @@ import argparse
 from dataclasses import dataclass, fields
 from typing import Any
 
-import numpy as np
-from pettingzoo.utils.wrappers import BaseParallelWrapper
-
 import uanet_swarm
+from uanet_swarm.wrappers import SB3View
 
 
 @dataclass
@@ -61,45 +59,6 @@ class Args:
     def env_config(self) -> dict[str, Any]:
         return {"n_agents": self.n_agents, "n_nodes": self.n_nodes, "grid_size": self.grid_size,
                 "comm_range": self.comm_range, "max_steps": self.max_steps}
-
-
-class SB3View(BaseParallelWrapper):
-    """The swarm with a Box observation and every agent present until the episode ends."""
-
-    def __init__(self, env: Any):
-        super().__init__(env)
-        self.agents: list[str] = []
-        self._dead_obs = np.zeros_like(self.observation_space(env.possible_agents[0]).low)
-
-    def observation_space(self, agent: str) -> Any:
-        return self.env.observation_space(agent)["observation"]
-
-    def reset(self, seed: int | None = None, options: dict | None = None
-              ) -> tuple[dict, dict]:
-        observations, _ = self.env.reset(seed=seed, options=options)
-        self.agents = list(self.env.possible_agents)
-        # empty reset infos: SuperSuit's auto-reset merges them over the last step's, which
-        # would hide the ended episode's outcome, step and FNC from SB3 callbacks
-        return {a: o["observation"] for a, o in observations.items()}, {a: {} for a in self.agents}
-
-    def step(self, actions: dict[str, int]) -> tuple[dict, dict, dict, dict, dict]:
-        live = {a: actions[a] for a in self.env.agents}
-        observations, rewards, terminations, truncations, infos = self.env.step(live)
-        ended = not self.env.agents
-        obs, rew, term, trunc, info = {}, {}, {}, {}, {}
-        for a in self.agents:
-            if a in observations:  # acted this step (it may have just crashed)
-                obs[a], rew[a], info[a] = observations[a]["observation"], rewards[a], infos[a]
-            else:  # crashed earlier: black death
-                obs[a], rew[a], info[a] = self._dead_obs, 0.0, {}
-            # one done for all slots, when the episode ends, as black death has it
-            term[a] = ended and not truncations.get(a, False)
-            trunc[a] = ended and truncations.get(a, False)
-            # SB3 bootstraps the value of time-limit ends only when told so
-            info[a] = {**info[a], "TimeLimit.truncated": trunc[a]}
-        if ended:
-            self.agents = []
-        return obs, rew, term, trunc, info
 
 
 def make_vec_env(args: Args) -> Any:

@@ -22,6 +22,7 @@ from policies.adapters import AgentwisePolicy, as_policy
 from policies.base import FunctionPolicy, PolicyError, checked_actions
 from uanet_swarm.cli import main as cli
 from uanet_swarm.gym_env import GYM_ENV_ID, UanetGymEnv
+from uanet_swarm.wrappers import NumericInfos, SB3View
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 SMALL = {"n_nodes": 16, "grid_size": 16, "comm_range": 4.0, "max_steps": 16}
@@ -62,11 +63,13 @@ def write_module(path: Path, name: str, source: str) -> str:
 
 
 def run_compare(tmp_path, planners: str, episodes: int, *flags: str) -> dict:
+    """``uanet-swarm compare``'s JSON; its exit status is 1 exactly when a run failed."""
     out = tmp_path / "compare.json"
     rc = cli(["compare", "--planners", planners, "--episodes", str(episodes), "--no-progress",
               "--json", str(out), *flags])
-    assert rc == 0
-    return json.loads(out.read_text())
+    report = json.loads(out.read_text())
+    assert rc == int(any(r["errors"] for r in report["summary"]))
+    return report
 
 
 def rows(report: dict) -> dict[str, dict]:
@@ -194,8 +197,7 @@ def test_callables_plug_in():
 # --- Stable-Baselines3 through SuperSuit ---------------------------------------------------
 def test_sb3_view_keeps_crashed_agents_until_the_episode_ends(user_path):
     pytest.importorskip("supersuit")
-    sb3_example = example("train_sb3_ppo")
-    env = sb3_example.SB3View(uanet_swarm.parallel_env(n_agents=3, **SMALL))
+    env = SB3View(uanet_swarm.parallel_env(n_agents=3, **SMALL))
     for seed in range(50):  # an episode in which uav_0 can blunder off the map/onto an obstacle
         observations, _ = env.reset(seed=seed)
         mask = env.unwrapped.world.action_mask()[0, 0]
@@ -327,8 +329,7 @@ def test_torchrl_wrapper_returns_the_global_state(user_path):
     import torch
     from torchrl.envs import PettingZooWrapper
 
-    torchrl_example = example("torchrl_rollout")
-    swarm = torchrl_example.NumericInfos(uanet_swarm.parallel_env(n_agents=2, **SMALL))
+    swarm = NumericInfos(uanet_swarm.parallel_env(n_agents=2, **SMALL))
     wrapped = PettingZooWrapper(swarm, use_mask=True, done_on_any=False, seed=4,
                                 categorical_actions=True, return_state=True)
     td = wrapped.reset()
@@ -346,9 +347,8 @@ def test_torchrl_policy_sees_what_the_wrapper_gives(user_path):
 
     from policies.adapters import TorchRLPolicy
 
-    torchrl_example = example("torchrl_rollout")
-    group = torchrl_example.GROUP
-    swarm = torchrl_example.NumericInfos(uanet_swarm.parallel_env(n_agents=2, **SMALL))
+    group = example("torchrl_rollout").GROUP
+    swarm = NumericInfos(uanet_swarm.parallel_env(n_agents=2, **SMALL))
     wrapped = PettingZooWrapper(swarm, use_mask=True, done_on_any=False, seed=4)
     td = wrapped.reset()
     seen = {}
