@@ -1,7 +1,8 @@
 """How much foresight does the oracle's success need? (docs/dvin.md, "foresight")
 
     python benchmarks/foresight.py [--episodes 200] [--lookahead 0 1 2 4 8 20]
-                                   [--current-flights] [--mobility synthetic]
+                                   [--current-flights] [--sampled-handovers K]
+                                   [--mobility synthetic]
 
 A receding-horizon version of the exhaustive search that knows the true future for only
 the next ``L`` steps: each step it plans on the replay's real positions for steps
@@ -13,6 +14,11 @@ forecast instead of the truth). ``--current-flights`` adds the ceiling of any fo
 the nodes from what they are doing now: the true future of every slot's current flight to
 the episode's end, but a slot handed over to a new flight is held where its old flight
 was (which flight comes next, and where, is not in the present).
+``--sampled-handovers K`` adds the same with the new flights drawn instead of held: each
+step, ``K`` futures in which every handed-over slot flies a random *training-split* track
+from its start (what a planner could learn of where flights appear); the first move
+maximises the mean over the futures of ``0.9 ** (steps to the first success)``, and
+without a reachable success in any of them it is the held plan's first move.
 """
 
 from __future__ import annotations
@@ -22,9 +28,12 @@ import time
 
 import numpy as np
 
+from baselines.exhaustive import _fields
 from baselines.predictive import first_move
 from uanet_swarm import EnvConfig, World
+from uanet_swarm.core import ACTION_DELTAS, FNC_EPS
 from uanet_swarm.mobility.forecast import forecast
+from uanet_swarm.mobility.replay import ReplayMobility, to_cells
 
 
 def current_flights(world: World, t: int) -> np.ndarray:
@@ -37,10 +46,55 @@ def current_flights(world: World, t: int) -> np.ndarray:
     return seen[1:]
 
 
-def success_rate(cfg: EnvConfig, seeds: range, lookahead: int | str | None) -> float:
+def training_tracks(grid_size: int) -> list[np.ndarray]:
+    """The cells of every training-split track of the shipped Paris replay."""
+    tracks = ReplayMobility.paris().tracks
+    return [to_cells(tracks.uv[tracks.offset[k]:tracks.offset[k] + tracks.length[k]],
+                     grid_size, 1) for k in np.flatnonzero(tracks.split == 0)]
+
+
+def sampled_flights(world: World, t: int, tracks: list[np.ndarray], samples: int,
+                    rng: np.random.Generator) -> np.ndarray:
+    """``(K, H, m, 2)``: :func:`current_flights`, with each slot from its next handover on
+    flying a random training track from its start (held at its end)."""
+    held = current_flights(world, t)
+    handover = world.episodes[0].mobility.handover[t + 1:]
+    first = np.where(handover.any(axis=0), handover.argmax(axis=0), len(held))
+    out = np.repeat(held[None], samples, axis=0)
+    for k in range(samples):
+        for slot in np.flatnonzero(first < len(held)):
+            track = tracks[int(rng.integers(len(tracks)))]
+            steps = np.minimum(np.arange(len(held) - first[slot]), len(track) - 1)
+            out[k, first[slot]:, slot] = track[steps]
+    return out
+
+
+def vote_move(futures: np.ndarray, free: np.ndarray, start: np.ndarray, world: World,
+              threshold: float) -> int | None:
+    """The move of highest mean ``0.9 ** (steps to success)`` over ``futures``; None when
+    no future has a reachable success."""
+    g = free.shape[0]
+    success = (_fields(futures, world.links, g) >= threshold - FNC_EPS) & free
+    value = success[:, -1].astype(float)
+    for h in range(success.shape[1] - 2, -1, -1):
+        pad = np.pad(value, ((0, 0), (1, 1), (1, 1)))
+        best = np.max([pad[:, 1 + dr:1 + dr + g, 1 + dc:1 + dc + g]
+                       for dr, dc in ACTION_DELTAS], axis=0)
+        value = np.where(success[:, h], 1.0, 0.9 * best) * free
+    mean = value.mean(axis=0)
+    scores = [mean[r, c] if 0 <= r < g and 0 <= c < g and free[r, c] else -1.0
+              for r, c in np.asarray(start) + ACTION_DELTAS]
+    return int(np.argmax(scores)) if max(scores) > 0 else None
+
+
+def success_rate(cfg: EnvConfig, seeds: range, lookahead: int | str | None,
+                 samples: int = 0) -> float:
     """``lookahead=None``: the constant-velocity forecast of ``fnc-predict`` (window 4);
-    ``"flights"``: :func:`current_flights`."""
+    ``"flights"``: :func:`current_flights`; ``"sampled"``: :func:`sampled_flights`, ``samples``
+    futures, :func:`vote_move`."""
     wins = 0
+    rng = np.random.default_rng(0)
+    tracks = training_tracks(cfg.grid_size) if lookahead == "sampled" else []
     for seed in seeds:
         world = World.from_seeds(cfg, [seed])
         free = ~world.obstacles[0]
@@ -50,15 +104,20 @@ def success_rate(cfg: EnvConfig, seeds: range, lookahead: int | str | None) -> f
             if lookahead is None:
                 future = forecast(world.trajectories[0, :t + 1], min(horizon, 12),
                                   cfg.grid_size, world.max_speed)
-            elif lookahead == "flights":
+            elif lookahead in ("flights", "sampled"):
                 future = current_flights(world, t)
             else:
                 assert isinstance(lookahead, int)
                 seen = world.trajectories[0, t + 1:t + 1 + lookahead]
                 last = seen[-1:] if len(seen) else world.trajectories[0, t:t + 1]
                 future = np.concatenate([seen, np.repeat(last, horizon - len(seen), axis=0)])
-            action = first_move(future, free, world.agent_pos[0, 0], world.links,
-                                cfg.threshold)
+            action = None
+            if lookahead == "sampled":
+                action = vote_move(sampled_flights(world, t, tracks, samples, rng), free,
+                                   world.agent_pos[0, 0], world, cfg.threshold)
+            if action is None:
+                action = first_move(future, free, world.agent_pos[0, 0], world.links,
+                                    cfg.threshold)
             world.step(np.array([[action]]))
         wins += bool(world.success[0])
     return wins / len(seeds)
@@ -71,20 +130,27 @@ def main() -> None:
     parser.add_argument("--lookahead", type=int, nargs="+", default=[0, 1, 2, 4, 8, 20])
     parser.add_argument("--current-flights", action="store_true",
                         help="add the row: true future of the current flights, no handovers")
+    parser.add_argument("--sampled-handovers", type=int, default=0, metavar="K",
+                        help="add the row: current flights, new flights sampled K times from "
+                             "the training tracks (paris mobility only)")
     parser.add_argument("--mobility", default="paris",
                         help="EnvConfig.mobility: paris (default), synthetic or a file")
     args = parser.parse_args()
+    if args.sampled_handovers and args.mobility != "paris":
+        parser.error("--sampled-handovers samples the Paris training tracks: paris mobility only")
     cfg = EnvConfig(split="test", mobility=args.mobility)
     seeds = range(args.seed, args.seed + args.episodes)
     print(f"{args.episodes} test episodes (seeds {seeds.start}..{seeds.stop - 1}), "
           f"mobility {args.mobility}")
-    rows = [None, *args.lookahead] + (["flights"] if args.current_flights else [])
+    rows = [None, *args.lookahead] + (["flights"] if args.current_flights else []) + \
+        (["sampled"] if args.sampled_handovers else [])
     for lookahead in rows:
         start = time.perf_counter()
-        rate = success_rate(cfg, seeds, lookahead)
+        rate = success_rate(cfg, seeds, lookahead, args.sampled_handovers)
         name = {None: "cv forecast (fnc-predict)",
-                "flights": "current flights, no handover"}.get(lookahead,
-                                                              f"true future, L={lookahead}")
+                "flights": "current flights, no handover",
+                "sampled": f"current flights, {args.sampled_handovers} sampled"
+                }.get(lookahead, f"true future, L={lookahead}")
         print(f"{name:28s} success {100 * rate:5.1f} %   ({time.perf_counter() - start:.0f} s)")
 
 
