@@ -29,6 +29,7 @@ import time
 import numpy as np
 
 from baselines.exhaustive import _fields
+from baselines.harness import mcnemar
 from baselines.predictive import first_move
 from uanet_swarm import EnvConfig, World
 from uanet_swarm.core import ACTION_DELTAS, FNC_EPS
@@ -88,11 +89,11 @@ def vote_move(futures: np.ndarray, free: np.ndarray, start: np.ndarray, world: W
 
 
 def success_rate(cfg: EnvConfig, seeds: range, lookahead: int | str | None,
-                 samples: int = 0) -> float:
+                 samples: int = 0) -> np.ndarray:
     """``lookahead=None``: the constant-velocity forecast of ``fnc-predict`` (window 4);
     ``"flights"``: :func:`current_flights`; ``"sampled"``: :func:`sampled_flights`, ``samples``
-    futures, :func:`vote_move`."""
-    wins = 0
+    futures, :func:`vote_move`. Bool per episode: did it succeed."""
+    wins = []
     rng = np.random.default_rng(0)
     tracks = training_tracks(cfg.grid_size) if lookahead == "sampled" else []
     for seed in seeds:
@@ -119,8 +120,8 @@ def success_rate(cfg: EnvConfig, seeds: range, lookahead: int | str | None,
                 action = first_move(future, free, world.agent_pos[0, 0], world.links,
                                     cfg.threshold)
             world.step(np.array([[action]]))
-        wins += bool(world.success[0])
-    return wins / len(seeds)
+        wins.append(bool(world.success[0]))
+    return np.array(wins)
 
 
 def main() -> None:
@@ -144,14 +145,20 @@ def main() -> None:
           f"mobility {args.mobility}")
     rows = [None, *args.lookahead] + (["flights"] if args.current_flights else []) + \
         (["sampled"] if args.sampled_handovers else [])
+    wins: dict[int | str | None, np.ndarray] = {}
     for lookahead in rows:
         start = time.perf_counter()
-        rate = success_rate(cfg, seeds, lookahead, args.sampled_handovers)
+        wins[lookahead] = success_rate(cfg, seeds, lookahead, args.sampled_handovers)
+        rate = wins[lookahead].mean()
         name = {None: "cv forecast (fnc-predict)",
                 "flights": "current flights, no handover",
                 "sampled": f"current flights, {args.sampled_handovers} sampled"
                 }.get(lookahead, f"true future, L={lookahead}")
         print(f"{name:28s} success {100 * rate:5.1f} %   ({time.perf_counter() - start:.0f} s)")
+    if "sampled" in wins and "flights" in wins:
+        won, lost, p = mcnemar(wins["sampled"], wins["flights"])
+        print(f"sampled against held new flights: {won} episodes won, {lost} lost, "
+              f"exact McNemar p = {p:.3g}")
 
 
 if __name__ == "__main__":
