@@ -34,7 +34,7 @@ from baselines.predictive import first_move
 from uanet_swarm import EnvConfig, World
 from uanet_swarm.core import ACTION_DELTAS, FNC_EPS
 from uanet_swarm.mobility.forecast import forecast
-from uanet_swarm.mobility.replay import ReplayMobility, to_cells
+from uanet_swarm.mobility.replay import ReplayMobility
 
 
 def current_flights(world: World, t: int) -> np.ndarray:
@@ -47,18 +47,10 @@ def current_flights(world: World, t: int) -> np.ndarray:
     return seen[1:]
 
 
-def training_tracks(grid_size: int) -> list[np.ndarray]:
-    """The cells of every training-split track of the shipped Paris replay."""
-    tracks = ReplayMobility.paris().tracks
-    return [to_cells(tracks.uv[tracks.offset[k]:tracks.offset[k] + tracks.length[k]],
-                     grid_size, 1) for k in np.flatnonzero(tracks.split == 0)]
-
-
-def sampled_flights(world: World, t: int, tracks: list[np.ndarray], samples: int,
-                    rng: np.random.Generator) -> np.ndarray:
-    """``(K, H, m, 2)``: :func:`current_flights`, with each slot from its next handover on
-    flying a random training track from its start (held at its end)."""
-    held = current_flights(world, t)
+def sampled_flights(world: World, t: int, held: np.ndarray, tracks: list[np.ndarray],
+                    samples: int, rng: np.random.Generator) -> np.ndarray:
+    """``(K, H, m, 2)``: ``held`` (:func:`current_flights`), with each slot from its next
+    handover on flying a random one of ``tracks`` from its start (held at its end)."""
     handover = world.episodes[0].mobility.handover[t + 1:]
     first = np.where(handover.any(axis=0), handover.argmax(axis=0), len(held))
     out = np.repeat(held[None], samples, axis=0)
@@ -70,10 +62,10 @@ def sampled_flights(world: World, t: int, tracks: list[np.ndarray], samples: int
     return out
 
 
-def vote_move(futures: np.ndarray, free: np.ndarray, start: np.ndarray, world: World,
-              threshold: float) -> int | None:
-    """The move of highest mean ``0.9 ** (steps to success)`` over ``futures``; None when
-    no future has a reachable success."""
+def vote_move(futures: np.ndarray, world: World, threshold: float) -> int | None:
+    """The legal move of highest mean ``0.9 ** (steps to success)`` over ``futures``;
+    None when no future has a reachable success."""
+    free = ~world.obstacles[0]
     g = free.shape[0]
     success = (_fields(futures, world.links, g) >= threshold - FNC_EPS) & free
     value = success[:, -1].astype(float)
@@ -82,10 +74,10 @@ def vote_move(futures: np.ndarray, free: np.ndarray, start: np.ndarray, world: W
         best = np.max([pad[:, 1 + dr:1 + dr + g, 1 + dc:1 + dc + g]
                        for dr, dc in ACTION_DELTAS], axis=0)
         value = np.where(success[:, h], 1.0, 0.9 * best) * free
-    mean = value.mean(axis=0)
-    scores = [mean[r, c] if 0 <= r < g and 0 <= c < g and free[r, c] else -1.0
-              for r, c in np.asarray(start) + ACTION_DELTAS]
-    return int(np.argmax(scores)) if max(scores) > 0 else None
+    targets = np.clip(world.agent_pos[0, 0] + ACTION_DELTAS, 0, g - 1)
+    scores = np.where(world.action_mask()[0, 0] == 1,
+                      value.mean(axis=0)[targets[:, 0], targets[:, 1]], -1.0)
+    return int(np.argmax(scores)) if scores.max() > 0 else None
 
 
 def success_rate(cfg: EnvConfig, seeds: range, lookahead: int | str | None,
@@ -95,7 +87,8 @@ def success_rate(cfg: EnvConfig, seeds: range, lookahead: int | str | None,
     futures, :func:`vote_move`. Bool per episode: did it succeed."""
     wins = []
     rng = np.random.default_rng(0)
-    tracks = training_tracks(cfg.grid_size) if lookahead == "sampled" else []
+    tracks = (ReplayMobility.paris()._pool("train", cfg.grid_size).cells  # training tracks
+              if lookahead == "sampled" else [])
     for seed in seeds:
         world = World.from_seeds(cfg, [seed])
         free = ~world.obstacles[0]
@@ -114,8 +107,8 @@ def success_rate(cfg: EnvConfig, seeds: range, lookahead: int | str | None,
                 future = np.concatenate([seen, np.repeat(last, horizon - len(seen), axis=0)])
             action = None
             if lookahead == "sampled":
-                action = vote_move(sampled_flights(world, t, tracks, samples, rng), free,
-                                   world.agent_pos[0, 0], world, cfg.threshold)
+                action = vote_move(sampled_flights(world, t, future, tracks, samples, rng),
+                                   world, cfg.threshold)
             if action is None:
                 action = first_move(future, free, world.agent_pos[0, 0], world.links,
                                     cfg.threshold)
