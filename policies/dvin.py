@@ -63,6 +63,7 @@ from uanet_swarm.core import (
     STAY,
     as_int,
     is_finite_real,
+    is_int,
     reaches_threshold,
 )
 from uanet_swarm.paths import atomic_write
@@ -175,7 +176,7 @@ class DVINConfig:
         for name in ("vi_iterations", "hidden_channels", "hidden_kernel", "history",
                      "forecast_hidden"):
             value = getattr(self, name)
-            if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+            if not is_int(value):
                 fail(name, "must be an int")
             object.__setattr__(self, name, int(value))  # numpy ints: plain, JSON-able
             if value > MAX_SIZES[name]:
@@ -826,9 +827,7 @@ class DVINPolicy(Policy):
         One thread by default: a decision for a few agents is small, and two threads
         contending with the simulator on a 2-core machine were 20x slower on average
         (83 vs 3.8 ms per decision, measured on this project's VM)."""
-        if threads is not None and (isinstance(threads, (bool, np.bool_))
-                                    or not isinstance(threads, (int, np.integer))
-                                    or threads < 1):
+        if threads is not None and (not is_int(threads) or threads < 1):
             raise ValueError(f"invalid DVINPolicy threads={threads!r}: must be None or an "
                              "int >= 1")
         if model is None:

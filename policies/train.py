@@ -46,7 +46,7 @@ from policies.dvin import (
     select_actions,
 )
 from uanet_swarm.config import EnvConfig, reject_unknown_fields
-from uanet_swarm.core import is_finite_real, reaches_threshold
+from uanet_swarm.core import is_finite_real, is_int, reaches_threshold
 from uanet_swarm.paths import atomic_write
 from uanet_swarm.world import World
 
@@ -120,7 +120,7 @@ class TrainConfig:
         for name in ("epochs", "episodes_per_epoch", "batch_worlds", "seed", "train_episodes",
                      "eval_episodes", "n_agents", "threads"):
             value = getattr(self, name)
-            if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+            if not is_int(value):
                 fail(name, "must be an int")
             object.__setattr__(self, name, int(value))  # numpy ints: plain, JSON-able
         for name in ("gamma", "epsilon", "lr", "imitation_tau", "fnc_shaping",

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from uanet_swarm.connectivity import DiskLinks, LinkModel
+from uanet_swarm.core import is_int
 from uanet_swarm.mobility.base import SPLITS, Split
 
 COLLISION_RULES = ("allow", "block")
@@ -126,7 +127,7 @@ class EnvConfig:
         for name in ("n_nodes", "n_agents", "grid_size", "max_steps", "history",
                      "max_reset_tries"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+            if not is_int(value):
                 fail(name, "must be an int")
             object.__setattr__(self, name, int(value))  # numpy ints: plain, JSON-able
         if self.n_nodes < 2:
@@ -143,12 +144,10 @@ class EnvConfig:
             fail("max_reset_tries", "must be >= 1")
         if isinstance(self.lookahead, list):
             object.__setattr__(self, "lookahead", tuple(self.lookahead))
-        elif isinstance(self.lookahead, (int, np.integer)) and not isinstance(self.lookahead,
-                                                                              bool):
+        elif is_int(self.lookahead):
             object.__setattr__(self, "lookahead", (self.lookahead,))  # --env lookahead=4
         if not isinstance(self.lookahead, tuple) or not all(
-                isinstance(h, (int, np.integer)) and not isinstance(h, bool) and h >= 1
-                for h in self.lookahead):
+                is_int(h) and h >= 1 for h in self.lookahead):
             fail("lookahead", "must be a tuple of ints >= 1")
         object.__setattr__(self, "lookahead", tuple(int(h) for h in self.lookahead))
         if len(set(self.lookahead)) != len(self.lookahead):

@@ -35,7 +35,7 @@ def as_action(value: Any) -> int:
     """``value`` as an action index, or ``ValueError`` naming it (ints only, no bools)."""
     if isinstance(value, np.ndarray) and value.size == 1 and value.dtype.kind in "iu":
         value = value.reshape(()).item()
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+    if not is_int(value):
         raise ValueError(f"must be an int in [0, {N_ACTIONS}), got {value!r} "
                          f"({type(value).__name__})")
     if not 0 <= int(value) < N_ACTIONS:
@@ -43,10 +43,15 @@ def as_action(value: Any) -> int:
     return int(value)
 
 
+def is_int(value: Any) -> bool:
+    """``value`` is a Python or numpy integer and not a bool (so not 1.5, "3" or True)."""
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
 def as_int(name: str, value: Any, minimum: int | None = None) -> int:
     """``value`` as an int (a Python or numpy integer, not a bool, 1.5 or "3"), at least
     ``minimum``; else a ``ValueError`` naming ``name`` and the value."""
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+    if not is_int(value):
         raise ValueError(f"{name} must be an int, got {value!r}")
     if minimum is not None and value < minimum:
         raise ValueError(f"{name} must be >= {minimum}, got {value!r}")

@@ -17,7 +17,7 @@ import numpy as np
 
 from uanet_swarm.config import SPLITS, EnvConfig
 from uanet_swarm.connectivity import network_connectivity
-from uanet_swarm.core import reaches_threshold
+from uanet_swarm.core import is_finite_real, is_int, reaches_threshold
 from uanet_swarm.mobility import Mobility, MobilityEpisode, check_episode, resolve_mobility
 from uanet_swarm.mobility.base import check_array
 
@@ -64,7 +64,7 @@ class Episode:
 def check_seed(seed: Any, what: str = "seed") -> int:
     """``seed`` as a Python int, or ``ValueError`` naming it (non-negative ints only, no
     bools)."""
-    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) or seed < 0:
+    if not is_int(seed) or seed < 0:
         raise ValueError(f"{what} must be a non-negative int, got {seed!r}")
     return int(seed)
 
@@ -82,8 +82,7 @@ def check_episode_fits(episode: Episode, config: EnvConfig, mobility: Mobility) 
         raise ValueError(f"expected an Episode, got {episode!r}")
     check_seed(episode.seed, "episode seed")
     fnc = episode.initial_fnc
-    if isinstance(fnc, (bool, np.bool_)) or not isinstance(fnc, (int, float, np.number)) or \
-            not 0.0 <= float(fnc) <= 1.0:
+    if not is_finite_real(fnc) or not 0.0 <= float(fnc) <= 1.0:
         raise ValueError(f"episode initial_fnc must be a number in [0, 1], got {fnc!r}")
     check_episode(episode.mobility, config.n_nodes - k, config.max_steps, g,
                   getattr(mobility, "max_speed", 1))
