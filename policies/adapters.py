@@ -21,7 +21,14 @@ from typing import Any
 
 import numpy as np
 
-from policies.base import Actions, FunctionPolicy, Infos, Observations, Policy
+from policies.base import (
+    Actions,
+    FunctionPolicy,
+    Infos,
+    Observations,
+    Policy,
+    n_positional_args,
+)
 
 
 class AgentwisePolicy(Policy):
@@ -30,7 +37,7 @@ class AgentwisePolicy(Policy):
     def __init__(self, fn: Callable[..., Any], name: str | None = None):
         self.fn = fn
         self.name = name or str(getattr(fn, "__name__", "agentwise"))
-        self._with_info = _n_positional(fn) >= 2
+        self._with_info = n_positional_args(fn) >= 2
 
     def act(self, observations: Observations, infos: Infos) -> Actions:
         actions = {}
@@ -207,14 +214,3 @@ def as_policy(obj: Any, name: str | None = None) -> Policy:
         return FunctionPolicy(obj, name=name)
     raise TypeError(f"cannot make a policy from {type(obj).__name__}: expected a Policy, an "
                     f"SB3 model, a TorchRL module or a callable")
-
-
-def _n_positional(fn: Callable[..., Any]) -> int:
-    try:
-        params = inspect.signature(fn).parameters.values()
-    except (TypeError, ValueError):
-        return 2
-    kinds = (inspect.Parameter.POSITIONAL_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)
-    if any(p.kind is inspect.Parameter.VAR_POSITIONAL for p in params):
-        return 2
-    return sum(p.kind in kinds for p in params)

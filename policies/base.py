@@ -8,6 +8,7 @@ replay's future) read it from ``env`` there, and declare ``privileged = True``.
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
@@ -78,15 +79,23 @@ class FunctionPolicy(Policy):
     def __init__(self, fn: Callable[..., Actions], name: str | None = None):
         self.fn = fn
         self.name = name or str(getattr(fn, "__name__", "function"))
-        try:
-            import inspect
-
-            self._with_infos = len(inspect.signature(fn).parameters) >= 2
-        except (TypeError, ValueError):
-            self._with_infos = True
+        self._with_infos = n_positional_args(fn) >= 2
 
     def act(self, observations: Observations, infos: Infos) -> Actions:
         return self.fn(observations, infos) if self._with_infos else self.fn(observations)
+
+
+def n_positional_args(fn: Callable[..., Any]) -> int:
+    """How many positional arguments ``fn`` takes (2 if it takes ``*args`` or its signature
+    cannot be read): keyword-only parameters do not count."""
+    try:
+        params = inspect.signature(fn).parameters.values()
+    except (TypeError, ValueError):
+        return 2
+    if any(p.kind is inspect.Parameter.VAR_POSITIONAL for p in params):
+        return 2
+    kinds = (inspect.Parameter.POSITIONAL_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)
+    return sum(p.kind in kinds for p in params)
 
 
 def checked_actions(policy: Policy, observations: Observations, infos: Infos) -> Actions:

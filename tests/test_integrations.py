@@ -187,6 +187,14 @@ def test_callables_plug_in():
     assert checked_actions(stay, observations, infos) == {"uav_0": 0, "uav_1": 0}
     assert isinstance(as_policy(lambda obs, infos: {a: 0 for a in obs}), FunctionPolicy)
     assert as_policy(stay) is stay
+    # keyword-only parameters are not positional: these take the observations alone
+    seen = []
+    only_obs = FunctionPolicy(lambda obs, *, verbose=False: seen.append(verbose) or
+                              {a: 0 for a in obs})
+    assert checked_actions(only_obs, observations, infos) == {"uav_0": 0, "uav_1": 0}
+    assert seen == [False]
+    assert checked_actions(AgentwisePolicy(lambda obs, *, verbose=False: 0), observations,
+                           infos) == {"uav_0": 0, "uav_1": 0}
     with pytest.raises(TypeError):
         as_policy(42)
     with pytest.raises(PolicyError, match="'stay'.*'uav_0'"):
