@@ -50,8 +50,8 @@ from uanet_swarm.env import UanetParallelEnv
 from uanet_swarm.scenario import Episode
 from uanet_swarm.world import World
 
-__all__ = ["ExhaustivePolicy", "Plan", "brute_force_plan", "optimal_action_values",
-           "optimal_plan", "optimal_plans"]
+__all__ = ["ExhaustivePolicy", "Plan", "brute_force_plan", "fnc_fields", "optimal_action_values",
+           "optimal_plan", "optimal_plans", "single_agent_plans"]
 
 _CHUNK = 1  # worlds per fnc_field call: its cost per world grows with the batch (cache)
 
@@ -128,8 +128,8 @@ def _backtrack(layers: np.ndarray, h: int, cell: tuple[int, int],
 
 
 # --- one agent --------------------------------------------------------------------------
-def _single_agent_plans(fields: np.ndarray, free: np.ndarray, start: np.ndarray,
-                        threshold: float, forbidden: np.ndarray | None = None) -> list[Plan]:
+def single_agent_plans(fields: np.ndarray, free: np.ndarray, start: np.ndarray,
+                       threshold: float, forbidden: np.ndarray | None = None) -> list[Plan]:
     """Exact plans for B worlds; ``fields`` ``(B, H, G, G)`` is the FNC after steps 1..H."""
     b, horizon, g, _ = fields.shape
     if horizon == 0:
@@ -175,14 +175,12 @@ def _best_peak_plan(field: np.ndarray, masked: np.ndarray, reach: np.ndarray,
     return Plan(np.array(actions, np.int64)[:, None], None, float(max(fnc)), float(fnc[-1]))
 
 
-def _fields(others: np.ndarray, links: LinkModel, grid_size: int,
-            active: np.ndarray | None = None) -> np.ndarray:
+def fnc_fields(others: np.ndarray, links: LinkModel, grid_size: int) -> np.ndarray:
     """FNC field after each step: ``others`` ``(B, H, m, 2)`` -> ``(B, H, G, G)``."""
     b, horizon, m, _ = others.shape
     if horizon == 0:
         return np.zeros((b, 0, grid_size, grid_size))
-    act = None if active is None else active.reshape(b * horizon, m)
-    flat = fnc_field(others.reshape(b * horizon, m, 2), links, grid_size, active=act)
+    flat = fnc_field(others.reshape(b * horizon, m, 2), links, grid_size)
     return flat.reshape(b, horizon, grid_size, grid_size)
 
 
@@ -251,21 +249,21 @@ def _two_agent_plan(world: World, w: int) -> Plan:
     free = ~world.obstacles[w]
     starts = world.agent_pos[w].astype(np.int64)
     reach = _reach_layers(starts, np.broadcast_to(free, (2, g, g)), horizon)
-    solo = _fields(replay[None], links, g)[0]  # (H, G, G) with the other agent crashed
+    solo = fnc_fields(replay[None], links, g)[0]  # (H, G, G) with the other agent crashed
     crash = [_crash_step(reach[j], free) for j in range(2)]
 
-    # each agent's target cell at step h (None: it crashes on the way), as (cell, None)
-    best: tuple[int, list[tuple[int | None, None]]] | None = None  # (h, targets)
-    peak_best: tuple[float, int, list[tuple[int | None, None]]] | None = None
+    # each agent's target cell at step h (None: it crashes on the way)
+    best: tuple[int, list[int | None]] | None = None  # (h, targets)
+    peak_best: tuple[float, int, list[int | None]] | None = None
     for h in range(1, horizon + 1):
         c1, c2 = np.flatnonzero(reach[0, h]), np.flatnonzero(reach[1, h])
         pair = _pair_fnc(replay[h - 1], links, g, c1, c2)
         i1, i2 = np.unravel_index(int(np.argmax(pair)), pair.shape)
         value = float(pair[i1, i2])
         if peak_best is None or value > peak_best[0] + FNC_EPS:
-            peak_best = (value, h, [(int(c1[i1]), None), (int(c2[i2]), None)])
+            peak_best = (value, h, [int(c1[i1]), int(c2[i2])])
         if value >= thr - FNC_EPS:
-            best = (h, [(int(c1[i1]), None), (int(c2[i2]), None)])
+            best = (h, [int(c1[i1]), int(c2[i2])])
             break
         for j in range(2):  # agent j crashed at or before step h; agent 1 - j survives
             step, _, _ = crash[j]
@@ -289,7 +287,7 @@ def _two_agent_plan(world: World, w: int) -> Plan:
         _, h, targets = peak_best
         success = None
     actions = np.zeros((h if success else horizon, 2), np.int64)
-    for j, (target, _) in enumerate(targets):
+    for j, target in enumerate(targets):
         if target is None:  # agent j is sacrificed: go to its crash cell, then crash
             step, leave, a = crash[j]
             path, acts = [leave], [a]
@@ -302,10 +300,10 @@ def _two_agent_plan(world: World, w: int) -> Plan:
     return _evaluate(world, w, actions, exact=True)
 
 
-def _survivor(i: int, j: int, cell: int) -> list[tuple[int | None, None]]:
+def _survivor(i: int, j: int, cell: int) -> list[int | None]:
     """Targets of a two-agent plan where agent ``j`` crashes and ``i`` goes to ``cell``."""
-    targets: list[tuple[int | None, None]] = [(None, None), (None, None)]
-    targets[i] = (cell, None)
+    targets: list[int | None] = [None, None]
+    targets[i] = cell
     return targets
 
 
@@ -330,9 +328,9 @@ def _best_response_plan(world: World, w: int, rounds: int = 3) -> Plan:
                 forbidden = np.zeros((1, horizon + 1, g, g), bool)
                 for j in others:
                     forbidden[0, np.arange(horizon + 1), paths[:, j, 0], paths[:, j, 1]] = True
-            field = _fields(nodes[None, 1:], cfg.link_model, g)
-            plan = _single_agent_plans(field, free[None], paths[0, i][None], cfg.threshold,
-                                       forbidden)[0]
+            field = fnc_fields(nodes[None, 1:], cfg.link_model, g)
+            plan = single_agent_plans(field, free[None], paths[0, i][None], cfg.threshold,
+                                      forbidden)[0]
             trial = actions.copy()
             trial[:, i] = 0
             trial[:len(plan.actions), i] = plan.actions[:, 0]
@@ -373,7 +371,7 @@ def _evaluate(world: World, w: int, actions: np.ndarray, exact: bool) -> Plan:
 def optimal_plans(world: World) -> list[Plan]:
     """The EM plan of every world of ``world`` from its current step (worlds batched).
 
-    One agent: exact, all worlds in one batched field computation. Two agents with
+    One agent: exact, the FNC fields computed world by world (``_CHUNK``). Two agents with
     ``agent_collision="allow"``: exact joint search, world by world. Otherwise:
     best-response rounds (``exact=False``). Ended worlds get an empty plan.
     """
@@ -387,10 +385,10 @@ def optimal_plans(world: World) -> list[Plan]:
         return plans
     if k == 1:
         for part in np.array_split(running, -(-running.size // _CHUNK)):
-            fields = _fields(world.trajectories[part, t0 + 1:], cfg.link_model, cfg.grid_size)
-            found = _single_agent_plans(fields, ~world.obstacles[part],
-                                        world.agent_pos[part, 0].astype(np.int64),
-                                        cfg.threshold)
+            fields = fnc_fields(world.trajectories[part, t0 + 1:], cfg.link_model, cfg.grid_size)
+            found = single_agent_plans(fields, ~world.obstacles[part],
+                                       world.agent_pos[part, 0].astype(np.int64),
+                                       cfg.threshold)
             for w, plan in zip(part, found):
                 plans[w] = plan
         return plans
@@ -408,7 +406,7 @@ def success_maps(world: World) -> np.ndarray:
     cfg = world.config
     future = world.trajectories[:, world.t + 1:]
     return np.concatenate([  # a world at a time (see _CHUNK)
-        _fields(future[w:w + _CHUNK], cfg.link_model, cfg.grid_size) >= cfg.threshold - FNC_EPS
+        fnc_fields(future[w:w + _CHUNK], cfg.link_model, cfg.grid_size) >= cfg.threshold - FNC_EPS
         for w in range(0, world.batch_size, _CHUNK)])
 
 

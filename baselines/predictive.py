@@ -15,13 +15,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from baselines.exhaustive import _fields, _single_agent_plans
+from baselines.exhaustive import fnc_fields, single_agent_plans
 from policies.base import Actions, Infos, Observations, WorldPolicy
 from uanet_swarm.connectivity import LinkModel
 from uanet_swarm.core import STAY
 from uanet_swarm.mobility.forecast import forecast
 
-__all__ = ["PredictivePolicy", "first_move", "forecast"]
+__all__ = ["PredictivePolicy", "first_move"]
 
 
 def first_move(nodes: np.ndarray, free: np.ndarray, start: np.ndarray,
@@ -29,8 +29,8 @@ def first_move(nodes: np.ndarray, free: np.ndarray, start: np.ndarray,
     """The first action of the exact one-agent plan (:mod:`baselines.exhaustive`) from
     ``start`` when the other nodes will be at ``nodes`` ``(H, m, 2)`` after steps 1..H;
     ``free`` bool ``(G, G)``. Stay when there is nothing to plan."""
-    fields = _fields(nodes[None], links, free.shape[0])
-    plan = _single_agent_plans(fields, free[None], np.asarray(start)[None], threshold)[0]
+    fields = fnc_fields(nodes[None], links, free.shape[0])
+    plan = single_agent_plans(fields, free[None], np.asarray(start)[None], threshold)[0]
     return int(plan.actions[0, 0]) if len(plan.actions) else STAY
 
 

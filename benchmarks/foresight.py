@@ -28,7 +28,7 @@ import time
 
 import numpy as np
 
-from baselines.exhaustive import _fields
+from baselines.exhaustive import fnc_fields
 from baselines.harness import mcnemar
 from baselines.predictive import first_move
 from uanet_swarm import EnvConfig, World
@@ -67,7 +67,7 @@ def vote_move(futures: np.ndarray, world: World, threshold: float) -> int | None
     None when no future has a reachable success."""
     free = ~world.obstacles[0]
     g = free.shape[0]
-    success = (_fields(futures, world.links, g) >= threshold - FNC_EPS) & free
+    success = (fnc_fields(futures, world.links, g) >= threshold - FNC_EPS) & free
     value = success[:, -1].astype(float)
     for h in range(success.shape[1] - 2, -1, -1):
         pad = np.pad(value, ((0, 0), (1, 1), (1, 1)))

@@ -44,7 +44,6 @@ import copy
 import hashlib
 import json
 import os
-import time
 import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -844,7 +843,6 @@ class DVINPolicy(Policy):
         if threads is not None:
             torch.set_num_threads(threads)
         self.env: Any = None  # the env of the episode, set by reset
-        self.last_decision_s = 0.0
         self._warm: set[int] = set()
 
     def reset(self, env: Any) -> None:
@@ -863,15 +861,12 @@ class DVINPolicy(Policy):
                steps_left: np.ndarray | None = None) -> np.ndarray:
         """Run-time Algorithm 1 for ``N`` agents: obs ``(N, C, G, G)``, fnc ``(N,)``;
         ``steps_left`` ``(N,)`` cuts the time-expanded module's plan at the episode's end."""
-        start = time.perf_counter()
         if len(obs) == 0:
             return np.zeros(0, np.int64)
         x = model_input(obs, self.config, threshold)
         q = self.model.q_values(x, agent_cells(obs), steps_left)
         reached = reaches_threshold(np.asarray(fnc), threshold)
-        actions = select_actions(q, reached, self.config, mask=mask)
-        self.last_decision_s = time.perf_counter() - start
-        return actions
+        return select_actions(q, reached, self.config, mask=mask)
 
     @torch.no_grad()
     def value_maps(self, obs: np.ndarray, threshold: float,

@@ -6,8 +6,9 @@ import numpy as np
 
 import uanet_swarm
 from baselines.exhaustive import ExhaustivePolicy
-from baselines.predictive import PredictivePolicy, forecast
+from baselines.predictive import PredictivePolicy
 from policies.base import checked_actions
+from uanet_swarm.mobility.forecast import forecast
 
 
 def test_forecast_extrapolates_straight_tracks_and_ignores_handovers():

@@ -148,7 +148,7 @@ class World:
 
     def relay_field(self, agent: int, replayed: np.ndarray | None = None) -> np.ndarray:
         """FNC field ``(B, G, G)`` for ``agent``: FNC if it stood at each cell now, or with
-        the replayed nodes at ``replayed`` ``(B, m, 2)`` instead (``replayed_ahead``; the
+        the replayed nodes at ``replayed`` ``(B, m, 2)`` instead (``replayed_at``; the
         other agents stay where they are)."""
         others = np.ones(self.n_nodes, bool)
         others[agent] = False
@@ -158,15 +158,11 @@ class World:
         return fnc_field(pos[:, others], self.links, self.config.grid_size,
                          active=self.active[:, others])
 
-    def replayed_ahead(self, ahead: int) -> np.ndarray:
-        """int16 ``(B, m, 2)``: the replayed nodes ``ahead`` steps from now (at most the
-        episode's last step), forecast from their past or, with
-        ``lookahead_source="replay"``, the replay's own future (privileged)."""
-        return self.replayed_at((ahead,))[0]
-
     def replayed_at(self, steps: Sequence[int]) -> np.ndarray:
-        """int16 ``(S, B, m, 2)``: :meth:`replayed_ahead` for each of ``steps``, with one
-        forecast per world (to the furthest step) instead of one per step."""
+        """int16 ``(S, B, m, 2)``: the replayed nodes each of ``steps`` steps from now (at
+        most the episode's last step), forecast from their past (one forecast per world, to
+        the furthest step) or, with ``lookahead_source="replay"``, the replay's own future
+        (privileged)."""
         from uanet_swarm.mobility.forecast import forecast
 
         ahead = np.asarray(steps, np.int64)

@@ -45,7 +45,6 @@ CHUNK_ROWS = 8192
 MS_THRESHOLD = 1e11
 _CHUNK_CHARS = 1 << 20
 _MAX_RECORD_CHARS = 1 << 20
-_MISSING = object()
 
 
 class ReportFormatError(ValueError):
