@@ -45,7 +45,7 @@ import numpy as np
 from policies.base import Actions, Infos, Observations, WorldPolicy
 from uanet_swarm.config import EnvConfig
 from uanet_swarm.connectivity import LinkModel, component_labels, fnc_field
-from uanet_swarm.core import ACTION_DELTAS, FNC_EPS, N_ACTIONS, king_dilate
+from uanet_swarm.core import ACTION_DELTAS, FNC_EPS, N_ACTIONS, king_dilate, reaches_threshold
 from uanet_swarm.env import UanetParallelEnv
 from uanet_swarm.scenario import Episode
 from uanet_swarm.world import World
@@ -136,7 +136,7 @@ def single_agent_plans(fields: np.ndarray, free: np.ndarray, start: np.ndarray,
         return [Plan(np.zeros((0, 1), np.int64), None, float("nan"), float("nan"))] * b
     reach = _reach_layers(start, free, horizon, forbidden)
     masked = np.where(reach[:, 1:], fields, -np.inf)  # (B, H, G, G)
-    ok = np.asarray((masked >= threshold - FNC_EPS).reshape(b, horizon, -1).any(axis=2))
+    ok = np.asarray(reaches_threshold(masked, threshold).reshape(b, horizon, -1).any(axis=2))
     plans = []
     for w in range(b):
         steps = np.flatnonzero(ok[w])
@@ -262,7 +262,7 @@ def _two_agent_plan(world: World, w: int) -> Plan:
         value = float(pair[i1, i2])
         if peak_best is None or value > peak_best[0] + FNC_EPS:
             peak_best = (value, h, [int(c1[i1]), int(c2[i2])])
-        if value >= thr - FNC_EPS:
+        if reaches_threshold(value, thr):
             best = (h, [int(c1[i1]), int(c2[i2])])
             break
         for j in range(2):  # agent j crashed at or before step h; agent 1 - j survives
@@ -274,7 +274,7 @@ def _two_agent_plan(world: World, w: int) -> Plan:
             cell = int(np.argmax(masked))
             if peak_best is None or masked.flat[cell] > peak_best[0] + FNC_EPS:
                 peak_best = (float(masked.flat[cell]), h, _survivor(i, j, cell))
-            if masked.flat[cell] >= thr - FNC_EPS:
+            if reaches_threshold(masked.flat[cell], thr):
                 best = (h, _survivor(i, j, cell))
                 break
         if best is not None:
@@ -406,7 +406,8 @@ def success_maps(world: World) -> np.ndarray:
     cfg = world.config
     future = world.trajectories[:, world.t + 1:]
     return np.concatenate([  # a world at a time (see _CHUNK)
-        fnc_fields(future[w:w + _CHUNK], cfg.link_model, cfg.grid_size) >= cfg.threshold - FNC_EPS
+        reaches_threshold(fnc_fields(future[w:w + _CHUNK], cfg.link_model, cfg.grid_size),
+                          cfg.threshold)
         for w in range(0, world.batch_size, _CHUNK)])
 
 

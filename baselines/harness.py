@@ -52,9 +52,9 @@ from policies.adapters import as_policy
 from policies.base import Policy, PolicyError, decide
 from policies.registry import make_policy, split_specs
 from uanet_swarm.config import EnvConfig
+from uanet_swarm.core import is_int
 from uanet_swarm.env import UanetParallelEnv
-from uanet_swarm.paths import atomic_write
-from uanet_swarm.paths import writable_path as check_writable
+from uanet_swarm.paths import atomic_write, writable_path
 from uanet_swarm.scenario import Episode, check_seed, generate_episode
 
 __all__ = [
@@ -63,7 +63,6 @@ __all__ = [
     "SUMMARY_FIELDS",
     "ComparisonResults",
     "EpisodeResult",
-    "check_writable",
     "compare",
     "format_paired",
     "format_table",
@@ -194,7 +193,7 @@ def _jsonable(value: Any) -> Any:
     return repr(value)
 
 
-# --- validation before any work (and check_writable: uanet_swarm.paths) ----------------
+# --- validation before any work (and writable_path: uanet_swarm.paths) -----------------
 def make_planners(specs: Sequence[Any]) -> list[Policy]:
     """Policies from registry names, ``module:Class`` specs, Policy objects, or what
     :func:`policies.adapters.as_policy` takes (a callable, an SB3 model, a TorchRL module).
@@ -245,8 +244,7 @@ def compare(planners: Sequence[Any] | str, episodes: int, seed: int = 0,
 
     Everything is validated before the first episode runs.
     """
-    if isinstance(episodes, bool) or not isinstance(episodes, (int, np.integer)) or \
-            episodes <= 0:
+    if not is_int(episodes) or episodes <= 0:
         raise ValueError(f"episodes must be a positive int, got {episodes!r}")
     check_seed(seed)
     if progress is not None and not callable(progress):
@@ -259,7 +257,7 @@ def compare(planners: Sequence[Any] | str, episodes: int, seed: int = 0,
     env = UanetParallelEnv(**overrides)  # validates every setting
     policies = make_planners(planners)
     if json_path is not None:
-        check_writable(json_path)
+        writable_path(json_path)
 
     results = ComparisonResults(int(seed), int(episodes), split,
                                 {k: v for k, v in overrides.items() if k != "split"},

@@ -10,7 +10,15 @@ from __future__ import annotations
 import numpy as np
 
 from policies.base import Actions, Infos, Observations, Policy, WorldPolicy
-from uanet_swarm.core import ACTION_DELTAS, FNC_EPS, N_ACTIONS, STAY, as_int, king_dilate
+from uanet_swarm.core import (
+    ACTION_DELTAS,
+    FNC_EPS,
+    N_ACTIONS,
+    STAY,
+    as_int,
+    king_dilate,
+    reaches_threshold,
+)
 from uanet_swarm.env import UanetParallelEnv
 
 __all__ = ["FncBfsPolicy", "GreedyPolicy", "RandomPolicy", "StayPolicy", "grid_distances"]
@@ -112,7 +120,7 @@ class FncBfsPolicy(WorldPolicy):
             field = world.relay_field(i)[0]
             dist = grid_distances(free, pos)
             reachable = dist >= 0
-            good = reachable & (field >= cfg.threshold - FNC_EPS)
+            good = reachable & reaches_threshold(field, cfg.threshold)
             if good.any():
                 d = np.where(good, dist, np.iinfo(np.int64).max)
                 near = good & (d == d.min())

@@ -32,7 +32,7 @@ from baselines.exhaustive import fnc_fields
 from baselines.harness import mcnemar
 from baselines.predictive import first_move
 from uanet_swarm import EnvConfig, World
-from uanet_swarm.core import ACTION_DELTAS, FNC_EPS
+from uanet_swarm.core import ACTION_DELTAS, reaches_threshold
 from uanet_swarm.mobility.forecast import forecast
 from uanet_swarm.mobility.replay import ReplayMobility
 
@@ -67,7 +67,7 @@ def vote_move(futures: np.ndarray, world: World, threshold: float) -> int | None
     None when no future has a reachable success."""
     free = ~world.obstacles[0]
     g = free.shape[0]
-    success = (fnc_fields(futures, world.links, g) >= threshold - FNC_EPS) & free
+    success = reaches_threshold(fnc_fields(futures, world.links, g), threshold) & free
     value = success[:, -1].astype(float)
     for h in range(success.shape[1] - 2, -1, -1):
         pad = np.pad(value, ((0, 0), (1, 1), (1, 1)))

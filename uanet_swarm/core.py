@@ -67,8 +67,7 @@ def is_finite_real(value: Any) -> bool:
 def as_real(name: str, value: Any, low: float, high: float) -> float:
     """``value`` as a finite float in ``[low, high]`` (an int or float, not a bool); else
     a ``ValueError`` naming ``name`` and the value."""
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer,
-                                                                       np.floating)):
+    if not isinstance(value, numbers.Real) or isinstance(value, (bool, np.bool_)):
         raise ValueError(f"{name} must be a number, got {value!r}")
     if not low <= float(value) <= high:  # NaN fails too
         raise ValueError(f"{name} must be in [{low:g}, {high:g}], got {value!r}")

@@ -20,6 +20,7 @@ import numpy as np
 
 from policies.base import Policy, decide
 from uanet_swarm.config import EnvConfig
+from uanet_swarm.core import is_int
 from uanet_swarm.env import UanetParallelEnv
 from uanet_swarm.paths import output_file
 from uanet_swarm.render import Renderer
@@ -62,10 +63,11 @@ def record_episode(
     suffix = path.suffix.lower()
     if suffix not in VIDEO_SUFFIXES:
         raise ValueError(f"video path {str(path)!r} must end in one of {VIDEO_SUFFIXES}")
-    if isinstance(fps, bool) or not isinstance(fps, int) or fps < 1:
+    if not is_int(fps) or fps < 1:
         raise ValueError(f"fps must be a positive int, got {fps!r}")
-    if isinstance(hold_last, bool) or not isinstance(hold_last, int) or hold_last < 0:
+    if not is_int(hold_last) or hold_last < 0:
         raise ValueError(f"hold_last must be a non-negative int, got {hold_last!r}")
+    fps, hold_last = int(fps), int(hold_last)  # numpy ints: plain
     if isinstance(policy, str):
         from policies.registry import make_policy
 

@@ -49,13 +49,13 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from baselines.harness import (
-        check_writable,
         compare,
         format_paired,
         format_table,
         make_planners,
     )
     from uanet_swarm.config import EnvConfig
+    from uanet_swarm.paths import writable_path
 
     env_settings = parse_env_overrides(args.env)
     split = args.split or env_settings.pop("split", "test")
@@ -72,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--versus {args.versus!r} is not among the --planners "
                          f"{[p.name for p in planners]}")
     if args.json is not None:
-        check_writable(args.json)
+        writable_path(args.json)
     with tqdm(total=args.episodes * len(planners), desc="compare", unit="run",
               disable=args.no_progress) as bar, solved_starts() as solved:
         results = compare(planners, args.episodes, args.seed, split, env_settings,
