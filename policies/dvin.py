@@ -78,6 +78,8 @@ _RESERVED_METADATA = ("format", "version", "dvin_config", "sha256")
 DEFAULT_WEIGHTS = Path(__file__).with_name("weights") / "dvin_default.safetensors"
 
 _VI_CHUNK = 16  # samples per pass: small tensors stay in cache (about 2x faster on CPU)
+#: The rewards the hand-set priors are written for (the default scenario's, Section 3.2.3).
+_REWARDS = EnvConfig()
 INITS = ("random", "relay")
 
 
@@ -328,7 +330,7 @@ class DVIN(nn.Module):
         _bias(self.hidden)[:2] = torch.tensor([0.0, 1.0])  # relu(relay), relu(gap + 1)
         self.reward.weight.zero_()
         self.reward.weight[0, :2, 0, 0] = 1.0
-        _bias(self.reward).fill_(-1.05)  # R = relay + gap - 0.05 (the step reward)
+        _bias(self.reward).fill_(_REWARDS.reward_step - 1.0)  # R = relay + gap + step reward
         self.vi.weight.copy_(move_kernels(self.config.prior_discount))
 
     @torch.no_grad()
@@ -336,8 +338,9 @@ class DVIN(nn.Module):
         """``init="relay"`` of the time-expanded module: the env's rewards written as maps,
         ``R_j`` = success reward where a relay reaches the threshold at step j, crash
         reward on obstacles, step reward minus ``prior_fnc_weight`` times the FNC short of
-        the threshold elsewhere; ``C_j`` = 0 where the episode ends (success or crash),
-        1 elsewhere; the VI kernels are the grid's moves."""
+        the threshold elsewhere (the default scenario's rewards, ``EnvConfig()``);
+        ``C_j`` = 0 where the episode ends (success or crash), 1 elsewhere; the VI kernels
+        are the grid's moves."""
         centre, w = self.config.hidden_kernel // 2, self.config.prior_fnc_weight
         self.hidden.weight[:3].zero_()
         self.hidden_field.weight[:3].zero_()
@@ -348,9 +351,11 @@ class DVIN(nn.Module):
         self.hidden_field.weight[2, 1, centre, centre] = -1.0  # h2: threshold - field_j ...
         self.hidden.weight[2, 0, centre, centre] = -2.0  # ... on a free cell
         self.reward.weight.zero_()
-        self.reward.weight[0, :3, 0, 0] = torch.tensor([1.05, -0.95, -w])
+        step = _REWARDS.reward_step  # R = step + (success - step) h0 + (crash - step) h1 - w h2
+        self.reward.weight[0, :3, 0, 0] = torch.tensor(
+            [_REWARDS.reward_success - step, _REWARDS.reward_crash - step, -w])
         self.reward.weight[1, :2, 0, 0] = -1.0  # C = 1 - h0 - h1
-        _bias(self.reward).copy_(torch.tensor([-0.05, 1.0]))
+        _bias(self.reward).copy_(torch.tensor([step, 1.0]))
         self.vi.weight.copy_(move_kernels(self.config.prior_discount))
 
     def reward_map(self, x: torch.Tensor) -> torch.Tensor:

@@ -277,17 +277,20 @@ def test_agent_collision_block():
 
 
 def test_goal_map_marks_the_agents_component():
+    import networkx as nx
+
     env = uanet_swarm.parallel_env(n_agents=2)
     obs, _ = env.reset(seed=11)
-    w = env.world
-    pos = w.node_positions()[0]
-    nc, _ = network_connectivity(pos, 6.0)
+    pos = env.world.node_positions()[0]
+    graph = nx.Graph()  # the disk links of range 6, independently of the env's labels
+    graph.add_nodes_from(range(len(pos)))
+    graph.add_edges_from((i, j) for i in range(len(pos)) for j in range(i + 1, len(pos))
+                         if np.hypot(*(pos[i] - pos[j]).astype(float)) <= 6.0)
     for a in range(2):
         goal = obs[f"uav_{a}"]["observation"][2]
-        same = w.labels[0] == w.labels[0, a]
-        same[a] = False
         expected = np.zeros((32, 32), np.float32)
-        expected[pos[same, 0], pos[same, 1]] = 1
+        for j in nx.node_connected_component(graph, a) - {a}:
+            expected[pos[j, 0], pos[j, 1]] = 1
         assert np.array_equal(goal, expected)
         own = obs[f"uav_{a}"]["observation"][3]
         assert own[pos[a, 0], pos[a, 1]] == 1 and own.sum() == 1
@@ -304,11 +307,17 @@ def test_history_channel_shows_previous_positions():
     assert np.array_equal(prev, np.maximum(now0, own))
 
 
-def test_fnc_field_channel_is_the_relay_field():
+def test_fnc_field_channel_is_the_fnc_with_the_agent_moved_there():
     env = uanet_swarm.parallel_env(fnc_field_channel=True)
-    obs, _ = env.reset(seed=5)
+    obs, info = env.reset(seed=5)
     field = obs["uav_0"]["observation"][-1]
-    assert np.allclose(field, env.world.relay_field(0)[0])
+    pos = env.world.node_positions()[0]
+    assert field[pos[0, 0], pos[0, 1]] == pytest.approx(info["uav_0"]["fnc"], abs=1e-6)
+    rng = np.random.default_rng(0)
+    for r, c in rng.integers(0, 32, (40, 2)):  # Eqs. 6-7 with the agent on cell (r, c)
+        moved = pos.copy()
+        moved[0] = (r, c)
+        assert field[r, c] == pytest.approx(network_connectivity(moved, 6.0)[1], abs=1e-6)
 
 
 @pytest.mark.parametrize("source", ["forecast", "replay"])
