@@ -433,15 +433,12 @@ def evaluate(policy: DVINPolicy, config: EnvConfig, seeds: list[int] | range,
     for i in range(0, len(seeds), batch_worlds):
         world = World.from_seeds(config, seeds[i:i + batch_worlds])
         total = np.zeros(world.batch_size)
-        ended_at = np.zeros(world.batch_size, int)
         while not world.done.all():
-            running = ~world.done
             r, _, _ = world.step(policy.act_world(world))
             total += r.mean(axis=1)  # per agent, as training's mean_reward
-            ended_at[running & world.done] = world.t
         success.append(world.success)
         rewards.append(total)
-        steps.append(ended_at)
+        steps.append(world.end_step.copy())
         for name in world.outcome():
             outcomes[name] = outcomes.get(name, 0) + 1
     successes = np.concatenate(success)
