@@ -78,7 +78,8 @@ _RESERVED_METADATA = ("format", "version", "dvin_config", "sha256")
 DEFAULT_WEIGHTS = Path(__file__).with_name("weights") / "dvin_default.safetensors"
 
 _VI_CHUNK = 16  # samples per pass: small tensors stay in cache (about 2x faster on CPU)
-#: The rewards the hand-set priors are written for (the default scenario's, Section 3.2.3).
+#: The default scenario: the rewards the hand-set priors are written for (Section 3.2.3),
+#: the threshold without an env.
 _REWARDS = EnvConfig()
 INITS = ("random", "relay")
 
@@ -922,7 +923,7 @@ class DVINPolicy(Policy):
 
     def _threshold(self) -> float:
         config = getattr(self.env, "config", None)
-        return float(config.threshold) if config is not None else 1.0
+        return float((config or _REWARDS).threshold)  # no env yet: the default scenario's
 
     def _observe_from_env(self, agents: list[str]) -> np.ndarray:
         env = self.env

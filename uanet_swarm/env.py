@@ -35,7 +35,8 @@ class UanetParallelEnv(ParallelEnv, EzPickle):
     Observations: ``{"observation": float32 (C, G, G), "action_mask": int8 (9,)}`` (channels
     in :mod:`uanet_swarm.observation`). Actions: ``Discrete(9)`` (:data:`ACTION_DELTAS`).
     ``infos[agent]``: ``fnc``, ``nc`` (length ``n_nodes``), ``outcome``, ``step``,
-    ``steps_above`` and ``fraction_above`` (share of steps with FNC >= threshold).
+    ``steps_above``, ``fraction_above`` (share of steps with FNC >= threshold) and
+    ``seed`` (the episode's).
 
     ``reset(options={"episode": ep})`` replays a given :class:`Episode` instead of drawing one.
     """

@@ -269,18 +269,11 @@ class World:
     def outcome(self, index: int | None = None) -> np.ndarray | str:
         """Outcome "success", "crash" (no agent left), "timeout" or "running": an object
         array over worlds, or the string of world ``index``."""
-        if index is not None:
-            done, success = bool(self.done[index]), bool(self.success[index])
-            if success and (done or not self.config.continuous):
-                return "success"
-            if not done:
-                return "running"
-            return "timeout" if self.alive[index].any() else "crash"
         out = np.full(self.batch_size, "running", dtype=object)
         out[self.done & ~self.success] = "timeout"
         out[self.done & ~self.success & ~self.alive.any(axis=1)] = "crash"
         out[self.success & (self.done | (not self.config.continuous))] = "success"
-        return out
+        return out if index is None else str(out[index])
 
     # --- derived views for planners and renderers ---------------------------------------
     def clone(self) -> World:
