@@ -185,12 +185,16 @@ def test_exhaustive_policy_plays_its_plan():
     policy = ExhaustivePolicy()
     obs, infos = env.reset(seed=3)
     policy.reset(env)
+    played = []
     while env.agents:
-        obs, _, _, _, infos = env.step(checked_actions(policy, obs, infos))
+        actions = checked_actions(policy, obs, infos)
+        played.append(actions["uav_0"])
+        obs, _, _, _, infos = env.step(actions)
     plan = policy.plan
-    assert (env.world.outcome()[0] == "success") == (plan.success_step is not None)
-    if plan.success_step is not None:
-        assert env.world.t == plan.success_step
+    assert plan.success_step is not None  # episode 3 is solvable: the plan is played out
+    assert env.world.outcome()[0] == "success" and env.world.t == plan.success_step
+    assert played == plan.actions[:, 0].tolist()
+    assert infos["uav_0"]["fnc"] == pytest.approx(plan.final_fnc, abs=1e-9)
 
 
 # --- NSGA-II ----------------------------------------------------------------------------
