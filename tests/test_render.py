@@ -45,6 +45,21 @@ def test_pettingzoo_render_test(monkeypatch):
     render_test(uanet_swarm.env)
 
 
+def test_human_mode_with_a_failing_chosen_driver_draws_off_screen(monkeypatch):
+    import os
+
+    monkeypatch.setenv("SDL_VIDEODRIVER", "no-such-driver")  # the user's choice, unusable
+    monkeypatch.setattr(render, "_set_dummy_driver", False)
+    env = uanet_swarm.parallel_env(render_mode="human", max_steps=2)
+    with pytest.warns(UserWarning, match="drawing off-screen") as caught:
+        env.reset(seed=0)  # human mode draws on reset
+    assert caught[0].filename == __file__  # the warning points at the user's line
+    assert env.render() is None
+    env.step({"uav_0": 0})
+    env.close()
+    assert os.environ["SDL_VIDEODRIVER"] == "no-such-driver"  # the user's choice is kept
+
+
 def test_frame_shows_nodes_and_obstacles_where_the_state_has_them():
     env = uanet_swarm.parallel_env(split="test", render_mode="rgb_array")
     env.reset(seed=3)

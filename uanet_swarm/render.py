@@ -26,6 +26,7 @@ agent's target moves with them.
 from __future__ import annotations
 
 import os
+import sys
 import warnings
 from typing import TYPE_CHECKING
 
@@ -95,6 +96,15 @@ LEGEND_PX = 24
 _disc = getattr(pygame.draw, "aacircle", pygame.draw.circle)
 
 _set_dummy_driver = False  # True when this module set SDL_VIDEODRIVER=dummy itself
+
+
+def _outside_level() -> int:
+    """``stacklevel`` that makes a warning from its caller point at the first frame outside
+    this package (the user's ``env.reset()`` or ``env.render()``)."""
+    package, frame, level = os.path.dirname(__file__), sys._getframe(1), 1
+    while frame.f_back is not None and frame.f_code.co_filename.startswith(package):
+        frame, level = frame.f_back, level + 1
+    return level
 
 
 def _use_dummy_driver() -> None:
@@ -353,11 +363,18 @@ class Renderer:
             window = pygame.display.set_mode((self.width, self.height))
         except pygame.error as err:
             warnings.warn(f"no display for render_mode='human' ({err}); drawing off-screen",
-                          stacklevel=3)
+                          stacklevel=_outside_level())
             pygame.display.quit()
-            _use_dummy_driver()
-            pygame.display.init()
-            window = pygame.display.set_mode((self.width, self.height))
+            chosen = os.environ.get("SDL_VIDEODRIVER")  # a driver the user set failed too
+            os.environ["SDL_VIDEODRIVER"] = "dummy"
+            try:
+                pygame.display.init()
+                window = pygame.display.set_mode((self.width, self.height))
+            finally:
+                if chosen is None:
+                    _set_dummy_driver = True
+                else:  # SDL read it at init: give the user's choice back for later windows
+                    os.environ["SDL_VIDEODRIVER"] = chosen
         pygame.display.set_caption("uanet-swarm")
         return window, pygame.time.Clock()
 
