@@ -55,8 +55,7 @@ GRID_LINE = (232, 232, 226)
 AIRPORT = (135, 75, 190)
 AIRPORT_FILL = (236, 226, 246)
 LARGEST_COMPONENT = (70, 130, 180)  # links and rings of the largest component
-COMPONENT_COLOURS = (  # the other components, by decreasing size
-    (240, 130, 20),
+COMPONENT_COLOURS = (  # the other components, by decreasing size (no orange: FIELD_HEAT's)
     (200, 50, 160),
     (20, 160, 150),
     (150, 110, 40),
@@ -299,18 +298,23 @@ class Renderer:
             x += label.get_width() + 14
         outcome_label = self.font.render(outcome, True, OUTCOME_COLOURS.get(outcome, HEADER_TEXT))
         room = self.width - outcome_label.get_width() - 24 - x
-        bar = pygame.Rect(x, 9, max(20, min(120, room)), 10)
-        pygame.draw.rect(s, BAR_BG, bar, border_radius=3)
-        pygame.draw.rect(s, BAR_FILL, (bar.x, bar.y, round(bar.w * fnc), bar.h),
-                         border_radius=3)
-        tx = bar.x + round(bar.w * cfg.threshold)
-        pygame.draw.line(s, BAR_THRESHOLD, (tx, bar.y - 3), (tx, bar.bottom + 2), 2)
+        if room >= 20:  # a narrow frame (small cells) leaves the bar out, not the text
+            bar = pygame.Rect(x, 9, min(120, room), 10)
+            pygame.draw.rect(s, BAR_BG, bar, border_radius=3)
+            pygame.draw.rect(s, BAR_FILL, (bar.x, bar.y, round(bar.w * fnc), bar.h),
+                             border_radius=3)
+            tx = bar.x + round(bar.w * cfg.threshold)
+            pygame.draw.line(s, BAR_THRESHOLD, (tx, bar.y - 3), (tx, bar.bottom + 2), 2)
         s.blit(outcome_label, (self.width - outcome_label.get_width() - 10, 6))
         details = [f"seed {episode.seed} ({cfg.split})", f"{cfg.n_nodes} nodes",
                    f"range {world.links.max_range:g}", f"threshold {cfg.threshold:g}"]
         if caption:
             details.insert(0, caption)
-        s.blit(self.small.render("  \u00b7  ".join(details), True, HEADER_DIM), (10, 27))
+        line = self.small.render("  \u00b7  ".join(details), True, HEADER_DIM)
+        while line.get_width() > self.width - 20 and len(details) > 1:
+            details.pop()  # whole items only
+            line = self.small.render("  \u00b7  ".join(details), True, HEADER_DIM)
+        s.blit(line, (10, 27))
 
     def _draw_legend(self) -> None:
         s = self.surface
@@ -319,8 +323,12 @@ class Renderer:
         y = top + LEGEND_PX // 2
         x = 8
         r = 5
-        items = ("node", "agent", "start", "target", "path", "obstacle", "airport", "link")
+        items = ("node", "agent", "start", "target", "path", "obstacle", "airport", "link") + \
+            (("FNC gain",) if self.show_field else ())
         for name in items:
+            label = self.small.render(name, True, LEGEND_TEXT)
+            if x + 2 * r + 5 + label.get_width() > self.width - 4:
+                break  # a small frame shows the items that fit, none cut
             if name == "node":
                 pygame.draw.circle(s, NODE, (x + r, y), r)
             elif name == "agent":
@@ -336,11 +344,14 @@ class Renderer:
                 pygame.draw.polygon(s, AIRPORT, diamond, 2)
             elif name == "path":
                 pygame.draw.line(s, PATH, (x, y), (x + 2 * r, y), 3)
-            else:
+            elif name == "link":
                 pygame.draw.aaline(s, LARGEST_COMPONENT, (x, y + r), (x + 2 * r, y - r))
-            label = self.small.render(name, True, LEGEND_TEXT)
+            else:  # the heat overlay at its strongest, over the map's background
+                a = FIELD_MAX_ALPHA / 255
+                heat = tuple(round(a * h + (1 - a) * b) for h, b in zip(FIELD_HEAT, BACKGROUND))
+                pygame.draw.rect(s, heat, (x, y - r, 2 * r, 2 * r))
             s.blit(label, (x + 2 * r + 5, y - label.get_height() // 2))
-            x += 2 * r + 5 + label.get_width() + 14
+            x += 2 * r + 5 + label.get_width() + 10
 
     # --- window -------------------------------------------------------------------------
     def _show(self) -> None:
