@@ -21,9 +21,21 @@ def _figure(figsize: tuple[float, float] = (5.0, 3.6)) -> tuple[Any, Any, Any]:
     return plt, *plt.subplots(figsize=figsize, constrained_layout=True)
 
 
+def figure_path(out: str | Path) -> Path:
+    """``out`` once it is known to be a writable path in a format matplotlib writes (by
+    its suffix: ``.png``, ``.pdf``, ``.svg``, ...), else a ``ValueError`` naming it."""
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    formats = FigureCanvasBase.get_supported_filetypes()
+    if Path(out).suffix.lower().lstrip(".") not in formats:
+        raise ValueError(f"figure path {str(out)!r} must end in one of "
+                         f"{sorted('.' + f for f in formats)}")
+    return writable_path(out)
+
+
 def _save(plt: Any, fig: Any, out: str | Path) -> Path:
     """Write ``fig`` (its parent folders made) and close it."""
-    out = writable_path(out)
+    out = figure_path(out)
     fig.savefig(out, dpi=150)
     plt.close(fig)
     return out
@@ -34,6 +46,8 @@ def plot_training_curve(rows: Sequence[dict[str, float]], column: str, ylabel: s
     """One metric of ``log.csv`` per epoch (Fig. 6: ``loss``; Fig. 7: ``mean_reward``)."""
     if not rows:
         raise ValueError("the training log has no epochs yet")
+    from matplotlib.ticker import MaxNLocator
+
     plt, fig, ax = _figure()
     epochs = [r["epoch"] for r in rows]
     ax.plot(epochs, [r[column] for r in rows], marker="o", ms=3, label="training episodes")
@@ -41,6 +55,7 @@ def plot_training_curve(rows: Sequence[dict[str, float]], column: str, ylabel: s
         ax.plot(epochs, [r[eval_column] for r in rows], marker="s", ms=3,
                 label="held-out episodes (run-time policy)")
         ax.legend(frameon=False)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # epochs are whole
     ax.set_xlabel("epoch")
     ax.set_ylabel(ylabel)
     ax.set_title(title)
@@ -49,13 +64,15 @@ def plot_training_curve(rows: Sequence[dict[str, float]], column: str, ylabel: s
 
 
 def plot_value_map(value: np.ndarray, obstacles: np.ndarray, nodes: np.ndarray,
-                   path: np.ndarray, out: str | Path, title: str = "") -> Path:
+                   path: np.ndarray, out: str | Path, title: str = "",
+                   value_label: str = "state value V", step: int = 0) -> Path:
     """Fig. 3: the value map V ``(G, G)`` as a heat map, obstacles, other nodes ``(m, 2)``
-    and the agent's path ``(T + 1, 2)`` (start green, end red)."""
+    and the agent's path ``(T + 1, 2)`` (start green, end red); V and the nodes as at
+    ``step``, where the agent is marked too when that is neither the start nor the end."""
     plt, fig, ax = _figure((5.4, 4.6))
     masked = np.ma.masked_where(obstacles, value)
     im = ax.imshow(masked, cmap="viridis", origin="upper")
-    fig.colorbar(im, ax=ax, label="state value V")
+    fig.colorbar(im, ax=ax, label=value_label)
     oy, ox = np.nonzero(obstacles)
     ax.scatter(ox, oy, marker="s", s=18, c="black", label="obstacle")
     ax.scatter(nodes[:, 1], nodes[:, 0], s=14, c="#3b82f6", edgecolors="white",
@@ -65,10 +82,13 @@ def plot_value_map(value: np.ndarray, obstacles: np.ndarray, nodes: np.ndarray,
                zorder=3)
     ax.scatter(path[-1, 1], path[-1, 0], s=50, c="#ef4444", edgecolors="black", label="end",
                zorder=3)
+    if 0 < step < len(path) - 1:
+        ax.scatter(path[step, 1], path[step, 0], s=60, c="white", edgecolors="black",
+                   marker="D", label=f"agent at step {step}", zorder=4)
     ax.set_xticks([])
     ax.set_yticks([])
     ax.set_title(title, fontsize=8)
-    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.02), ncol=5, fontsize=7,
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.02), ncol=6, fontsize=7,
               frameon=False)
     return _save(plt, fig, out)
 
@@ -85,6 +105,7 @@ def plot_sweep(results: Sequence[dict[str, float]], out: str | Path) -> Path:
                 label=f"range {comm:g}")
     ax.set_xlabel("FNC threshold")
     ax.set_ylabel("success rate (%)")
+    ax.set_ylim(-3, 103)  # one scale for every sweep
     ax.set_title("Fig. 8: DVIN success rate by threshold and range", fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(frameon=False, fontsize=8)

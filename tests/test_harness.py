@@ -355,6 +355,10 @@ def test_policies_are_asked_only_about_live_agents():
     (["data", "stats", "--solvable", "-5"], "--solvable must be >= 0, got -5"),
     (["plot", "mobility", "--tracks", __file__], "not a replay dataset"),
     (["plot", "loss", "--log", __file__], "not a training log.csv"),
+    (["plot", "loss"], "docs/results/dvin_default_log.csv"),  # no run yet: says where one is
+    (["plot", "value-map", "--out", "v.txt"], "figure path 'v.txt' must end in"),
+    (["plot", "mobility", "--out", "m.txt"], "figure path 'm.txt' must end in"),
+    (["sweep", "--out", "s.txt", "--episodes", "1"], "figure path 's.txt' must end in"),
     (["sweep", "--thresholds", "0.9,1.5", "--episodes", "1"], "threshold=1.5"),
     (["compare", "--env", "continuous=no"], "continuous='no'"),
     (["compare", "--env", "mobility=nowhere.npz"], "no such file"),

@@ -28,17 +28,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _plot(args: argparse.Namespace) -> int:
     import matplotlib
+    import numpy as np
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from policies.figures import figure_path
     from uanet_swarm.mobility.replay import SHIPPED, ReplayTracks, to_cells
-    from uanet_swarm.paths import writable_path
 
     if args.grid_size < 4:  # as EnvConfig.grid_size
         raise ValueError(f"--grid-size must be >= 4, got {args.grid_size}")
     tracks = ReplayTracks.load(args.tracks or SHIPPED)  # a refused file makes no folder
-    writable_path(args.out)
+    figure_path(args.out)
     g = args.grid_size
     cfg = tracks.config
     fig, axes = plt.subplots(2, 2, figsize=(9, 9), sharex=True, sharey=True)
@@ -51,7 +52,7 @@ def _plot(args: argparse.Namespace) -> int:
             ax.plot(cells[:, 1] + 0.5, cells[:, 0] + 0.5, ls, color=COLOURS[p], lw=0.8,
                     alpha=0.6)
             ax.plot(cells[-1, 1] + 0.5, cells[-1, 0] + 0.5, ".", color=COLOURS[p], ms=3)
-        ap = tracks.airports * g
+        ap = np.clip(np.floor(tracks.airports * g), 0, g - 1) + 0.5  # the env's cells
         ax.plot(ap[:, 1], ap[:, 0], "k^", ms=8, label="airport")
         n_flights = len(set(tracks.flight[ks].tolist()))
         ax.set_title(f"{TITLES[p]}: {n_flights} tracks")

@@ -33,8 +33,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _plot_curve(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
     from policies.figures import plot_training_curve
     from policies.train import read_log
+
+    if not Path(args.log).is_file():
+        raise FileNotFoundError(f"no training log at {args.log}: train first (uanet-swarm "
+                                "train --out runs/dvin) or, in a clone, plot the shipped "
+                                "model's run: --log docs/results/dvin_default_log.csv")
 
     ylabel = "average loss (Eq. 10)" if args.column == "loss" else "average episode reward"
     out = plot_training_curve(read_log(args.log), args.column, ylabel,
@@ -48,7 +55,7 @@ def _plot_value_map(args: argparse.Namespace) -> int:
     import numpy as np
 
     from policies.dvin import DVINPolicy, TimeExpandedDVINPolicy, observe_for
-    from policies.figures import plot_value_map
+    from policies.figures import figure_path, plot_value_map
     from uanet_swarm.config import EnvConfig
     from uanet_swarm.world import World
 
@@ -57,6 +64,7 @@ def _plot_value_map(args: argparse.Namespace) -> int:
                          f"got {args.step}")
     if args.time_expanded and args.weights:
         raise ValueError("--time-expanded plays the dvin-te prior; it takes no --weights")
+    figure_path(args.out)  # before the episode is played
     policy = TimeExpandedDVINPolicy() if args.time_expanded else DVINPolicy(args.weights)
     world = World.from_seeds(EnvConfig(split=args.split), [args.seed])
     snapshot = None
@@ -72,8 +80,12 @@ def _plot_value_map(args: argparse.Namespace) -> int:
     assert snapshot is not None  # taken at args.step or, at the latest, at the end
     value, nodes = snapshot
     path = world.agent_path[0, :world.t + 1, 0]
-    title = (f"Fig. 3: V at step {min(args.step, world.t)}, {args.split} seed {args.seed}: "
+    step = min(args.step, world.t)
+    what = "dvin-te: V_1" if args.time_expanded else "V"
+    title = (f"Fig. 3: {what} at step {step}, {args.split} seed {args.seed}: "
              f"{world.outcome()[0]} in {world.t} steps, FNC {world.fnc[0]:.2f}")
-    out = plot_value_map(value, world.obstacles[0], nodes, path, args.out, title)
+    label = "value V_1 (one step ahead)" if args.time_expanded else "state value V"
+    out = plot_value_map(value, world.obstacles[0], nodes, path, args.out, title,
+                         value_label=label, step=step)
     print(f"wrote {out} ({world.outcome()[0]}, {world.t} steps)")
     return 0

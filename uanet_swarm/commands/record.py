@@ -11,7 +11,11 @@ from uanet_swarm.config import SPLITS
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
-        "record", help="run a policy for one episode and write a video (.mp4 or .gif)")
+        "record", help="run a policy for one episode and write a video (.mp4 or .gif)",
+        description="Play one episode with any planner (a registry name, a weights file or "
+                    "your own module:Class), draw every step as docs/rendering.md describes "
+                    "and write the frames as an MP4 or a GIF; prints the outcome, steps, "
+                    "FNC and decision time.")
     parser.add_argument("--policy", default="random",
                         help="registry name (random, fnc-bfs, dvin, dvin-te, ...), NAME@WEIGHTS, "
                              "module:Class, with options in brackets: 'nsga2-rh[horizon=10]' "

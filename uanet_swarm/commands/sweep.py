@@ -32,9 +32,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--comm-ranges", type=_floats, default=_floats("4,5,6,7,8"),
                    help="comma-separated communication ranges in cells (default: 4,5,6,7,8)")
     p.add_argument("--episodes", type=int, default=200, help="test episodes per setting")
-    p.add_argument("--first-seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--csv", default="figures/fig8_sweep.csv")
+    p.add_argument("--first-seed", type=int, default=0,
+                   help="seed of the first test episode; every setting plays the same ones")
+    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--csv", default="figures/fig8_sweep.csv",
+                   help="CSV of every setting's success rate")
     p.add_argument("--out", default="figures/fig8_sweep.png", help="PNG path")
     p.set_defaults(func=run)
 
@@ -45,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from policies.dvin import DVINPolicy
-    from policies.figures import plot_sweep
+    from policies.figures import figure_path, plot_sweep
     from policies.train import evaluate
     from uanet_swarm.config import EnvConfig
     from uanet_swarm.paths import atomic_write, writable_path
@@ -57,8 +59,8 @@ def run(args: argparse.Namespace) -> int:
             EnvConfig(split="test", comm_range=comm, threshold=threshold)
     torch.set_num_threads(args.threads)
     policy = DVINPolicy(args.weights, threads=None)  # refused weights leave no folder
+    figure_path(args.out)  # its suffix before any folder is made
     path = writable_path(args.csv)
-    writable_path(args.out)
     seeds = range(args.first_seed, args.first_seed + args.episodes)
     results = []
     for comm in args.comm_ranges:
