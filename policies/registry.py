@@ -43,7 +43,8 @@ def register_policy(name: str, target: str) -> None:
     Raises ``ValueError`` for a built-in name (a table row would show another planner
     under it), a name ``--planners`` cannot read (empty, or with ``, [ ] @ :`` or
     spaces), or a target that is not a ``"module:attribute"`` string. Registering one of
-    your own names again replaces it.
+    your own names again replaces it. The planners it makes are called ``name`` (a
+    ready ``Policy`` object keeps its own name: it is shared, not renamed).
     """
     if not isinstance(name, str) or not name or _NOT_IN_NAMES & set(name):
         raise ValueError(f"planner name must be a non-empty string without spaces or any "
@@ -162,8 +163,10 @@ def make_policy(spec: str, **options: Any) -> Policy:
                              f"neither a Policy (subclass policies.Policy, define act) nor "
                              f"a callable f(observations, infos) -> actions")
         policy = FunctionPolicy(policy, name=spec)
-    if brackets or getattr(policy, "name", "policy") == "policy":
-        policy.name = spec
+    registered = base in _BUILTINS and base not in _BUILT_IN_NAMES  # by register_policy
+    if brackets or registered and obj is not policy or \
+            getattr(policy, "name", "policy") == "policy":
+        policy.name = spec  # a name you registered is the table's name for your planner
     return policy
 
 

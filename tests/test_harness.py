@@ -496,7 +496,11 @@ def test_a_registered_name_is_a_planner():
     try:
         register_policy("counting-mine", "tests.test_harness:Counting")
         register_policy("counting-mine", "tests.test_harness:Counting")  # yours: replaced
-        assert [p.name for p in make_planners("counting-mine,stay")] == ["counting", "stay"]
+        # the table, --versus and successes() know it by the name it was registered as
+        assert [p.name for p in make_planners("counting-mine,stay")] == ["counting-mine",
+                                                                          "stay"]
+        assert [p.name for p in make_planners("counting-mine,tests.test_harness:Counting")
+                ] == ["counting-mine", "counting"]
     finally:
         _BUILTINS.pop("counting-mine", None)
 
