@@ -65,7 +65,7 @@ from uanet_swarm.core import (
     is_int,
     reaches_threshold,
 )
-from uanet_swarm.paths import atomic_write
+from uanet_swarm.paths import atomic_write, strict_json
 
 #: ``format`` key of every DVIN checkpoint's safetensors metadata.
 CHECKPOINT_FORMAT = "uanet-swarm-dvin"
@@ -707,7 +707,7 @@ def save_checkpoint(path: str | Path, model: DVIN, extra_tensors: dict[str, torc
     if reserved:
         raise ValueError(f"metadata keys {reserved} are written by save_checkpoint itself")
     path.parent.mkdir(parents=True, exist_ok=True)
-    header = {k: v if isinstance(v, str) else json.dumps(v)
+    header = {k: v if isinstance(v, str) else strict_json(v)
               for k, v in (metadata or {}).items()}
     header.update({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
                    "dvin_config": json.dumps(asdict(model.config))})

@@ -46,8 +46,8 @@ from policies.dvin import (
     select_actions,
 )
 from uanet_swarm.config import EnvConfig, reject_unknown_fields
-from uanet_swarm.core import is_finite_real, is_int, reaches_threshold
-from uanet_swarm.paths import atomic_write
+from uanet_swarm.core import MAX_TORCH_SEED, is_finite_real, is_int, reaches_threshold
+from uanet_swarm.paths import atomic_write, strict_json
 from uanet_swarm.world import World
 
 CSV_FIELDS = ("epoch", "episodes", "updates", "loss", "mean_reward", "success_rate",
@@ -151,6 +151,8 @@ class TrainConfig:
         for name in ("seed", "train_episodes", "eval_episodes"):
             if getattr(self, name) < 0:
                 fail(name, "must be >= 0")
+        if self.seed > MAX_TORCH_SEED:
+            fail("seed", f"must be <= {MAX_TORCH_SEED} (torch.manual_seed)")
         if not 0.0 <= self.gamma <= 1.0:
             fail("gamma", "must be in [0, 1]")
         if not 0.0 <= self.epsilon <= 1.0:
@@ -854,7 +856,7 @@ def save_weights(weights: str | Path, model: DVIN, info: dict[str, Any]) -> Path
     save_checkpoint(weights, model, metadata=info)
     sidecar = weights.with_suffix(".json")
     with atomic_write(sidecar) as tmp:
-        tmp.write_text(json.dumps({"dvin_config": asdict(model.config), **info}, indent=2)
+        tmp.write_text(strict_json({"dvin_config": asdict(model.config), **info}, indent=2)
                        + "\n")
     return weights
 

@@ -867,9 +867,15 @@ def test_an_export_path_that_is_its_own_sidecar_or_the_runs_checkpoint_is_refuse
         with pytest.raises(ValueError, match=f"{bad}.*must end in .safetensors"):
             save_weights(tmp_path / bad, model, {})
     assert list(tmp_path.iterdir()) == []  # nothing written
-    save_weights(tmp_path / "w.safetensors", model, {"command": "x"})  # the control
-    assert load_checkpoint(tmp_path / "w.safetensors")[0].config == model.config
-    assert json.loads((tmp_path / "w.json").read_text())["command"] == "x"
+    save_weights(tmp_path / "w.safetensors", model, {"command": "x", "eval": float("nan")})
+    loaded, metadata = load_checkpoint(tmp_path / "w.safetensors")  # the control
+    assert loaded.config == model.config and metadata["eval"] == "null"
+
+    def strict(token):
+        raise ValueError(f"not strict JSON: {token}")
+
+    sidecar = json.loads((tmp_path / "w.json").read_text(), parse_constant=strict)
+    assert sidecar["command"] == "x" and sidecar["eval"] is None  # NaN (no evaluation): null
     run = tmp_path / "run"
     before = _tree(tmp_path)
     for argv, match in (

@@ -159,6 +159,17 @@ BAD_PLANNERS = """
 """
 
 
+def test_record_and_demo_report_a_failing_planner_in_one_line(user_path, capsys):
+    write_module(user_path, "bad_planners", BAD_PLANNERS)
+    kept = user_path / "kept.gif"
+    kept.write_bytes(b"an earlier video")
+    for command in ("record", "demo"):
+        assert cli([command, "--policy", "bad_planners:OffTheGrid", "--out", str(kept)]) == 1
+        err = capsys.readouterr().err
+        assert f"uanet-swarm {command}: error: policy 'off-the-grid'" in err
+        assert "Traceback" not in err and kept.read_bytes() == b"an earlier video"
+
+
 def test_bad_planners_are_recorded_as_their_failures(user_path):
     write_module(user_path, "bad_planners", BAD_PLANNERS)
     planners = ["bad_planners:OffTheGrid", "bad_planners:Raises", "bad_planners:LosesAnAgent",

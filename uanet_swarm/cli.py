@@ -48,6 +48,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run a command: exit status 0, 2 for bad input (nothing done), 1 when a planner
+    failed while it played (its error printed, as ``compare`` reports it)."""
+    from policies.base import PolicyError
+
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
@@ -55,6 +59,9 @@ def main(argv: list[str] | None = None) -> int:
             NotADirectoryError) as err:
         print(f"uanet-swarm {args.command}: error: {err}", file=sys.stderr)
         return 2
+    except PolicyError as err:
+        print(f"uanet-swarm {args.command}: error: {err}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -21,6 +21,9 @@ STAY = 0
 #: Episode outcomes reported in ``infos[agent]["outcome"]``.
 OUTCOMES = ("running", "success", "crash", "timeout")
 
+#: The largest seed torch takes (``torch.manual_seed``); numpy's take any size.
+MAX_TORCH_SEED = 2**64 - 1
+
 #: FNC is a mean of fractions: thresholds are met with this much slack, everywhere.
 FNC_EPS = 1e-9
 

@@ -1,12 +1,16 @@
-"""Output paths checked before any work, so a long run never fails at its last write, and
-files replaced atomically, so a crash mid-write never corrupts the last good one."""
+"""Output paths checked before any work, so a long run never fails at its last write,
+files replaced atomically, so a crash mid-write never corrupts the last good one, and
+strict JSON."""
 
 from __future__ import annotations
 
+import json
+import math
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 
 def writable_path(path: str | Path) -> Path:
@@ -91,3 +95,18 @@ def _sync_folder(folder: Path) -> None:
         pass
     finally:
         os.close(fd)
+
+
+def strict_json(value: Any, **kwargs: Any) -> str:
+    """``json.dumps(value)`` with NaN and infinities as ``null``: strict JSON, which jq
+    and JavaScript read (Python's ``NaN`` token is not JSON)."""
+    def clean(v: Any) -> Any:
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [clean(x) for x in v]
+        return v
+
+    return json.dumps(clean(value), allow_nan=False, **kwargs)

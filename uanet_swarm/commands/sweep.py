@@ -54,6 +54,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.episodes < 1:
         raise ValueError("--episodes must be >= 1")
+    if args.threads < 1:
+        raise ValueError(f"--threads must be >= 1, got {args.threads}")
     for comm in args.comm_ranges:  # every setting and output checked before any work
         for threshold in args.thresholds:
             EnvConfig(split="test", comm_range=comm, threshold=threshold)

@@ -44,6 +44,7 @@ def run(args: argparse.Namespace) -> int:
 
     from policies.dvin import time_expanded_prior
     from policies.train import check_weights_path, save_weights, train_relay_forecast
+    from uanet_swarm.core import MAX_TORCH_SEED
 
     for name in ("episodes", "epochs", "batch", "hidden", "threads"):
         if getattr(args, name) < 1:
@@ -51,6 +52,8 @@ def run(args: argparse.Namespace) -> int:
     for name in ("lookahead", "history"):
         if getattr(args, name) < 0:
             raise ValueError(f"--{name} must be >= 0, got {getattr(args, name)}")
+    if not 0 <= args.seed <= MAX_TORCH_SEED:
+        raise ValueError(f"--seed must be in 0..{MAX_TORCH_SEED}, got {args.seed}")
     if not 1 <= args.steps <= 20:
         raise ValueError(f"--steps must be in 1..20 (the episode's steps), got {args.steps}")
     if not (math.isfinite(args.lr) and args.lr > 0):
