@@ -392,6 +392,10 @@ def test_bad_actions_rejected_before_any_state_change(bad, match):
     ({"continuous": "no"}, "continuous='no'"),
     ({"continuous": 1}, "continuous"),
     ({"fnc_field_channel": "x"}, "fnc_field_channel"),
+    ({"max_steps": 10**8}, "max_steps=100000000: must be <= 10000"),  # not a 18 GiB array
+    ({"grid_size": 10**5}, "grid_size=100000: must be <= 1024"),
+    ({"n_nodes": 10**7}, "n_nodes=10000000: must be <= 2000"),
+    ({"lookahead": (4, 10**6)}, "lookahead"),
 ])
 def test_invalid_config_named(config, name):
     with pytest.raises(ValueError, match=name):
@@ -708,7 +712,7 @@ def test_env_items_take_a_tuple_as_comma_separated_ints():
     values = parse_key_values(["lookahead=2,4", "grid_size=12", "mobility=a,b"], "--env")
     assert values == {"lookahead": (2, 4), "grid_size": 12, "mobility": "a,b"}
     assert EnvConfig.from_kwargs(lookahead=values["lookahead"]).lookahead == (2, 4)
-    with pytest.raises(ValueError, match="invalid lookahead=.*must be a tuple of ints >= 1"):
+    with pytest.raises(ValueError, match="invalid lookahead=.*must be a tuple of ints in 1..10000"):
         EnvConfig.from_kwargs(**parse_key_values(["lookahead=2,-1"], "--env"))
 
 

@@ -16,6 +16,11 @@ from uanet_swarm.mobility.base import SPLITS, Split
 COLLISION_RULES = ("allow", "block")
 RENDER_MODES = ("human", "rgb_array")
 LOOKAHEAD_SOURCES = ("forecast", "replay")
+#: Upper bounds of :class:`EnvConfig`'s sizes, far above any scenario of the paper's kind
+#: (50 nodes, 32 cells, 20 steps), so that a typo fails here with the value named rather
+#: than as a numpy allocation error or a run that never ends.
+MAX_SIZES = {"n_nodes": 2000, "grid_size": 1024, "max_steps": 10_000, "history": 64,
+             "max_reset_tries": 100_000}
 #: Built-in mobility sources (``mobility.resolve_mobility``); anything else is a file.
 MOBILITY_NAMES = ("paris", "synthetic")
 
@@ -130,6 +135,8 @@ class EnvConfig:
             if not is_int(value):
                 fail(name, "must be an int")
             object.__setattr__(self, name, int(value))  # numpy ints: plain, JSON-able
+            if name in MAX_SIZES and value > MAX_SIZES[name]:
+                fail(name, f"must be <= {MAX_SIZES[name]}")
         if self.n_nodes < 2:
             fail("n_nodes", "need at least 2 nodes")
         if not 1 <= self.n_agents <= self.n_nodes:
@@ -147,8 +154,8 @@ class EnvConfig:
         elif is_int(self.lookahead):
             object.__setattr__(self, "lookahead", (self.lookahead,))  # --env lookahead=4
         if not isinstance(self.lookahead, tuple) or not all(
-                is_int(h) and h >= 1 for h in self.lookahead):
-            fail("lookahead", "must be a tuple of ints >= 1")
+                is_int(h) and 1 <= h <= MAX_SIZES["max_steps"] for h in self.lookahead):
+            fail("lookahead", f"must be a tuple of ints in 1..{MAX_SIZES['max_steps']}")
         object.__setattr__(self, "lookahead", tuple(int(h) for h in self.lookahead))
         if len(set(self.lookahead)) != len(self.lookahead):
             fail("lookahead", "has a repeated step")
