@@ -188,6 +188,29 @@ def test_resolve_mobility_accepts_names_paths_and_objects(tmp_path: Path, paris)
         resolve_mobility("nowhere")
 
 
+@pytest.mark.parametrize("damage, match", [
+    ({"length": lambda v: v[:3]}, "array 'start' must be an int array of shape \\(3,\\)"),
+    ({"uv": lambda v: np.full_like(v, np.nan)}, "array 'uv' must hold region fractions"),
+    ({"length": lambda v: v + 1}, "array 'length' must be >= 1 and sum to the"),
+    ({"pattern": lambda v: v + len(PATTERNS)}, "array 'pattern' must index PATTERNS"),
+    ({"split": lambda v: v.astype(np.float32)}, "array 'split' must be an int array"),
+    ({"start": lambda v: v + 10_000}, "array 'start' must place every track"),
+])
+def test_a_damaged_replay_file_is_refused_naming_the_file_and_array(tmp_path: Path, paris,
+                                                                      damage, match) -> None:
+    good = tmp_path / "good.npz"
+    paris.tracks.save(good)
+    with np.load(good) as z:
+        arrays = {k: z[k] for k in z.files}
+    for name, change in damage.items():
+        arrays[name] = change(arrays[name])
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, **arrays)
+    with pytest.raises(ValueError, match=f"bad.npz: not a replay dataset.*{match}"):
+        ReplayTracks.load(bad)
+    ReplayTracks.load(good)  # the control
+
+
 def test_fast_tracks_lag_instead_of_jumping() -> None:
     assert 700 * KT_TO_KMS * CFG.step_s < 2 * CFG.side_km / 32  # glitch limit < 2 cells/step
     uv = np.stack([np.zeros(10), np.linspace(0, 0.9, 10)], axis=1)  # 2.9 cells per step

@@ -118,6 +118,49 @@ class ReplayTracks:
     airports: np.ndarray
     config: ReplayConfig
 
+    def __post_init__(self) -> None:
+        """Check the arrays agree with each other (a file is replayed by index, so a
+        damaged one would fail far from here or replay nonsense): ``ValueError`` naming
+        the array."""
+        def fail(name: str, why: str) -> None:
+            raise ValueError(f"array {name!r} {why}")
+
+        def kind(name: str, kinds: str, shape: tuple[int | None, ...]) -> np.ndarray:
+            value = getattr(self, name)
+            if not isinstance(value, np.ndarray) or value.dtype.kind not in kinds or \
+                    value.ndim != len(shape) or any(
+                        want is not None and got != want for got, want in zip(value.shape,
+                                                                              shape)):
+                fail(name, f"must be {'a float' if kinds == 'f' else 'an int'} array of shape "
+                           f"{tuple('n' if d is None else d for d in shape)}, got "
+                           f"{getattr(value, 'dtype', type(value).__name__)} "
+                           f"{getattr(value, 'shape', '')}")
+            return value
+
+        n = kind("length", "iu", (None,)).shape[0]
+        for name in ("start", "split", "pattern", "flight"):
+            kind(name, "iu", (n,))
+        uv, epoch = kind("uv", "f", (None, 2)), kind("epoch", "f", (n,))
+        frames, airports = kind("frames", "iu", (2,)), kind("airports", "f", (None, 2))
+        if n == 0:
+            fail("length", "is empty: no tracks")
+        if (self.length < 1).any() or int(self.length.sum()) != len(uv):
+            fail("length", f"must be >= 1 and sum to the {len(uv)} points of 'uv'")
+        if not (np.isfinite(uv).all() and (uv >= 0).all() and (uv <= 1).all()):
+            fail("uv", "must hold region fractions in [0, 1]")
+        if not (np.isfinite(airports).all() and (airports >= 0).all() and
+                (airports <= 1).all()):
+            fail("airports", "must hold region fractions in [0, 1]")
+        if not np.isfinite(epoch).all():
+            fail("epoch", "must be finite")
+        if not np.isin(self.split, (0, 1)).all():
+            fail("split", "must be 0 (train) or 1 (test)")
+        if ((self.pattern < 0) | (self.pattern >= len(PATTERNS))).any():
+            fail("pattern", f"must index PATTERNS {PATTERNS}")
+        if (frames < 0).any() or (self.start < 0).any() or \
+                (self.start + self.length > frames[self.split]).any():
+            fail("start", "must place every track within its split's frames")
+
     @property
     def offset(self) -> np.ndarray:
         return np.r_[0, np.cumsum(self.length)[:-1]].astype(np.int64)
