@@ -211,6 +211,16 @@ def test_a_damaged_replay_file_is_refused_naming_the_file_and_array(tmp_path: Pa
     ReplayTracks.load(good)  # the control
 
 
+@pytest.mark.parametrize("wrong", [0.0, 1e20])
+def test_one_wrong_timestamp_is_refused_before_the_time_line_is_sized(wrong) -> None:
+    flights = [line(1633608400.0, 400, (0.0, -26.0), (0.0, 26.0)),
+               line(wrong, 2, (5.0, 0.0), (5.0, 1.0))]  # a second aircraft, far off in time
+    with pytest.raises(ValueError, match="reports span .* days, more than 31: the earliest "
+                                         r"\(aircraft .* at .*\) or the latest"):
+        build_tracks(reports_of(flights))
+    assert build_tracks(reports_of(flights[:1])).length.size == 1  # the control
+
+
 def test_fast_tracks_lag_instead_of_jumping() -> None:
     assert 700 * KT_TO_KMS * CFG.step_s < 2 * CFG.side_km / 32  # glitch limit < 2 cells/step
     uv = np.stack([np.zeros(10), np.linspace(0, 0.9, 10)], axis=1)  # 2.9 cells per step

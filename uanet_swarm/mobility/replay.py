@@ -30,6 +30,7 @@ import heapq
 import json
 import zipfile
 from dataclasses import asdict, dataclass, field
+from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
@@ -43,6 +44,9 @@ KT_TO_KMS = 1.852 / 3600.0
 #: Airports drawn on the map (name, latitude, longitude).
 AIRPORTS = (("LFPG", 49.0097, 2.5479), ("LFPO", 48.7233, 2.3794), ("LFPB", 48.9694, 2.4414))
 SHIPPED = Path(__file__).resolve().parent.parent / "data" / "paris_tracks.npz"
+#: Reports spanning more than this are refused: the time line has a frame per step of
+#: the span, so one wrong timestamp (0, or 1e30) would make it decades long.
+MAX_SPAN_S = 31 * 86400.0
 
 
 @dataclass(frozen=True)
@@ -261,11 +265,33 @@ def _runs(mask: ArrayLike) -> list[tuple[int, int]]:
     return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1), strict=True))
 
 
+def _check_span(reports: Reports) -> None:
+    """``ValueError`` naming the earliest and latest reports if they are further apart than
+    :data:`MAX_SPAN_S` (one of them has a wrong timestamp)."""
+    lo, hi = int(np.argmin(reports.timestamp)), int(np.argmax(reports.timestamp))
+    span = float(reports.timestamp[hi] - reports.timestamp[lo])
+    if span <= MAX_SPAN_S:
+        return
+
+    def report(i: int) -> str:
+        t = float(reports.timestamp[i])
+        try:
+            when = datetime.fromtimestamp(t, timezone.utc).isoformat()
+        except (OverflowError, OSError, ValueError):
+            when = f"{t:g} s since the epoch"
+        return f"aircraft {reports.icao24_names[reports.aircraft[i]]} at {when}"
+
+    raise ValueError(f"the position reports span {span / 86400:.4g} days, more than "
+                     f"{MAX_SPAN_S / 86400:g}: the earliest ({report(lo)}) or the latest "
+                     f"({report(hi)}) has a wrong timestamp")
+
+
 def build_tracks(reports: Reports, cfg: ReplayConfig | None = None) -> ReplayTracks:
     """Process position reports into replayable tracks (steps 1-6 of the module doc)."""
     cfg = cfg or ReplayConfig()
     if len(reports) == 0:
         raise ValueError("no position reports to build tracks from")
+    _check_span(reports)
     airborne = reports.onground != 1
     t_all = reports.timestamp[airborne]
     alt_all = np.where(reports.altitude[airborne] > cfg.max_altitude_ft, np.nan,
