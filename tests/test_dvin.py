@@ -589,6 +589,27 @@ def test_reward_map_targets_are_the_env_rewards_the_true_future_prior_computes()
         tiny_config(targets="rewards")
 
 
+def test_reward_maps_hold_the_rewards_the_env_pays():
+    """Independently of the prior: with gamma = 0 a sample's return is the reward the env
+    paid for its move, which step 1 of its reward map must hold at the cell reached."""
+    from policies.train import rollout
+    from uanet_swarm import EnvConfig, World
+    from uanet_swarm.core import ACTION_DELTAS
+
+    env = EnvConfig(split="test", **{**TINY_ENV, "max_steps": 6}, fnc_field_channel=True,
+                    lookahead=tuple(range(1, 7)), lookahead_source="replay")
+    world = World.from_seeds(env, range(24))
+    data = rollout(time_expanded_oracle_model(6), world, 0.5, 0.0, np.random.default_rng(1),
+                   reward_maps=True)
+    rewards = data.reward_maps[0][:, 0]  # (N, G, G): arriving after the sample's step
+    reached = data.cells.numpy() + ACTION_DELTAS[data.actions.numpy()]
+    inside = ((reached >= 0) & (reached < 10)).all(axis=1)
+    assert inside.sum() > 50 and (~inside).any()  # off the map: a crash, not in the maps
+    got = rewards[np.flatnonzero(inside), reached[inside, 0], reached[inside, 1]]
+    torch.testing.assert_close(got, data.returns[inside].float())
+    assert {round(v, 6) for v in got.tolist()} >= {env.reward_step, env.reward_success}
+
+
 def test_dvin_te_is_in_the_registry_and_the_true_future_makes_it_privileged():
     from policies.dvin import TimeExpandedDVINPolicy
     from policies.registry import make_policy
