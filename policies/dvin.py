@@ -367,24 +367,19 @@ class DVIN(nn.Module):
         """The VI module: ``K`` backups from ``V_0 = 0`` with shared weights (Eqs. 1-2).
 
         Off the map, R is ``out_of_map_value`` (the crash reward) and V is 0 (the episode
-        ends), so a backup towards the edge values a move off the map as a crash. Two
-        implementations of the same recursion: conv + max without gradients (fast
-        inference), :class:`_ValueIteration` with its hand-written backward when training
-        (about 2x faster than autograd through 40 conv/max layers on CPU).
+        ends), so a backup towards the edge values a move off the map as a crash. The
+        backups are the 3x3 convolution ``self.vi`` written as a (9 actions x 9 taps) matrix
+        times the map's 9 shifts (:func:`_backups`; about 2x faster than ``conv2d`` on
+        CPU, and bit-identical to it); when training, :class:`_ValueIteration` adds its
+        hand-written backward (about 2x faster than autograd through 40 layers).
         """
         if reward.shape[0] > _VI_CHUNK:
             return torch.cat([self.value_iteration(part) for part in reward.split(_VI_CHUNK)])
         k, outside = self.config.vi_iterations, self.config.out_of_map_value
         if torch.is_grad_enabled() and (reward.requires_grad or self.vi.weight.requires_grad):
             return _ValueIteration.apply(reward, self.vi.weight, k, outside)
-        w_reward, w_value = self.vi.weight[:, :1], self.vi.weight[:, 1:]
-        # the R half is the same every iteration; off the map R is the crash reward
-        q_reward = F.conv2d(F.pad(reward, (1, 1, 1, 1), value=outside), w_reward)
-        value = torch.zeros_like(reward)
-        for _ in range(k):
-            q = q_reward + F.conv2d(value, w_value, padding=1)  # Eq. 1
-            value = torch.amax(q, dim=1, keepdim=True)  # Eq. 2
-        return value
+        n, g = reward.shape[0], reward.shape[-1]
+        return _backups(reward, self.vi.weight, k, outside)[0].view(n, 1, g, g)
 
     def step_maps(self, x: torch.Tensor, horizon: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Time-expanded module: ``R_j`` and ``C_j`` ``(N, horizon, G, G)``, j = 1..horizon."""
@@ -533,6 +528,31 @@ def _unshift_sum(taps: torch.Tensor, n: int, g: int) -> torch.Tensor:
     return out[:, 1:-1, 1:-1]
 
 
+def _backups(reward: torch.Tensor, weight: torch.Tensor, k: int, outside: float,
+             keep: bool = False
+             ) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor], list[torch.Tensor]]:
+    """``k`` VI backups from ``V_0 = 0``: ``Q = W_R * R + W_V * V`` (Eq. 1; the R half,
+    with the crash reward off the map, is the same every iteration), ``V = max_a Q``
+    (Eq. 2). Returns ``V`` ``(N*G*G,)``, R's 9 shifts and, with ``keep``, each backup's
+    input ``V`` and argmax action (uint8) for the backward pass."""
+    n, g = reward.shape[0], reward.shape[-1]
+    w_reward, w_value = weight[:, 0].reshape(9, 9), weight[:, 1].reshape(9, 9)
+    reward_taps = _shifts(reward[:, 0], outside)
+    q_reward = w_reward @ reward_taps
+    value = reward.new_zeros(n * g * g)
+    values: list[torch.Tensor] = []
+    picks: list[torch.Tensor] = []
+    for _ in range(k):
+        q = torch.addmm(q_reward, w_value, _shifts(value.view(n, g, g)))  # Eq. 1
+        if keep:
+            values.append(value)
+            value, pick = q.max(dim=0)  # Eq. 2
+            picks.append(pick.to(torch.uint8))
+        else:
+            value = q.amax(dim=0)  # Eq. 2
+    return value, reward_taps, values, picks
+
+
 class _ValueIteration(torch.autograd.Function):
     """``K`` VI backups ``V <- max_a (W_R[a] * R + W_V[a] * V)`` with an explicit backward:
     each step's argmax action is kept (uint8), and the gradient flows back through it."""
@@ -541,16 +561,7 @@ class _ValueIteration(torch.autograd.Function):
     def forward(ctx: Any, reward: torch.Tensor, weight: torch.Tensor, k: int,
                 outside: float) -> torch.Tensor:
         n, g = reward.shape[0], reward.shape[-1]
-        w_reward, w_value = weight[:, 0].reshape(9, 9), weight[:, 1].reshape(9, 9)
-        reward_taps = _shifts(reward[:, 0], outside)
-        q_reward = w_reward @ reward_taps
-        value = reward.new_zeros(n * g * g)
-        values, picks = [], []
-        for _ in range(k):
-            values.append(value)
-            q = torch.addmm(q_reward, w_value, _shifts(value.view(n, g, g)))  # Eq. 1
-            value, pick = q.max(dim=0)  # Eq. 2
-            picks.append(pick.to(torch.uint8))
+        value, reward_taps, values, picks = _backups(reward, weight, k, outside, keep=True)
         ctx.save_for_backward(reward, weight, reward_taps, torch.stack(values),
                               torch.stack(picks))
         return value.view(n, 1, g, g)
