@@ -25,7 +25,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Evaluate the DVIN (run-time policy) on the same held-out test episodes "
                     "for every threshold x communication range; write a CSV and Fig. 8. "
                     "The defaults play 25 settings x 200 episodes (docs/dvin.md's 12 x 100 "
-                    "took 0.7-3 min on a 2-core CPU).")
+                    "took 0.7-4 min on a 2-core CPU).")
     p.add_argument("--weights", default=None, help="DVIN weights (default: shipped)")
     p.add_argument("--thresholds", type=_floats, default=_floats("0.6,0.7,0.8,0.9,1.0"),
                    help="comma-separated FNC thresholds (default: 0.6,0.7,0.8,0.9,1.0)")
