@@ -33,18 +33,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _plot_curve(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
     from policies.figures import plot_training_curve
     from policies.train import read_log
 
-    if not Path(args.log).is_file():
-        raise FileNotFoundError(f"no training log at {args.log}: train first (uanet-swarm "
-                                "train --out runs/dvin) or, in a clone, plot the shipped "
-                                "model's run: --log docs/results/dvin_default_log.csv")
-
+    try:
+        rows = read_log(args.log)
+    except FileNotFoundError as err:
+        raise FileNotFoundError(f"{err}: train first (uanet-swarm train --out runs/dvin) "
+                                "or, in a clone, plot the shipped model's run: --log "
+                                "docs/results/dvin_default_log.csv") from None
     ylabel = "average loss (Eq. 10)" if args.column == "loss" else "average episode reward"
-    out = plot_training_curve(read_log(args.log), args.column, ylabel,
+    out = plot_training_curve(rows, args.column, ylabel,
                               f"{args.fig}: DVIN training {args.plot}", args.out,
                               eval_column=args.eval_column)
     print(f"wrote {out}")
