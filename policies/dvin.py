@@ -80,7 +80,7 @@ DEFAULT_WEIGHTS = Path(__file__).with_name("weights") / "dvin_default.safetensor
 _VI_CHUNK = 16  # samples per pass: small tensors stay in cache (about 2x faster on CPU)
 #: The default scenario: the rewards the hand-set priors are written for (Section 3.2.3),
 #: the threshold without an env.
-_REWARDS = EnvConfig()
+_DEFAULT_ENV = EnvConfig()
 INITS = ("random", "relay")
 
 
@@ -331,7 +331,7 @@ class DVIN(nn.Module):
         _bias(self.hidden)[:2] = torch.tensor([0.0, 1.0])  # relu(relay), relu(gap + 1)
         self.reward.weight.zero_()
         self.reward.weight[0, :2, 0, 0] = 1.0
-        _bias(self.reward).fill_(_REWARDS.reward_step - 1.0)  # R = relay + gap + step reward
+        _bias(self.reward).fill_(_DEFAULT_ENV.reward_step - 1.0)  # R = relay + gap + step reward
         self.vi.weight.copy_(move_kernels(self.config.prior_discount))
 
     @torch.no_grad()
@@ -352,9 +352,9 @@ class DVIN(nn.Module):
         self.hidden_field.weight[2, 1, centre, centre] = -1.0  # h2: threshold - field_j ...
         self.hidden.weight[2, 0, centre, centre] = -2.0  # ... on a free cell
         self.reward.weight.zero_()
-        step = _REWARDS.reward_step  # R = step + (success - step) h0 + (crash - step) h1 - w h2
+        step = _DEFAULT_ENV.reward_step  # R = step + (success - step) h0 + (crash - step) h1 - w h2
         self.reward.weight[0, :3, 0, 0] = torch.tensor(
-            [_REWARDS.reward_success - step, _REWARDS.reward_crash - step, -w])
+            [_DEFAULT_ENV.reward_success - step, _DEFAULT_ENV.reward_crash - step, -w])
         self.reward.weight[1, :2, 0, 0] = -1.0  # C = 1 - h0 - h1
         _bias(self.reward).copy_(torch.tensor([step, 1.0]))
         self.vi.weight.copy_(move_kernels(self.config.prior_discount))
@@ -934,7 +934,7 @@ class DVINPolicy(Policy):
 
     def _threshold(self) -> float:
         config = getattr(self.env, "config", None)
-        return float((config or _REWARDS).threshold)  # no env yet: the default scenario's
+        return float((config or _DEFAULT_ENV).threshold)  # no env yet: the default scenario's
 
     def _observe_from_env(self, agents: list[str]) -> np.ndarray:
         env = self.env
