@@ -78,6 +78,7 @@ _RESERVED_METADATA = ("format", "version", "dvin_config", "sha256")
 DEFAULT_WEIGHTS = Path(__file__).with_name("weights") / "dvin_default.safetensors"
 
 _VI_CHUNK = 16  # samples per pass: small tensors stay in cache (about 2x faster on CPU)
+_POOLED_CHUNK = 64  # samples per pass of the max-pool backups (DVIN._pass_size)
 #: The default scenario: the rewards the hand-set priors are written for (Section 3.2.3),
 #: the threshold without an env.
 _DEFAULT_ENV = EnvConfig()
@@ -442,6 +443,12 @@ class DVIN(nn.Module):
             shortest = int(left.min())
         rewards, conts = self.step_maps(x, horizon)
         n, g = x.shape[0], x.shape[-1]
+        mask = None if left is None else [(left >= j).to(x.dtype)[:, None, None]
+                                           if j > max(shortest, 1) else None
+                                           for j in range(horizon + 1)]
+        gamma = self._move_gamma()
+        if gamma is not None:  # each action reads one neighbour: the max is a max-pool
+            return _pooled_backups(rewards, conts, gamma, cfg.out_of_map_value, mask)
         # a 3x3 convolution as a (9 actions, 9 taps) matrix times the map's 9 shifts, faster
         # on CPU than conv2d with one input channel (docs/dvin.md); layout (9, step, N, G, G)
         w_reward, w_value = self.vi.weight[:, 0].reshape(9, 9), self.vi.weight[:, 1].reshape(9, 9)
@@ -451,11 +458,29 @@ class DVIN(nn.Module):
         for j in range(horizon, 0, -1):
             q = q_reward[:, j - 1] + (w_value @ _shifts(conts[:, j - 1] * value)).view(
                 N_ACTIONS, n, g, g)
-            if left is not None and j > max(shortest, 1):  # some episodes end before step j
-                q = q * (left >= j).to(q.dtype)[None, :, None, None]
+            cut = None if mask is None else mask[j]
+            if cut is not None:  # some episodes end before step j
+                q = q * cut[None]
             if j > 1:
                 value = torch.amax(q, dim=0)
         return q.transpose(0, 1)
+
+    def _move_gamma(self) -> torch.Tensor | None:
+        """The discount of the VI kernels when they are the grid's moves and no gradient
+        is asked of them (the time-expanded module then backs up by max-pool,
+        :func:`_pooled_backups`), else None."""
+        if torch.is_grad_enabled() and self.vi.weight.requires_grad:
+            return None
+        return _move_discount(self.vi.weight)
+
+    def _pass_size(self) -> int:
+        """Samples per inference pass: the matrix backups hold 9 taps per cell and run
+        fastest in cache-sized passes (16); the max-pool backups hold one map per cell
+        and step, and larger passes pay torch's cost per operation less often (64:
+        about 2x faster than 16 on this project's 2-core VM, docs/dvin.md)."""
+        if self.config.time_expanded and self._move_gamma() is not None:
+            return _POOLED_CHUNK
+        return _VI_CHUNK
 
     def forward(self, x: torch.Tensor, steps_left: torch.Tensor | np.ndarray | None = None
                 ) -> torch.Tensor:
@@ -463,8 +488,9 @@ class DVIN(nn.Module):
 
         ``steps_left`` ``(N,)``: steps left in each episode (time-expanded module only;
         None plans ``K`` steps ahead)."""
-        if x.shape[0] > _VI_CHUNK and not torch.is_grad_enabled():
-            return torch.cat([self(*part) for part in _chunks(x, steps_left)])
+        size = self._pass_size()
+        if x.shape[0] > size and not torch.is_grad_enabled():
+            return torch.cat([self(*part) for part in _chunks(size, x, steps_left)])
         if self.config.time_expanded:
             return self.time_value_iteration(x, steps_left).amax(dim=1)
         return self.value_iteration(self.reward_map(x))[:, 0]
@@ -487,8 +513,10 @@ class DVIN(nn.Module):
         the time-expanded module, ``Q_1``'s nine channels at the agent's cell."""
         if not self.config.time_expanded:
             return self.action_values(self(x), cells)
-        if x.shape[0] > _VI_CHUNK and not torch.is_grad_enabled():
-            return torch.cat([self.q_values(*part) for part in _chunks(x, cells, steps_left)])
+        size = self._pass_size()
+        if x.shape[0] > size and not torch.is_grad_enabled():
+            return torch.cat([self.q_values(*part)
+                              for part in _chunks(size, x, cells, steps_left)])
         q = self.time_value_iteration(x, steps_left)
         n = torch.arange(x.shape[0], device=x.device)
         cells = cells.long()
@@ -502,11 +530,11 @@ def _bias(conv: nn.Conv2d) -> torch.Tensor:
     return bias
 
 
-def _chunks(*tensors: torch.Tensor | np.ndarray | None) -> list[tuple]:
-    """Split tensors (None passes through) along dim 0 into ``_VI_CHUNK``-sized parts."""
+def _chunks(size: int, *tensors: torch.Tensor | np.ndarray | None) -> list[tuple]:
+    """Split tensors (None passes through) along dim 0 into parts of ``size``."""
     n = next(t for t in tensors if t is not None).shape[0]
-    return [tuple(None if t is None else t[i:i + _VI_CHUNK] for t in tensors)
-            for i in range(0, n, _VI_CHUNK)]
+    return [tuple(None if t is None else t[i:i + size] for t in tensors)
+            for i in range(0, n, size)]
 
 
 def _shifts(x: torch.Tensor, outside: float = 0.0) -> torch.Tensor:
@@ -586,6 +614,43 @@ class _ValueIteration(torch.autograd.Function):
         return grad_reward, grad_weight, None, None
 
 
+def _move_discount(weight: torch.Tensor) -> torch.Tensor | None:
+    """``gamma`` if the VI kernels ``weight`` are :func:`move_kernels` ``(gamma)`` (each
+    action reads ``R + gamma V`` at its own neighbour only), else None."""
+    if weight.shape != _MOVE_TAPS.shape or bool(weight[~_MOVE_TAPS].any()):
+        return None
+    read = weight[_MOVE_TAPS].view(N_ACTIONS, 2)  # per action: its R tap, its V tap
+    if not (bool((read[:, 0] == 1.0).all()) and bool((read[:, 1] == read[0, 1]).all())):
+        return None
+    return read[0, 1]
+
+
+def _pooled_backups(rewards: torch.Tensor, conts: torch.Tensor, gamma: torch.Tensor,
+                    outside: float, mask: list[torch.Tensor | None] | None) -> torch.Tensor:
+    """The time-expanded backups of :meth:`DVIN.time_value_iteration` when the VI kernels
+    are the grid's moves: ``Q_j(s, a) = M_j(s + d_a)`` with ``M_j = R_j + gamma C_j
+    V_{j+1}`` (``outside`` off the map), so ``V_j = max_a Q_j`` is a 3x3 max-pool of
+    ``M_j`` (Eq. 3, classical value iteration). The same arithmetic as the matrix form,
+    bit for bit, without its 81 products per cell. Returns ``Q_1`` ``(N, 9, G, G)``."""
+    horizon, n, g = rewards.shape[1], rewards.shape[0], rewards.shape[-1]
+    value = torch.zeros_like(rewards[:, 0])
+    for j in range(horizon, 1, -1):
+        backed = rewards[:, j - 1] + gamma * (conts[:, j - 1] * value)
+        value = _max3x3(F.pad(backed, (1, 1, 1, 1), value=outside))
+        cut = None if mask is None else mask[j]
+        if cut is not None:  # some episodes end before step j
+            value = value * cut
+    backed = rewards[:, 0] + gamma * (conts[:, 0] * value)
+    return _shifts(backed, outside).view(9, n, g, g)[_ACTION_TAPS].transpose(0, 1)
+
+
+def _max3x3(padded: torch.Tensor) -> torch.Tensor:
+    """``(N, G + 2, G + 2)`` -> ``(N, G, G)``: the max over each cell's 3x3 window, as a
+    max over rows then columns (exact; 4x faster than ``max_pool2d`` on CPU)."""
+    rows = torch.maximum(torch.maximum(padded[:, :, :-2], padded[:, :, 1:-1]), padded[:, :, 2:])
+    return torch.maximum(torch.maximum(rows[:, :-2], rows[:, 1:-1]), rows[:, 2:])
+
+
 def move_kernels(gamma: float) -> torch.Tensor:
     """VI kernels ``(9, 2, 3, 3)`` of the grid's deterministic moves: for action ``a`` with
     ``(dr, dc) = ACTION_DELTAS[a]``, ``Q(s, a) = R(s') + gamma * V(s')``, ``s' = s + (dr, dc)``.
@@ -598,6 +663,11 @@ def move_kernels(gamma: float) -> torch.Tensor:
         w[a, 0, 1 + dr, 1 + dc] = 1.0
         w[a, 1, 1 + dr, 1 + dc] = gamma
     return w
+
+
+#: Where each action's kernel reads (:func:`move_kernels`) and its :func:`_shifts` tap.
+_MOVE_TAPS = move_kernels(1.0) != 0
+_ACTION_TAPS = [3 * (1 + int(dr)) + 1 + int(dc) for dr, dc in ACTION_DELTAS]
 
 
 # --- observations --------------------------------------------------------------------

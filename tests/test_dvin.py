@@ -433,7 +433,8 @@ def test_time_expanded_module_with_the_true_future_is_the_exhaustive_backward_in
     replay's future as look-ahead channels: Q_1 at every cell equals the exhaustive
     method's Q*_0 (``optimal_action_values``, tested against enumeration), at every step
     of the episode, and in one batch mixing every step (each sample cut at its own
-    steps left, as in training)."""
+    steps left, as in training); by the max-pool backups of inference and by the matrix
+    backups that gradients take."""
     from baselines.exhaustive import optimal_action_values
     from uanet_swarm import EnvConfig, World
 
@@ -451,6 +452,8 @@ def test_time_expanded_module_with_the_true_future_is_the_exhaustive_backward_in
         with torch.no_grad():
             got = model.time_value_iteration(x, left)
         np.testing.assert_allclose(got.numpy()[live], want[live], atol=1e-5)
+        matrix = model.time_value_iteration(x, left).detach()  # gradients on
+        np.testing.assert_allclose(matrix.numpy()[live], want[live], atol=1e-5)
         inputs.append(x[live]), lefts.append(left[live]), wants.append(want[live])
         world.step(rng.integers(0, 9, (24, 1)))
     assert world.success.any()  # the episodes are not all trivial
@@ -458,6 +461,42 @@ def test_time_expanded_module_with_the_true_future_is_the_exhaustive_backward_in
         mixed = model.time_value_iteration(torch.cat(inputs), torch.cat(lefts))
     assert len(set(torch.cat(lefts).tolist())) == env.max_steps
     np.testing.assert_allclose(mixed.numpy(), np.concatenate(wants), atol=1e-5)
+
+
+def test_max_pool_backups_equal_the_matrix_backups_bit_for_bit():
+    """VI kernels that are the grid's moves back up by a 3x3 max-pool at inference
+    (``_pooled_backups``); with gradients on, or any other kernels, the (9 actions x 9
+    taps) matrix backups run. Same Q_1 bit for bit, for every horizon and steps left
+    (0 included), in one pass or in the passes of a large batch."""
+    from policies.dvin import _max3x3, _move_discount
+
+    torch.manual_seed(3)
+    config = DVINConfig(vi_iterations=7, hidden_channels=5, history=1, fnc_field=True,
+                        time_expanded=True, lookahead=(2, 5), relay_forecast=0.3)
+    model = DVIN(config).eval()
+    with torch.no_grad():
+        model.vi.weight.copy_(move_kernels(0.93))
+    x = torch.rand(150, config.in_channels, 11, 11)
+    cells = torch.randint(0, 11, (150, 2))
+    for left in (None, torch.arange(150) % 9):
+        with torch.no_grad():
+            assert model._move_gamma() is not None and model._pass_size() > 16
+            pooled = model.time_value_iteration(x, left), model.q_values(x, cells, left)
+        assert model._move_gamma() is None  # gradients on: the matrix path
+        matrix = model.time_value_iteration(x, left), model.q_values(x, cells, left)
+        for a, b in zip(pooled, matrix):
+            assert torch.equal(a, b.detach())
+    moves = move_kernels(0.93)
+    assert float(_move_discount(moves)) == pytest.approx(0.93)
+    for bad in (torch.zeros_like(moves), moves[:, :1]):
+        assert _move_discount(bad) is None
+    # a weight off the move's tap, an R weight other than 1, one action's own gamma
+    for index in ((0, 1, 0, 0), (4, 0, 2, 2), (8, 1, 0, 0)):
+        near = moves.clone()
+        near[index] += 0.01
+        assert _move_discount(near) is None
+    padded = torch.randn(6, 13, 13)
+    assert torch.equal(_max3x3(padded), F.max_pool2d(padded, 3, stride=1))
 
 
 def test_time_expanded_policy_is_told_the_steps_left_by_the_env_and_the_world():
