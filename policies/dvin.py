@@ -477,7 +477,7 @@ class DVIN(nn.Module):
         """Samples per inference pass: the matrix backups hold 9 taps per cell and run
         fastest in cache-sized passes (16); the max-pool backups hold one map per cell
         and step, and larger passes pay torch's cost per operation less often (64:
-        about 2x faster than 16 on this project's 2-core VM, docs/dvin.md)."""
+        1.5-2x faster than 16 on this project's 2-core VM, docs/dvin.md)."""
         if self.config.time_expanded and self._move_gamma() is not None:
             return _POOLED_CHUNK
         return _VI_CHUNK
