@@ -738,7 +738,11 @@ def train(config: TrainConfig, out_dir: str | Path, *, resume: bool = False,
 
     check_run_folder(out_dir, config, resume)
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:  # e.g. a file where a parent folder should be, or no permission
+        raise OSError(f"cannot make the run folder {str(out)!r}: "
+                      f"{err.strerror or err}") from err
     ckpt, best_path, log_path = out / "checkpoint.safetensors", out / "best.safetensors", \
         out / "log.csv"
     torch.set_num_threads(config.threads)

@@ -442,6 +442,42 @@ def test_cli_compare_versus_prints_the_paired_test(capsys):
     assert "paired against stay" in out and "  greedy: " in out and "  stay:" not in out
 
 
+def test_cli_compare_versus_takes_a_planners_spec_as_well_as_its_name(capsys):
+    """A ``module:Class`` row is named by the class (``counting``); ``--versus`` also takes
+    the spec as ``--planners`` wrote it, and names what it cannot find."""
+    env = sum((["--env", f"{k}={v}"] for k, v in SMALL.items()), [])
+    for versus in ("tests.test_harness:Counting", "counting"):
+        assert main(["compare", "--no-progress", "--planners",
+                     "greedy, tests.test_harness:Counting", "--episodes", "3",
+                     "--versus", versus, *env]) == 0
+        out = capsys.readouterr().out
+        assert "paired against counting" in out and "  greedy: " in out
+    assert main(["compare", "--no-progress", "--planners", "greedy,stay", "--episodes", "3",
+                 "--versus", "tests.test_harness:Counting", *env]) == 2
+    assert ("--versus 'tests.test_harness:Counting' is not among the --planners "
+            "['greedy', 'stay']") in capsys.readouterr().err
+
+
+def test_cli_ctrl_c_and_os_errors_are_one_line(tmp_path, monkeypatch, capsys):
+    """Ctrl-C: exit 130 and one line, no traceback, no JSON left; an OS error as the
+    system words it reads 'PATH': reason."""
+    import baselines.harness
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(baselines.harness, "compare", interrupted)
+    out = tmp_path / "table.json"
+    assert main(["compare", "--no-progress", "--planners", "stay", "--episodes", "2",
+                 "--json", str(out)]) == 130
+    assert capsys.readouterr().err == "uanet-swarm compare: interrupted\n"
+    assert not out.exists()
+    missing = tmp_path / "absent.json.gz"
+    assert main(["data", "build", "--from", str(missing), "--out", str(tmp_path / "t.npz")]) == 2
+    assert capsys.readouterr().err == (f"uanet-swarm data: error: {str(missing)!r}: "
+                                       "No such file or directory\n")
+
+
 def test_cli_compare_exits_1_when_a_run_ended_in_an_error(tmp_path, monkeypatch, capsys):
     """The table and JSON are still written; the exit status tells a CI job."""
     (tmp_path / "failing_planner.py").write_text(

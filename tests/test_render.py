@@ -182,6 +182,11 @@ def test_parse_env_overrides():
     assert got == {"n_nodes": 30, "comm_range": 5.5, "continuous": True, "links": None,
                    "split": "test"}
     assert isinstance(got["n_nodes"], int)
+    tuples = ["2,4", "(2,4)", "[2, 4]", "(4,)", "[4]", "()", "2,-1"]
+    assert [parse_env_overrides([f"lookahead={t}"])["lookahead"] for t in tuples] == [
+        (2, 4), (2, 4), (2, 4), (4,), (4,), (), (2, -1)]
+    for text in ("(a,b)", "2,,4", "(2,4", "paris"):  # not a tuple of ints: a string
+        assert parse_env_overrides([f"mobility={text}"]) == {"mobility": text}
     with pytest.raises(ValueError, match="'n_nodes'"):
         parse_env_overrides(["n_nodes"])
     with pytest.raises(ValueError, match="'=3'"):

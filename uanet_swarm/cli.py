@@ -48,20 +48,31 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run a command: exit status 0, 2 for bad input (nothing done), 1 when a planner
-    failed while it played (its error printed, as ``compare`` reports it)."""
+    """Run a command: exit status 0, 2 for bad input or a file that cannot be read or
+    written, 1 when a planner failed while it played (its error printed, as ``compare``
+    reports it), 130 on Ctrl-C. Each is one line on stderr, no traceback."""
     from policies.base import PolicyError
 
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError, PermissionError, IsADirectoryError,
-            NotADirectoryError) as err:
-        print(f"uanet-swarm {args.command}: error: {err}", file=sys.stderr)
+    except (ValueError, OSError) as err:
+        print(f"uanet-swarm {args.command}: error: {_message(err)}", file=sys.stderr)
         return 2
     except PolicyError as err:
         print(f"uanet-swarm {args.command}: error: {err}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:  # Ctrl-C: one line, not a traceback
+        print(f"uanet-swarm {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+def _message(err: Exception) -> str:
+    """The error's text; an OS error as the system words it (``[Errno 2] No such file or
+    directory: 'x'``) reads ``'x': No such file or directory``."""
+    if isinstance(err, OSError) and err.strerror and err.filename is not None:
+        return f"{str(err.filename)!r}: {err.strerror}"
+    return str(err)
 
 
 if __name__ == "__main__":

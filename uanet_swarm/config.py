@@ -29,8 +29,9 @@ def parse_key_values(items: list[str], what: str) -> dict[str, Any]:
     """``["n_nodes=30", "continuous=true"]`` -> ``{"n_nodes": 30, "continuous": True}``.
 
     Values become an int, then a float, then a bool (``true``/``false``), then None
-    (``none``), then a tuple of ints (``lookahead=2,4``), else stay a string. Raises
-    ``ValueError`` naming the first bad item, as "bad ``what`` item".
+    (``none``), then a tuple of ints (``lookahead=2,4``, also written ``(2,4)``,
+    ``[2,4]``, ``(4,)`` or ``()``), else stay a string. Raises ``ValueError`` naming the
+    first bad item, as "bad ``what`` item".
     """
     values: dict[str, Any] = {}
     for item in items:
@@ -55,8 +56,11 @@ def _parse_value(raw: str) -> Any:
         return lowered == "true"
     if lowered == "none":
         return None
-    parts = raw.split(",")
-    if len(parts) > 1 and all(p.strip().lstrip("-").isdigit() for p in parts):
+    bracketed = len(raw) >= 2 and raw[0] + raw[-1] in ("()", "[]")
+    parts = (raw[1:-1] if bracketed else raw).split(",")
+    if bracketed and parts[-1].strip() == "":  # "(4,)", "()"
+        parts = parts[:-1]
+    if (len(parts) > 1 or bracketed) and all(p.strip().lstrip("-").isdigit() for p in parts):
         return tuple(int(p) for p in parts)
     return raw
 

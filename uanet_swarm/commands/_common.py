@@ -15,7 +15,7 @@ def add_env_option(parser: argparse.ArgumentParser) -> None:
     """``--env key=value`` (repeatable): env settings, the fields of ``EnvConfig``."""
     parser.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
                         help="env setting, repeatable, e.g. --env n_nodes=30 --env "
-                             "comm_range=5.5 --env continuous=true")
+                             "comm_range=5.5 --env continuous=true --env lookahead=2,4")
 
 
 def parse_env_overrides(items: list[str]) -> dict[str, Any]:

@@ -39,7 +39,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              "(schema in baselines/harness.py)")
     parser.add_argument("--versus", metavar="PLANNER", default=None,
                         help="also print, for every other planner, the episodes it wins and "
-                             "loses against PLANNER and an exact McNemar p")
+                             "loses against PLANNER (its name in the table, or its spec as "
+                             "given to --planners) and an exact McNemar p")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_env_option(parser)
     parser.set_defaults(func=run)
@@ -54,6 +55,7 @@ def run(args: argparse.Namespace) -> int:
         format_table,
         make_planners,
     )
+    from policies.registry import split_specs
     from uanet_swarm.config import EnvConfig
     from uanet_swarm.paths import writable_path
 
@@ -68,9 +70,13 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--seed must be >= 0, got {args.seed}")
     EnvConfig.from_kwargs(**env_settings, split=split)  # bad settings fail before any work
     planners = make_planners(args.planners)  # so do unknown planner names
-    if args.versus is not None and args.versus not in [p.name for p in planners]:
-        raise ValueError(f"--versus {args.versus!r} is not among the --planners "
-                         f"{[p.name for p in planners]}")
+    versus = args.versus
+    if versus is not None:  # a planner's table name, or its spec as --planners wrote it
+        names, specs = [p.name for p in planners], split_specs(args.planners)
+        if versus not in names and versus.strip() in specs:
+            versus = names[specs.index(versus.strip())]
+        if versus not in names:
+            raise ValueError(f"--versus {versus!r} is not among the --planners {names}")
     if args.json is not None:
         writable_path(args.json)
     with tqdm(total=args.episodes * len(planners), desc="compare", unit="run",
@@ -80,8 +86,8 @@ def run(args: argparse.Namespace) -> int:
     print(format_table(results))
     if solved:
         print(solved_note(solved, args.episodes))
-    if args.versus is not None:
-        print(format_paired(results, args.versus))
+    if versus is not None:
+        print(format_paired(results, versus))
     if args.json is not None:
         print(f"wrote {args.json}")
     failed = [e for e in results.episodes if e.outcome == "error"]

@@ -100,7 +100,8 @@ def _stats(args: argparse.Namespace) -> int:
         print(f"import {args.raw.name}: {seconds:.2f} s, peak {peak / 2**20:.0f} MiB "
               "(Python allocations, tracemalloc)")
     else:
-        print(f"import: {args.raw} not found, not timed")
+        print(f"import not timed: no raw ADS-B file at {args.raw} (give one with --raw; the "
+              "shipped replay's source is named in uanet_swarm/data/CREDITS.md)")
     return 0
 
 
