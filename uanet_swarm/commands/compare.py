@@ -79,8 +79,9 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--versus {versus!r} is not among the --planners {names}")
     if args.json is not None:
         writable_path(args.json)
+    # the bar shows after a second: a mobility file that fails to load says only that
     with tqdm(total=args.episodes * len(planners), desc="compare", unit="run",
-              disable=args.no_progress) as bar, solved_starts() as solved:
+              disable=args.no_progress, delay=1.0) as bar, solved_starts() as solved:
         results = compare(planners, args.episodes, args.seed, split, env_settings,
                           progress=bar.update, json_path=args.json)
     print(format_table(results))
