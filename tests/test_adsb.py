@@ -212,17 +212,20 @@ def test_fuzzed_bad_value_rejects_the_file(tmp_path: Path, n: int, data, field: 
 @example(cut=630, junk=b'"}]')  # a valid list whose last callsign lost two letters
 @example(cut=700, junk=b"]x")  # data after the list
 def test_fuzzed_truncated_or_garbled_json(tmp_path: Path, cut: int, junk: bytes) -> None:
-    """A damaged file is a ReportFormatError, or it is valid JSON and loads exactly as
-    the standard library's parse of it (written back cleanly) loads."""
+    """A damaged file is a ReportFormatError unless it is valid JSON of valid reports
+    (the standard library's parse, written back cleanly, loads): then it loads exactly
+    as that does."""
     text = json.dumps(records()[:3]).encode()
     blob = text[:min(cut, len(text) - 1)] + junk
     path = tmp_path / "cut.json"
     path.write_bytes(blob)
     try:
-        rep = load_reports(path)
-    except ReportFormatError:
+        ref = load_reports(write_json(tmp_path / "clean.json", json.loads(blob)))
+    except (ValueError, ReportFormatError):  # not JSON, or JSON of bad reports
+        with pytest.raises(ReportFormatError):
+            load_reports(path)
         return
-    ref = load_reports(write_json(tmp_path / "clean.json", json.loads(blob)))
+    rep = load_reports(path)
     assert rep.dropped == ref.dropped
     assert_same_reports(rep, ref)
 

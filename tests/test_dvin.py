@@ -254,9 +254,22 @@ def test_corrupted_or_foreign_checkpoints_are_refused(tmp_path):
         assert DVINPolicy(legacy).config == model.config
     with pytest.raises(ValueError, match="sha256"):
         save_checkpoint(tmp_path / "x.safetensors", model, metadata={"sha256": "0" * 64})
+    # correctly signed files that only the later checks can refuse
+    signed = {"future": lambda t, m: m.update(version="99"),
+              "nan": lambda t, m: t["model.vi.weight"].view(-1)[0].fill_(float("nan")),
+              "missing": lambda t, m: t.pop("model.reward.bias"),
+              "extra": lambda t, m: t.update({"model.junk": torch.zeros(2)})}
+    for name, edit in signed.items():
+        (tmp_path / f"{name}.safetensors").write_bytes(data)
+        _rewrite(tmp_path / f"{name}.safetensors", edit)
     for bad, match in ((truncated, "corrupted"), (garbage, "corrupted"),
                        (foreign, "not a DVIN checkpoint"), (wrong_shape, "shape"),
-                       (flipped, "SHA-256"), (edited, "SHA-256"), (unsigned, "SHA-256")):
+                       (flipped, "SHA-256"), (edited, "SHA-256"), (unsigned, "SHA-256"),
+                       (tmp_path / "future.safetensors", "unsupported DVIN checkpoint version "
+                                                         "'99'"),
+                       (tmp_path / "nan.safetensors", "vi.weight has non-finite values"),
+                       (tmp_path / "missing.safetensors", "do not match"),
+                       (tmp_path / "extra.safetensors", "do not match")):
         with pytest.raises(CheckpointError, match=match):
             DVINPolicy(bad)
 
@@ -906,9 +919,26 @@ def test_run_time_action_is_the_best_allowed_one_whatever_the_temperature(tau):
     mask = np.array([[1, 1, 1, 0, 1, 1, 1, 1, 1]])  # the best value's move is forbidden
     config = DVINConfig(temperature=tau)
     assert select_actions(q, np.array([False]), config, mask=mask).tolist() == [1]
+    # Algorithm 1, line 2: at the threshold an agent stays, at run time and in training
+    assert select_actions(q, np.array([True]), config, mask=mask).tolist() == [0]
+    both = torch.cat([q, q])
+    explore = select_actions(both, np.array([True, False]), config, epsilon=1.0,
+                             rng=np.random.default_rng(0))
+    assert explore[0] == 0
     probs = action_probabilities(q, config, mask)
     assert torch.isfinite(probs).all() and probs[0, 3] == 0
     assert probs.sum().item() == pytest.approx(1.0)
+
+
+def test_episodic_returns_are_the_discounted_sums_of_the_rewards_after_each_step():
+    """Eq. 12 by hand: rewards -0.05, -0.05, 1 (success), then 0 after the episode's end;
+    a second agent crashes at once."""
+    from policies.train import episodic_returns
+
+    rewards = np.array([[-0.05, -1.0], [-0.05, 0.0], [1.0, 0.0], [0.0, 0.0]])
+    want = [[-0.05 + 0.9 * (-0.05) + 0.81 * 1.0, -1.0], [-0.05 + 0.9 * 1.0, 0.0],
+            [1.0, 0.0], [0.0, 0.0]]
+    np.testing.assert_allclose(episodic_returns(rewards, 0.9), want, rtol=0, atol=1e-12)
 
 
 # --- bad input is refused before anything changes ---------------------------------------

@@ -209,7 +209,9 @@ def test_rewards_success_step_and_crash():
     _, rew, term, trunc, info = env.step({"uav_0": 1})  # N to (7, 3): not yet
     assert rew["uav_0"] == pytest.approx(-0.05) and not term["uav_0"]
     assert info["uav_0"]["outcome"] == "running"
-    _, rew, term, trunc, info = env.step({"uav_0": 1})  # (6, 3): both nodes in range 2? no
+    _, rew, term, trunc, info = env.step({"uav_0": 1})  # (6, 3): 2.24 from both, no link
+    assert rew["uav_0"] == pytest.approx(-0.05) and not term["uav_0"] and not trunc["uav_0"]
+    assert info["uav_0"]["fnc"] == 0.0
     _, rew, term, trunc, info = env.step({"uav_0": 1})  # (5, 3): links both -> FNC 1
     assert info["uav_0"]["fnc"] == 1.0
     assert rew["uav_0"] == 1.0 and term["uav_0"] and info["uav_0"]["outcome"] == "success"
@@ -233,8 +235,9 @@ def test_truncation_at_max_steps():
     for _ in range(3):
         _, _, term, trunc, _ = env.step({"uav_0": 0})
         assert not term["uav_0"] and not trunc["uav_0"]
-    _, _, term, trunc, info = env.step({"uav_0": 0})
+    _, rew, term, trunc, info = env.step({"uav_0": 0})
     assert trunc["uav_0"] and not term["uav_0"] and info["uav_0"]["outcome"] == "timeout"
+    assert rew["uav_0"] == pytest.approx(-0.05)  # the last step pays the step reward
 
 
 def test_continuous_mode_keeps_running_and_counts_steps_above():
@@ -264,6 +267,22 @@ def test_crashed_agent_leaves_the_network():
     assert info["uav_1"]["nc"][0] == 0.0
 
 
+def test_a_world_whose_agents_all_crashed_is_a_crash_even_if_the_rest_connects():
+    """FNC counts the nodes left: after the only agent crashes, two linked replayed
+    nodes have FNC 1, yet the episode is a crash, with no success and no success
+    reward; with the rest disconnected, a crash too, not a timeout."""
+    for nodes_at, fnc_after in (([[5, 1], [5, 2]], 1.0), ([[5, 1], [5, 8]], 0.0)):
+        nodes = np.tile(np.array([nodes_at]), (5, 1, 1))
+        env = small_env()
+        env.reset(options={"episode": hand_episode(nodes, (9, 9))})
+        _, rew, term, _, info = env.step({"uav_0": 4})  # SE: off the map
+        world = env.world
+        assert world.fnc[0] == fnc_after and not world.alive[0].any()
+        assert rew["uav_0"] == -1.0 and term["uav_0"] and info["uav_0"]["outcome"] == "crash"
+        assert world.outcome(0) == "crash" and not world.success[0] and world.done[0]
+        assert env.agents == []
+
+
 def test_agent_collision_block():
     env = uanet_swarm.parallel_env(n_nodes=4, n_agents=2, grid_size=10, comm_range=1.0,
                                    max_steps=4, agent_collision="block")
@@ -274,6 +293,64 @@ def test_agent_collision_block():
     assert env.world.agent_pos[0].tolist() == [[5, 3], [5, 5]]
     env.step({"uav_0": 3, "uav_1": 0})  # uav_0 into (5, 4) alone
     assert env.world.agent_pos[0].tolist() == [[5, 4], [5, 5]]
+
+
+def test_blocked_agents_in_a_chain_all_stay():
+    """uav_1 and uav_2 both move into (5, 4) and stay; uav_0, moving into the cell uav_1
+    keeps, must stay too: no two agents ever share a cell."""
+    env = uanet_swarm.parallel_env(n_nodes=5, n_agents=3, grid_size=10, comm_range=1.0,
+                                   max_steps=4, agent_collision="block")
+    nodes = np.tile(np.array([[[0, 0], [9, 9]]]), (5, 1, 1))
+    env.reset(options={"episode": hand_episode(nodes, (5, 2), (5, 3), (5, 5))})
+    env.step({"uav_0": 3, "uav_1": 3, "uav_2": 7})  # E, E, W
+    assert env.world.agent_pos[0].tolist() == [[5, 2], [5, 3], [5, 5]]
+
+
+def test_blocking_agents_never_share_a_cell():
+    """Ten agents on a 6x6 grid moving at random: chains of blocked moves happen."""
+    cfg = EnvConfig(n_nodes=16, n_agents=10, grid_size=6, comm_range=2.0, max_steps=15,
+                    agent_collision="block", mobility="synthetic")
+    world = World.from_seeds(cfg, range(32))
+    rng = np.random.default_rng(0)
+    while not world.done.all():
+        world.step(rng.integers(0, 9, (32, 10)))
+        for b in range(32):
+            cells = [tuple(c) for c in world.agent_pos[b][world.alive[b]]]
+            assert len(cells) == len(set(cells)), (b, world.t, cells)
+
+
+def test_action_mask_of_a_batch_is_each_worlds_own():
+    """Every world of a batch masks moves off the map and onto its own obstacles (brute
+    force over the nine moves), over a whole episode."""
+    from uanet_swarm.core import ACTION_DELTAS
+
+    cfg = EnvConfig(n_agents=3, grid_size=16, n_nodes=20, max_steps=12, mobility="synthetic")
+    world = World.from_seeds(cfg, range(8))
+    assert any(not np.array_equal(world.obstacles[0], world.obstacles[b]) for b in range(8))
+    rng = np.random.default_rng(1)
+    while not world.done.all():
+        mask = world.action_mask()
+        for b in range(8):
+            for a in range(3):
+                for m, (dr, dc) in enumerate(ACTION_DELTAS):
+                    r, c = world.agent_pos[b, a] + (dr, dc)
+                    free = 0 <= r < 16 and 0 <= c < 16 and not world.obstacles[b, r, c]
+                    assert mask[b, a, m] == free, (b, a, m)
+        world.step(np.array([[rng.choice(np.flatnonzero(mask[b, a])) for a in range(3)]
+                             for b in range(8)]))
+
+
+def test_nodes_channel_shows_every_other_node_left_and_no_crashed_agent():
+    env = uanet_swarm.parallel_env(n_nodes=5, n_agents=2, grid_size=10, comm_range=2.0,
+                                   max_steps=4)
+    nodes = np.tile(np.array([[[0, 0], [3, 7], [8, 2]]]), (5, 1, 1))
+    env.reset(options={"episode": hand_episode(nodes, (9, 9), (4, 4))})
+    obs, _, _, _, _ = env.step({"uav_0": 4, "uav_1": 0})  # uav_0 crashes off the map
+    assert not env.world.alive[0, 0]
+    expected = np.zeros((10, 10), np.float32)
+    for r, c in [[0, 0], [3, 7], [8, 2]]:  # the replayed nodes; not uav_0, not itself
+        expected[r, c] = 1
+    assert np.array_equal(obs["uav_1"]["observation"][1], expected)
 
 
 def test_goal_map_marks_the_agents_component():
