@@ -130,7 +130,8 @@ def test_optimal_action_values_agree_with_the_em_plan():
         optimal_action_values(World.from_seeds(EnvConfig(n_agents=2), [0]), 0.99)
 
 
-@pytest.mark.parametrize("seed", range(12))
+# 87, 105, 236: the best plan sacrifices an agent (the search's crash branch)
+@pytest.mark.parametrize("seed", [*range(12), 87, 105, 236])
 def test_two_agent_joint_search_equals_brute_force(seed):
     cfg = EnvConfig(n_nodes=10, n_agents=2, grid_size=8, max_steps=2, comm_range=2.5,
                     obstacle_density=0.1, split="test")
@@ -254,6 +255,36 @@ def test_rollout_counts_crashes_and_success():
     assert out.crashes[0] == 0
     assert out.steps[0] == (plan.success_step or NSGA_CFG.max_steps + 1)
     assert out.crashes[1] == 1 and out.steps[1] == NSGA_CFG.max_steps + 1  # never succeeded
+
+
+# SMALL's episodes cut to two steps (9 ** 2 = 81 sequences): the optimum succeeds after
+# one step (4, 13, 102), after two (10, 203) or only lifts the peak FNC (105, 107, 200,
+# 300, 305) over staying put; in 0, 101, 201 and 302 staying is as good as anything.
+TINY_SEEDS = (0, 4, 10, 13, 101, 102, 105, 107, 200, 201, 203, 300, 302, 305)
+
+
+def _tiny_cases():
+    for n, g, _, r, seeds in SMALL:
+        cfg = EnvConfig(n_nodes=n, grid_size=g, max_steps=2, comm_range=r, split="test",
+                        obstacle_density=0.1)
+        for s in seeds:
+            if s in TINY_SEEDS:
+                yield pytest.param(cfg, s, id=f"n{n}-g{g}-T2-s{s}")
+
+
+@pytest.mark.parametrize(("cfg", "seed"), list(_tiny_cases()))
+def test_nsga2_plan_is_the_brute_force_optimum_on_tiny_episodes(cfg, seed):
+    """With 81 sequences, 24 x 8 generations find the best: the plan it returns, played in
+    the env, has the brute-force optimum's success step, or its peak FNC (NSGA-II's two
+    objectives; the final FNC is not one of them), and so never loses to staying put."""
+    episode = generate_episode(cfg, seed)
+    brute = brute_force_plan(cfg, episode)
+    stay = _play(cfg, episode, np.zeros((cfg.max_steps, 1), np.int64))
+    assert brute.key() <= stay.key()
+    assert (brute.key()[:3] < stay.key()[:3]) == (seed not in (0, 101, 201, 302))
+    plan = nsga2_plan(cfg, episode, pop_size=24, n_gen=8, seed=3)
+    assert plan.shape == (cfg.max_steps, 1)
+    assert _play(cfg, episode, plan).key()[:3] == brute.key()[:3]
 
 
 @pytest.mark.parametrize("kwargs, message", [

@@ -69,6 +69,21 @@ class RaisingReset(Policy):
         return {a: 0 for a in observations}
 
 
+class FailsOnOddSeeds(Policy):
+    """Flies north; on episodes of odd seed it raises at its second decision."""
+
+    name = "fails-on-odd-seeds"
+
+    def reset(self, env):
+        self.env, self.calls = env, 0
+
+    def act(self, observations, infos):
+        self.calls += 1
+        if self.calls == 2 and self.env.episode.seed % 2:
+            raise RuntimeError("odd seed")
+        return {a: 1 for a in observations}
+
+
 def test_json_has_the_documented_schema(tmp_path):
     out = tmp_path / "out.json"
     res = compare(["exhaustive", "greedy"], episodes=3, seed=5, env_overrides=SMALL,
@@ -93,6 +108,55 @@ def test_json_has_the_documented_schema(tmp_path):
         assert isinstance(ep["wall_s"], float) and ep["wall_s"] >= ep["planner_s"] >= 0
         assert 0 <= ep["final_fnc"] <= 1 and ep["steps"] <= SMALL["max_steps"]
     assert "exhaustive" in format_table(res)
+
+
+def test_summary_rows_recompute_from_the_episode_records():
+    """Every summary number, worked out again from the per-episode records: rates over all
+    of a planner's episodes, means over those that did not end in an error, and the share
+    of the exhaustive method's successes on the same episodes. Seeds 5-10: EM succeeds in
+    3, random in 1; crash-first crashes twice; the odd-seed planner errs in 3 and ends the
+    others with a peak above the final FNC; raising errs in all (no means at all)."""
+    res = compare(["exhaustive", "random", FailsOnOddSeeds(), _CrashFirst(), Raising()],
+                  episodes=6, seed=5, env_overrides=SMALL)
+    rows = {r["planner"]: r for r in res.summary}
+    assert list(rows) == ["exhaustive", "random", "fails-on-odd-seeds", "crash-first",
+                          "raising"]
+    em_wins = sum(e.outcome == "success" for e in res.episodes if e.planner == "exhaustive")
+    assert em_wins == 3
+
+    def mean(values):
+        return sum(values) / len(values) if values else None
+
+    for name, row in rows.items():
+        runs = [e for e in res.episodes if e.planner == name]
+        assert sorted(e.index for e in runs) == list(range(6))
+        outcomes = [e.outcome for e in runs]
+        played = [e for e in runs if e.outcome != "error"]
+        wins = outcomes.count("success")
+        decisions = sum(e.decisions for e in played)
+        want = {
+            "planner": name, "privileged": name == "exhaustive", "episodes": 6,
+            "successes": wins, "success_rate": 100 * wins / 6, "em_share": 100 * wins / em_wins,
+            "mean_episode_s": mean([e.planner_s for e in played]),
+            "mean_decision_ms": (1000 * sum(e.planner_s for e in played) / decisions
+                                 if decisions else None),
+            "mean_steps": mean([e.steps for e in played]),
+            "mean_final_fnc": mean([e.final_fnc for e in played]),
+            "mean_peak_fnc": mean([e.peak_fnc for e in played]),
+            "crashes": outcomes.count("crash"), "timeouts": outcomes.count("timeout"),
+            "errors": outcomes.count("error"),
+        }
+        assert tuple(row) == SUMMARY_FIELDS
+        assert row == pytest.approx(want, rel=1e-12), name
+    # the records make every branch count: errors left out of the means, a peak above
+    # the final FNC, crashes, a share of EM neither 0 nor 100
+    assert [rows[n]["errors"] for n in rows] == [0, 0, 3, 0, 6]
+    assert rows["crash-first"]["crashes"] == 2 and rows["random"]["em_share"] == (
+        pytest.approx(100 / 3))
+    odd = [e for e in res.episodes if e.planner == "fails-on-odd-seeds"]
+    assert [e.outcome == "error" for e in odd] == [e.seed % 2 == 1 for e in odd]
+    assert any(e.peak_fnc > e.final_fnc + 0.1 for e in odd if e.outcome != "error")
+    assert rows["raising"]["mean_steps"] is None and rows["raising"]["mean_decision_ms"] is None
 
 
 def test_episode_i_is_reset_seed_s_plus_i():

@@ -146,6 +146,51 @@ def test_video_of_a_default_episode_decodes(tmp_path, suffix):
     np.testing.assert_allclose(summary["fnc_per_step"], fnc)
 
 
+def last_allowed_move(observations):
+    """Every live agent takes its highest-numbered allowed action: it moves, never crashes."""
+    return {agent: int(np.flatnonzero(obs["action_mask"])[-1])
+            for agent, obs in observations.items()}
+
+
+def off_pixels(a: np.ndarray, b: np.ndarray) -> float:
+    """% of pixels where some channel differs by more than 64: H.264 at quality 7 leaves
+    ~0.05 % (sharp edges), while the frames of two different steps differ in >= 1 %."""
+    return 100.0 * float((np.abs(a.astype(int) - b.astype(int)).max(axis=2) > 64).mean())
+
+
+def test_mp4_frames_are_the_frames_of_each_step(tmp_path):
+    """Decoded frame ``t`` of the MP4 is what ``Renderer.draw`` gives after ``t`` steps of
+    the same episode played by a plain PettingZoo loop, up to codec loss, and no other
+    step's frame is as close; the ``hold_last`` copies show the last step."""
+    small = {"n_nodes": 16, "grid_size": 16, "comm_range": 4.0, "max_steps": 6}
+    path = tmp_path / "episode.mp4"
+    summary = record_episode(small, FunctionPolicy(last_allowed_move), path, seed=1,
+                             hold_last=2)
+    decoded = iio.imread(path)
+
+    env = uanet_swarm.parallel_env(**small)
+    observations, _ = env.reset(seed=1)
+    renderer = render.Renderer(env.config)
+    caption = "policy last_allowed_move"
+    expected = [renderer.draw(env.world, 0, env.episode, caption=caption)]
+    while env.agents:
+        observations, *_ = env.step(last_allowed_move(observations))
+        expected.append(renderer.draw(env.world, 0, env.episode, caption=caption))
+    renderer.close()
+    steps = len(expected) - 1
+    assert steps == summary["steps"] == small["max_steps"]  # a timeout: 7 distinct frames
+    assert len(decoded) == summary["frames"] == steps + 1 + 2
+    tolerance = 0.3
+    for a, b in zip(expected, expected[1:]):  # the check can tell every two steps apart
+        assert off_pixels(a, b) > 3 * tolerance
+    for i, frame in enumerate(decoded):
+        step = min(i, steps)  # frames steps + 1 and steps + 2 hold the last step
+        distances = [off_pixels(frame, e) for e in expected]
+        assert distances[step] < tolerance, (i, distances)
+        assert int(np.argmin(distances)) == step, (i, distances)
+    assert off_pixels(decoded[0], decoded[-1]) > 3 * tolerance
+
+
 @pytest.mark.parametrize("suffix", [".mp4", ".gif"])
 def test_a_failed_recording_keeps_the_old_video_and_leaves_no_folder(tmp_path, suffix):
     """A policy that fails at step 3: the video already at the path is left as it was (no
