@@ -147,7 +147,10 @@ def test_summary_rows_recompute_from_the_episode_records():
             "errors": outcomes.count("error"),
         }
         assert tuple(row) == SUMMARY_FIELDS
-        assert row == pytest.approx(want, rel=1e-12), name
+        for key, value in want.items():  # approx only for numbers (pytest 9.2: not str)
+            expected = value if value is None or isinstance(value, str) else pytest.approx(
+                value, rel=1e-12)
+            assert row[key] == expected, (name, key)
     # the records make every branch count: errors left out of the means, a peak above
     # the final FNC, crashes, a share of EM neither 0 nor 100
     assert [rows[n]["errors"] for n in rows] == [0, 0, 3, 0, 6]
