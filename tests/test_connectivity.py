@@ -179,6 +179,24 @@ def test_fnc_field_equals_brute_force_relay(seed):
     np.testing.assert_allclose(field, brute_field(others, comm_range, g, active), atol=1e-12)
 
 
+@pytest.mark.parametrize("links", [2.5, LogDistanceLinks(cell_size_m=125.0)],
+                         ids=["disk", "log-distance"])
+def test_fnc_field_of_a_batch_with_its_own_inactive_nodes_and_float_positions(links):
+    """Each world of a batch has its own inactive (crashed) nodes; positions off the cell
+    grid; a link model as well as a range: every world's field is its brute force."""
+    rng = np.random.default_rng(7)
+    g, b, n = 10, 4, 14
+    others = rng.uniform(0, g - 1, (b, n, 2))
+    active = rng.random((b, n)) > 0.3
+    active[0] = True  # one world with every node present
+    assert len({tuple(a) for a in active}) == b
+    field = fnc_field(others, links, g, active=active)
+    assert all(len(np.unique(f)) > 3 for f in field)  # the relay's cell matters in each
+    for w in range(b):
+        np.testing.assert_allclose(field[w], brute_field(others[w], links, g, active[w]),
+                                   atol=1e-12)
+
+
 def test_fnc_field_batched_and_default_size():
     rng = np.random.default_rng(5)
     batch = rng.integers(0, 32, (3, 49, 2))
