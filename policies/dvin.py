@@ -474,7 +474,8 @@ class DVIN(nn.Module):
         return _move_discount(self.vi.weight)
 
     def _pass_size(self) -> int:
-        """Samples per inference pass: the matrix backups hold 9 taps per cell and run
+        """Samples per inference pass (asked only of batches above 16, as the kernel check
+        costs about 0.1 ms): the matrix backups hold 9 taps per cell and run
         fastest in cache-sized passes (16); the max-pool backups hold one map per cell
         and step, and larger passes pay torch's cost per operation less often (64:
         1.5-2x faster than 16 on this project's 2-core VM, docs/dvin.md)."""
@@ -488,9 +489,10 @@ class DVIN(nn.Module):
 
         ``steps_left`` ``(N,)``: steps left in each episode (time-expanded module only;
         None plans ``K`` steps ahead)."""
-        size = self._pass_size()
-        if x.shape[0] > size and not torch.is_grad_enabled():
-            return torch.cat([self(*part) for part in _chunks(size, x, steps_left)])
+        if x.shape[0] > _VI_CHUNK and not torch.is_grad_enabled():  # else one pass
+            size = self._pass_size()
+            if x.shape[0] > size:
+                return torch.cat([self(*part) for part in _chunks(size, x, steps_left)])
         if self.config.time_expanded:
             return self.time_value_iteration(x, steps_left).amax(dim=1)
         return self.value_iteration(self.reward_map(x))[:, 0]
@@ -513,10 +515,11 @@ class DVIN(nn.Module):
         the time-expanded module, ``Q_1``'s nine channels at the agent's cell."""
         if not self.config.time_expanded:
             return self.action_values(self(x), cells)
-        size = self._pass_size()
-        if x.shape[0] > size and not torch.is_grad_enabled():
-            return torch.cat([self.q_values(*part)
-                              for part in _chunks(size, x, cells, steps_left)])
+        if x.shape[0] > _VI_CHUNK and not torch.is_grad_enabled():  # else one pass
+            size = self._pass_size()
+            if x.shape[0] > size:
+                return torch.cat([self.q_values(*part)
+                                  for part in _chunks(size, x, cells, steps_left)])
         q = self.time_value_iteration(x, steps_left)
         n = torch.arange(x.shape[0], device=x.device)
         cells = cells.long()
