@@ -701,6 +701,46 @@ def test_a_custom_mobility_may_label_patterns_with_floats_and_give_empty_airport
         uanet_swarm.parallel_env(mobility=bad, n_nodes=20, grid_size=16).reset(seed=0)
 
 
+@pytest.mark.parametrize("speed", [None, -1, 1.5, "2", True])
+def test_a_custom_mobility_without_a_whole_max_speed_is_refused_by_name(speed):
+    """``max_speed`` bounds the episode check and the forecasts: the config refuses a
+    missing, negative or non-int speed before any episode is drawn, and so does
+    ``World.from_seeds`` given the source directly."""
+    class Jumpy:
+        def episode(self, rng, n_nodes, n_steps, grid_size, split):
+            raise AssertionError("no episode may be drawn")
+
+    source = Jumpy()
+    if speed is not None:
+        source.max_speed = speed
+    with pytest.raises(ValueError, match=rf"invalid mobility=.*max_speed must be an int >= 0"
+                                         rf".*got {re.escape(repr(speed))} from Jumpy"):
+        uanet_swarm.parallel_env(mobility=source, n_nodes=20, grid_size=16)
+    with pytest.raises(ValueError, match=rf"got {re.escape(repr(speed))} from Jumpy"):
+        World.from_seeds(EnvConfig(n_nodes=20, grid_size=16), [0], mobility=source)
+
+
+def test_a_custom_mobility_s_max_speed_bounds_its_episodes_and_reaches_the_world():
+    """A source of speed 2 may move nodes 2 cells a step, and the world's forecasts use
+    2; with speed 0 the same motion is refused as a jump."""
+    class Hop:
+        def __init__(self, speed):
+            self.max_speed = speed
+
+        def episode(self, rng, n_nodes, n_steps, grid_size, split):
+            cells = np.zeros((n_steps + 1, n_nodes, 2), np.int16)
+            cells[:, :, 0] = np.arange(n_nodes) % grid_size
+            cells[:, :, 1] = (2 * np.arange(n_steps + 1) % grid_size)[:, None]
+            return MobilityEpisode(cells, np.zeros(n_nodes, np.int8))
+
+    env = uanet_swarm.parallel_env(mobility=Hop(2), n_nodes=8, grid_size=16, max_steps=6)
+    env.reset(seed=0)
+    assert env.world.max_speed == 2
+    with pytest.raises(ValueError, match="moves more than max_speed=0"):
+        uanet_swarm.parallel_env(mobility=Hop(0), n_nodes=8, grid_size=16,
+                                 max_steps=6).reset(seed=0)
+
+
 def test_aec_to_parallel_of_the_raw_env_is_the_native_parallel_env():
     """The action check lives in a parallel_to_aec subclass, so PettingZoo's round trip
     still unwraps to the ParallelEnv itself (no slower AEC-to-parallel shim)."""

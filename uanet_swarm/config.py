@@ -11,7 +11,7 @@ import numpy as np
 
 from uanet_swarm.connectivity import DiskLinks, LinkModel
 from uanet_swarm.core import is_int
-from uanet_swarm.mobility.base import SPLITS, Split
+from uanet_swarm.mobility.base import SPLITS, Split, speed_of
 
 COLLISION_RULES = ("allow", "block")
 RENDER_MODES = ("human", "rgb_array")
@@ -206,8 +206,14 @@ class EnvConfig:
                                      "Mobility object")
                 if not Path(self.mobility).is_file():
                     fail("mobility", "no such file")
-        elif not hasattr(self.mobility, "episode"):
-            fail("mobility", "must be a name, a path or a Mobility object")
+        elif not callable(getattr(self.mobility, "episode", None)):
+            fail("mobility", "must be a name, a path or a Mobility object (one with "
+                             "episode(...) and max_speed)")
+        else:
+            try:
+                speed_of(self.mobility)
+            except ValueError as err:
+                fail("mobility", str(err))
         if self.n_agents > self.grid_size * self.grid_size // 2:
             fail("n_agents", f"too many agents for a {self.grid_size}x{self.grid_size} grid")
 

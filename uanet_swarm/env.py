@@ -20,7 +20,7 @@ from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 
 from uanet_swarm.config import EnvConfig
 from uanet_swarm.core import N_ACTIONS, as_action
-from uanet_swarm.mobility import resolve_mobility
+from uanet_swarm.mobility import resolve_mobility, speed_of
 from uanet_swarm.observation import channel_names, global_state, observe, state_channel_names
 from uanet_swarm.scenario import Episode, check_episode_fits, check_seed, generate_episode
 from uanet_swarm.world import World
@@ -108,7 +108,7 @@ class UanetParallelEnv(ParallelEnv, EzPickle):
                 episode_seed = int(seed) if seed is not None else int(
                     stream.integers(2**31 - 1))
                 episode = generate_episode(self.config, episode_seed, self.mobility)
-            world = World(self.config, [episode], max_speed=self.mobility.max_speed)
+            world = World(self.config, [episode], max_speed=speed_of(self.mobility))
             agents = list(self.possible_agents)
             observations = self._observations(world, agents)
             infos = self._infos(world, episode, agents, {a: "running" for a in agents})

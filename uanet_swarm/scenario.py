@@ -18,7 +18,13 @@ import numpy as np
 from uanet_swarm.config import SPLITS, EnvConfig
 from uanet_swarm.connectivity import network_connectivity
 from uanet_swarm.core import is_finite_real, is_int, reaches_threshold
-from uanet_swarm.mobility import Mobility, MobilityEpisode, check_episode, resolve_mobility
+from uanet_swarm.mobility import (
+    Mobility,
+    MobilityEpisode,
+    check_episode,
+    resolve_mobility,
+    speed_of,
+)
 from uanet_swarm.mobility.base import check_array
 
 
@@ -85,7 +91,7 @@ def check_episode_fits(episode: Episode, config: EnvConfig, mobility: Mobility) 
     if not is_finite_real(fnc) or not 0.0 <= float(fnc) <= 1.0:
         raise ValueError(f"episode initial_fnc must be a number in [0, 1], got {fnc!r}")
     check_episode(episode.mobility, config.n_nodes - k, config.max_steps, g,
-                  getattr(mobility, "max_speed", 1))
+                  speed_of(mobility))
     obstacles, start = episode.obstacles, episode.agent_start
     check_array("obstacles", obstacles, "b", (g, g))
     check_array("agent_start", start, "iu", None)
@@ -99,10 +105,11 @@ def generate_episode(config: EnvConfig, seed: int, mobility: Mobility | None = N
     """Draw the episode of ``seed`` (Section 4: obstacles "set in proper positions")."""
     rng = episode_rng(seed, config.split)
     source = mobility if mobility is not None else resolve_mobility(config.mobility)
+    speed = speed_of(source)
     g, k = config.grid_size, config.n_agents
     for _ in range(config.max_reset_tries):
         mob = source.episode(rng, config.n_nodes - k, config.max_steps, g, config.split)
-        check_episode(mob, config.n_nodes - k, config.max_steps, g, source.max_speed)
+        check_episode(mob, config.n_nodes - k, config.max_steps, g, speed)
         used = np.zeros((g, g), bool)
         cells = mob.positions.reshape(-1, 2)
         used[cells[:, 0], cells[:, 1]] = True

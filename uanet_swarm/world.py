@@ -22,6 +22,7 @@ from uanet_swarm.connectivity import (
     fnc_field,
 )
 from uanet_swarm.core import ACTION_DELTAS, N_ACTIONS, reaches_threshold
+from uanet_swarm.mobility.base import speed_of
 from uanet_swarm.scenario import Episode, generate_episode
 
 if TYPE_CHECKING:
@@ -81,7 +82,7 @@ class World:
 
         source = mobility if mobility is not None else resolve_mobility(config.mobility)
         return cls(config, [generate_episode(config, int(s), source) for s in seeds],
-                   max_speed=int(getattr(source, "max_speed", 1)))
+                   max_speed=speed_of(source))
 
     # --- state views -------------------------------------------------------------------
     @property
@@ -190,8 +191,7 @@ class World:
         if self._max_speed is None:
             from uanet_swarm.mobility import resolve_mobility
 
-            self._max_speed = int(getattr(resolve_mobility(self.config.mobility),
-                                          "max_speed", 1))
+            self._max_speed = speed_of(resolve_mobility(self.config.mobility))
         return self._max_speed
 
     # --- dynamics ----------------------------------------------------------------------

@@ -5,7 +5,14 @@ from __future__ import annotations
 import functools
 from pathlib import Path
 
-from uanet_swarm.mobility.base import PATTERNS, Mobility, MobilityEpisode, Split, check_episode
+from uanet_swarm.mobility.base import (
+    PATTERNS,
+    Mobility,
+    MobilityEpisode,
+    Split,
+    check_episode,
+    speed_of,
+)
 from uanet_swarm.mobility.replay import ReplayMobility
 from uanet_swarm.mobility.synthetic import SyntheticMobility
 
@@ -18,6 +25,7 @@ __all__ = [
     "SyntheticMobility",
     "check_episode",
     "resolve_mobility",
+    "speed_of",
 ]
 
 

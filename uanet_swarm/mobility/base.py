@@ -11,9 +11,11 @@ a new flight (``MobilityEpisode.handover``).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal, Protocol, runtime_checkable
+from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
+
+from uanet_swarm.core import is_int
 
 Split = Literal["train", "test"]
 #: The episode splits, in the order of their seed streams and replay indices.
@@ -80,6 +82,16 @@ class Mobility(Protocol):
         The result is a pure function of the generator's state and the arguments.
         """
         ...
+
+
+def speed_of(source: object) -> int:
+    """``source.max_speed`` as an int: a ``ValueError`` naming the value unless it is a
+    whole number of cells >= 0 (an int, not 1.5, "1" or True)."""
+    speed: Any = getattr(source, "max_speed", None)
+    if not is_int(speed) or speed < 0:
+        raise ValueError(f"mobility max_speed must be an int >= 0 (cells per step), got "
+                         f"{speed!r} from {type(source).__name__}")
+    return int(speed)
 
 
 def check_episode(ep: MobilityEpisode, n_nodes: int, n_steps: int, grid_size: int,
