@@ -565,23 +565,34 @@ def _backups(reward: torch.Tensor, weight: torch.Tensor, k: int, outside: float,
     """``k`` VI backups from ``V_0 = 0``: ``Q = W_R * R + W_V * V`` (Eq. 1; the R half,
     with the crash reward off the map, is the same every iteration), ``V = max_a Q``
     (Eq. 2). Returns ``V`` ``(N*G*G,)``, R's 9 shifts and, with ``keep``, each backup's
-    input ``V`` and argmax action (uint8) for the backward pass."""
+    input ``V`` and argmax action (uint8) for the backward pass.
+
+    V lives inside a buffer with a border of zeros (V off the map) and each backup writes
+    into preallocated taps and Q: three torch calls per iteration instead of about ten,
+    the same arithmetic (1.7x faster for one sample, docs/dvin.md)."""
     n, g = reward.shape[0], reward.shape[-1]
+    w = g + 2
     w_reward, w_value = weight[:, 0].reshape(9, 9), weight[:, 1].reshape(9, 9)
     reward_taps = _shifts(reward[:, 0], outside)
     q_reward = w_reward @ reward_taps
-    value = reward.new_zeros(n * g * g)
+    padded = reward.new_zeros(n, w, w)
+    value = padded[:, 1:-1, 1:-1]  # a view: V, bordered by zeros
+    windows = padded.as_strided((3, 3, n, g, g), (w, 1, w * w, w, 1))  # as in _shifts
+    taps = torch.empty_like(reward_taps)
+    q = torch.empty_like(q_reward)
     values: list[torch.Tensor] = []
     picks: list[torch.Tensor] = []
     for _ in range(k):
-        q = torch.addmm(q_reward, w_value, _shifts(value.view(n, g, g)))  # Eq. 1
+        taps.view(3, 3, n, g, g).copy_(windows)
+        torch.addmm(q_reward, w_value, taps, out=q)  # Eq. 1
         if keep:
-            values.append(value)
-            value, pick = q.max(dim=0)  # Eq. 2
+            values.append(value.reshape(-1))  # a copy
+            best, pick = q.max(dim=0)  # Eq. 2
             picks.append(pick.to(torch.uint8))
+            value.copy_(best.view(n, g, g))
         else:
-            value = q.amax(dim=0)  # Eq. 2
-    return value, reward_taps, values, picks
+            torch.amax(q.view(9, n, g, g), dim=0, out=value)  # Eq. 2
+    return value.reshape(-1), reward_taps, values, picks
 
 
 class _ValueIteration(torch.autograd.Function):
@@ -634,24 +645,33 @@ def _pooled_backups(rewards: torch.Tensor, conts: torch.Tensor, gamma: torch.Ten
     are the grid's moves: ``Q_j(s, a) = M_j(s + d_a)`` with ``M_j = R_j + gamma C_j
     V_{j+1}`` (``outside`` off the map), so ``V_j = max_a Q_j`` is a 3x3 max-pool of
     ``M_j`` (Eq. 3, classical value iteration). The same arithmetic as the matrix form,
-    bit for bit, without its 81 products per cell. Returns ``Q_1`` ``(N, 9, G, G)``."""
+    bit for bit, without its 81 products per cell. Returns ``Q_1`` ``(N, 9, G, G)``.
+
+    ``M_j`` is written inside a buffer bordered by ``outside``, and the 3x3 max, over rows
+    then columns (exact; 4x faster than ``max_pool2d`` on CPU), into preallocated maps
+    through views made once: about eight torch calls per step instead of about twenty."""
     horizon, n, g = rewards.shape[1], rewards.shape[0], rewards.shape[-1]
+    padded = rewards.new_full((n, g + 2, g + 2), outside)
+    backed = padded[:, 1:-1, 1:-1]  # M_j, bordered by ``outside``
+    rows = rewards.new_empty(n, g + 2, g)  # max over each row's 3 neighbours
+    left, mid, right = padded[:, :, :-2], padded[:, :, 1:-1], padded[:, :, 2:]
+    up, down, below = rows[:, :-2], rows[:, 1:-1], rows[:, 2:]
     value = torch.zeros_like(rewards[:, 0])
-    for j in range(horizon, 1, -1):
-        backed = rewards[:, j - 1] + gamma * (conts[:, j - 1] * value)
-        value = _max3x3(F.pad(backed, (1, 1, 1, 1), value=outside))
+    carried = torch.empty_like(value)
+    for j in range(horizon, 0, -1):
+        torch.mul(conts[:, j - 1], value, out=carried)
+        carried.mul_(gamma)
+        torch.add(rewards[:, j - 1], carried, out=backed)
+        if j == 1:
+            break
+        torch.maximum(left, mid, out=rows)
+        torch.maximum(rows, right, out=rows)
+        torch.maximum(up, down, out=value)
+        torch.maximum(value, below, out=value)
         cut = None if mask is None else mask[j]
         if cut is not None:  # some episodes end before step j
-            value = value * cut
-    backed = rewards[:, 0] + gamma * (conts[:, 0] * value)
+            value.mul_(cut)
     return _shifts(backed, outside).view(9, n, g, g)[_ACTION_TAPS].transpose(0, 1)
-
-
-def _max3x3(padded: torch.Tensor) -> torch.Tensor:
-    """``(N, G + 2, G + 2)`` -> ``(N, G, G)``: the max over each cell's 3x3 window, as a
-    max over rows then columns (exact; 4x faster than ``max_pool2d`` on CPU)."""
-    rows = torch.maximum(torch.maximum(padded[:, :, :-2], padded[:, :, 1:-1]), padded[:, :, 2:])
-    return torch.maximum(torch.maximum(rows[:, :-2], rows[:, 1:-1]), rows[:, 2:])
 
 
 def move_kernels(gamma: float) -> torch.Tensor:

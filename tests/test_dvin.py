@@ -481,7 +481,7 @@ def test_max_pool_backups_equal_the_matrix_backups_bit_for_bit():
     (``_pooled_backups``); with gradients on, or any other kernels, the (9 actions x 9
     taps) matrix backups run. Same Q_1 bit for bit, for every horizon and steps left
     (0 included), in one pass or in the passes of a large batch."""
-    from policies.dvin import _max3x3, _move_discount
+    from policies.dvin import _move_discount
 
     torch.manual_seed(3)
     config = DVINConfig(vi_iterations=7, hidden_channels=5, history=1, fnc_field=True,
@@ -508,8 +508,6 @@ def test_max_pool_backups_equal_the_matrix_backups_bit_for_bit():
         near = moves.clone()
         near[index] += 0.01
         assert _move_discount(near) is None
-    padded = torch.randn(6, 13, 13)
-    assert torch.equal(_max3x3(padded), F.max_pool2d(padded, 3, stride=1))
 
 
 def test_time_expanded_policy_is_told_the_steps_left_by_the_env_and_the_world():
