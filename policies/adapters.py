@@ -30,11 +30,30 @@ from policies.base import (
     n_positional_args,
 )
 
+#: The entries of the swarm's Dict observation (``UanetParallelEnv``).
+OBS_KEYS = ("observation", "action_mask")
+
+
+def _check_name(name: Any, what: str = "name") -> str:
+    """``name`` if it is a non-empty str; else a ``ValueError`` naming it."""
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"{what} must be a non-empty str, got {name!r}")
+    return name
+
+
+def _check_bool(name: str, value: Any) -> bool:
+    """``value`` if it is a bool (so not ``"no"`` or 0); else a ``ValueError`` naming it."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name} must be a bool, got {value!r}")
+    return bool(value)
+
 
 class AgentwisePolicy(Policy):
     """Apply ``fn(observation, info) -> action`` (or ``fn(observation)``) to each live agent."""
 
     def __init__(self, fn: Callable[..., Any], name: str | None = None):
+        if name is not None:
+            _check_name(name)
         self.fn = fn
         self.name = name or str(getattr(fn, "__name__", "agentwise"))
         self._with_info = n_positional_args(fn) >= 2
@@ -62,17 +81,19 @@ class SB3Policy(Policy):
         deterministic: the most probable action (True) or a sample.
         use_mask: drop moves that ``action_mask`` forbids (off the map, onto an obstacle)
             before choosing. A model trained without masks then never crashes by a blunder.
+
+    Raises ``ValueError`` for an empty or non-str name, non-bool flags, or an ``obs_key``
+    the env does not give (or, for a Dict ``model.observation_space``, not in it).
     """
 
     def __init__(self, model: Any, name: str = "sb3", obs_key: str | None = "auto",
                  deterministic: bool = True, use_mask: bool = True):
+        _check_name(name)
+        deterministic = _check_bool("deterministic", deterministic)
+        use_mask = _check_bool("use_mask", use_mask)
+        obs_key = _check_obs_key(getattr(model, "observation_space", None), obs_key)
         self.model = model
         self.name = name
-        if obs_key == "auto":
-            from gymnasium import spaces
-
-            whole = isinstance(getattr(model, "observation_space", None), spaces.Dict)
-            obs_key = None if whole else "observation"
         self.obs_key = obs_key
         self.deterministic = deterministic
         self.use_mask = use_mask
@@ -140,6 +161,27 @@ class SB3Policy(Policy):
             return torch.distributions.Categorical(logits=scores).sample().cpu().numpy()
 
 
+def _check_obs_key(space: Any, obs_key: Any) -> str | None:
+    """``obs_key`` resolved (``"auto"``) and checked against what the env's observations
+    hold and, for a Dict ``space``, what the model was trained on."""
+    from gymnasium import spaces
+
+    whole = isinstance(space, spaces.Dict)
+    if obs_key == "auto":
+        return None if whole else "observation"
+    known = [k for k in OBS_KEYS if k in space.spaces] if whole else list(OBS_KEYS)
+    if obs_key is None:
+        if space is not None and not whole:
+            raise ValueError(f"obs_key=None feeds the model the whole Dict observation, but "
+                             f"its observation_space is {space}; use one of {known}")
+        return None
+    if not isinstance(obs_key, str) or obs_key not in known:
+        whose = "the model's Dict observation_space and " if whole else ""
+        raise ValueError(f"obs_key must be 'auto', None (the whole Dict) or an entry of "
+                         f"{whose}the env's observations, {known}, got {obs_key!r}")
+    return obs_key
+
+
 class TorchRLPolicy(Policy):
     """A TorchRL policy module (``TensorDictModule``, ``ProbabilisticActor``...) as a planner.
 
@@ -153,20 +195,49 @@ class TorchRLPolicy(Policy):
     Args:
         module: the policy module; called under ``torch.no_grad()``.
         group: the agent group's name (``PettingZooWrapper`` calls ``uav_0 ...`` ``"uav"``).
-        agents: the group's agents in order; by default the env's ``possible_agents``.
-        exploration: TorchRL exploration type, ``"deterministic"`` (mode) or ``"random"``.
+        agents: the group's agents in order; by default the env's ``possible_agents`` (read
+            at every ``reset(env)``); given ones are kept, and must be the env's agents.
+        exploration: a TorchRL ``ExplorationType`` name (any case), ``"deterministic"``
+            (mode) or ``"random"``, or an ``ExplorationType``.
+
+    Raises ``ValueError`` for an empty or non-str name or group, ``agents`` that are not a
+    sequence of distinct str, or an unknown exploration type.
     """
 
     def __init__(self, module: Any, name: str = "torchrl", group: str = "uav",
                  agents: Sequence[str] | None = None, exploration: str = "deterministic"):
+        from torchrl.envs.utils import ExplorationType
+
+        _check_name(name)
+        _check_name(group, "group")
+        if agents is not None:
+            if (isinstance(agents, str) or not isinstance(agents, Sequence) or not agents
+                    or not all(isinstance(a, str) for a in agents)
+                    or len(set(agents)) < len(agents)):
+                raise ValueError(f"agents must be a non-empty sequence of distinct agent "
+                                 f"names (str), got {agents!r}")
+            agents = list(agents)
+        if isinstance(exploration, ExplorationType):
+            exploration = exploration.name
+        known = [m.lower() for m in ExplorationType.__members__]
+        if not isinstance(exploration, str) or exploration.lower() not in known:
+            raise ValueError(f"exploration must be one of TorchRL's exploration types "
+                             f"{known}, got {exploration!r}")
         self.module = module
         self.name = name
         self.group = group
-        self.agents = list(agents) if agents is not None else None
-        self.exploration = exploration
+        self._given_agents = agents is not None
+        self.agents = agents
+        self.exploration = exploration.lower()
 
     def reset(self, env: Any) -> None:
-        self.agents = list(env.possible_agents)
+        if not self._given_agents:
+            self.agents = list(env.possible_agents)
+            return
+        unknown = [a for a in self.agents or () if a not in env.possible_agents]
+        if unknown:
+            raise ValueError(f"{self.name}: agents {unknown} are not the env's; agents are "
+                             f"{list(env.possible_agents)}")
 
     def act(self, observations: Observations, infos: Infos) -> Actions:
         import torch
@@ -202,7 +273,12 @@ class TorchRLPolicy(Policy):
 
 
 def as_policy(obj: Any, name: str | None = None) -> Policy:
-    """A :class:`Policy` from a Policy, an SB3 model, a TorchRL module, or a callable."""
+    """A :class:`Policy` from a Policy, an SB3 model, a TorchRL module, or a callable.
+
+    ``name`` (a non-empty str) names the new policy; a Policy keeps its own.
+    """
+    if name is not None:
+        _check_name(name)
     if isinstance(obj, Policy):
         return obj
     kind = {c.__module__.split(".")[0] for c in type(obj).__mro__}

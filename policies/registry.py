@@ -60,8 +60,16 @@ def available_policies() -> list[str]:
     return sorted(_BUILTINS)
 
 
+def _check_spec(what: str, value: Any) -> str:
+    """``value`` if it is a str; else a ``ValueError`` naming it and its type."""
+    if not isinstance(value, str):
+        raise ValueError(f"{what} must be a str, got {value!r} ({type(value).__name__})")
+    return value
+
+
 def resolve_target(spec: str) -> Any:
     """Import the object a registry name or ``module:attribute`` spec points to."""
+    _check_spec("planner spec", spec)
     target = _BUILTINS.get(spec, spec)
     if ":" not in target:
         raise ValueError(f"unknown planner {spec!r}: known {available_policies()} or "
@@ -94,6 +102,7 @@ def _path_hint(module_name: str) -> str:
 def split_specs(text: str) -> list[str]:
     """``"nsga2[pop_size=40,n_gen=60],dvin"`` -> ``["nsga2[pop_size=40,n_gen=60]", "dvin"]``:
     the commas inside brackets belong to a planner's options."""
+    _check_spec("planners", text)
     specs, depth, start = [], 0, 0
     for i, char in enumerate(text):
         depth += {"[": 1, "]": -1}.get(char, 0)
@@ -118,7 +127,7 @@ def make_policy(spec: str, **options: Any) -> Policy:
     options is named by the spec exactly as written, so it can stand beside ``dvin`` or
     ``nsga2`` in a table.
     """
-    spec = spec.strip()
+    spec = _check_spec("planner spec", spec).strip()
     base, brackets = spec, "[" in spec or "]" in spec
     if brackets:
         if not (spec.endswith("]") and spec.count("[") == 1 and spec.count("]") == 1):

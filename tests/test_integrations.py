@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import importlib
 import json
+import re
 import sys
 import textwrap
 from pathlib import Path
@@ -213,6 +214,22 @@ def test_callables_plug_in():
                         infos)
 
 
+
+@pytest.mark.parametrize("bad", [5, ""])
+def test_adapters_refuse_a_bad_name(bad):
+    for make in (lambda: as_policy(lambda obs: {}, name=bad),
+                 lambda: AgentwisePolicy(lambda obs: 0, name=bad)):
+        with pytest.raises(ValueError, match=re.escape(f"name must be a non-empty str, got "
+                                                       f"{bad!r}")):
+            make()
+
+
+@pytest.mark.parametrize("bad", [5, None, ["dvin"]])
+def test_planner_specs_must_be_strings(bad):
+    for read in (registry.make_policy, registry.split_specs):
+        with pytest.raises(ValueError, match=re.escape(f"got {bad!r} ({type(bad).__name__})")):
+            read(bad)
+
 # --- Stable-Baselines3 through SuperSuit ---------------------------------------------------
 def test_sb3_view_keeps_crashed_agents_until_the_episode_ends(user_path):
     pytest.importorskip("supersuit")
@@ -305,6 +322,55 @@ def test_maskable_ppo_on_the_gymnasium_view_plays_as_a_planner(torch_threads):
     assert [e.outcome for e in results.episodes if e.outcome in ("error", "crash")] == []
 
 
+
+def test_sb3_view_refuses_missing_and_unknown_agents_before_stepping():
+    env = SB3View(uanet_swarm.parallel_env(n_agents=2, **SMALL))
+    env.reset(seed=0)
+    world = env.unwrapped.world
+    for actions, message in [({"uav_0": 0}, "no action for live agent 'uav_1'"),
+                             ({"uav_0": 0, "uav_1": 0, "uav_9": 0}, "unknown agent 'uav_9'"),
+                             ([0, 0], "actions must be a dict")]:
+        with pytest.raises(ValueError, match=re.escape(message)):
+            env.step(actions)
+        assert world.t == 0 and env.agents == ["uav_0", "uav_1"]
+    env.step({"uav_0": 0, "uav_1": 0})
+    assert world.t == 1
+
+
+def sb3_models():
+    """Untrained PPO models on the Dict observation and on its ``"observation"`` Box."""
+    pytest.importorskip("stable_baselines3")
+    from stable_baselines3 import PPO
+
+    dict_env = UanetGymEnv(**SMALL)
+    box = dict_env.observation_space["observation"]
+    box_env = gymnasium.wrappers.TransformObservation(dict_env, lambda o: o["observation"],
+                                                      box)
+    return (PPO("MultiInputPolicy", dict_env, n_steps=64, batch_size=64, device="cpu"),
+            PPO("MlpPolicy", box_env, n_steps=64, batch_size=64, device="cpu"))
+
+
+def test_sb3_policy_refuses_bad_arguments(torch_threads):
+    from policies.adapters import SB3Policy
+
+    on_dict, on_box = sb3_models()
+    with pytest.raises(ValueError, match=r"\['observation', 'action_mask'\], got 'bogus'"):
+        SB3Policy(on_dict, obs_key="bogus")
+    with pytest.raises(ValueError, match=r"\['observation', 'action_mask'\], got 'bogus'"):
+        SB3Policy(on_box, obs_key="bogus")
+    with pytest.raises(ValueError, match="obs_key=None .* observation_space is Box"):
+        SB3Policy(on_box, obs_key=None)
+    for flag in ("deterministic", "use_mask"):
+        with pytest.raises(ValueError, match=f"{flag} must be a bool, got 'no'"):
+            SB3Policy(on_box, **{flag: "no"})
+    for bad in (5, ""):
+        with pytest.raises(ValueError, match=f"name must be a non-empty str, got {bad!r}"):
+            SB3Policy(on_box, name=bad)
+    with pytest.raises(ValueError, match="name must be a non-empty str, got 5"):
+        as_policy(on_box, name=5)
+    assert SB3Policy(on_dict).obs_key is None and SB3Policy(on_box).obs_key == "observation"
+    assert SB3Policy(on_dict, obs_key="action_mask").obs_key == "action_mask"
+
 # --- TorchRL -------------------------------------------------------------------------------
 @pytest.mark.filterwarnings("ignore:PettingZoo in TorchRL is tested:UserWarning")
 def test_torchrl_rollout_through_pettingzoo_wrapper(user_path):
@@ -385,6 +451,55 @@ def test_torchrl_policy_sees_what_the_wrapper_gives(user_path):
     for key in [(group, "observation", "observation"), (group, "action_mask"), (group, "mask")]:
         assert torch.equal(seen[key], td[key]), key
 
+
+
+def test_torchrl_policy_refuses_bad_arguments():
+    pytest.importorskip("torchrl")
+    from torchrl.envs.utils import ExplorationType
+
+    from policies.adapters import TorchRLPolicy
+
+    def module(td):
+        return td
+
+    for bad in ("bogus", None):
+        with pytest.raises(ValueError, match=rf"exploration types \[.*'random'.*\], got "
+                                             rf"{re.escape(repr(bad))}"):
+            TorchRLPolicy(module, exploration=bad)
+    for bad in ("uav_0", [], ["uav_0", "uav_0"], ["uav_0", 1], 3):
+        with pytest.raises(ValueError, match=re.escape(f"agents must be a non-empty sequence "
+                                                       f"of distinct agent names (str), got "
+                                                       f"{bad!r}")):
+            TorchRLPolicy(module, agents=bad)
+    for bad in (5, ""):
+        with pytest.raises(ValueError, match=f"group must be a non-empty str, got {bad!r}"):
+            TorchRLPolicy(module, group=bad)
+    assert TorchRLPolicy(module, exploration="RANDOM").exploration == "random"
+    assert TorchRLPolicy(module, exploration=ExplorationType.MODE).exploration == "mode"
+
+
+def test_torchrl_policy_keeps_the_agents_it_was_given():
+    pytest.importorskip("torchrl")
+    import torch
+
+    from policies.adapters import TorchRLPolicy
+
+    def module(td):
+        td["uav", "action"] = torch.tensor([1, 2])
+        return td
+
+    env = uanet_swarm.parallel_env(n_agents=2, **SMALL)
+    observations, infos = env.reset(seed=1)
+    given = TorchRLPolicy(module, agents=("uav_1", "uav_0"))
+    given.reset(env)
+    assert given.agents == ["uav_1", "uav_0"]
+    assert given.act(observations, infos) == {"uav_1": 1, "uav_0": 2}
+    default = TorchRLPolicy(module)
+    default.reset(env)
+    assert default.act(observations, infos) == {"uav_0": 1, "uav_1": 2}
+    stranger = TorchRLPolicy(module, agents=["uav_0", "uav_7"])
+    with pytest.raises(ValueError, match=r"agents \['uav_7'\] are not the env's"):
+        stranger.reset(env)
 
 # --- Tianshou --------------------------------------------------------------------------------
 def test_tianshou_pettingzoo_env_through_the_aec_env():

@@ -45,6 +45,18 @@ class SB3View(BaseParallelWrapper):
         return {a: o["observation"] for a, o in observations.items()}, {a: {} for a in self.agents}
 
     def step(self, actions: dict[str, int]) -> tuple[dict, dict, dict, dict, dict]:
+        """Step the live agents; a crashed agent's action is ignored. Raises ``ValueError``,
+        as the env does, for an unknown agent or a live one without an action, before the
+        env steps."""
+        if not isinstance(actions, dict):
+            raise ValueError(f"actions must be a dict agent -> action, got {type(actions)}")
+        possible = self.env.possible_agents
+        unknown = [a for a in actions if a not in possible]
+        if unknown:
+            raise ValueError(f"unknown agent {unknown[0]!r}; agents are {possible}")
+        missing = [a for a in self.env.agents if a not in actions]
+        if missing:
+            raise ValueError(f"no action for live agent {missing[0]!r}")
         live = {a: actions[a] for a in self.env.agents}
         observations, rewards, terminations, truncations, infos = self.env.step(live)
         ended = not self.env.agents
