@@ -214,3 +214,30 @@ def _check_options(spec: str, factory: Any, options: dict[str, Any],
     except TypeError as err:
         raise ValueError(f"planner {spec!r}: cannot build it: {err} (arguments go in "
                          "brackets: NAME[key=value,...])") from None
+
+
+def as_planner(spec: Any) -> Policy:
+    """A planner from a registry name or ``module:Class`` spec (:func:`make_policy`), a
+    Policy, or what :func:`policies.adapters.as_policy` takes (a callable, an SB3 model, a
+    TorchRL module): how ``compare`` and ``record_episode`` read their planners.
+
+    Raises ``ValueError`` for a class (pass an instance), anything else that is not a
+    planner, or a planner whose name is not a non-empty str (it names a table's row)."""
+    from policies.adapters import as_policy
+
+    if isinstance(spec, str):
+        planner = make_policy(spec)
+    elif isinstance(spec, type):
+        raise ValueError(f"planner {spec.__name__} is a class: pass an instance "
+                         f"({spec.__name__}()) or its spec '{spec.__module__}:{spec.__name__}'")
+    else:
+        try:
+            planner = as_policy(spec)
+        except TypeError as err:
+            raise ValueError(f"planner {spec!r}: {err}") from None
+    name = getattr(planner, "name", None)
+    if not isinstance(name, str) or not name.strip():
+        what = repr(spec) if isinstance(spec, str) else f"({type(spec).__name__} object)"
+        raise ValueError(f"planner {what}: its name must be a non-empty str (it names "
+                         f"the table's row), got {name!r}")
+    return planner

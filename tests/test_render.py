@@ -281,3 +281,132 @@ def test_demo_refuses_damaged_shipped_weights_instead_of_switching_planner(
     err = capsys.readouterr().err
     assert "shipped DVIN weights" in err and str(weights) in err and "--policy" in err
     assert not out.exists()
+
+
+SMALL = {"n_nodes": 16, "grid_size": 16, "comm_range": 4.0, "max_steps": 3}
+
+
+def never_called(observations):
+    raise AssertionError("the episode was played before the arguments were checked")
+
+
+def test_record_episode_takes_the_policies_compare_takes(tmp_path):
+    """A plain callable works as in ``compare`` (``make_planners``); a non-policy is a
+    ValueError naming it, before any folder or file is made."""
+    summary = record_episode(SMALL, lambda o: {a: 0 for a in o}, tmp_path / "f.mp4")
+    assert summary["policy"] == "<lambda>" and summary["frames"] == summary["steps"] + 1
+    for bad, needle in ((None, "None"), (5, "5"), (FunctionPolicy, "FunctionPolicy")):
+        with pytest.raises(ValueError, match=needle):
+            record_episode(SMALL, bad, tmp_path / "new" / "x.mp4")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f.mp4"]
+
+
+def test_gif_hold_beyond_a_gif_frame_delay_is_refused_before_playing(tmp_path):
+    """A GIF frame's delay is a 16-bit count of 10 ms: at 1 fps, hold_last=654 (655 s)
+    fits, 655 (656 s) is refused by name before the episode is played."""
+    from PIL import Image
+
+    path = tmp_path / "long.gif"
+    summary = record_episode(SMALL, FunctionPolicy(stay_policy), path, fps=1, hold_last=654)
+    with Image.open(path) as gif:
+        gif.seek(summary["frames"] - 1)
+        assert gif.info["duration"] == 655_000
+    for hold in (655, 700):
+        with pytest.raises(ValueError, match=f"hold_last={hold} at fps=1.*hold_last <= 654"):
+            record_episode(SMALL, FunctionPolicy(never_called), tmp_path / "d" / "x.gif",
+                           fps=1, hold_last=hold)
+    record_episode(SMALL, FunctionPolicy(stay_policy), tmp_path / "long.mp4", fps=1,
+                   hold_last=0)  # MP4 frames have no such limit (a short hold here)
+    with pytest.raises(ValueError, match="show_field must be a bool, got 'no'"):
+        record_episode(SMALL, FunctionPolicy(never_called), tmp_path / "d" / "x.gif",
+                       show_field="no")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["long.gif", "long.mp4"]
+
+
+@pytest.mark.parametrize("kwargs, needle", [
+    ({"cell_px": 0}, "cell_px must be >= 2, got 0"),
+    ({"cell_px": -5}, "cell_px must be >= 2, got -5"),
+    ({"cell_px": 1.7}, "cell_px must be an int, got 1.7"),
+    ({"cell_px": True}, "cell_px must be an int, got True"),
+    ({"cell_px": "10"}, "cell_px must be an int, got '10'"),
+    ({"cell_px": 10**5}, r"cell_px must be <= 256 for a 32x32 grid .*got 100000"),
+    ({"cell_px": 257}, r"cell_px must be <= 256 .*got 257"),
+    ({"fps": 0}, "fps must be >= 1, got 0"),
+    ({"fps": -1}, "fps must be >= 1, got -1"),
+    ({"fps": 1.9}, "fps must be an int, got 1.9"),
+    ({"human": "no"}, "human must be a bool, got 'no'"),
+    ({"show_field": 1}, "show_field must be a bool, got 1"),
+])
+def test_renderer_refuses_bad_settings_by_name(kwargs, needle):
+    with pytest.raises(ValueError, match=needle):
+        render.Renderer(uanet_swarm.parallel_env().config, **kwargs)
+
+
+def test_renderer_cell_size_bounds_and_batch_index():
+    env = uanet_swarm.parallel_env(**SMALL)
+    env.reset(seed=0)
+    assert render.Renderer(env.config, cell_px=None).cell == 36  # None: ~576 px of map
+    r = render.Renderer(env.config, cell_px=np.int64(2), fps=np.int32(1))
+    assert (r.cell, r.width) == (2, 32) and type(r.cell) is int and type(r.fps) is int
+    big = render.Renderer(env.config, cell_px=512)  # 16 x 512 = 8192 px: the largest
+    assert big.width == render.MAX_MAP_PX
+    with pytest.raises(ValueError, match="cell_px must be <= 512"):
+        render.Renderer(env.config, cell_px=513)
+    assert r.draw(env.world, np.int64(0)).shape == (r.height, r.width, 3)
+    for b in (3, 1, -1, 0.0, True):
+        with pytest.raises(ValueError, match=rf"b must be an int in range\(1\).*got {b!r}"):
+            r.draw(env.world, b=b)
+
+
+def test_plots_check_their_input_first_and_leave_no_figure_open(tmp_path):
+    import matplotlib.pyplot as plt
+
+    from policies.figures import plot_training_curve, plot_value_map
+
+    rows = [{"epoch": 1.0, "loss": 0.5}, {"epoch": 2.0, "loss": 0.4}]
+    open_before = plt.get_fignums()
+    bad_calls = [
+        (lambda: plot_training_curve(rows, "bogus", "y", "t", tmp_path / "a" / "x.png"),
+         r"column must be a column of every row, one of \['epoch', 'loss'\], got 'bogus'"),
+        (lambda: plot_training_curve(rows, "loss", "y", "t", tmp_path / "a" / "x.png",
+                                     eval_column="eval_loss"), "got 'eval_loss'"),
+        (lambda: plot_training_curve(rows, "loss", "y", "t", tmp_path / "a" / "x.bogus"),
+         r"figure path '.*x\.bogus' must end in"),
+    ]
+    g = np.zeros((4, 4))
+    ok = {"value": g, "obstacles": g > 1, "nodes": np.zeros((2, 2)),
+          "path": np.zeros((3, 2), int), "out": tmp_path / "b" / "v.png"}
+    value_map_errors = [
+        ({"path": np.zeros((0, 2))}, r"path must be .*got shape \(0, 2\)"),
+        ({"path": np.zeros(3)}, r"path must be .*got shape \(3,\)"),
+        ({"nodes": np.zeros((2, 3))}, r"nodes must be .*\(2, 3\)"),
+        ({"obstacles": np.zeros((4, 5), bool)}, r"obstacles must be .*got shape \(4, 5\)"),
+        ({"obstacles": g}, r"obstacles must be a bool .*float64"),
+        ({"value": np.zeros((0, 0))}, r"value must be .*\(0, 0\)"),
+        ({"step": 3}, r"step must be an int in 0\.\.2 .*got 3"),
+        ({"out": tmp_path / "b" / "v.bogus"}, "v.bogus"),
+    ]
+    for change, needle in value_map_errors:
+        bad_calls.append((lambda change=change: plot_value_map(**{**ok, **change}), needle))
+    for call, needle in bad_calls:
+        with pytest.raises(ValueError, match=needle):
+            call()
+    assert plt.get_fignums() == open_before
+    assert list(tmp_path.iterdir()) == []  # no folder made
+
+    (tmp_path / "taken").write_text("a file where a folder should be")
+    with pytest.raises(NotADirectoryError, match="taken"):  # fails at the write itself
+        plot_training_curve(rows, "loss", "y", "t", tmp_path / "taken" / "x.png")
+    assert plt.get_fignums() == open_before
+    assert plot_training_curve(rows, "loss", "y", "t", tmp_path / "c" / "x.png").is_file()
+    assert plot_value_map(**{**ok, "step": 1}).is_file()
+    assert plt.get_fignums() == open_before
+
+
+def test_sweep_checks_the_first_seed_before_making_output_folders(tmp_path, capsys,
+                                                                   monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(["sweep", "--first-seed", "-1", "--csv", "d/a/x.csv", "--out", "d/b/x.png",
+                 "--episodes", "1"]) == 2
+    assert list(tmp_path.iterdir()) == []  # no d/a, no d/b
+    assert "--first-seed must be a non-negative int, got -1" in capsys.readouterr().err

@@ -34,7 +34,7 @@ import numpy as np
 
 from uanet_swarm.config import EnvConfig
 from uanet_swarm.connectivity import adjacency
-from uanet_swarm.core import FNC_EPS
+from uanet_swarm.core import FNC_EPS, as_int, is_int
 
 if TYPE_CHECKING:
     from uanet_swarm.connectivity import LinkModel
@@ -88,6 +88,7 @@ OUTCOME_COLOURS = {
 }
 
 TARGET_FRAME_PX = 576  # the grid's side in pixels is about this (32 cells x 18 px)
+MAX_MAP_PX = 8192  # the largest map side a given cell_px may make (about 200 MB a frame)
 HEADER_PX = 44
 LEGEND_PX = 24
 
@@ -122,17 +123,31 @@ class Renderer:
         human: also show each frame in a pygame window, at ``fps`` frames per second.
         fps: frame rate of the window (human mode).
         show_field: draw the FNC-field heat overlay.
-        cell_px: pixels per cell; by default ``TARGET_FRAME_PX / grid_size``, rounded.
+        cell_px: pixels per cell, an int >= 2 with ``grid_size * cell_px <= MAX_MAP_PX``;
+            None (the default) for ``TARGET_FRAME_PX / grid_size``, rounded (at least 2).
+
+    Bad arguments raise a ``ValueError`` naming them.
     """
 
     def __init__(self, config: EnvConfig, human: bool = False, fps: int = 4,
                  show_field: bool = True, cell_px: int | None = None):
+        for name, flag in (("human", human), ("show_field", show_field)):
+            if not isinstance(flag, (bool, np.bool_)):
+                raise ValueError(f"{name} must be a bool, got {flag!r}")
+        fps = as_int("fps", fps, 1)
+        g = config.grid_size
+        if cell_px is None:
+            cell = max(2, round(TARGET_FRAME_PX / g))
+        else:
+            cell = as_int("cell_px", cell_px, 2)
+            if g * cell > MAX_MAP_PX:
+                raise ValueError(f"cell_px must be <= {MAX_MAP_PX // g} for a {g}x{g} grid "
+                                 f"(a map of at most {MAX_MAP_PX} px a side), got {cell_px!r}")
         self.config = config
         self.human = bool(human)
-        self.fps = int(fps)
+        self.fps = fps
         self.show_field = bool(show_field)
-        g = config.grid_size
-        self.cell = int(cell_px) if cell_px else max(2, round(TARGET_FRAME_PX / g))
+        self.cell = cell
         side = self.cell * g
         # Even sizes, so the frames encode as yuv420p video without rescaling.
         self.width = side + side % 2
@@ -165,8 +180,13 @@ class Renderer:
         """Draw world ``b``; return the frame as uint8 ``(height, width, 3)``.
 
         ``episode`` (default ``world.episodes[b]``) gives the airports and the seed;
-        ``caption`` is an extra line in the header (e.g. the policy's name).
+        ``caption`` is an extra line in the header (e.g. the policy's name). ``b`` out of
+        ``range(world.batch_size)`` is a ``ValueError`` naming it.
         """
+        if not is_int(b) or not 0 <= b < world.batch_size:
+            raise ValueError(f"b must be an int in range({world.batch_size}) (the world's "
+                             f"batch size), got {b!r}")
+        b = int(b)
         episode = world.episodes[b] if episode is None else episode
         s = self.surface
         s.fill(BACKGROUND)

@@ -24,13 +24,15 @@ from uanet_swarm.core import is_int
 from uanet_swarm.env import UanetParallelEnv
 from uanet_swarm.paths import output_file
 from uanet_swarm.render import Renderer
+from uanet_swarm.scenario import check_seed
 
 VIDEO_SUFFIXES = (".mp4", ".gif")
+GIF_MAX_FRAME_MS = 655_350  # a GIF frame's delay is a 16-bit count of 10 ms units
 
 
 def record_episode(
     env_or_config: UanetParallelEnv | EnvConfig | dict[str, Any] | None,
-    policy: Policy | str,
+    policy: Policy | str | Any,
     path: str | Path,
     seed: int = 0,
     fps: int = 4,
@@ -42,14 +44,21 @@ def record_episode(
     Args:
         env_or_config: an env (used as it is, not closed), an :class:`EnvConfig`, a dict
             of env keywords, or None for the defaults.
-        policy: a :class:`~policies.base.Policy` or a registry name / ``module:Class``.
+        policy: a :class:`~policies.base.Policy`, a registry name / ``module:Class``, or
+            what :func:`policies.adapters.as_policy` takes (a callable, an SB3 model, a
+            TorchRL module), resolved as :func:`baselines.harness.compare` does.
         path: output file, ``.mp4`` or ``.gif``; parent folders are created. It is
             replaced only once the episode has been played and written: on an error an
             existing file keeps its content and no new folder is left behind.
         seed: the episode (``env.reset(seed=seed)``).
         fps: frames per second of the video.
-        hold_last: extra copies of the last frame, so the outcome stays on screen.
-        show_field: draw the FNC-field heat overlay.
+        hold_last: extra copies of the last frame, so the outcome stays on screen; in a
+            GIF the last frame's ``(1 + hold_last) * 1000 / fps`` ms must fit a GIF frame
+            delay (at most ``GIF_MAX_FRAME_MS``, 655.35 s).
+        show_field: draw the FNC-field heat overlay (a bool).
+
+    Every argument is checked (``ValueError`` naming it) before the episode is played and
+    before any file or folder is made.
 
     Returns:
         ``{"policy", "seed", "split", "outcome", "steps", "initial_fnc", "fnc",
@@ -68,10 +77,17 @@ def record_episode(
     if not is_int(hold_last) or hold_last < 0:
         raise ValueError(f"hold_last must be a non-negative int, got {hold_last!r}")
     fps, hold_last = int(fps), int(hold_last)  # numpy ints: plain
-    if isinstance(policy, str):
-        from policies.registry import make_policy
+    if suffix == ".gif" and (1 + hold_last) * 1000 > GIF_MAX_FRAME_MS * fps:
+        raise ValueError(f"hold_last={hold_last!r} at fps={fps!r} shows the last GIF frame "
+                         f"{(1 + hold_last) * 1000 / fps:g} ms; a GIF frame lasts at most "
+                         f"{GIF_MAX_FRAME_MS} ms, so hold_last <= "
+                         f"{GIF_MAX_FRAME_MS * fps // 1000 - 1} at this fps")
+    if not isinstance(show_field, (bool, np.bool_)):
+        raise ValueError(f"show_field must be a bool, got {show_field!r}")
+    check_seed(seed)
+    from policies.registry import as_planner  # as compare reads its planners
 
-        policy = make_policy(policy)
+    policy = as_planner(policy)
     env, own_env = _as_env(env_or_config)
     try:
         renderer = Renderer(env.config, fps=fps, show_field=show_field)

@@ -51,11 +51,13 @@ def run(args: argparse.Namespace) -> int:
     from policies.train import evaluate
     from uanet_swarm.config import EnvConfig
     from uanet_swarm.paths import atomic_write, writable_path
+    from uanet_swarm.scenario import check_seed
 
     if args.episodes < 1:
-        raise ValueError("--episodes must be >= 1")
+        raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
     if args.threads < 1:
         raise ValueError(f"--threads must be >= 1, got {args.threads}")
+    check_seed(args.first_seed, "--first-seed")
     for comm in args.comm_ranges:  # every setting and output checked before any work
         for threshold in args.thresholds:
             EnvConfig(split="test", comm_range=comm, threshold=threshold)
