@@ -45,7 +45,14 @@ import numpy as np
 from policies.base import Actions, Infos, Observations, WorldPolicy
 from uanet_swarm.config import EnvConfig
 from uanet_swarm.connectivity import LinkModel, component_labels, fnc_field
-from uanet_swarm.core import ACTION_DELTAS, FNC_EPS, N_ACTIONS, king_dilate, reaches_threshold
+from uanet_swarm.core import (
+    ACTION_DELTAS,
+    FNC_EPS,
+    N_ACTIONS,
+    as_real,
+    king_dilate,
+    reaches_threshold,
+)
 from uanet_swarm.env import UanetParallelEnv
 from uanet_swarm.scenario import Episode
 from uanet_swarm.world import World
@@ -428,7 +435,11 @@ def optimal_action_values(world: World, gamma: float) -> np.ndarray:
     reward (the default rewards with ``gamma = 0.99`` and ``max_steps >= 23``), crashing
     is the optimum of a hopeless episode. With the defaults (20 steps: -0.91 against -1)
     it never is, and ``max_a Q*_0(start, a)`` is the return of the EM's plan.
+
+    ``gamma`` must be a number in [0, 1] (0: only the next reward counts; 1: none is
+    discounted, finite as the horizon is), as ``TrainConfig.gamma``.
     """
+    gamma = as_real("optimal_action_values gamma", gamma, 0.0, 1.0)
     cfg = world.config
     if cfg.n_agents != 1:
         raise ValueError(f"optimal_action_values needs n_agents=1, got {cfg.n_agents}")

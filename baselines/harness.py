@@ -2,8 +2,9 @@
 
 ``compare(planners, episodes=N, seed=S)`` plays every planner on episodes ``S .. S+N-1``
 (episode ``i`` is what ``env.reset(seed=S + i)`` gives; each is generated once and
-replayed to every planner). A planner is anything :func:`policies.registry.make_policy`
-accepts (a registry name, ``"module:Class"``) or a :class:`policies.base.Policy`. When a
+replayed to every planner). A planner is anything :func:`policies.registry.as_planner`
+reads (a registry name, ``"module:Class"``, a :class:`policies.base.Policy`, a callable,
+an SB3 model or a TorchRL module). When a
 planner raises or answers badly (:class:`PolicyError`), that episode is recorded as its
 ``"error"``, with the message, and the comparison goes on.
 
@@ -39,6 +40,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, fields
@@ -48,13 +50,12 @@ from typing import Any
 
 import numpy as np
 
-from policies.adapters import as_policy
 from policies.base import Policy, PolicyError, decide
-from policies.registry import make_policy, split_specs
+from policies.registry import as_planner, split_specs
 from uanet_swarm.config import EnvConfig
 from uanet_swarm.core import is_int
 from uanet_swarm.env import UanetParallelEnv
-from uanet_swarm.paths import atomic_write, writable_path
+from uanet_swarm.paths import output_file, writable_path
 from uanet_swarm.scenario import Episode, check_seed, generate_episode
 
 __all__ = [
@@ -199,30 +200,26 @@ def make_planners(specs: Sequence[Any]) -> list[Policy]:
     :func:`policies.adapters.as_policy` takes (a callable, an SB3 model, a TorchRL module).
 
     Raises ``ValueError`` for an unknown name, a class (pass an instance), anything else
-    that is not a planner, an empty list or two planners of one name.
+    that is not a planner, ``specs`` neither a str nor a list or tuple, an empty list, a
+    planner whose name is not a non-empty str, or two planners of one name.
     """
     if isinstance(specs, str):
         specs = split_specs(specs)
+    elif isinstance(specs, (set, frozenset)):
+        raise ValueError(f"planners must be in order, a list or tuple (the table's rows "
+                         f"follow it; a {type(specs).__name__}'s order can change between "
+                         f"runs), got {specs!r}")
+    elif not isinstance(specs, (list, tuple)):
+        raise ValueError(f"planners must be a str of comma-separated specs or a list or "
+                         f"tuple of planners, got {specs!r} ({type(specs).__name__})")
     if not specs:
         raise ValueError("no planners given")
-    planners = [_planner(s) for s in specs]
+    planners = [as_planner(spec) for spec in specs]
     names = [p.name for p in planners]
     twice = sorted({n for n in names if names.count(n) > 1})
     if twice:
         raise ValueError(f"planner name(s) {twice} given more than once")
     return planners
-
-
-def _planner(spec: Any) -> Policy:
-    if isinstance(spec, str):
-        return make_policy(spec)
-    if isinstance(spec, type):
-        raise ValueError(f"planner {spec.__name__} is a class: pass an instance "
-                         f"({spec.__name__}()) or its spec '{spec.__module__}:{spec.__name__}'")
-    try:
-        return as_policy(spec)
-    except TypeError as err:
-        raise ValueError(f"planner {spec!r}: {err}") from None
 
 
 # --- the comparison ---------------------------------------------------------------------
@@ -250,6 +247,14 @@ def compare(planners: Sequence[Any] | str, episodes: int, seed: int = 0,
     if progress is not None and not callable(progress):
         raise ValueError(f"progress must be a callable (e.g. a tqdm bar's update) or None, "
                          f"got {progress!r}")
+    if env_overrides is not None and not isinstance(env_overrides, dict):
+        raise ValueError(f"env_overrides must be a dict of EnvConfig settings (e.g. "
+                         f"{{'max_steps': 4}}) or None, got {env_overrides!r} "
+                         f"({type(env_overrides).__name__})")
+    bad_keys = [k for k in env_overrides or {} if not isinstance(k, str)]
+    if bad_keys:
+        raise ValueError(f"env_overrides keys must be EnvConfig field names (str), got "
+                         f"{bad_keys[0]!r}")
     overrides = dict(env_overrides or {})
     if "split" in overrides and overrides["split"] != split:
         raise ValueError(f"split given twice: {split!r} and env split={overrides['split']!r}")
@@ -324,6 +329,11 @@ def mcnemar(a: Sequence[bool] | np.ndarray, b: Sequence[bool] | np.ndarray
     if a.ndim != 1 or b.ndim != 1:  # two counts would read as two single successes
         raise ValueError(f"mcnemar takes one success flag per episode, got arrays of shape "
                          f"{a.shape} and {b.shape}")
+    for side, flags in (("a", a), ("b", b)):  # "crash", 2 or nan would read as True
+        if flags.size and flags.dtype != np.bool_:
+            bad = next((v for v in flags.tolist() if not isinstance(v, bool)), flags[0])
+            raise ValueError(f"mcnemar's {side} must be bools (one success flag per "
+                             f"episode), got {bad!r} (dtype {flags.dtype})")
     a, b = a.astype(bool), b.astype(bool)
     if a.shape != b.shape:
         raise ValueError(f"paired outcomes need the same episodes: {a.shape} vs {b.shape}")
@@ -343,11 +353,14 @@ def format_paired(results: ComparisonResults, versus: str) -> str:
 
 # --- output -----------------------------------------------------------------------------
 def write_json(results: ComparisonResults, path: str | Path) -> Path:
-    """Write the documented JSON (module docstring) to ``path``."""
-    path = Path(path)
-    with atomic_write(path) as tmp:
-        tmp.write_text(json.dumps(results.to_json(), indent=2) + "\n")
-    return path
+    """Write the documented JSON (module docstring) to ``path`` (checked first by
+    :func:`uanet_swarm.paths.writable_path`: its errors name ``path``)."""
+    if not isinstance(path, (str, os.PathLike)):
+        raise ValueError(f"path must be a str or Path, got {path!r}")
+    text = json.dumps(results.to_json(), indent=2) + "\n"
+    with output_file(path) as tmp:
+        tmp.write_text(text)
+    return Path(path)
 
 
 def format_table(results: ComparisonResults) -> str:

@@ -97,9 +97,24 @@ class ConnectivityProblem(Problem):
         out["G"] = result.crashes[:, None].astype(np.float64)
 
 
+def _check_search(what: str, pop_size: Any, n_gen: Any, seed: Any,
+                 discount: Any) -> tuple[int, int, int, float]:
+    """``(pop_size, n_gen, seed, discount)`` checked (ints >= 2, >= 1, >= 0; a number in
+    [0, 1]), or a ``ValueError`` naming ``what`` (the caller), the argument and value."""
+    return (as_int(f"{what} pop_size", pop_size, minimum=2),
+            as_int(f"{what} n_gen", n_gen, minimum=1),
+            as_int(f"{what} seed", seed, minimum=0),
+            as_real(f"{what} discount", discount, 0.0, 1.0))
+
+
 def nsga2_plan(config: EnvConfig, episode: Episode, pop_size: int = 48, n_gen: int = 30,
                seed: int = 0, discount: float = 1.0) -> np.ndarray:
-    """The best action sequence ``(H, k)`` NSGA-II finds for ``episode`` from its start."""
+    """The best action sequence ``(H, k)`` NSGA-II finds for ``episode`` from its start.
+
+    ``pop_size`` >= 2, ``n_gen`` >= 1, ``seed`` >= 0 (ints) and ``discount`` in [0, 1]
+    are checked first, as by :class:`NSGA2Policy`."""
+    pop_size, n_gen, seed, discount = _check_search("nsga2_plan", pop_size, n_gen, seed,
+                                                   discount)
     problem = ConnectivityProblem(config, episode, discount)
     rng = np.random.default_rng(seed)
     initial = rng.integers(0, N_ACTIONS, (pop_size, problem.n_var)).astype(np.float64)
@@ -157,13 +172,11 @@ class NSGA2Policy(WorldPolicy):
         if not isinstance(receding, (bool, np.bool_)):
             raise ValueError(f"NSGA2Policy receding must be a bool, got {receding!r}")
         self.receding = bool(receding)
-        self.pop_size = as_int("NSGA2Policy pop_size", pop_size if pop_size is not None
-                               else (12 if receding else 48), minimum=2)
-        self.n_gen = as_int("NSGA2Policy n_gen", n_gen if n_gen is not None
-                            else (8 if receding else 30), minimum=1)
+        self.pop_size, self.n_gen, self.seed, self.discount = _check_search(
+            "NSGA2Policy",
+            pop_size if pop_size is not None else (12 if receding else 48),
+            n_gen if n_gen is not None else (8 if receding else 30), seed, discount)
         self.horizon = as_int("NSGA2Policy horizon", horizon, minimum=1)
-        self.seed = as_int("NSGA2Policy seed", seed, minimum=0)
-        self.discount = as_real("NSGA2Policy discount", discount, 0.0, 1.0)
         self.privileged = not self.receding
         if self.receding:
             self.name = "nsga2-rh"

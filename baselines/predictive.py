@@ -18,7 +18,7 @@ import numpy as np
 from baselines.exhaustive import fnc_fields, single_agent_plans
 from policies.base import Actions, Infos, Observations, WorldPolicy
 from uanet_swarm.connectivity import LinkModel
-from uanet_swarm.core import STAY
+from uanet_swarm.core import STAY, as_int
 from uanet_swarm.mobility.forecast import forecast
 
 __all__ = ["PredictivePolicy", "first_move"]
@@ -38,16 +38,15 @@ class PredictivePolicy(WorldPolicy):
     """Receding-horizon exact search on a constant-velocity forecast (present + past only).
 
     Args:
-        horizon: steps planned ahead (at most the steps left in the episode).
-        window: past steps used to estimate velocities.
+        horizon: steps planned ahead (an int >= 1; at most the steps left are planned).
+        window: past steps used to estimate velocities (an int >= 1).
     """
 
     name = "fnc-predict"
 
     def __init__(self, horizon: int = 12, window: int = 4):
-        if horizon < 1 or window < 1:
-            raise ValueError(f"horizon and window must be >= 1, got {horizon}, {window}")
-        self.horizon, self.window = int(horizon), int(window)
+        self.horizon = as_int("PredictivePolicy horizon", horizon, minimum=1)
+        self.window = as_int("PredictivePolicy window", window, minimum=1)
 
     def act(self, observations: Observations, infos: Infos) -> Actions:
         world = self.world

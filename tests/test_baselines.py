@@ -130,6 +130,22 @@ def test_optimal_action_values_agree_with_the_em_plan():
         optimal_action_values(World.from_seeds(EnvConfig(n_agents=2), [0]), 0.99)
 
 
+@pytest.mark.parametrize(("gamma", "message"), [
+    (float("nan"), r"must be in \[0, 1\], got nan"),  # gave NaN Q values
+    (5, r"must be in \[0, 1\], got 5"),
+    (-0.1, r"must be in \[0, 1\], got -0.1"),
+    ("0.9", r"must be a number, got '0.9'"),
+    (True, r"must be a number, got True"),
+])
+def test_optimal_action_values_bad_gamma_is_named(gamma, message):
+    world = World.from_seeds(EnvConfig(split="test"), [0])
+    with pytest.raises(ValueError, match=f"optimal_action_values gamma {message}"):
+        optimal_action_values(world, gamma)
+    assert world.t == 0
+    for edge in (0, 1.0):  # both ends are discounts: myopic, and undiscounted
+        assert np.isfinite(optimal_action_values(world, edge)).all()
+
+
 # 87, 105, 236: the best plan sacrifices an agent (the search's crash branch)
 @pytest.mark.parametrize("seed", [*range(12), 87, 105, 236])
 def test_two_agent_joint_search_equals_brute_force(seed):
@@ -297,6 +313,25 @@ def test_nsga2_plan_is_the_brute_force_optimum_on_tiny_episodes(cfg, seed):
 def test_nsga2_bad_settings(kwargs, message):
     with pytest.raises(ValueError, match=f"NSGA2Policy {message}"):
         NSGA2Policy(**kwargs)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"pop_size": 0}, "pop_size must be >= 2, got 0"),  # gave IndexError
+    ({"pop_size": 4.0}, "pop_size must be an int, got 4.0"),
+    ({"n_gen": 0}, "n_gen must be >= 1, got 0"),  # pymoo's ZeroDivisionError
+    ({"seed": -1}, "seed must be >= 0, got -1"),  # numpy's unnamed error
+    ({"seed": "1"}, "seed must be an int, got '1'"),
+    ({"discount": float("nan")}, r"discount must be in \[0, 1\], got nan"),
+])
+def test_nsga2_plan_bad_settings(kwargs, message, monkeypatch):
+    import baselines.nsga2
+
+    def no_search(*args, **kw):  # pragma: no cover - reached only if a check is missing
+        raise AssertionError("the search ran")
+
+    monkeypatch.setattr(baselines.nsga2, "minimize", no_search)
+    with pytest.raises(ValueError, match=f"nsga2_plan {message}"):
+        nsga2_plan(NSGA_CFG, generate_episode(NSGA_CFG, 5), **kwargs)
 
 
 # --- heuristics -------------------------------------------------------------------------

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 
 import pytest
 
@@ -220,6 +221,70 @@ def test_unwritable_output_fails_before_any_work(tmp_path):
     target = tmp_path / "new" / "folder" / "fine.json"  # missing folders are made
     compare([counter], 1, env_overrides=SMALL, json_path=target)
     assert target.exists()
+
+
+@pytest.mark.parametrize(("name", "shown"), [(5, "5"), (None, "None"), ("", "''"),
+                                            ("  ", "'  '")])
+def test_a_planner_name_must_be_a_non_empty_str_before_any_episode(name, shown):
+    counter, bad = Counting(), Counting()
+    bad.name = name
+    with pytest.raises(ValueError, match=r"planner \(Counting object\): its name must be "
+                       r"a non-empty str .*got " + re.escape(shown)):
+        compare([counter, bad], 1, env_overrides=SMALL)
+    assert counter.resets == bad.resets == 0
+    from policies.adapters import as_policy
+
+    wrapped = as_policy(lambda observations: {a: 0 for a in observations})
+    wrapped.name = 5
+    with pytest.raises(ValueError, match="its name must be a non-empty str .*got 5"):
+        make_planners([wrapped])
+
+
+@pytest.mark.parametrize(("kwargs", "match"), [
+    ({"planners": 5}, r"planners must be a str of comma-separated specs or a list or "
+                      r"tuple of planners, got 5 \(int\)"),
+    ({"planners": {"stay", "greedy"}}, r"planners must be in order.*a set's order can "
+                                       r"change between runs"),
+    ({"planners": frozenset({"stay"})}, r"a frozenset's order"),
+    ({"planners": iter(["stay"])}, r"got <list_iterator"),
+    ({"env_overrides": "max_steps=3"}, r"env_overrides must be a dict of EnvConfig "
+                                       r"settings .*got 'max_steps=3' \(str\)"),
+    ({"env_overrides": [("max_steps", 3)]}, r"got \[\('max_steps', 3\)\] \(list\)"),
+    ({"env_overrides": {3: 1}}, r"env_overrides keys must be EnvConfig field names "
+                                r"\(str\), got 3"),
+])
+def test_compare_refuses_bad_planners_and_env_overrides_types(kwargs, match):
+    counter = Counting()
+    args = {"planners": [counter], "episodes": 1, **kwargs}
+    with pytest.raises(ValueError, match=match):
+        compare(**args)
+    assert counter.resets == 0
+    assert compare(("stay",), 1, env_overrides=SMALL).planners == ["stay"]  # a tuple is fine
+
+
+def test_write_json_errors_name_the_users_path_and_write_nothing(tmp_path, monkeypatch):
+    from pathlib import Path
+
+    res = compare([Counting()], episodes=1, env_overrides=SMALL)
+    (tmp_path / "folder").mkdir()
+    writes = []
+    real = Path.write_text
+    monkeypatch.setattr(Path, "write_text", lambda self, *a, **k: (writes.append(self),
+                                                                    real(self, *a, **k))[1])
+    with pytest.raises(IsADirectoryError, match="folder") as err:
+        write_json(res, tmp_path / "folder")
+    assert ".tmp" not in str(err.value) and writes == []  # no temp file, even briefly
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["folder"]
+    assert not any((tmp_path / "folder").iterdir())
+    (tmp_path / "a_file").write_text("x")
+    writes.clear()
+    with pytest.raises(NotADirectoryError, match="a_file"):
+        write_json(res, tmp_path / "a_file" / "out.json")
+    assert writes == [] and (tmp_path / "a_file").read_text() == "x"
+    with pytest.raises(ValueError, match="path must be a str or Path, got None"):
+        write_json(res, None)
+    made = write_json(res, tmp_path / "new" / "out.json")  # missing folders are made
+    assert json.loads(made.read_text())["planners"] == ["counting"]
 
 
 def test_user_planner_by_module_class():
@@ -499,6 +564,25 @@ def test_mcnemar_is_the_exact_two_sided_binomial_test_on_discordant_episodes():
         mcnemar([True], [True, False])
     with pytest.raises(ValueError, match="one success flag per episode"):
         mcnemar(37, 58)  # counts, not per-episode outcomes
+
+
+@pytest.mark.parametrize(("a", "needle"), [
+    (["crash"], "'crash' (dtype <U5)"),  # an outcome string is not a success flag
+    ([2], "2 (dtype int64)"),
+    ([1], "1 (dtype int64)"),
+    ([0.5], "0.5 (dtype float64)"),
+    ([float("nan")], "nan (dtype float64)"),
+    ([True, None], "None (dtype object)"),
+])
+def test_mcnemar_takes_bools_only(a, needle):
+    from baselines.harness import mcnemar
+
+    with pytest.raises(ValueError, match=r"mcnemar's a must be bools .*got " +
+                       re.escape(needle)):
+        mcnemar(a, [True] * len(a))
+    with pytest.raises(ValueError, match="mcnemar's b must be bools"):
+        mcnemar([False] * len(a), a)
+    assert mcnemar([], []) == (0, 0, 1.0)  # no episodes: nothing to be wrong
 
 
 def test_cli_compare_versus_prints_the_paired_test(capsys):

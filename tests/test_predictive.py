@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 import uanet_swarm
 from baselines.exhaustive import ExhaustivePolicy
@@ -61,3 +62,28 @@ def test_stay_never_moves():
     while env.agents:
         obs, _, _, _, infos = env.step(checked_actions(policy, obs, infos))
     assert np.array_equal(env.world.agent_pos, start)
+
+
+@pytest.mark.parametrize(("kwargs", "message"), [
+    ({"horizon": 1.5}, "horizon must be an int, got 1.5"),  # was truncated to 1
+    ({"window": 2.7}, "window must be an int, got 2.7"),
+    ({"horizon": True}, "horizon must be an int, got True"),
+    ({"window": "3"}, "window must be an int, got '3'"),
+    ({"horizon": None}, "horizon must be an int, got None"),
+    ({"window": float("nan")}, "window must be an int, got nan"),
+    ({"horizon": float("inf")}, "horizon must be an int, got inf"),
+    ({"horizon": 0}, "horizon must be >= 1, got 0"),
+    ({"window": -2}, "window must be >= 1, got -2"),
+])
+def test_predictive_bad_settings_are_named(kwargs, message):
+    from baselines.harness import make_planners
+
+    with pytest.raises(ValueError, match=f"PredictivePolicy {message}"):
+        PredictivePolicy(**kwargs)
+    if not isinstance(next(iter(kwargs.values())), str):  # a bracket value "3" is an int
+        key, value = next(iter(kwargs.items()))
+        spec = f"fnc-predict[{key}={str(value).lower()}]"
+        with pytest.raises(ValueError, match=f"PredictivePolicy {message}"):
+            make_planners(spec)
+    policy = PredictivePolicy(np.int64(3), window=2)
+    assert (policy.horizon, policy.window) == (3, 2) and type(policy.horizon) is int
