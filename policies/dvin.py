@@ -207,10 +207,11 @@ class DVINConfig:
             object.__setattr__(self, "lookahead", tuple(self.lookahead))
         if isinstance(self.lookahead, tuple) and len(self.lookahead) > MAX_SIZES["lookahead"]:
             fail("lookahead", f"must have <= {MAX_SIZES['lookahead']} steps")
-        try:  # the same rules as the env's
-            EnvConfig(lookahead=self.lookahead, lookahead_source=self.lookahead_source)
+        try:  # the same rules as the env's, and its form: a tuple of plain ints
+            env = EnvConfig(lookahead=self.lookahead, lookahead_source=self.lookahead_source)
         except ValueError as err:
             raise ValueError(f"invalid DVINConfig: {err}") from None
+        object.__setattr__(self, "lookahead", env.lookahead)
         if self.lookahead_source != "forecast" and not self.lookahead:
             fail("lookahead_source", "needs lookahead steps")
         if self.time_expanded and not self.fnc_field:
@@ -749,6 +750,34 @@ def observe_for(world: Any, config: DVINConfig) -> np.ndarray:
 
 
 # --- Algorithm 1 ---------------------------------------------------------------------
+def _check_decide(obs: np.ndarray, fnc: np.ndarray, threshold: float,
+                  mask: np.ndarray | None, steps_left: np.ndarray | None
+                  ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """:meth:`DVINPolicy.decide`'s arguments as arrays, or a ``ValueError`` naming the one
+    whose shape, dtype or value does not fit ``N = len(obs)`` observations."""
+    if getattr(obs, "ndim", None) != 4:
+        raise ValueError(f"decide: obs must be (N, C, G, G), got shape "
+                         f"{getattr(obs, 'shape', type(obs).__name__)}")
+    n = len(obs)
+    out: list[np.ndarray | None] = []
+    for name, value, shape, kinds, what in (
+            ("fnc", fnc, (n,), "fiu", "numbers"),
+            ("mask", mask, (n, N_ACTIONS), "biu", "ints or bools"),
+            ("steps_left", steps_left, (n,), "iu", "ints")):
+        if value is None and name != "fnc":
+            out.append(None)
+            continue
+        array = value.numpy() if isinstance(value, torch.Tensor) else np.asarray(value)
+        if array.shape != shape or array.dtype.kind not in kinds:
+            raise ValueError(f"decide: {name} must be {what} of shape {shape} for {n} "
+                             f"observations, got {array.dtype} {array.shape}")
+        out.append(array)
+    if not is_finite_real(threshold):
+        raise ValueError(f"decide: threshold must be a finite number, got {threshold!r}")
+    assert out[0] is not None
+    return out[0], out[1], out[2]
+
+
 def select_actions(q: torch.Tensor, reached: np.ndarray, config: DVINConfig, *,
                    epsilon: float | None = None, rng: np.random.Generator | None = None,
                    mask: np.ndarray | None = None) -> np.ndarray:
@@ -802,6 +831,11 @@ def save_checkpoint(path: str | Path, model: DVIN, extra_tensors: dict[str, torc
     tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in
                model.state_dict().items()}
     for key, value in (extra_tensors or {}).items():
+        if not isinstance(key, str) or key.startswith("model.") or not isinstance(
+                value, torch.Tensor):
+            raise ValueError(f"extra tensor {key!r} ({type(value).__name__}): extra tensors "
+                             "are torch tensors under names not starting with 'model.' "
+                             f"(the model's own); {path} is not written")
         tensors[key] = value.detach().cpu().contiguous()
     bad = nonfinite_tensor(tensors)
     if bad is not None:
@@ -939,14 +973,25 @@ class DVINPolicy(Policy):
         if threads is not None and (not is_int(threads) or threads < 1):
             raise ValueError(f"invalid DVINPolicy threads={threads!r}: must be None or an "
                              "int >= 1")
+        if model is not None and weights is not None:
+            raise ValueError(f"DVINPolicy takes weights or a model, not both (weights="
+                             f"{weights!r})")
         if model is None:
-            model, self.metadata = load_checkpoint(weights or DEFAULT_WEIGHTS)
-        else:
+            if weights is None:
+                weights = self._default_weights()
+            elif not isinstance(weights, (str, Path)) or not str(weights):
+                raise ValueError(f"invalid DVINPolicy weights={weights!r}: must be a path to "
+                                 "a .safetensors file (None: the shipped weights)")
+            model, self.metadata = load_checkpoint(weights)
+        elif isinstance(model, DVIN):
             self.metadata = {}
+        else:
+            raise ValueError(f"invalid DVINPolicy model={model!r}: must be a policies.dvin.DVIN")
         changes = {k: v for k, v in (("temperature", temperature),
                                      ("respect_action_mask", respect_action_mask))
                    if v is not None}
         self.config = DVINConfig.from_dict({**asdict(model.config), **changes})
+        self._check_model(self.config, weights)  # before any process-wide setting
         self.model = model.eval()
         #: True for a model that reads the replay's future (``lookahead_source="replay"``)
         self.privileged = bool(self.config.lookahead) and self.config.lookahead_source == "replay"
@@ -954,6 +999,14 @@ class DVINPolicy(Policy):
             torch.set_num_threads(threads)
         self.env: Any = None  # the env of the episode, set by reset
         self._warm: set[int] = set()
+
+    def _default_weights(self) -> Path:
+        """The weights ``DVINPolicy()`` loads (read when called, so a test may patch it)."""
+        return DEFAULT_WEIGHTS
+
+    def _check_model(self, config: DVINConfig, weights: str | Path | None) -> None:
+        """Raise ``CheckpointError`` unless this planner can run a model of ``config``
+        (any DVIN here; subclasses narrow it)."""
 
     def reset(self, env: Any) -> None:
         self.env = env
@@ -970,7 +1023,10 @@ class DVINPolicy(Policy):
                mask: np.ndarray | None = None,
                steps_left: np.ndarray | None = None) -> np.ndarray:
         """Run-time Algorithm 1 for ``N`` agents: obs ``(N, C, G, G)``, fnc ``(N,)``;
-        ``steps_left`` ``(N,)`` cuts the time-expanded module's plan at the episode's end."""
+        ``steps_left`` ``(N,)`` cuts the time-expanded module's plan at the episode's end;
+        ``mask`` ``(N, 9)``: the env's action mask (1 or True: allowed). Shapes and the
+        threshold are checked first (a ``ValueError`` naming the argument)."""
+        fnc, mask, steps_left = _check_decide(obs, fnc, threshold, mask, steps_left)
         if len(obs) == 0:
             return np.zeros(0, np.int64)
         x = model_input(obs, self.config, threshold)
@@ -1079,10 +1135,14 @@ class ForecastDVINPolicy(DVINPolicy):
 
     name = "dvin-tf"
 
+    def _default_weights(self) -> Path:
+        return FORECAST_WEIGHTS
+
     def __init__(self, weights: str | Path | None = None, *, threads: int | None = 1):
-        super().__init__(weights or FORECAST_WEIGHTS, threads=threads)
-        if not (self.config.time_expanded and self.config.relay_forecast > 0):
-            raise CheckpointError(f"{weights or FORECAST_WEIGHTS}: not a time-expanded DVIN "
-                                  "with a relay forecast (dvin-tf needs time_expanded and "
-                                  "relay_forecast > 0); load other DVIN weights with "
-                                  "DVINPolicy")
+        super().__init__(weights, threads=threads)
+
+    def _check_model(self, config: DVINConfig, weights: str | Path | None) -> None:
+        if not (config.time_expanded and config.relay_forecast > 0):
+            raise CheckpointError(f"{weights}: not a time-expanded DVIN with a relay forecast "
+                                  "(dvin-tf needs time_expanded and relay_forecast > 0); "
+                                  "load other DVIN weights with DVINPolicy")

@@ -46,8 +46,15 @@ from policies.dvin import (
     select_actions,
 )
 from uanet_swarm.config import EnvConfig, reject_unknown_fields
-from uanet_swarm.core import MAX_TORCH_SEED, is_finite_real, is_int, reaches_threshold
-from uanet_swarm.paths import atomic_write, strict_json
+from uanet_swarm.core import (
+    MAX_TORCH_SEED,
+    as_int,
+    is_finite_real,
+    is_int,
+    reaches_threshold,
+)
+from uanet_swarm.paths import atomic_write, strict_json, writable_path
+from uanet_swarm.scenario import check_seed
 from uanet_swarm.world import World
 
 CSV_FIELDS = ("epoch", "episodes", "updates", "loss", "mean_reward", "success_rate",
@@ -426,12 +433,23 @@ class Evaluation:
     """bool per episode, in the order of the seeds (for paired comparisons)."""
 
 
+def episode_seeds(seeds: Sequence[int] | np.ndarray, what: str) -> list[int]:
+    """``seeds`` as a non-empty list of episode seeds (non-negative ints, not 1.7, "3"
+    or True), else a ``ValueError`` naming ``what`` and the first bad one."""
+    if isinstance(seeds, (str, bytes)) or not hasattr(seeds, "__len__"):
+        raise ValueError(f"{what} must be a sequence of ints, got {seeds!r}")
+    if len(seeds) == 0:
+        raise ValueError(f"{what} must name at least one episode, got none")
+    return [check_seed(s, what[:-1] if what.endswith("s") else what) for s in seeds]
+
+
 def evaluate(policy: DVINPolicy, config: EnvConfig, seeds: list[int] | range,
              batch_worlds: int = 100) -> Evaluation:
     """The run-time policy (Algorithm 1 lines 8-9) on the episodes of ``seeds``."""
+    seeds = episode_seeds(seeds, "evaluate seeds")
+    batch_worlds = as_int("evaluate batch_worlds", batch_worlds, minimum=1)
     success, rewards, steps = [], [], []
     outcomes: dict[str, int] = {}
-    seeds = list(seeds)
     for i in range(0, len(seeds), batch_worlds):
         world = World.from_seeds(config, seeds[i:i + batch_worlds])
         total = np.zeros(world.batch_size)
@@ -537,6 +555,12 @@ def train_relay_forecast(model: DVIN, seeds: Sequence[int] | np.ndarray, *, step
         raise ValueError(f"invalid lr={lr!r}: must be a finite number > 0")
     if agent_moves not in AGENT_MOVES:
         raise ValueError(f"agent_moves must be one of {AGENT_MOVES}, got {agent_moves!r}")
+    seeds = episode_seeds(seeds, "train_relay_forecast seeds")
+    for name, value in (("steps", steps), ("epochs", epochs), ("batch", batch)):
+        as_int(f"train_relay_forecast {name}", value, minimum=1)
+    if check_seed(seed, "train_relay_forecast seed") > MAX_TORCH_SEED:
+        raise ValueError(f"train_relay_forecast seed must be <= {MAX_TORCH_SEED} "
+                         f"(torch.manual_seed), got {seed!r}")
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     mover = DVINPolicy(model=model, threads=None) if agent_moves == "policy" else None
@@ -685,6 +709,11 @@ def check_run_folder(out_dir: str | Path, config: TrainConfig, resume: bool) -> 
     """Raise before any work (and before the folder is made) if ``train`` could not start
     in ``out_dir``: nothing to resume, a resume with other settings or a damaged log, or a
     run that a fresh start would overwrite (its checkpoint, best weights or log rows)."""
+    if not isinstance(config, TrainConfig):
+        raise ValueError(f"train config must be a TrainConfig, got {config!r} "
+                         f"({type(config).__name__}); TrainConfig.from_dict reads a dict")
+    if not isinstance(resume, bool):
+        raise ValueError(f"train resume must be True or False, got {resume!r}")
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise NotADirectoryError(f"run folder {str(out)!r} is a file")
@@ -827,6 +856,9 @@ def export_weights(checkpoint: str | Path, weights: str | Path, command: str = "
     """
     from policies.dvin import load_checkpoint
 
+    if Path(weights).resolve() == Path(checkpoint).resolve():
+        raise ValueError(f"weights path {str(weights)!r} is the checkpoint {str(checkpoint)!r} "
+                         "being exported: export somewhere else")
     model, metadata = load_checkpoint(checkpoint)
     info: dict[str, Any] = {"command": command}
     for key in ("train_config", "epoch", "log"):
@@ -857,8 +889,11 @@ def save_weights(weights: str | Path, model: DVIN, info: dict[str, Any]) -> Path
     ``weights.with_suffix(".json")``: the model's config and ``info``, written atomically.
     A path not ending in ``.safetensors`` is refused (:func:`check_weights_path`)."""
     weights = check_weights_path(weights)
+    if not isinstance(info, dict):
+        raise ValueError(f"weights info must be a dict, got {info!r}")
+    sidecar = writable_path(weights.with_suffix(".json"))  # both paths, before either file
+    writable_path(weights)
     save_checkpoint(weights, model, metadata=info)
-    sidecar = weights.with_suffix(".json")
     with atomic_write(sidecar) as tmp:
         tmp.write_text(strict_json({"dvin_config": asdict(model.config), **info}, indent=2)
                        + "\n")

@@ -1250,3 +1250,115 @@ def test_configs_take_numpy_scalars_as_python_numbers():
     from policies.dvin import DEFAULT_WEIGHTS
 
     assert DVINPolicy(threads=np.int64(1)).config == load_checkpoint(DEFAULT_WEIGHTS)[0].config
+
+
+def test_dvin_policy_refuses_bad_weights_and_models_before_any_setting(tmp_path):
+    """An empty or non-path ``weights`` used to load the shipped model silently; a model
+    that is not a DVIN failed on ``.config``; ``dvin-tf`` refused foreign weights only
+    after setting torch's threads."""
+    from policies.dvin import ForecastDVINPolicy
+
+    for weights in ("", 0, 123, False):
+        with pytest.raises(ValueError, match=rf"invalid DVINPolicy weights={weights!r}"):
+            DVINPolicy(weights)
+    with pytest.raises(ValueError, match="invalid DVINPolicy model='x'"):
+        DVINPolicy(model="x")
+    with pytest.raises(ValueError, match="weights or a model, not both"):
+        DVINPolicy("w.safetensors", model=DVIN(DVINConfig(vi_iterations=2)))
+    path = tmp_path / "plain.safetensors"
+    save_checkpoint(path, DVIN(DVINConfig(vi_iterations=2)))
+    threads = torch.get_num_threads()
+    with pytest.raises(CheckpointError, match="not a time-expanded DVIN with a relay"):
+        ForecastDVINPolicy(path, threads=threads + 1)
+    assert torch.get_num_threads() == threads
+    with pytest.raises(ValueError, match=r"DVINConfig fields must be a dict, got None"):
+        DVINConfig.from_dict(None)
+
+
+def test_dvin_config_stores_lookahead_as_the_env_does(tmp_path):
+    """``lookahead=2`` and numpy steps passed the check but were kept as given: the model
+    then failed on ``len`` and a checkpoint on JSON. They are stored as a tuple of ints."""
+    for given in (2, [2], (np.int64(2),)):
+        config = DVINConfig(vi_iterations=2, hidden_channels=3, fnc_field=True,
+                            lookahead=given)
+        assert config.lookahead == (2,) and type(config.lookahead[0]) is int
+        save_checkpoint(tmp_path / "la.safetensors", DVIN(config))
+        assert load_checkpoint(tmp_path / "la.safetensors")[0].config == config
+
+
+def test_decide_refuses_arguments_that_do_not_fit_the_observations():
+    from uanet_swarm import EnvConfig, World
+
+    policy = DVINPolicy()
+    world = World.from_seeds(EnvConfig(split="test"), [0, 1])
+    obs, mask = observe_for(world, policy.config)[:, 0], world.action_mask()[:, 0]
+    good = {"obs": obs, "fnc": world.fnc, "threshold": 1.0, "mask": mask,
+            "steps_left": np.array([20, 20])}
+    assert policy.decide(**good).shape == (2,)
+    for change, message in (({"fnc": world.fnc[:1]}, r"fnc must be numbers of shape \(2,\)"),
+                            ({"threshold": math.nan}, "threshold must be a finite number"),
+                            ({"mask": mask[:, :5]}, r"mask must be .* shape \(2, 9\).*\(2, 5\)"),
+                            ({"steps_left": np.array([1.5, 2.0])}, "steps_left must be ints"),
+                            ({"steps_left": np.array([3])}, r"steps_left .*got int64 \(1,\)"),
+                            ({"obs": obs[0]}, r"obs must be \(N, C, G, G\)")):
+        with pytest.raises(ValueError, match=message):
+            policy.decide(**{**good, **change})
+
+
+def test_save_checkpoint_refuses_extra_tensors_that_shadow_the_model(tmp_path):
+    model, path = DVIN(DVINConfig(vi_iterations=2)), tmp_path / "c.safetensors"
+    for extra in ({"model.vi.weight": torch.zeros(9, 2, 3, 3)}, {"step": 3}):
+        with pytest.raises(ValueError, match=r"extra tensor .* not written"):
+            save_checkpoint(path, model, extra)
+        assert not path.exists()
+
+
+def test_training_entry_points_refuse_bad_arguments_before_any_work(tmp_path):
+    """``train`` with a dict config or ``resume="no"``, ``evaluate`` and
+    ``train_relay_forecast`` with bad seeds or sizes, ``save_weights`` with no info or a
+    folder for its sidecar, and exporting a checkpoint onto itself: refused by name,
+    before any folder, file or torch seed changes."""
+    from policies.dvin import time_expanded_prior
+    from policies.train import export_weights, save_weights, train_relay_forecast
+    from uanet_swarm import EnvConfig, World
+
+    run = tmp_path / "run"
+    for config, resume, message in (({"epochs": 1}, False, "must be a TrainConfig"),
+                                    (TrainConfig(), "no", "resume must be True or False")):
+        with pytest.raises(ValueError, match=message):
+            train(config, run, resume=resume)
+        assert not run.exists()
+    policy = DVINPolicy(model=DVIN(DVINConfig(vi_iterations=2)))
+    for seeds, message in (([1.7], "got 1.7"), (["3"], "got '3'"), ([True], "got True"),
+                           ([], "at least one episode"), ("12", "a sequence of ints")):
+        with pytest.raises(ValueError, match=rf"evaluate seed.*{message}"):
+            evaluate(policy, EnvConfig(**TINY_ENV), seeds)
+    with pytest.raises(ValueError, match="seed must be a non-negative int, got 1.7"):
+        World.from_seeds(EnvConfig(**TINY_ENV), [0, 1.7])  # was played as seed 1
+    with pytest.raises(ValueError, match="evaluate batch_worlds must be >= 1, got 0"):
+        evaluate(policy, EnvConfig(**TINY_ENV), [0], batch_worlds=0)
+    model = time_expanded_prior(relay_forecast=0.3)  # its random forecast drawn first
+    torch.manual_seed(123)
+    state = torch.get_rng_state()
+    for bad, message in (({"seeds": []}, "seeds must name at least one"),
+                         ({"batch": 0}, "batch must be >= 1, got 0"),
+                         ({"epochs": -1}, "epochs must be >= 1, got -1"),
+                         ({"steps": 1.5}, "steps must be an int, got 1.5"),
+                         ({"seed": -1}, "seed must be a non-negative int, got -1")):
+        with pytest.raises(ValueError, match=f"train_relay_forecast {message}"):
+            train_relay_forecast(model, **{"seeds": [0], **bad}, env=TINY_ENV,
+                                 progress=False)
+        assert torch.equal(torch.get_rng_state(), state)
+    weights = tmp_path / "w.safetensors"
+    with pytest.raises(ValueError, match="weights info must be a dict, got None"):
+        save_weights(weights, policy.model, None)
+    (tmp_path / "w.json").mkdir()
+    with pytest.raises(IsADirectoryError, match="w.json' is a directory"):
+        save_weights(weights, policy.model, {})
+    assert not weights.exists()
+    ckpt = tmp_path / "checkpoint.safetensors"
+    save_checkpoint(ckpt, policy.model)
+    before = ckpt.read_bytes()
+    with pytest.raises(ValueError, match="is the checkpoint .* being exported"):
+        export_weights(ckpt, tmp_path / "." / "checkpoint.safetensors")
+    assert ckpt.read_bytes() == before

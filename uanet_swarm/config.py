@@ -66,7 +66,10 @@ def _parse_value(raw: str) -> Any:
 
 
 def reject_unknown_fields(cls: type, values: dict[str, Any], what: str) -> None:
-    """Raise ``ValueError`` naming the keys of ``values`` that are not fields of ``cls``."""
+    """Raise ``ValueError`` naming the keys of ``values`` that are not fields of ``cls``
+    (or ``values`` itself, unless it is a dict)."""
+    if not isinstance(values, dict):
+        raise ValueError(f"{what}s must be a dict, got {values!r} ({type(values).__name__})")
     known = {f.name for f in fields(cls)}
     unknown = sorted(set(values) - known)
     if unknown:

@@ -23,7 +23,7 @@ from uanet_swarm.connectivity import (
 )
 from uanet_swarm.core import ACTION_DELTAS, N_ACTIONS, reaches_threshold
 from uanet_swarm.mobility.base import speed_of
-from uanet_swarm.scenario import Episode, generate_episode
+from uanet_swarm.scenario import Episode, check_seed, generate_episode
 
 if TYPE_CHECKING:
     from uanet_swarm.mobility import Mobility
@@ -81,7 +81,7 @@ class World:
         from uanet_swarm.mobility import resolve_mobility
 
         source = mobility if mobility is not None else resolve_mobility(config.mobility)
-        return cls(config, [generate_episode(config, int(s), source) for s in seeds],
+        return cls(config, [generate_episode(config, check_seed(s), source) for s in seeds],
                    max_speed=speed_of(source))
 
     # --- state views -------------------------------------------------------------------
