@@ -580,19 +580,21 @@ def _backups(reward: torch.Tensor, weight: torch.Tensor, k: int, outside: float,
     value = padded[:, 1:-1, 1:-1]  # a view: V, bordered by zeros
     windows = padded.as_strided((3, 3, n, g, g), (w, 1, w * w, w, 1))  # as in _shifts
     taps = torch.empty_like(reward_taps)
+    tap_maps = taps.view(3, 3, n, g, g)  # views made once: each costs a torch call
     q = torch.empty_like(q_reward)
+    q_maps = q.view(9, n, g, g)
     values: list[torch.Tensor] = []
     picks: list[torch.Tensor] = []
     for _ in range(k):
-        taps.view(3, 3, n, g, g).copy_(windows)
+        tap_maps.copy_(windows)
         torch.addmm(q_reward, w_value, taps, out=q)  # Eq. 1
         if keep:
             values.append(value.reshape(-1))  # a copy
-            best, pick = q.max(dim=0)  # Eq. 2
-            picks.append(pick.to(torch.uint8))
-            value.copy_(best.view(n, g, g))
+            best, pick = q_maps.max(dim=0)  # Eq. 2
+            picks.append(pick.view(-1).to(torch.uint8))
+            value.copy_(best)
         else:
-            torch.amax(q.view(9, n, g, g), dim=0, out=value)  # Eq. 2
+            torch.amax(q_maps, dim=0, out=value)  # Eq. 2
     return value.reshape(-1), reward_taps, values, picks
 
 
@@ -659,10 +661,11 @@ def _pooled_backups(rewards: torch.Tensor, conts: torch.Tensor, gamma: torch.Ten
     up, down, below = rows[:, :-2], rows[:, 1:-1], rows[:, 2:]
     value = torch.zeros_like(rewards[:, 0])
     carried = torch.empty_like(value)
+    step_rewards, step_conts = rewards.unbind(1), conts.unbind(1)  # one call for all steps
     for j in range(horizon, 0, -1):
-        torch.mul(conts[:, j - 1], value, out=carried)
+        torch.mul(step_conts[j - 1], value, out=carried)
         carried.mul_(gamma)
-        torch.add(rewards[:, j - 1], carried, out=backed)
+        torch.add(step_rewards[j - 1], carried, out=backed)
         if j == 1:
             break
         torch.maximum(left, mid, out=rows)
