@@ -8,9 +8,10 @@ episode starts) it prints the best milliseconds per sample of:
 - the paper's module, K = 40 backups: ``conv2d`` over ``[R, V]`` then the max over the
   action channels (Eqs. 1-2, the plain form), against ``_backups`` (the convolution as a
   (9 actions x 9 taps) matrix times V's 9 shifts, in preallocated buffers);
-- the time-expanded module with the grid's moves as kernels (``dvin-te``, 20 steps left):
-  the matrix backups against the max-pool backups (``_pooled_backups``), the latter in
-  passes of 16 and of 64 samples (``_POOLED_CHUNK``);
+- the time-expanded module with the grid's moves as kernels (``dvin-te``, 20 steps left;
+  ``q_values``, so its step maps are included): the matrix backups against the max-pool
+  backups (``_pooled_backups``), the latter, for batches above 16, in passes of 16 and of
+  64 samples (``_POOLED_CHUNK``);
 - a 3x3 max over a ``(16, 34, 34)`` map: ``max_pool2d`` against a max over rows then
   columns (``_pooled_backups``' form);
 - torch's cost of one small operation (``torch.maximum`` of two ``(1, 34, 34)`` maps).

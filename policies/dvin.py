@@ -371,8 +371,8 @@ class DVIN(nn.Module):
         Off the map, R is ``out_of_map_value`` (the crash reward) and V is 0 (the episode
         ends), so a backup towards the edge values a move off the map as a crash. The
         backups are the 3x3 convolution ``self.vi`` written as a (9 actions x 9 taps) matrix
-        times the map's 9 shifts (:func:`_backups`; about 2x faster than ``conv2d`` on
-        CPU, and bit-identical to it); when training, :class:`_ValueIteration` adds its
+        times the map's 9 shifts (:func:`_backups`; 1.2-2.4x faster than ``conv2d`` on
+        CPU, and bit-identical to it: ``benchmarks/bench_backups.py``); when training, :class:`_ValueIteration` adds its
         hand-written backward (about 2x faster than autograd through 40 layers).
         """
         if reward.shape[0] > _VI_CHUNK:
@@ -479,7 +479,7 @@ class DVIN(nn.Module):
         costs about 0.1 ms): the matrix backups hold 9 taps per cell and run
         fastest in cache-sized passes (16); the max-pool backups hold one map per cell
         and step, and larger passes pay torch's cost per operation less often (64:
-        1.5-2x faster than 16 on this project's 2-core VM, docs/dvin.md)."""
+        about 10 % faster than 16 on this project's 2-core VM, ``bench_backups.py``)."""
         if self.config.time_expanded and self._move_gamma() is not None:
             return _POOLED_CHUNK
         return _VI_CHUNK
@@ -570,7 +570,7 @@ def _backups(reward: torch.Tensor, weight: torch.Tensor, k: int, outside: float,
 
     V lives inside a buffer with a border of zeros (V off the map) and each backup writes
     into preallocated taps and Q: three torch calls per iteration instead of about ten,
-    the same arithmetic (1.7x faster for one sample, docs/dvin.md)."""
+    the same arithmetic (about 1.7x faster for one sample, docs/dvin.md)."""
     n, g = reward.shape[0], reward.shape[-1]
     w = g + 2
     w_reward, w_value = weight[:, 0].reshape(9, 9), weight[:, 1].reshape(9, 9)
@@ -651,7 +651,7 @@ def _pooled_backups(rewards: torch.Tensor, conts: torch.Tensor, gamma: torch.Ten
     bit for bit, without its 81 products per cell. Returns ``Q_1`` ``(N, 9, G, G)``.
 
     ``M_j`` is written inside a buffer bordered by ``outside``, and the 3x3 max, over rows
-    then columns (exact; 4x faster than ``max_pool2d`` on CPU), into preallocated maps
+    then columns (exact; 4-12x faster than ``max_pool2d`` on CPU), into preallocated maps
     through views made once: about eight torch calls per step instead of about twenty."""
     horizon, n, g = rewards.shape[1], rewards.shape[0], rewards.shape[-1]
     padded = rewards.new_full((n, g + 2, g + 2), outside)
