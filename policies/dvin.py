@@ -372,8 +372,9 @@ class DVIN(nn.Module):
         ends), so a backup towards the edge values a move off the map as a crash. The
         backups are the 3x3 convolution ``self.vi`` written as a (9 actions x 9 taps) matrix
         times the map's 9 shifts (:func:`_backups`; 1.2-2.4x faster than ``conv2d`` on
-        CPU, and bit-identical to it: ``benchmarks/bench_backups.py``); when training, :class:`_ValueIteration` adds its
-        hand-written backward (about 2x faster than autograd through 40 layers).
+        CPU, and bit-identical to it: ``benchmarks/bench_backups.py``); when training,
+        :class:`_ValueIteration` adds its hand-written backward (about 2x faster than
+        autograd through 40 layers).
         """
         if reward.shape[0] > _VI_CHUNK:
             return torch.cat([self.value_iteration(part) for part in reward.split(_VI_CHUNK)])
