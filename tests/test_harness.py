@@ -629,6 +629,47 @@ def test_cli_ctrl_c_and_os_errors_are_one_line(tmp_path, monkeypatch, capsys):
                                        "No such file or directory\n")
 
 
+def test_cli_refused_or_interrupted_commands_leave_no_empty_folder(tmp_path, monkeypatch,
+                                                                   capsys):
+    """Outputs are checked (their folders made) before any work; when a later check fails
+    or Ctrl-C stops the run, the folders still empty are removed again."""
+    import baselines.harness
+
+    bad = tmp_path / "bad.npz"
+    bad.write_text("not a zip")
+    assert main(["compare", "--no-progress", "--planners", "greedy", "--episodes", "1",
+                 "--json", str(tmp_path / "nd" / "a" / "x.json"),
+                 "--env", f"mobility={bad}"]) == 2
+    assert "not a replay dataset" in capsys.readouterr().err
+    assert not (tmp_path / "nd").exists()
+    assert main(["sweep", "--thresholds", "1.0", "--comm-ranges", "6", "--episodes", "1",
+                 "--csv", str(bad / "a.csv"), "--out", str(tmp_path / "q" / "a.png")]) == 2
+    assert "a file stands where its folder should be" in capsys.readouterr().err
+    assert not (tmp_path / "q").exists()
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(baselines.harness, "compare", interrupted)
+    (tmp_path / "kept").mkdir()
+    assert main(["compare", "--no-progress", "--planners", "stay", "--episodes", "2",
+                 "--json", str(tmp_path / "kept" / "new" / "x.json")]) == 130
+    assert (tmp_path / "kept").is_dir() and not (tmp_path / "kept" / "new").exists()
+
+
+def test_cli_a_closed_output_pipe_ends_quietly(monkeypatch, capsys):
+    """``uanet-swarm ... | head``: the reader going away is exit 141 (as SIGPIPE), with no
+    error line and no traceback."""
+    import uanet_swarm.commands.compare as compare_command
+
+    def closed(args):
+        raise BrokenPipeError(32, "Broken pipe")
+
+    monkeypatch.setattr(compare_command, "run", closed)
+    assert main(["compare", "--planners", "stay", "--episodes", "1"]) == 141
+    assert capsys.readouterr().err == ""
+
+
 def test_cli_compare_exits_1_when_a_run_ended_in_an_error(tmp_path, monkeypatch, capsys):
     """The table and JSON are still written; the exit status tells a CI job."""
     (tmp_path / "failing_planner.py").write_text(

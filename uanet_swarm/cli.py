@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import pkgutil
 import sys
 from typing import Any
@@ -50,12 +51,24 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Run a command: exit status 0, 2 for bad input or a file that cannot be read or
     written, 1 when a planner failed while it played (its error printed, as ``compare``
-    reports it), 130 on Ctrl-C. Each is one line on stderr, no traceback."""
+    reports it), 130 on Ctrl-C, 141 when the reader of its output goes away (``| head``).
+    Each is one line on stderr, no traceback; a refused or interrupted command removes
+    the output folders it made that are still empty."""
     from policies.base import PolicyError
+    from uanet_swarm.paths import folders_removed_on_error
 
     args = build_parser().parse_args(argv)
     try:
-        return int(args.func(args) or 0)
+        with folders_removed_on_error():
+            status = int(args.func(args) or 0)
+            sys.stdout.flush()  # a closed pipe shows here, not at the interpreter's exit
+            return status
+    except BrokenPipeError:  # the reader went away (``| head``): stop quietly, as on SIGPIPE
+        try:  # the interpreter's last flush then writes nowhere
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except (OSError, ValueError):
+            pass  # stdout is no file (captured)
+        return 141
     except (ValueError, OSError) as err:
         print(f"uanet-swarm {args.command}: error: {_message(err)}", file=sys.stderr)
         return 2

@@ -12,19 +12,28 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+#: The folders :func:`writable_path` made inside :func:`folders_removed_on_error` blocks
+#: (kept only while one runs: ``_WATCHING`` counts them).
+_MADE_FOLDERS: list[Path] = []
+_WATCHING = [0]
+
 
 def writable_path(path: str | Path) -> Path:
     """``path`` as a ``Path`` once it is known to be writable: missing parent folders are
-    made (nothing else is left on disk), and an error naming the path is raised if
-    it is a folder, a file stands where a folder should be, or it cannot be written."""
+    made (nothing else is left on disk; inside :func:`folders_removed_on_error` they are
+    removed again if the block fails), and an error naming the path is raised if it is a
+    folder, a file stands where a folder should be, or it cannot be written."""
     path = Path(path)
     if path.is_dir():
         raise IsADirectoryError(f"output path {str(path)!r} is a directory")
+    missing = _missing_folders(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except (FileExistsError, NotADirectoryError):
         raise NotADirectoryError(f"output path {str(path)!r}: a file stands where its "
                                  "folder should be") from None
+    if _WATCHING[0]:
+        _MADE_FOLDERS.extend(missing)
     target = path.resolve()  # a symlink's target, even a dangling one
     if target.is_dir():
         raise IsADirectoryError(f"output path {str(path)!r} leads to a directory")
@@ -37,6 +46,36 @@ def writable_path(path: str | Path) -> Path:
     if not existed:
         os.remove(target)
     return path
+
+
+def _missing_folders(path: Path) -> list[Path]:
+    """The real folders (symlinks and ".." resolved) above ``path`` that do not exist
+    yet, deepest first."""
+    return sorted({q.resolve() for q in (path.parent, *path.parent.parents)
+                   if not q.resolve().exists()}, key=lambda q: len(q.parts), reverse=True)
+
+
+@contextmanager
+def folders_removed_on_error() -> Iterator[None]:
+    """On an error or Ctrl-C in the block, remove the folders :func:`writable_path` made
+    in it that are still empty, deepest first (then re-raise): the CLI runs each command
+    so, and a command refused or stopped after it checked its outputs leaves no empty
+    folder behind."""
+    start = len(_MADE_FOLDERS)
+    _WATCHING[0] += 1
+    try:
+        yield
+    except BaseException:
+        made = _MADE_FOLDERS[start:]
+        for folder in sorted(set(made), key=lambda q: len(q.parts), reverse=True):
+            try:
+                folder.rmdir()  # only if still empty
+            except OSError:
+                pass
+        raise
+    finally:
+        _WATCHING[0] -= 1
+        del _MADE_FOLDERS[start:]
 
 
 @contextmanager
@@ -68,9 +107,7 @@ def output_file(path: str | Path) -> Iterator[Path]:
     long run: on an error ``path`` keeps its previous content, and the folders made for it
     are removed again (if still empty)."""
     path = Path(path)
-    # the real folders (symlinks and ".." resolved) that do not exist yet, deepest first
-    missing = sorted({q.resolve() for q in (path.parent, *path.parent.parents)
-                      if not q.resolve().exists()}, key=lambda q: len(q.parts), reverse=True)
+    missing = _missing_folders(path)
     writable_path(path)
     try:
         with atomic_write(path) as tmp:
