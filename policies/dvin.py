@@ -64,6 +64,7 @@ from uanet_swarm.core import (
     is_finite_real,
     is_int,
     reaches_threshold,
+    short_repr,
 )
 from uanet_swarm.paths import atomic_write, strict_json
 
@@ -174,7 +175,8 @@ class DVINConfig:
         finite real numbers, and the sizes have generous upper bounds (``MAX_SIZES``) so
         that no file can make loading allocate absurdly or run for ever."""
         def fail(name: str, why: str) -> None:
-            raise ValueError(f"invalid DVINConfig.{name}={getattr(self, name)!r}: {why}")
+            raise ValueError(f"invalid DVINConfig.{name}={short_repr(getattr(self, name))}: "
+                             f"{why}")
 
         for name in ("vi_iterations", "hidden_channels", "hidden_kernel", "history",
                      "forecast_hidden"):

@@ -52,6 +52,7 @@ from uanet_swarm.core import (
     is_finite_real,
     is_int,
     reaches_threshold,
+    short_repr,
 )
 from uanet_swarm.paths import atomic_write, strict_json, writable_path
 from uanet_swarm.scenario import check_seed
@@ -122,7 +123,8 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         def fail(name: str, why: str) -> None:
-            raise ValueError(f"invalid TrainConfig.{name}={getattr(self, name)!r}: {why}")
+            raise ValueError(f"invalid TrainConfig.{name}={short_repr(getattr(self, name))}: "
+                             f"{why}")
 
         for name in ("epochs", "episodes_per_epoch", "batch_worlds", "seed", "train_episodes",
                      "eval_episodes", "n_agents", "threads"):

@@ -1362,3 +1362,24 @@ def test_training_entry_points_refuse_bad_arguments_before_any_work(tmp_path):
     with pytest.raises(ValueError, match="is the checkpoint .* being exported"):
         export_weights(ckpt, tmp_path / "." / "checkpoint.safetensors")
     assert ckpt.read_bytes() == before
+
+
+def test_cli_train_names_the_files_it_wrote_and_a_finished_resume(tmp_path, capsys):
+    """Without held-out episodes no best.safetensors is written, so none is named; a
+    resume of a run that has its --epochs says there is nothing to train; a look-ahead
+    of 100000 steps is refused in one short line."""
+    from uanet_swarm.cli import main
+
+    run = tmp_path / "run"
+    small = ["--out", str(run), "--epochs", "1", "--episodes-per-epoch", "2",
+             "--eval-episodes", "0", "--vi-iterations", "2", "--hidden-channels", "4",
+             "--no-progress"]
+    assert main(["train", *small]) == 0
+    assert capsys.readouterr().out.endswith(
+        f"run written to {run}/ (log.csv, checkpoint.safetensors)\n")
+    assert not (run / "best.safetensors").exists()
+    assert main(["train", *small, "--resume"]) == 0
+    assert "has run its --epochs 1 already: nothing to train" in capsys.readouterr().out
+    assert main(["train", "--out", str(tmp_path / "la"), "--lookahead", "1-100000"]) == 2
+    err = capsys.readouterr().err
+    assert "(tuple, 100000 items): must have <= 64 steps" in err and len(err) < 300

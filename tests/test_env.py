@@ -741,6 +741,25 @@ def test_a_custom_mobility_s_max_speed_bounds_its_episodes_and_reaches_the_world
                                  max_steps=6).reset(seed=0)
 
 
+def test_a_mobility_file_without_a_suffix_is_read_and_a_folder_is_named(tmp_path):
+    """A replay dataset saved without ``.npz`` is read by its zip header (it used to be
+    "expected one of ('paris', 'synthetic'), a file path ..." although it was one); a
+    folder is refused as a folder."""
+    import shutil
+
+    from uanet_swarm.mobility.replay import SHIPPED
+
+    plain = tmp_path / "tracks"
+    shutil.copy(SHIPPED, plain)
+    env = uanet_swarm.parallel_env(mobility=str(plain), split="test")
+    obs, _ = env.reset(seed=3)
+    shipped = uanet_swarm.parallel_env(split="test")
+    assert np.array_equal(obs["uav_0"]["observation"],
+                          shipped.reset(seed=3)[0]["uav_0"]["observation"])
+    with pytest.raises(ValueError, match="is a directory, not a file of tracks"):
+        uanet_swarm.parallel_env(mobility=str(tmp_path))
+
+
 def test_aec_to_parallel_of_the_raw_env_is_the_native_parallel_env():
     """The action check lives in a parallel_to_aec subclass, so PettingZoo's round trip
     still unwraps to the ParallelEnv itself (no slower AEC-to-parallel shim)."""

@@ -37,6 +37,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog="uanet-swarm",
         description="UAV ad-hoc network swarm simulator and planners (DVIN, NSGA-II, exhaustive).",
     )
+    from uanet_swarm import __version__
+
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     plot = sub.add_parser("plot", help="write the paper's figures and other pictures as PNG")
     plot_sub = plot.add_subparsers(dest="plot", required=True, metavar="FIGURE")

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from uanet_swarm.connectivity import DiskLinks, LinkModel
-from uanet_swarm.core import is_int
+from uanet_swarm.core import is_int, short_repr
 from uanet_swarm.mobility.base import SPLITS, Split, speed_of
 
 COLLISION_RULES = ("allow", "block")
@@ -134,7 +134,7 @@ class EnvConfig:
 
     def __post_init__(self) -> None:
         def fail(name: str, why: str) -> None:
-            raise ValueError(f"invalid {name}={getattr(self, name)!r}: {why}")
+            raise ValueError(f"invalid {name}={short_repr(getattr(self, name))}: {why}")
 
         for name in ("n_nodes", "n_agents", "grid_size", "max_steps", "history",
                      "max_reset_tries"):
@@ -204,10 +204,13 @@ class EnvConfig:
                                  f"{MOBILITY_NAMES})")
         elif isinstance(self.mobility, str):
             if self.mobility not in MOBILITY_NAMES:
-                if not Path(self.mobility).suffix:
+                path = Path(self.mobility)
+                if path.is_dir():
+                    fail("mobility", "is a directory, not a file of tracks or reports")
+                if not path.suffix and not path.is_file():
                     fail("mobility", f"expected one of {MOBILITY_NAMES}, a file path or a "
                                      "Mobility object")
-                if not Path(self.mobility).is_file():
+                if not path.is_file():
                     fail("mobility", "no such file")
         elif not callable(getattr(self.mobility, "episode", None)):
             fail("mobility", "must be a name, a path or a Mobility object (one with "

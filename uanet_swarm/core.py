@@ -46,6 +46,16 @@ def as_action(value: Any) -> int:
     return int(value)
 
 
+def short_repr(value: Any, limit: int = 80) -> str:
+    """``repr(value)``, cut to about ``limit`` characters with the length of a long
+    sequence, so an error message naming a huge value stays one readable line."""
+    text = repr(value)
+    if len(text) <= limit:
+        return text
+    size = f", {len(value)} items" if hasattr(value, "__len__") else ""
+    return f"{text[:limit - 20]}...{text[-1]} ({type(value).__name__}{size})"
+
+
 def is_int(value: Any) -> bool:
     """``value`` is a Python or numpy integer and not a bool (so not 1.5, "3" or True)."""
     return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))

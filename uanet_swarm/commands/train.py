@@ -24,14 +24,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default=_DEFAULT_OUT, help=f"run folder (default {_DEFAULT_OUT})")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --out from its last checkpoint (same settings)")
-    p.add_argument("--epochs", type=int, default=32)
-    p.add_argument("--episodes-per-epoch", type=int, default=4440)
+    p.add_argument("--epochs", type=int, default=32,
+                   help="epochs in all, also when resuming (paper: 32)")
+    p.add_argument("--episodes-per-epoch", type=int, default=4440,
+                   help="training episodes rolled out per epoch")
     p.add_argument("--batch-worlds", type=int, default=16,
                    help="episodes rolled out together per Adam step")
-    p.add_argument("--lr", type=float, default=0.01)
-    p.add_argument("--gamma", type=float, default=0.99)
-    p.add_argument("--epsilon", type=float, default=0.2)
-    p.add_argument("--max-grad-norm", type=float, default=10.0)
+    p.add_argument("--lr", type=float, default=0.01, help="Adam's learning rate (paper: 0.01)")
+    p.add_argument("--gamma", type=float, default=0.99,
+                   help="discount of the episodic returns R_t = r_t + gamma R_t+1 (paper: 0.99)")
+    p.add_argument("--epsilon", type=float, default=0.2,
+                   help="epsilon-greedy exploration while training (paper: 0.2)")
+    p.add_argument("--max-grad-norm", type=float, default=10.0,
+                   help="gradient-norm clipping (inf: none; not in the paper)")
     p.add_argument("--targets", choices=("returns", "oracle", "rewards", "imitation"),
                    default="returns",
                    help="regress Q on the episodic returns (paper), on the exhaustive "
@@ -43,12 +48,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--fnc-shaping", type=float, default=0.0,
                    help="potential-based reward shaping c (gamma FNC' - FNC) (not in the "
                         "paper; 0: off)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of the weights and of every random draw of the run")
     p.add_argument("--train-episodes", type=int, default=0,
                    help="reuse train seeds 0..N-1 (0: fresh episodes every batch)")
     p.add_argument("--eval-episodes", type=int, default=200,
                    help="held-out test episodes evaluated after each epoch")
-    p.add_argument("--n-agents", type=int, default=1)
+    p.add_argument("--n-agents", type=int, default=1,
+                   help="learning agents per episode, one shared policy")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--vi-iterations", type=int, default=40, help="K (paper: 40)")
     p.add_argument("--hidden-channels", type=int, default=64)
@@ -103,6 +110,7 @@ def run(args: argparse.Namespace) -> int:
         check_run_folder,
         check_weights_path,
         export_weights,
+        read_log,
         train,
     )
 
@@ -128,8 +136,15 @@ def run(args: argparse.Namespace) -> int:
     check_run_folder(args.out, config, args.resume)  # before the export's folder is made
     if args.export:
         writable_path(args.export), writable_path(Path(args.export).with_suffix(".json"))
+    out = Path(args.out)
+    log = out / "log.csv"
+    if args.resume and log.exists() and len(read_log(log)) >= config.epochs:
+        print(f"the run in {args.out}/ has run its --epochs {config.epochs} already: "
+              "nothing to train (a larger --epochs continues it)")
     train(config, args.out, resume=args.resume, progress=not args.no_progress)
-    print(f"run written to {args.out}/ (log.csv, checkpoint.safetensors, best.safetensors)")
+    files = [f for f in ("log.csv", "checkpoint.safetensors", "best.safetensors")
+             if (out / f).exists()]  # no best.safetensors without held-out episodes
+    print(f"run written to {args.out}/ ({', '.join(files)})")
     if args.export:
         source = Path(args.out) / "best.safetensors"
         if not source.exists():

@@ -35,7 +35,8 @@ def resolve_mobility(spec: str | Path | Mobility) -> Mobility:
     ``"paris"``: the shipped replay of real flight tracks around Paris-CDG;
     ``"synthetic"``: the seeded generator of the paper's four patterns; a path: a replay
     dataset (``.npz`` from ``uanet-swarm data build``) or a file of ADS-B reports (JSON,
-    CSV, Parquet) processed with the default settings; a ``Mobility`` object is used as it is.
+    CSV, Parquet) processed with the default settings (a file without a suffix is read
+    by its first bytes); a ``Mobility`` object is used as it is.
     """
     if isinstance(spec, Mobility):
         return spec
@@ -43,7 +44,8 @@ def resolve_mobility(spec: str | Path | Mobility) -> Mobility:
         return _paris()
     if spec == "synthetic":
         return SyntheticMobility()
-    if isinstance(spec, Path) or (isinstance(spec, str) and Path(spec).suffix):
+    if isinstance(spec, Path) or (isinstance(spec, str)
+                                  and (Path(spec).suffix or Path(spec).is_file())):
         return ReplayMobility.from_file(spec)
     raise ValueError(f"unknown mobility {spec!r}: expected 'paris', 'synthetic', a file path "
                      "or a Mobility object")

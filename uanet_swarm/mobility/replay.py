@@ -402,6 +402,15 @@ class _Pool:
     live: np.ndarray  # bool (frames, tracks): the track is in the air at that frame
 
 
+def _is_zip(path: Path) -> bool:
+    """The file starts as a zip archive does (an ``.npz`` saved without its suffix)."""
+    try:
+        with path.open("rb") as f:
+            return f.read(4) == b"PK\x03\x04"
+    except OSError:
+        return False
+
+
 @dataclass(frozen=True, eq=False)
 class ReplayMobility:
     """Episodes replayed from real tracks (the ``Mobility`` interface).
@@ -422,9 +431,10 @@ class ReplayMobility:
 
     @classmethod
     def from_file(cls, path: str | Path, config: ReplayConfig | None = None) -> ReplayMobility:
-        """A built dataset (``.npz``) or a file of ADS-B reports, processed with ``config``."""
+        """A built dataset (``.npz``, or any zip archive: numpy's format) or a file of ADS-B
+        reports, processed with ``config``."""
         path = Path(path)
-        if path.suffix.lower() == ".npz":
+        if path.suffix.lower() == ".npz" or (not path.suffix and _is_zip(path)):
             return cls(ReplayTracks.load(path))
         from uanet_swarm.mobility.adsb import load_reports
         return cls(build_tracks(load_reports(path), config))
