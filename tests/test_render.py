@@ -244,10 +244,77 @@ def test_record_command(tmp_path, capsys):
                "--env", "n_nodes=30", "--env", "comm_range=5.5"])
     printed = capsys.readouterr().out
     assert rc == 0 and out.is_file()
-    assert "outcome:" in printed and "FNC per step:" in printed
+    assert "outcome:" in printed and "FNC by step:   start " in printed
     assert "at threshold:  " in printed and " of " in printed
     assert main(["record", "--policy", STAY, "--out", str(out), "--env", "n_nodes"]) == 2
     assert "'n_nodes'" in capsys.readouterr().err
+
+
+TINY = ["--env", "n_nodes=16", "--env", "grid_size=16", "--env", "comm_range=4.0",
+        "--env", "max_steps=3"]
+
+
+def test_record_labels_the_start_fnc_and_counts_steps_in_words(tmp_path, capsys):
+    """``FNC by step`` says its first value is the start (steps + 1 values in all)."""
+    assert main(["record", "--policy", STAY, "--out", str(tmp_path / "r.gif"), *TINY]) == 0
+    lines = dict(line.split(":", 1) for line in capsys.readouterr().out.splitlines())
+    steps = int(lines["outcome"].split("after")[1].split()[0])
+    start, then = lines["FNC by step"].strip().removeprefix("start ").split(", then ")
+    assert len(then.split()) == steps and start == lines["FNC"].split()[0]
+
+
+def test_record_refuses_a_split_contradicting_env_split(tmp_path, capsys):
+    """As ``compare``: exit 2 before anything is played or written; agreeing is fine."""
+    out = tmp_path / "s.gif"
+    assert main(["record", "--policy", "never:called", "--split", "train", "--env",
+                 "split=test", "--out", str(out)]) == 2
+    assert capsys.readouterr().err == ("uanet-swarm record: error: --split train "
+                                       "contradicts --env split=test\n")
+    assert not out.exists()
+    for split in (["--split", "train", "--env", "split=train"], ["--env", "split=train"]):
+        assert main(["record", "--policy", STAY, "--out", str(out), *TINY, *split]) == 0
+        assert "(train split)" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("command", ["record", "demo"])
+def test_record_and_demo_note_a_start_solved_episode_in_one_line(tmp_path, capsys,
+                                                                 monkeypatch, command):
+    """One line of the summary, not Python's two-line warning; "1 step", not "1 steps"."""
+    import importlib
+    import warnings
+
+    from uanet_swarm.scenario import StartsSolvedWarning
+
+    env_module = importlib.import_module("uanet_swarm.env")  # uanet_swarm.env: a function
+
+    argv = ["record", "--env", "grid_size=6", "--env", "comm_range=8.0"]  # all linked
+    if command == "demo":  # the demo takes no --env: its episode is made to warn
+        generate = env_module.generate_episode
+
+        def solved(config, seed, mobility):
+            episode = generate(config, seed, mobility)
+            warnings.warn(StartsSolvedWarning.of(seed, 1.0, config), stacklevel=2)
+            return episode
+
+        monkeypatch.setattr(env_module, "generate_episode", solved)
+        argv = ["demo", "--policy", STAY]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # none may escape
+        assert main([*argv, "--out", str(tmp_path / "x.gif")]) == 0
+    captured = capsys.readouterr()
+    assert captured.err == ""
+    notes = [line for line in captured.out.splitlines() if "starts solved" in line]
+    assert len(notes) == 1 and notes[0].startswith("note:          the episode starts solved")
+    if command == "record":
+        assert "outcome:       success after 1 step\n" in captured.out
+        assert "at threshold:  1 of 1 step\n" in captured.out
+
+
+def test_plot_value_map_says_it_shows_the_step_it_is_given(capsys):
+    with pytest.raises(SystemExit, match="0"):
+        main(["plot", "value-map", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "at the episode's start" not in text and "at a step of the episode (--step" in text
 
 
 def test_demo_command_with_a_given_policy(tmp_path, capsys):

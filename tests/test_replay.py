@@ -246,11 +246,23 @@ def test_default_env_replays_paris_deterministically() -> None:
     check_episode(ep, 49, env.config.max_steps, 32, 1)
 
 
-def test_data_stats_reports_track_lengths_and_handovers(capsys, tmp_path: Path) -> None:
+@pytest.fixture
+def no_raw(monkeypatch, tmp_path: Path) -> Path:
+    """``data stats`` as on a clean clone: the default raw ADS-B file is absent."""
+    import uanet_swarm.commands.data
+
+    absent = tmp_path / "absent" / "paris.json.gz"
+    monkeypatch.setattr(uanet_swarm.commands.data, "RAW_PARIS", absent)
+    return absent
+
+
+def test_data_stats_reports_track_lengths_and_handovers(capsys, no_raw: Path) -> None:
     from uanet_swarm.cli import main
 
-    assert main(["data", "stats", "--raw", str(tmp_path / "absent.json")]) == 0
-    lines = {line.split(":")[0]: line for line in capsys.readouterr().out.splitlines()
+    assert main(["data", "stats"]) == 0
+    printed = capsys.readouterr().out
+    assert f"import not timed: the shipped replay's source is not at {no_raw} " in printed
+    lines = {line.split(":")[0]: line for line in printed.splitlines()
              if "handovers per episode" in line}
     assert set(lines) == {"train", "test"}
     tracks = ReplayMobility.paris().tracks
@@ -265,3 +277,90 @@ def test_data_stats_reports_track_lengths_and_handovers(capsys, tmp_path: Path) 
         assert mean == pytest.approx(np.mean(counts), abs=0.05)
         # and of the order a slot's piece length implies: 49 x 20 / mean length
         assert 0.5 < mean / (49 * 20 / pieces.mean()) < 2.0
+
+
+def test_data_stats_names_the_real_time_flights_and_explains_long_episodes(
+        capsys, no_raw: Path) -> None:
+    """An episode longer than the test time line has no disjoint window: the line says it
+    wraps; the handover mean names the episodes it is over (fewer when long)."""
+    from uanet_swarm.cli import main
+
+    assert main(["data", "stats", "--n-steps", "500"]) == 0
+    printed = capsys.readouterr().out
+    assert ("test: 360 frames (36 min), 86 track pieces, 0 disjoint episodes of 500 steps "
+            "(an episode spans 501 frames, more than the time line's: it wraps around to "
+            "the start)\n") in printed
+    assert "over 81 episodes (seeds 0..80, random start frames)" in printed
+    assert "over 200 episodes" not in printed
+    assert ("test: 49 replayed nodes per episode: at the start frame, 6.1 on average (min 1, "
+            "max 11) are aircraft in the region at that moment, replayed at their real "
+            "time; the others are tracks of the same split, time-shifted") in printed
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--n-nodes", "100000"], "--n-nodes must be <= 2000, got 100000"),
+    (["--n-steps", "100000"], "--n-steps must be <= 10000, got 100000"),
+    (["--raw", "absent.json"], "'absent.json': No such file or directory"),
+    (["--raw", "."], "--raw '.' is not a file"),
+    (["--raw", __file__], "missing required column"),  # not ADS-B reports: refused first
+])
+def test_data_stats_refuses_bad_input_before_printing(argv, needle, capsys) -> None:
+    from uanet_swarm.cli import main
+
+    assert main(["data", "stats", *argv]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == "" and needle in captured.err and len(captured.err.splitlines()) == 1
+
+
+def test_data_stats_finds_the_raw_file_from_any_folder(capsys, monkeypatch, tmp_path) -> None:
+    """The default raw file is the repository's, not one relative to the current folder."""
+    import uanet_swarm.commands.data
+    from uanet_swarm.cli import main
+
+    raw = Path(__file__).resolve().parents[1] / "../shared/data/adsb/paris_2021-10-07.json.gz"
+    assert uanet_swarm.commands.data.RAW_PARIS == raw.resolve()
+    if not raw.exists():
+        pytest.skip("no raw ADS-B file on this machine")
+    monkeypatch.setattr(uanet_swarm.commands.data, "_import_cost", lambda path: (1.5, 2**20))
+    monkeypatch.chdir(tmp_path)
+    assert main(["data", "stats"]) == 0
+    assert "import paris_2021-10-07.json.gz: 1.50 s, peak 1 MiB" in capsys.readouterr().out
+
+
+def test_data_stats_help_shows_every_default(capsys) -> None:
+    from uanet_swarm.cli import main
+
+    with pytest.raises(SystemExit, match="0"):
+        main(["data", "stats", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "FNC >= threshold (default: 0)" in text and "steps per episode, 1..10000" in text
+
+
+@pytest.mark.parametrize("out, needle", [
+    ("taken.npz/t.npz", "a file stands where its folder should be"),
+    ("folder.npz", "is a directory"),
+])
+def test_data_build_checks_its_output_before_reading_reports(out, needle, capsys, monkeypatch,
+                                                             tmp_path: Path) -> None:
+    import uanet_swarm.mobility.adsb
+    from uanet_swarm.cli import main
+
+    def never(path):
+        raise AssertionError("the reports were read before --out was checked")
+
+    monkeypatch.setattr(uanet_swarm.mobility.adsb, "load_reports", never)
+    monkeypatch.chdir(tmp_path)
+    Path("taken.npz").write_text("")
+    Path("folder.npz").mkdir()
+    assert main(["data", "build", "--from", __file__, "--out", out]) == 2
+    assert needle in capsys.readouterr().err
+
+
+def test_plot_mobility_bounds_the_grid_as_the_env_does(capsys, tmp_path: Path) -> None:
+    from uanet_swarm.cli import main
+
+    out = tmp_path / "m.png"
+    assert main(["plot", "mobility", "--grid-size", "100000", "--out", str(out)]) == 2
+    assert capsys.readouterr().err == ("uanet-swarm plot: error: --grid-size must be <= 1024, "
+                                       "got 100000\n")
+    assert not out.exists()

@@ -1,4 +1,5 @@
-"""Helpers shared by subcommands: the ``--env key=value`` option and its parser."""
+"""Helpers shared by subcommands: the ``--env key=value`` option and its parser, the
+episode split, and the count of episodes that start solved."""
 
 from __future__ import annotations
 
@@ -23,6 +24,19 @@ def parse_env_overrides(items: list[str]) -> dict[str, Any]:
     from uanet_swarm.config import parse_key_values
 
     return parse_key_values(items, "--env")
+
+
+def split_of(split: str | None, env_settings: dict[str, Any]) -> Any:
+    """The episode split of ``--split`` (``split``, None if not given) and ``--env
+    split=...``, which is removed from ``env_settings``: ``test`` if neither names one;
+    ``ValueError`` if they differ (``--split train contradicts --env split=test``). The
+    value is checked later, by ``EnvConfig``."""
+    if "split" not in env_settings:
+        return split or "test"
+    given = env_settings.pop("split")
+    if split is not None and given != split:
+        raise ValueError(f"--split {split} contradicts --env split={given}")
+    return given
 
 
 @contextmanager

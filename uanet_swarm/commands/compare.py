@@ -11,6 +11,7 @@ from uanet_swarm.commands._common import (
     parse_env_overrides,
     solved_note,
     solved_starts,
+    split_of,
 )
 from uanet_swarm.config import SPLITS
 
@@ -60,10 +61,7 @@ def run(args: argparse.Namespace) -> int:
     from uanet_swarm.paths import writable_path
 
     env_settings = parse_env_overrides(args.env)
-    split = args.split or env_settings.pop("split", "test")
-    if args.split and env_settings.get("split", args.split) != args.split:
-        raise ValueError(f"--split {args.split} contradicts --env split={env_settings['split']}")
-    env_settings.pop("split", None)
+    split = split_of(args.split, env_settings)
     if args.episodes <= 0:
         raise ValueError(f"--episodes must be positive, got {args.episodes}")
     if args.seed < 0:

@@ -3,14 +3,25 @@
 from __future__ import annotations
 
 import argparse
+import errno
+import os
 from pathlib import Path
 from typing import TYPE_CHECKING
+
+from uanet_swarm.config import MAX_SIZES
 
 if TYPE_CHECKING:
     from uanet_swarm.mobility.base import Split
     from uanet_swarm.mobility.replay import ReplayMobility
 
-RAW_PARIS = Path("../shared/data/adsb/paris_2021-10-07.json.gz")
+#: The shipped replay's source, beside the repository (``../shared/data/adsb/`` of a clone),
+#: wherever the command runs; absent on a clean clone.
+RAW_PARIS = (Path(__file__).resolve().parents[3] / "shared" / "data" / "adsb"
+             / "paris_2021-10-07.json.gz")
+#: Episodes drawn to count handovers (fewer when they are long: about ``HANDOVER_WORK``
+#: node-steps per split at most, a few seconds).
+HANDOVER_EPISODES = 200
+HANDOVER_WORK = 2_000_000
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -26,13 +37,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     stats = sub.add_parser("stats", help="tracks per pattern, episodes per split, import cost")
     stats.add_argument("--tracks", type=Path, default=None,
                        help="a built .npz (default: the shipped Paris replay)")
-    stats.add_argument("--raw", type=Path, default=RAW_PARIS,
-                       help="ADS-B file to time the import of (skipped if it does not exist)")
-    stats.add_argument("--n-nodes", type=int, default=49, help="replayed nodes per episode")
-    stats.add_argument("--n-steps", type=int, default=20, help="steps per episode")
+    stats.add_argument("--raw", type=Path, default=None,
+                       help=f"ADS-B file to time the import of (default: the shipped "
+                            f"replay's source, {RAW_PARIS}, if it is there)")
+    stats.add_argument("--n-nodes", type=int, default=49,
+                       help=f"replayed nodes per episode, 1..{MAX_SIZES['n_nodes']}")
+    stats.add_argument("--n-steps", type=int, default=20,
+                       help=f"steps per episode, 1..{MAX_SIZES['max_steps']}")
     stats.add_argument("--solvable", type=int, default=0, metavar="N",
-                       help="also measure, over N env episodes per split at the env defaults, "
-                            "the share in which a cell the agent can reach in time gives "
+                       help="also measure, over N env episodes per split with the env's "
+                            "standard settings (EnvConfig(), not --n-nodes/--n-steps), the "
+                            "share in which a cell the agent can reach in time gives "
                             "FNC >= threshold")
     stats.set_defaults(func=_stats)
 
@@ -44,9 +59,10 @@ def _build(args: argparse.Namespace) -> int:
 
     if args.out is not None and args.out.suffix != ".npz":
         raise ValueError(f"--out {str(args.out)!r} must end in .npz")
+    _check_input(args.source, "--from")
+    out = writable_path(args.out or SHIPPED)  # before the seconds of parsing
     reports = load_reports(args.source)
     tracks = build_tracks(reports)
-    out = writable_path(args.out or SHIPPED)
     with atomic_write(out) as tmp:  # the shipped file by default: never left half written
         tracks.save(tmp)
     print(f"{len(reports)} reports of {len(reports.icao24_names)} aircraft "
@@ -64,11 +80,20 @@ def _stats(args: argparse.Namespace) -> int:
     from uanet_swarm.mobility.base import SPLITS as splits
     from uanet_swarm.mobility.replay import SHIPPED, ReplayMobility, ReplayTracks
 
-    for flag, value, least in (("--n-nodes", args.n_nodes, 1), ("--n-steps", args.n_steps, 1),
-                               ("--solvable", args.solvable, 0)):
+    for flag, value, least, most in (
+            ("--n-nodes", args.n_nodes, 1, MAX_SIZES["n_nodes"]),
+            ("--n-steps", args.n_steps, 1, MAX_SIZES["max_steps"]),
+            ("--solvable", args.solvable, 0, None)):
         if value < least:
             raise ValueError(f"{flag} must be >= {least}, got {value}")
+        if most is not None and value > most:
+            raise ValueError(f"{flag} must be <= {most}, got {value}")
+    raw = args.raw or RAW_PARIS
+    if args.raw is not None:
+        _check_input(args.raw, "--raw")
     tracks = ReplayTracks.load(args.tracks or SHIPPED)
+    # timed first, printed last: a bad file fails before any line is printed
+    cost = _import_cost(raw) if raw.exists() else None
     mob = ReplayMobility(tracks)
     cfg = tracks.config
     print(f"region: {cfg.side_km:g} km square around ({cfg.centre_lat}, {cfg.centre_lon}), "
@@ -78,31 +103,47 @@ def _stats(args: argparse.Namespace) -> int:
         f"{name} {int((flights == i).sum())}" for i, name in enumerate(PATTERNS))
         + f" (total {flights.size})")
     grid = EnvConfig().grid_size  # episodes on the env's default grid
+    n_episodes = max(1, min(HANDOVER_EPISODES, HANDOVER_WORK // (args.n_nodes * args.n_steps)))
+    drawn = (f"{n_episodes} episodes (seeds 0..{n_episodes - 1}, random start frames)"
+             if n_episodes > 1 else "1 episode (seed 0, a random start frame)")
     for s, name in enumerate(splits):
+        frames = int(tracks.frames[s])
+        windows = mob.windows(name, args.n_steps)
+        wrap = "" if windows else (f" (an episode spans {args.n_steps + 1} frames, more than "
+                                   "the time line's: it wraps around to the start)")
+        print(f"{name}: {frames} frames ({frames * cfg.step_s / 60:.0f} min), "
+              f"{int((tracks.split == s).sum())} track pieces, {windows} disjoint episodes "
+              f"of {args.n_steps} steps{wrap}")
         real = np.minimum(tracks.flying(name), args.n_nodes)
-        print(f"{name}: {int(tracks.frames[s])} frames ({tracks.frames[s] * cfg.step_s / 60:.0f} "
-              f"min), {int((tracks.split == s).sum())} track pieces, "
-              f"{mob.windows(name, args.n_steps)} disjoint episodes of {args.n_steps} steps; "
-              f"nodes per episode {args.n_nodes}, of them at their real time: "
-              f"mean {real.mean():.1f}, min {real.min()}, max {real.max()}")
+        print(f"{name}: {args.n_nodes} replayed nodes per episode: at the start frame, "
+              f"{real.mean():.1f} on average (min {real.min()}, max {real.max()}) are "
+              "aircraft in the region at that moment, replayed at their real time; the "
+              "others are tracks of the same split, time-shifted to fill the slots")
         pieces = tracks.length[tracks.split == s]
         handovers = [mob.episode(np.random.default_rng(seed), args.n_nodes, args.n_steps,
-                                 grid, name).handover[1:].sum() for seed in range(200)]
+                                 grid, name).handover[1:].sum() for seed in range(n_episodes)]
         print(f"{name}: track pieces {pieces.mean():.1f} steps long on average (median "
               f"{np.median(pieces):.0f}); handovers per episode (a slot's flight ends, "
-              f"another takes the slot): mean {np.mean(handovers):.1f} over 200 episodes")
+              f"another takes the slot): mean {np.mean(handovers):.1f} over {drawn}")
     for name in splits if args.solvable > 0 else ():
         share = _solvable_share(mob, name, args.solvable)
         print(f"{name}: solvable by a single relay at the env defaults: {100 * share:.1f} % "
               f"of {args.solvable} episodes")
-    if args.raw.exists():
-        seconds, peak = _import_cost(args.raw)
-        print(f"import {args.raw.name}: {seconds:.2f} s, peak {peak / 2**20:.0f} MiB "
+    if cost is not None:
+        print(f"import {raw.name}: {cost[0]:.2f} s, peak {cost[1] / 2**20:.0f} MiB "
               "(Python allocations, tracemalloc)")
     else:
-        print(f"import not timed: no raw ADS-B file at {args.raw} (give one with --raw; the "
-              "shipped replay's source is named in uanet_swarm/data/CREDITS.md)")
+        print(f"import not timed: the shipped replay's source is not at {raw} (give an ADS-B "
+              "file with --raw; where to get it: uanet_swarm/data/CREDITS.md)")
     return 0
+
+
+def _check_input(path: Path, flag: str) -> None:
+    """``path`` is an existing file (else an ``OSError`` naming it; a folder also ``flag``)."""
+    if not path.exists():
+        raise FileNotFoundError(errno.ENOENT, os.strerror(errno.ENOENT), str(path))
+    if not path.is_file():
+        raise IsADirectoryError(f"{flag} {str(path)!r} is not a file")
 
 
 def _solvable_share(mob: ReplayMobility, split: Split, n: int) -> float:

@@ -3,8 +3,8 @@
 The policy is the paper's ``dvin`` with its shipped weights (``--policy`` picks any planner,
 e.g. ``dvin-tf``, the best one here that does not know the future). It plays one episode
 of the test split (never seen in training) on the default swarm; the command writes the
-video, with the last frame held for one second, and prints the outcome, FNC per step and
-decision time.
+video, with the last frame held for one second, and prints the outcome, the FNC at the
+start and after each step, and the decision time.
 """
 
 from __future__ import annotations
@@ -51,12 +51,8 @@ def demo_policy() -> Policy:
 
 
 def run(args: argparse.Namespace) -> int:
-    from uanet_swarm.commands.record import check_video_flags, print_summary
-    from uanet_swarm.video import record_episode
+    from uanet_swarm.commands.record import check_video_flags, play
 
     check_video_flags(args)
     policy = args.policy or demo_policy()
-    summary = record_episode({"split": "test"}, policy, args.out, seed=args.seed, fps=args.fps,
-                             hold_last=args.fps)
-    print_summary(summary)
-    return 0
+    return play({"split": "test"}, policy, args.out, args.seed, args.fps, hold_last=args.fps)

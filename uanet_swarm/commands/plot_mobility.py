@@ -9,6 +9,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from uanet_swarm.config import MAX_SIZES
+
 COLOURS = ("tab:blue", "tab:orange", "tab:red", "tab:green")
 TITLES = ("(a) straight through", "(b) flies in, no landing", "(c) flies in and lands",
           "(d) takes off and flies out")
@@ -22,7 +24,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "figures)")
     p.add_argument("--tracks", type=Path, default=None,
                    help="a built .npz (default: the shipped Paris replay)")
-    p.add_argument("--grid-size", type=int, default=32, help="cells per side")
+    p.add_argument("--grid-size", type=int, default=32,
+                   help=f"cells per side, 4..{MAX_SIZES['grid_size']} (as the env's grid_size)")
     p.set_defaults(func=_plot)
 
 
@@ -38,6 +41,8 @@ def _plot(args: argparse.Namespace) -> int:
 
     if args.grid_size < 4:  # as EnvConfig.grid_size
         raise ValueError(f"--grid-size must be >= 4, got {args.grid_size}")
+    if args.grid_size > MAX_SIZES["grid_size"]:
+        raise ValueError(f"--grid-size must be <= {MAX_SIZES['grid_size']}, got {args.grid_size}")
     tracks = ReplayTracks.load(args.tracks or SHIPPED)  # a refused file makes no folder
     figure_path(args.out)
     g = args.grid_size

@@ -18,16 +18,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         p.set_defaults(func=_plot_curve, column=column, eval_column=eval_column, fig=fig)
 
     p = subparsers.add_parser("value-map", help="Fig. 3: DVIN value map of an episode",
-                              description="Fig. 3: the value map V at the episode's start as "
-                                          "a heat map, with the nodes and the agent's path "
-                                          "under the shipped (or given) DVIN.")
+                              description="Fig. 3: the value map V as the shipped (or "
+                                          "given) DVIN sees it at a step of the episode "
+                                          "(--step; the start, step 0, unless given) as a "
+                                          "heat map, with the nodes at that step and the "
+                                          "agent's path.")
     p.add_argument("--weights", default=None, help="DVIN weights (default: shipped)")
     p.add_argument("--time-expanded", action="store_true",
                    help="the time-expanded dvin-te planner instead (V_1: the value of each "
                         "cell one step ahead)")
     p.add_argument("--seed", type=int, default=0, help="episode seed")
     p.add_argument("--split", default="test", choices=SPLITS)
-    p.add_argument("--step", type=int, default=0, help="show V as seen at this step")
+    p.add_argument("--step", type=int, default=0,
+                   help="show V as seen at this step (0: the start; in an episode that "
+                        "ends sooner, its last step)")
     p.add_argument("--out", default="figures/fig3_value_map.png", help="PNG path")
     p.set_defaults(func=_plot_value_map)
 

@@ -4,8 +4,14 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
-from uanet_swarm.commands._common import add_env_option, parse_env_overrides
+from uanet_swarm.commands._common import (
+    add_env_option,
+    parse_env_overrides,
+    solved_starts,
+    split_of,
+)
 from uanet_swarm.config import SPLITS
 
 
@@ -15,7 +21,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Play one episode with any planner (a registry name, a weights file or "
                     "your own module:Class), draw every step as docs/rendering.md describes "
                     "and write the frames as an MP4 or a GIF; prints the outcome, steps, "
-                    "FNC and decision time.")
+                    "FNC at the start and after each step, and decision time.")
     parser.add_argument("--policy", default="random",
                         help="registry name (random, fnc-bfs, dvin, dvin-te, ...), NAME@WEIGHTS, "
                              "module:Class, with options in brackets: 'nsga2-rh[horizon=10]' "
@@ -35,29 +41,48 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from uanet_swarm.video import record_episode
-
     check_video_flags(args)
     env_settings = parse_env_overrides(args.env)
-    env_settings["split"] = args.split or env_settings.get("split", "test")
-    summary = record_episode(env_settings, args.policy, args.out, seed=args.seed,
-                             fps=args.fps, hold_last=args.hold, show_field=not args.no_field)
-    print_summary(summary)
+    env_settings["split"] = split_of(args.split, env_settings)
+    return play(env_settings, args.policy, args.out, args.seed, args.fps, args.hold,
+                show_field=not args.no_field)
+
+
+def play(env_settings: dict[str, Any], policy: Any, out: Path, seed: int, fps: int,
+         hold_last: int, show_field: bool = True) -> int:
+    """Record the episode (:func:`~uanet_swarm.video.record_episode`) and print its
+    summary; an episode that starts solved is a line of it, not a Python warning."""
+    from uanet_swarm.video import record_episode
+
+    with solved_starts() as solved:
+        summary = record_episode(env_settings, policy, out, seed=seed, fps=fps,
+                                 hold_last=hold_last, show_field=show_field)
+    print_summary(summary, starts_solved=bool(solved))
     return 0
 
 
-def print_summary(summary: dict) -> None:
-    """The episode in a few lines: policy, outcome, steps, FNC, decision time, file."""
-    fnc = " ".join(f"{value:.3f}" for value in summary["fnc_per_step"])
+def print_summary(summary: dict, starts_solved: bool = False) -> None:
+    """The episode in a few lines: policy, outcome, steps, FNC at the start and after each
+    step, decision time, file; and, if ``starts_solved``, a note that it started solved."""
+    start, *after = (f"{value:.3f}" for value in summary["fnc_per_step"])
+    by_step = f"start {start}" + (f", then {' '.join(after)}" if after else "")
     print(f"policy:        {summary['policy']}")
     print(f"episode:       seed {summary['seed']} ({summary['split']} split)")
-    print(f"outcome:       {summary['outcome']} after {summary['steps']} steps")
+    if starts_solved:
+        print(f"note:          the episode starts solved: no draw gave a start below the "
+              f"threshold (FNC {summary['initial_fnc']:.3f} at t = 0), so its first step "
+              "pays the success reward whatever the policy does")
+    print(f"outcome:       {summary['outcome']} after {_steps(summary['steps'])}")
     print(f"FNC:           {summary['initial_fnc']:.3f} -> {summary['fnc']:.3f}")
-    print(f"FNC per step:  {fnc}")
-    print(f"at threshold:  {summary['steps_above']} of {summary['steps']} steps")
+    print(f"FNC by step:   {by_step}")
+    print(f"at threshold:  {summary['steps_above']} of {_steps(summary['steps'])}")
     print(f"decision time: {summary['decision_time_s'] * 1e3:.1f} ms in all, "
           f"{summary['decision_time_per_step_s'] * 1e3:.2f} ms per step")
     print(f"video:         {summary['path']} ({summary['frames']} frames)")
+
+
+def _steps(n: int) -> str:
+    return f"{n} step" if n == 1 else f"{n} steps"
 
 
 def check_video_flags(args: argparse.Namespace) -> None:
