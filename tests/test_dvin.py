@@ -982,15 +982,15 @@ def test_an_export_path_that_is_its_own_sidecar_or_the_runs_checkpoint_is_refuse
 
 
 @pytest.mark.parametrize("argv, match", [
-    (["train", "--lr", "inf"], "lr=inf"),
-    (["train", "--lr", "nan"], "lr=nan"),
-    (["train", "--fnc-shaping", "inf"], "fnc_shaping=inf"),
-    (["train", "--gamma", "nan"], "gamma=nan"),
-    (["train", "--max-grad-norm", "nan"], "max_grad_norm=nan"),
+    (["train", "--lr", "inf"], "TrainConfig.lr (--lr)=inf"),
+    (["train", "--lr", "nan"], "TrainConfig.lr (--lr)=nan"),
+    (["train", "--fnc-shaping", "inf"], "fnc_shaping (--fnc-shaping)=inf"),
+    (["train", "--gamma", "nan"], "gamma (--gamma)=nan"),
+    (["train", "--max-grad-norm", "nan"], "max_grad_norm (--max-grad-norm)=nan"),
     (["train", "--fnc-field", "--init", "relay", "--prior-discount", "nan"],
-     "prior_discount=nan"),
+     "DVINConfig.prior_discount (--prior-discount)=nan"),
     (["train", "--fnc-field", "--init", "relay", "--prior-discount", "inf"],
-     "prior_discount=inf"),
+     "DVINConfig.prior_discount (--prior-discount)=inf"),
     (["train-forecast", "--lr", "inf"], "--lr must be a finite number > 0, got inf"),
     (["train-forecast", "--fnc-weight", "nan"], "prior_fnc_weight=nan"),
 ])

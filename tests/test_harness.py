@@ -494,7 +494,7 @@ def test_policies_are_asked_only_about_live_agents():
     (["sweep", "--threads", "0", "--episodes", "1"], "--threads must be >= 1, got 0"),
     (["train-forecast", "--seed", "-1", "--out", "f.safetensors"],
      "--seed must be in 0..18446744073709551615, got -1"),
-    (["train", "--seed", str(2**64), "--out", "big"], "seed=18446744073709551616"),
+    (["train", "--seed", str(2**64), "--out", "big"], "seed (--seed)=18446744073709551616"),
     (["sweep", "--thresholds", "0.9,1.5", "--episodes", "1"], "threshold=1.5"),
     (["compare", "--env", "continuous=no"], "continuous='no'"),
     (["compare", "--env", "mobility=nowhere.npz"], "no such file"),

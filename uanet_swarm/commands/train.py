@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import re
 from pathlib import Path
+from typing import Any
 
 from uanet_swarm.commands._common import command_line
 from uanet_swarm.config import LOOKAHEAD_SOURCES
@@ -103,10 +105,36 @@ def _steps(text: str) -> list[int]:
     return list(range(lo, hi + 1))
 
 
-def run(args: argparse.Namespace) -> int:
+def _config(args: argparse.Namespace) -> Any:
+    """The run's ``TrainConfig``; a bad setting is a ``ValueError`` naming the field and
+    its flag (``invalid TrainConfig.epochs (--epochs)=0: ...``)."""
     from policies.dvin import DVINConfig
+    from policies.train import TrainConfig
+
+    discount = (args.prior_discount if args.prior_discount is not None
+                else 0.99 if args.time_expanded else 0.7)
+    try:
+        dvin = DVINConfig(
+            vi_iterations=args.vi_iterations, hidden_channels=args.hidden_channels,
+            history=args.history, fnc_field=args.fnc_field, init=args.init,
+            coords=args.coords, lookahead=tuple(h for steps in args.lookahead for h in steps),
+            lookahead_source=args.lookahead_source, time_expanded=args.time_expanded,
+            prior_discount=discount, prior_fnc_weight=args.prior_fnc_weight)
+        return TrainConfig(
+            dvin=dvin, epochs=args.epochs, episodes_per_epoch=args.episodes_per_epoch,
+            batch_worlds=args.batch_worlds, gamma=args.gamma, epsilon=args.epsilon,
+            lr=args.lr, max_grad_norm=args.max_grad_norm, fnc_shaping=args.fnc_shaping,
+            seed=args.seed, targets=args.targets, imitation_tau=args.imitation_tau,
+            train_episodes=args.train_episodes, eval_episodes=args.eval_episodes,
+            n_agents=args.n_agents, threads=args.threads)
+    except ValueError as err:
+        raise ValueError(re.sub(r"(?:TrainConfig|DVINConfig)\.(\w+)=", lambda m: (
+            f"{m[0][:-1]} (--{m[1].replace('_', '-')})=" if hasattr(args, m[1]) else m[0]),
+            str(err), count=1)) from None
+
+
+def run(args: argparse.Namespace) -> int:
     from policies.train import (
-        TrainConfig,
         check_run_folder,
         check_weights_path,
         export_weights,
@@ -114,23 +142,7 @@ def run(args: argparse.Namespace) -> int:
         train,
     )
 
-    config = TrainConfig(
-        dvin=DVINConfig(vi_iterations=args.vi_iterations, hidden_channels=args.hidden_channels,
-                        history=args.history, fnc_field=args.fnc_field, init=args.init,
-                        coords=args.coords,
-                        lookahead=tuple(h for steps in args.lookahead for h in steps),
-                        lookahead_source=args.lookahead_source,
-                        time_expanded=args.time_expanded,
-                        prior_discount=args.prior_discount if args.prior_discount is not None
-                        else 0.99 if args.time_expanded else 0.7,
-                        prior_fnc_weight=args.prior_fnc_weight),
-        epochs=args.epochs, episodes_per_epoch=args.episodes_per_epoch,
-        batch_worlds=args.batch_worlds, gamma=args.gamma, epsilon=args.epsilon, lr=args.lr,
-        max_grad_norm=args.max_grad_norm, fnc_shaping=args.fnc_shaping, seed=args.seed,
-        targets=args.targets, imitation_tau=args.imitation_tau,
-        train_episodes=args.train_episodes,
-        eval_episodes=args.eval_episodes, n_agents=args.n_agents, threads=args.threads,
-    )
+    config = _config(args)
     if args.export:  # .safetensors (not its own .json sidecar), not the run's checkpoint
         check_weights_path(args.export, args.out)
     check_run_folder(args.out, config, args.resume)  # before the export's folder is made
