@@ -55,7 +55,7 @@ from policies.registry import as_planner, split_specs
 from uanet_swarm.config import EnvConfig
 from uanet_swarm.core import is_int
 from uanet_swarm.env import UanetParallelEnv
-from uanet_swarm.paths import output_file, writable_path
+from uanet_swarm.paths import folders_removed_on_error, output_file, writable_path
 from uanet_swarm.scenario import Episode, check_seed, generate_episode
 
 __all__ = [
@@ -261,22 +261,22 @@ def compare(planners: Sequence[Any] | str, episodes: int, seed: int = 0,
     overrides["split"] = split
     env = UanetParallelEnv(**overrides)  # validates every setting
     policies = make_planners(planners)
-    if json_path is not None:
-        writable_path(json_path)
-
-    results = ComparisonResults(int(seed), int(episodes), split,
-                                {k: v for k, v in overrides.items() if k != "split"},
-                                env.config, [p.name for p in policies],
-                                {p.name: bool(getattr(p, "privileged", False))
-                                 for p in policies})
-    for index in range(int(episodes)):
-        episode = generate_episode(env.config, int(seed) + index, env.mobility)
-        for policy in policies:
-            results.episodes.append(_play(env, policy, episode, index))
-            if progress is not None:
-                progress(1)
-    if json_path is not None:
-        write_json(results, json_path)
+    with folders_removed_on_error():  # stopped or failed: no empty JSON folder is left
+        if json_path is not None:
+            writable_path(json_path)
+        results = ComparisonResults(int(seed), int(episodes), split,
+                                    {k: v for k, v in overrides.items() if k != "split"},
+                                    env.config, [p.name for p in policies],
+                                    {p.name: bool(getattr(p, "privileged", False))
+                                     for p in policies})
+        for index in range(int(episodes)):
+            episode = generate_episode(env.config, int(seed) + index, env.mobility)
+            for policy in policies:
+                results.episodes.append(_play(env, policy, episode, index))
+                if progress is not None:
+                    progress(1)
+        if json_path is not None:
+            write_json(results, json_path)
     return results
 
 

@@ -657,6 +657,18 @@ def test_cli_refused_or_interrupted_commands_leave_no_empty_folder(tmp_path, mon
     assert (tmp_path / "kept").is_dir() and not (tmp_path / "kept" / "new").exists()
 
 
+def test_compare_stopped_mid_run_leaves_no_empty_json_folder(tmp_path):
+    def stop(n):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        compare("stay", 2, env_overrides=SMALL, progress=stop,
+                json_path=tmp_path / "new" / "a" / "x.json")
+    assert list(tmp_path.iterdir()) == []
+    compare("stay", 1, env_overrides=SMALL, json_path=tmp_path / "new" / "a" / "x.json")
+    assert (tmp_path / "new" / "a" / "x.json").is_file()  # the control
+
+
 def test_cli_a_closed_output_pipe_ends_quietly(monkeypatch, capsys):
     """``uanet-swarm ... | head``: the reader going away is exit 141 (as SIGPIPE), with no
     error line and no traceback."""
