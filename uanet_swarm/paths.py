@@ -106,19 +106,10 @@ def output_file(path: str | Path) -> Iterator[Path]:
     """:func:`writable_path` and :func:`atomic_write` together, for a file written over a
     long run: on an error ``path`` keeps its previous content, and the folders made for it
     are removed again (if still empty)."""
-    path = Path(path)
-    missing = _missing_folders(path)
-    writable_path(path)
-    try:
+    with folders_removed_on_error():
+        writable_path(path)
         with atomic_write(path) as tmp:
             yield tmp
-    except BaseException:
-        for folder in missing:
-            try:
-                folder.rmdir()  # only if still empty
-            except OSError:
-                pass
-        raise
 
 
 def _sync_folder(folder: Path) -> None:
