@@ -44,21 +44,14 @@ class SB3View(BaseParallelWrapper):
         self.agents = list(self.env.possible_agents)
         return {a: o["observation"] for a, o in observations.items()}, {a: {} for a in self.agents}
 
-    def step(self, actions: dict[str, int]) -> tuple[dict, dict, dict, dict, dict]:
-        """Step the live agents; a crashed agent's action is ignored. Raises ``ValueError``,
-        as the env does, for an unknown agent or a live one without an action, before the
-        env steps."""
-        if not isinstance(actions, dict):
-            raise ValueError(f"actions must be a dict agent -> action, got {type(actions)}")
-        possible = self.env.possible_agents
-        unknown = [a for a in actions if a not in possible]
-        if unknown:
-            raise ValueError(f"unknown agent {unknown[0]!r}; agents are {possible}")
-        missing = [a for a in self.env.agents if a not in actions]
-        if missing:
-            raise ValueError(f"no action for live agent {missing[0]!r}")
-        live = {a: actions[a] for a in self.env.agents}
-        observations, rewards, terminations, truncations, infos = self.env.step(live)
+    def step(self, actions: dict[str, int | None]) -> tuple[dict, dict, dict, dict, dict]:
+        """Step the live agents; a crashed agent's action is ignored (passed on as None).
+        The env checks the rest before it steps: a ``ValueError`` for an unknown agent or
+        a live one without an action."""
+        if isinstance(actions, dict):
+            live = set(self.env.agents)
+            actions = {a: v if a in live else None for a, v in actions.items()}
+        observations, rewards, terminations, truncations, infos = self.env.step(actions)
         ended = not self.env.agents
         obs, rew, term, trunc, info = {}, {}, {}, {}, {}
         for a in self.agents:
@@ -84,7 +77,7 @@ class NumericInfos(BaseParallelWrapper):
         observations, infos = self.env.reset(seed=seed, options=options)
         return observations, _numeric(infos)
 
-    def step(self, actions: dict[str, int]) -> tuple[dict, dict, dict, dict, dict]:
+    def step(self, actions: dict[str, int | None]) -> tuple[dict, dict, dict, dict, dict]:
         *out, infos = self.env.step(actions)
         return (*out, _numeric(infos))
 
