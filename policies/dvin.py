@@ -765,23 +765,23 @@ def _check_decide(obs: np.ndarray, fnc: np.ndarray, threshold: float,
         raise ValueError(f"decide: obs must be (N, C, G, G), got shape "
                          f"{getattr(obs, 'shape', type(obs).__name__)}")
     n = len(obs)
-    out: list[np.ndarray | None] = []
-    for name, value, shape, kinds, what in (
-            ("fnc", fnc, (n,), "fiu", "numbers"),
-            ("mask", mask, (n, N_ACTIONS), "biu", "ints or bools"),
-            ("steps_left", steps_left, (n,), "iu", "ints")):
-        if value is None and name != "fnc":
-            out.append(None)
-            continue
+
+    def fitting(name: str, value: Any, shape: tuple[int, ...], kinds: str,
+                what: str) -> np.ndarray:
         array = value.numpy() if isinstance(value, torch.Tensor) else np.asarray(value)
         if array.shape != shape or array.dtype.kind not in kinds:
             raise ValueError(f"decide: {name} must be {what} of shape {shape} for {n} "
                              f"observations, got {array.dtype} {array.shape}")
-        out.append(array)
+        return array
+
+    fnc = fitting("fnc", fnc, (n,), "fiu", "numbers")
+    if mask is not None:
+        mask = fitting("mask", mask, (n, N_ACTIONS), "biu", "ints or bools")
+    if steps_left is not None:
+        steps_left = fitting("steps_left", steps_left, (n,), "iu", "ints")
     if not is_finite_real(threshold):
         raise ValueError(f"decide: threshold must be a finite number, got {threshold!r}")
-    assert out[0] is not None
-    return out[0], out[1], out[2]
+    return fnc, mask, steps_left
 
 
 def select_actions(q: torch.Tensor, reached: np.ndarray, config: DVINConfig, *,

@@ -158,8 +158,8 @@ def run(args: argparse.Namespace) -> int:
              if (out / f).exists()]  # no best.safetensors without held-out episodes
     print(f"run written to {args.out}/ ({', '.join(files)})")
     if args.export:
-        source = Path(args.out) / "best.safetensors"
+        source = out / "best.safetensors"
         if not source.exists():
-            source = Path(args.out) / "checkpoint.safetensors"
+            source = out / "checkpoint.safetensors"
         print(f"weights exported to {export_weights(source, args.export, command_line())}")
     return 0
