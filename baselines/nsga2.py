@@ -42,7 +42,7 @@ from pymoo.optimize import minimize
 
 from policies.base import Actions, Infos, Observations, WorldPolicy
 from uanet_swarm.config import EnvConfig
-from uanet_swarm.core import N_ACTIONS, STAY, as_int, as_real
+from uanet_swarm.core import N_ACTIONS, STAY, as_bool, as_int, as_real
 from uanet_swarm.env import UanetParallelEnv
 from uanet_swarm.mobility import MobilityEpisode
 from uanet_swarm.mobility.forecast import forecast
@@ -169,9 +169,7 @@ class NSGA2Policy(WorldPolicy):
     def __init__(self, pop_size: int | None = None, n_gen: int | None = None,
                  receding: bool = False, horizon: int = 6, seed: int = 0,
                  discount: float = 1.0):
-        if not isinstance(receding, (bool, np.bool_)):
-            raise ValueError(f"NSGA2Policy receding must be a bool, got {receding!r}")
-        self.receding = bool(receding)
+        self.receding = as_bool("NSGA2Policy receding", receding)
         self.pop_size, self.n_gen, self.seed, self.discount = _check_search(
             "NSGA2Policy",
             pop_size if pop_size is not None else (12 if receding else 48),

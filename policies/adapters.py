@@ -29,6 +29,7 @@ from policies.base import (
     Policy,
     n_positional_args,
 )
+from uanet_swarm.core import as_bool
 
 #: The entries of the swarm's Dict observation (``UanetParallelEnv``).
 OBS_KEYS = ("observation", "action_mask")
@@ -39,13 +40,6 @@ def _check_name(name: Any, what: str = "name") -> str:
     if not isinstance(name, str) or not name:
         raise ValueError(f"{what} must be a non-empty str, got {name!r}")
     return name
-
-
-def _check_bool(name: str, value: Any) -> bool:
-    """``value`` if it is a bool (so not ``"no"`` or 0); else a ``ValueError`` naming it."""
-    if not isinstance(value, (bool, np.bool_)):
-        raise ValueError(f"{name} must be a bool, got {value!r}")
-    return bool(value)
 
 
 class AgentwisePolicy(Policy):
@@ -89,8 +83,8 @@ class SB3Policy(Policy):
     def __init__(self, model: Any, name: str = "sb3", obs_key: str | None = "auto",
                  deterministic: bool = True, use_mask: bool = True):
         _check_name(name)
-        deterministic = _check_bool("deterministic", deterministic)
-        use_mask = _check_bool("use_mask", use_mask)
+        deterministic = as_bool("deterministic", deterministic)
+        use_mask = as_bool("use_mask", use_mask)
         obs_key = _check_obs_key(getattr(model, "observation_space", None), obs_key)
         self.model = model
         self.name = name

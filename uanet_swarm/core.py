@@ -61,6 +61,14 @@ def is_int(value: Any) -> bool:
     return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
 
 
+def as_bool(name: str, value: Any) -> bool:
+    """``value`` as a bool (a Python or numpy bool, so not ``"no"`` or 0); else a
+    ``ValueError`` naming ``name`` and the value."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name} must be a bool, got {value!r}")
+    return bool(value)
+
+
 def as_int(name: str, value: Any, minimum: int | None = None) -> int:
     """``value`` as an int (a Python or numpy integer, not a bool, 1.5 or "3"), at least
     ``minimum``; else a ``ValueError`` naming ``name`` and the value."""

@@ -34,7 +34,7 @@ import numpy as np
 
 from uanet_swarm.config import EnvConfig
 from uanet_swarm.connectivity import adjacency
-from uanet_swarm.core import FNC_EPS, as_int, is_int
+from uanet_swarm.core import FNC_EPS, as_bool, as_int, is_int
 
 if TYPE_CHECKING:
     from uanet_swarm.connectivity import LinkModel
@@ -131,9 +131,7 @@ class Renderer:
 
     def __init__(self, config: EnvConfig, human: bool = False, fps: int = 4,
                  show_field: bool = True, cell_px: int | None = None):
-        for name, flag in (("human", human), ("show_field", show_field)):
-            if not isinstance(flag, (bool, np.bool_)):
-                raise ValueError(f"{name} must be a bool, got {flag!r}")
+        human, show_field = as_bool("human", human), as_bool("show_field", show_field)
         fps = as_int("fps", fps, 1)
         g = config.grid_size
         if cell_px is None:
@@ -144,9 +142,9 @@ class Renderer:
                 raise ValueError(f"cell_px must be <= {MAX_MAP_PX // g} for a {g}x{g} grid "
                                  f"(a map of at most {MAX_MAP_PX} px a side), got {cell_px!r}")
         self.config = config
-        self.human = bool(human)
+        self.human = human
         self.fps = fps
-        self.show_field = bool(show_field)
+        self.show_field = show_field
         self.cell = cell
         side = self.cell * g
         # Even sizes, so the frames encode as yuv420p video without rescaling.

@@ -20,7 +20,7 @@ import numpy as np
 
 from policies.base import Policy, decide
 from uanet_swarm.config import EnvConfig
-from uanet_swarm.core import is_int
+from uanet_swarm.core import as_bool, is_int
 from uanet_swarm.env import UanetParallelEnv
 from uanet_swarm.paths import output_file
 from uanet_swarm.render import Renderer
@@ -82,8 +82,7 @@ def record_episode(
                          f"{(1 + hold_last) * 1000 / fps:g} ms; a GIF frame lasts at most "
                          f"{GIF_MAX_FRAME_MS} ms, so hold_last <= "
                          f"{GIF_MAX_FRAME_MS * fps // 1000 - 1} at this fps")
-    if not isinstance(show_field, (bool, np.bool_)):
-        raise ValueError(f"show_field must be a bool, got {show_field!r}")
+    show_field = as_bool("show_field", show_field)
     check_seed(seed)
     from policies.registry import as_planner  # as compare reads its planners
 
