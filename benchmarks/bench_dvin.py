@@ -8,8 +8,8 @@ paper's module; with the time-expanded module one per step left, here a whole ep
 reading ``poss``, the most probable action of the masked Eq. 8, i.e. the argmax of the
 masked values: the softmax itself is not computed) for a batch of agent observations; building the
 observation (the env's job, including the FNC field when the model reads it) is timed
-separately. Success is over test-split seeds ``0..episodes-1``, the episodes
-``uanet-swarm compare`` uses.
+separately, best of 5 builds for 256 worlds. Success is over test-split seeds
+``0..episodes-1``, the episodes ``uanet-swarm compare`` uses.
 """
 
 from __future__ import annotations
@@ -70,9 +70,12 @@ def main() -> None:
           f"{config.mobility!r}, threshold {config.threshold}, torch threads {args.threads}")
 
     world = World.from_seeds(config, range(256))
-    start = time.perf_counter()
-    observe_for(world, policy.config)
-    obs_ms = 1e3 * (time.perf_counter() - start) / world.batch_size
+    observe_for(world, policy.config)  # warm-up: loads the compiled FNC-field kernel
+    obs_ms = float("inf")
+    for _ in range(5):
+        start = time.perf_counter()
+        observe_for(world, policy.config)
+        obs_ms = min(obs_ms, 1e3 * (time.perf_counter() - start) / world.batch_size)
     for batch, ms in decision_ms(policy, world, (1, 16, 64, 256), args.repeats).items():
         print(f"decision, batch {batch:4d} agent-steps: {ms:7.3f} ms per agent-step")
     print(f"observation building (env side):  {obs_ms:7.3f} ms per agent-step")

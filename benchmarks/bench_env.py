@@ -2,13 +2,19 @@
 
     python benchmarks/bench_env.py [--seconds 5] [--batch 64 256 1024]
 
-Prints steps/s for: the default swarm (50 nodes, 1 agent), all 50 nodes as agents, MPE's
+Prints steps/s for: the default swarm (50 nodes, 1 agent), the same with the FNC-field
+observation channel (what ``dvin`` reads), all 50 nodes as agents, MPE's
 simple_spread with 3 and 50 agents (package ``mpe2``, the ``[bench]`` extra: ``simple_spread_v4``
 from mpe2 1.2, ``simple_spread_v3`` before), and the
 batched ``World`` at several batch sizes (world-steps/s, no observations; mid-sized
 batches fit the cache best). Resets are included in the env
 figures: an episode that ends is reset and the clock keeps running. Issue 2's targets:
 >= 5,000 steps/s (default), >= 1,000 (50 agents), >= 100,000 batched world-steps/s.
+
+Last, the FNC field (``connectivity.fnc_field``, what the FNC-field channel, ``fnc-bfs``
+and the exhaustive search read) in µs per world, at batch sizes 1, 64 and 256 of the
+default swarm after five steps: the compiled path and, as its peer in the same run, the
+numpy path it replaces for cells and disk links (the one other link models take).
 """
 
 from __future__ import annotations
@@ -26,7 +32,7 @@ import numpy as np  # noqa: E402
 from pettingzoo import ParallelEnv  # noqa: E402
 
 import uanet_swarm  # noqa: E402
-from uanet_swarm import EnvConfig, World  # noqa: E402
+from uanet_swarm import EnvConfig, World, connectivity  # noqa: E402
 
 
 def parallel_steps_per_second(env: ParallelEnv, seconds: float, masked: bool) -> float:
@@ -67,6 +73,28 @@ def world_steps_per_second(batch: int, seconds: float) -> float:
     return steps / elapsed
 
 
+def field_us_per_world(batch: int, compiled: bool, repeats: int = 20) -> float:
+    """Best time of ``fnc_field`` per world for the agent of ``batch`` default worlds."""
+    world = World.from_seeds(EnvConfig(), range(batch))
+    for _ in range(5):
+        world.step(np.zeros((batch, 1), np.int64))
+    others, active = world.node_positions()[:, 1:], world.active[:, 1:]
+    g = world.config.grid_size
+    if compiled:
+        def run() -> None:
+            connectivity.fnc_field(others, world.links, g, active)
+    else:
+        def run() -> None:
+            connectivity._field_numpy(others, world.links, g, active, None)
+    run()
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        run()
+        best = min(best, time.perf_counter() - start)
+    return 1e6 * best / batch
+
+
 def mpe_simple_spread() -> ModuleType | None:
     """MPE2's simple_spread module: ``simple_spread_v4`` from mpe2 1.2, ``_v3`` before."""
     try:
@@ -89,6 +117,9 @@ def main() -> None:
     rows = [
         ("uanet-swarm default (50 nodes, 1 agent)",
          lambda: parallel_steps_per_second(uanet_swarm.parallel_env(), args.seconds, True)),
+        ("uanet-swarm default + FNC-field channel",
+         lambda: parallel_steps_per_second(uanet_swarm.parallel_env(fnc_field_channel=True),
+                                           args.seconds, True)),
         ("uanet-swarm 50 nodes, 50 agents",
          lambda: parallel_steps_per_second(uanet_swarm.parallel_env(n_agents=50),
                                            args.seconds, True)),
@@ -110,6 +141,10 @@ def main() -> None:
     for batch in args.batch:
         rate = world_steps_per_second(batch, args.seconds)
         print(f"{f'batched World, B={batch} (1 agent)':45s} {rate:>12,.0f} world-steps/s")
+    for batch in (1, 64, 256):
+        fast, peer = field_us_per_world(batch, True), field_us_per_world(batch, False)
+        print(f"{f'FNC field, B={batch}: compiled':45s} {fast:>12,.1f} µs/world   "
+              f"numpy path {peer:,.1f} µs/world ({peer / fast:.1f}x)")
 
 
 if __name__ == "__main__":

@@ -197,6 +197,38 @@ def test_fnc_field_of_a_batch_with_its_own_inactive_nodes_and_float_positions(li
                                    atol=1e-12)
 
 
+int_batches = st.tuples(st.integers(1, 5), st.integers(0, 30)).flatmap(
+    lambda bn: st.tuples(
+        st.one_of(arrays(np.int16, (*bn, 2), elements=st.integers(0, 15)),
+                  arrays(np.int64, (*bn, 2), elements=st.integers(-40, 60))),
+        arrays(bool, bn)))
+
+
+@settings(max_examples=300, deadline=None)
+@given(batch=int_batches, grid=st.integers(1, 16), given_labels=st.booleans(),
+       links=st.sampled_from([DiskLinks(1.0), DiskLinks(2.5), DiskLinks(6.0),
+                              DiskLinks(40.0), LogDistanceLinks(cell_size_m=125.0)]))
+def test_compiled_fnc_field_equals_the_numpy_path_to_the_bit(batch, grid, given_labels,
+                                                             links):
+    """The compiled field (integer cells, disk links) against the numpy path: worlds with
+    no node, no active node, nodes off the grid, the caller's labels or its own."""
+    pos, active = batch
+    labels = component_labels(pos, links, active) if given_labels else None
+    want = connectivity._field_numpy(pos, links, grid, active, labels) if pos.shape[1] else (
+        np.ones((pos.shape[0], grid, grid)))
+    np.testing.assert_array_equal(fnc_field(pos, links, grid, active, labels), want)
+
+
+def test_fnc_field_of_cells_takes_the_compiled_path(monkeypatch):
+    def numpy_path(*args):
+        raise AssertionError("the numpy path ran")
+
+    monkeypatch.setattr(connectivity, "_field_numpy", numpy_path)
+    fnc_field(np.zeros((3, 2), np.int16), 6.0, 8)  # no AssertionError
+    with pytest.raises(AssertionError, match="numpy path"):
+        fnc_field(np.zeros((3, 2)), 6.0, 8)  # float positions: numpy
+
+
 def test_fnc_field_batched_and_default_size():
     rng = np.random.default_rng(5)
     batch = rng.integers(0, 32, (3, 49, 2))

@@ -4,7 +4,8 @@ Everything here takes a leading batch dimension: positions ``(B, n, 2)`` (or ``(
 for one world). One ``scipy.sparse.csgraph.connected_components`` call labels the
 components of all B worlds at once, on their block-diagonal graph. For disk links the
 CSR arrays of that graph come straight from the positions in one compiled pass (numba);
-without numba, or for other link models, from a dense ``(B, n, n)`` link matrix.
+without numba, or for other link models, from a dense ``(B, n, n)`` link matrix. The FNC
+field of cells and disk links is one compiled pass too (``_field_disk``), else numpy.
 
 NC and FNC (our reading of Eqs. 6-7; see docs/connectivity.md). The paper writes
 ``NC = con_count / n`` with con_count the nodes a node reaches, itself excluded; that can
@@ -356,6 +357,23 @@ def fnc_field(
     links = _links(comm_range)
     b, n, _ = pos.shape
     act = np.ones((b, n), bool) if active is None else np.asarray(active, bool).reshape(b, n)
+    radius = _disk_radius(links)
+    if numba is not None and radius is not None and pos.dtype.kind in "iu":
+        # disk links on cells (the env's case): one compiled pass, about 10x faster
+        field = np.empty((b, grid_size, grid_size))
+        find = labels is None  # the kernel labels the components itself
+        lab = np.empty((b, n), np.int64) if find else np.asarray(labels, np.int64).reshape(b, n)
+        _field_disk(pos[..., 0].astype(np.int64), pos[..., 1].astype(np.int64),
+                    act.astype(np.int64), lab, find, int(_limit(radius, np.int64)), field)
+    else:
+        field = _field_numpy(pos, links, grid_size, act, labels)
+    return field[0] if single else field
+
+
+def _field_numpy(pos: np.ndarray, links: LinkModel, grid_size: int, act: np.ndarray,
+                 labels: np.ndarray | None) -> np.ndarray:
+    """``fnc_field`` of ``(B, n, 2)`` positions with numpy: any link model, any dtype."""
+    b, n, _ = pos.shape
     if labels is None:
         labels = component_labels(pos, links, act)
     else:
@@ -386,4 +404,100 @@ def fnc_field(
     with np.errstate(invalid="ignore", divide="ignore"):
         field = total / ((n_act + 1) * n_act)[:, None, None]
     field[n_act == 0] = 1.0  # a relay alone is a connected network of one
-    return field[0] if single else field
+    return field
+
+
+def _field_disk(x: np.ndarray, y: np.ndarray,  # pragma: no cover - compiled
+                active: np.ndarray, labels: np.ndarray, find: bool, bound: int,
+                out: np.ndarray) -> None:
+    """``fnc_field`` of B worlds of disk links, integer positions, into ``out`` (B, G, G).
+
+    The same sums as the numpy path, world by world. With ``find`` the components are
+    found here (union-find over the pairs in range, written into ``labels``), else
+    ``labels`` are the caller's. Each component stamps the disks of its active nodes once
+    per cell (``mark`` holds the last component that touched a cell; a world's nodes are
+    visited grouped by component), so a cell adds ``s_k`` and ``s_k (s_k - 1)`` of every
+    component in range of it. Integers throughout, so the field is the numpy path's to
+    the bit.
+    """
+    b, n = x.shape
+    g = out.shape[1]
+    rad = int(np.sqrt(bound))
+    while (rad + 1) * (rad + 1) <= bound:
+        rad += 1
+    while rad * rad > bound:
+        rad -= 1
+    half = np.empty(2 * rad + 1, np.int64)  # the disk's half-width on row dr
+    for dr in range(-rad, rad + 1):
+        h = rad
+        while dr * dr + h * h > bound:
+            h -= 1
+        half[dr + rad] = h
+    touch = np.empty((g, g), np.int64)
+    pairs = np.empty((g, g), np.int64)
+    mark = np.empty((g, g), np.int64)
+    for w in range(b):
+        touch[:] = 0
+        pairs[:] = 0
+        mark[:] = -1
+        if find:  # labels[w, i]: the root of node i, linking each root to the smaller one
+            for i in range(n):
+                labels[w, i] = i
+            for i in range(n):
+                if active[w, i] == 0:
+                    continue
+                for j in range(i + 1, n):
+                    dx = x[w, j] - x[w, i]
+                    dy = y[w, j] - y[w, i]
+                    if active[w, j] != 0 and dx * dx + dy * dy <= bound:
+                        ri = i
+                        while labels[w, ri] != ri:
+                            ri = labels[w, ri]
+                        rj = j
+                        while labels[w, rj] != rj:
+                            rj = labels[w, rj]
+                        if ri != rj:
+                            labels[w, max(ri, rj)] = min(ri, rj)
+            for i in range(n):  # roots have smaller indices: one pass resolves them all
+                labels[w, i] = labels[w, labels[w, i]]
+        order = np.argsort(labels[w])
+        base = 0
+        n_act = 0
+        run = 0
+        i = 0
+        while i < n:
+            label = labels[w, order[i]]
+            j = i
+            s = 0
+            while j < n and labels[w, order[j]] == label:
+                s += active[w, order[j]]
+                j += 1
+            base += s * (s - 1)
+            n_act += s
+            for q in range(i, j):
+                node = order[q]
+                if active[w, node] == 0:
+                    continue
+                xi = x[w, node]
+                yi = y[w, node]
+                for r in range(max(0, xi - rad), min(g - 1, xi + rad) + 1):
+                    h = half[r - xi + rad]
+                    for c in range(max(0, yi - h), min(g - 1, yi + h) + 1):
+                        if mark[r, c] != run:
+                            mark[r, c] = run
+                            touch[r, c] += s
+                            pairs[r, c] += s * (s - 1)
+            run += 1
+            i = j
+        if n_act == 0:
+            out[w] = 1.0  # a relay alone is a connected network of one
+            continue
+        denom = float((n_act + 1) * n_act)
+        for r in range(g):
+            for c in range(g):
+                t = touch[r, c]
+                out[w, r, c] = float(base + (1 + t) * t - pairs[r, c]) / denom
+
+
+if numba is not None:
+    _field_disk = numba.njit(cache=True, nogil=True, boundscheck=False)(_field_disk)
