@@ -12,6 +12,8 @@ episode starts) it prints the best milliseconds per sample of:
   ``q_values``, so its step maps are included): the matrix backups against the max-pool
   backups (``_pooled_backups``), the latter, for batches above 16, in passes of 16 and of
   64 samples (``_POOLED_CHUNK``);
+- ``dvin-tf``'s relay forecast CNN at inference: the default memory layout against
+  channels-last (``DVIN.relay_logits``), with the largest difference of their logits;
 - a 3x3 max over a ``(16, 34, 34)`` map: ``max_pool2d`` against a max over rows then
   columns (``_pooled_backups``' form);
 - torch's cost of one small operation (``torch.maximum`` of two ``(1, 34, 34)`` maps).
@@ -33,7 +35,14 @@ import torch
 import torch.nn.functional as F
 
 import policies.dvin as dvin
-from policies.dvin import DVIN, DVINPolicy, TimeExpandedDVINPolicy, model_input, observe_for
+from policies.dvin import (
+    DVIN,
+    DVINPolicy,
+    ForecastDVINPolicy,
+    TimeExpandedDVINPolicy,
+    model_input,
+    observe_for,
+)
 from uanet_swarm.config import EnvConfig
 from uanet_swarm.world import World
 
@@ -92,6 +101,8 @@ def main() -> None:
         rewards = model.reward_map(model_input(observe_for(world, cfg)[:, 0], cfg, 1.0))
     te: DVIN = expanded.model
     te_x = model_input(observe_for(world, te.config)[:, 0], te.config, 1.0)
+    tf: DVIN = ForecastDVINPolicy(threads=None).model
+    tf_x = model_input(observe_for(world, tf.config)[:, 0], tf.config, 1.0)
     weight, k, outside = model.vi.weight, cfg.vi_iterations, cfg.out_of_map_value
     no_gamma = mock.patch.object(DVIN, "_move_gamma", return_value=None)
     for b in args.batches:
@@ -125,6 +136,18 @@ def main() -> None:
             print(f"batch {b:3d}  conv2d == matrix and matrix == max-pool, bit for bit: {same}")
             for name, ms in best_ms(variants, dict.fromkeys(variants, b), args.repeats).items():
                 print(f"batch {b:3d}  {name:42s} {ms:8.3f}")
+            parts = [tf_x[:b, :2], tf_x[:b, 4:]]  # relay_logits' input, as it builds it
+            if not tf.config.coords:
+                parts.append(dvin._coordinates(tf_x[:b]))
+            forecast_in = torch.cat(parts, dim=1)
+            assert tf.forecaster is not None
+            layouts = {"dvin-tf forecast: default layout": partial(tf.forecaster, forecast_in),
+                       "dvin-tf forecast: channels-last": partial(tf.relay_logits, tf_x[:b])}
+            gap = (layouts["dvin-tf forecast: default layout"]()
+                   - layouts["dvin-tf forecast: channels-last"]()).abs().max().item()
+            for name, ms in best_ms(layouts, dict.fromkeys(layouts, b), args.repeats).items():
+                print(f"batch {b:3d}  {name:42s} {ms:8.3f}")
+            print(f"batch {b:3d}  {'dvin-tf forecast: largest logit difference':42s} {gap:8.1e}")
     padded = torch.randn(16, 34, 34)
     small = torch.zeros(1, 34, 34)
     micro = {"3x3 max of (16, 34, 34): max_pool2d": lambda: F.max_pool2d(padded, 3, stride=1),
