@@ -141,8 +141,9 @@ def main() -> None:
                 parts.append(dvin._coordinates(tf_x[:b]))
             forecast_in = torch.cat(parts, dim=1)
             assert tf.forecaster is not None
-            layouts = {"dvin-tf forecast: default layout": partial(tf.forecaster, forecast_in),
-                       "dvin-tf forecast: channels-last": partial(tf.relay_logits, tf_x[:b])}
+            layouts: dict[str, Callable[[], Any]] = {
+                "dvin-tf forecast: default layout": partial(tf.forecaster, forecast_in),
+                "dvin-tf forecast: channels-last": partial(tf.relay_logits, tf_x[:b])}
             gap = (layouts["dvin-tf forecast: default layout"]()
                    - layouts["dvin-tf forecast: channels-last"]()).abs().max().item()
             for name, ms in best_ms(layouts, dict.fromkeys(layouts, b), args.repeats).items():
