@@ -508,6 +508,8 @@ def test_cli_errors_name_the_bad_value_before_any_work(argv, needle, capsys, tmp
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert needle in err and "Traceback" not in err
+    command = " ".join(argv[:2]) if argv[0] == "plot" else argv[0]  # "plot loss", "train"
+    assert err.startswith(f"uanet-swarm {command}: error: ")
     assert list(tmp_path.iterdir()) == []  # nothing written
 
 

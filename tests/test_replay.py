@@ -361,6 +361,6 @@ def test_plot_mobility_bounds_the_grid_as_the_env_does(capsys, tmp_path: Path) -
 
     out = tmp_path / "m.png"
     assert main(["plot", "mobility", "--grid-size", "100000", "--out", str(out)]) == 2
-    assert capsys.readouterr().err == ("uanet-swarm plot: error: --grid-size must be <= 1024, "
-                                       "got 100000\n")
+    assert capsys.readouterr().err == ("uanet-swarm plot mobility: error: --grid-size must be "
+                                       "<= 1024, got 100000\n")
     assert not out.exists()

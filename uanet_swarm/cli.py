@@ -61,6 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     from uanet_swarm.paths import folders_removed_on_error
 
     args = build_parser().parse_args(argv)
+    name = f"plot {args.plot}" if args.command == "plot" else args.command  # as typed
     try:
         with folders_removed_on_error():
             status = int(args.func(args) or 0)
@@ -73,13 +74,13 @@ def main(argv: list[str] | None = None) -> int:
             pass  # stdout is no file (captured)
         return 141
     except (ValueError, OSError) as err:
-        print(f"uanet-swarm {args.command}: error: {_message(err)}", file=sys.stderr)
+        print(f"uanet-swarm {name}: error: {_message(err)}", file=sys.stderr)
         return 2
     except PolicyError as err:
-        print(f"uanet-swarm {args.command}: error: {err}", file=sys.stderr)
+        print(f"uanet-swarm {name}: error: {err}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:  # Ctrl-C: one line, not a traceback
-        print(f"uanet-swarm {args.command}: interrupted", file=sys.stderr)
+        print(f"uanet-swarm {name}: interrupted", file=sys.stderr)
         return 130
 
 
