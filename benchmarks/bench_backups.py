@@ -12,8 +12,9 @@ episode starts) it prints the best milliseconds per sample of:
   ``q_values``, so its step maps are included): the matrix backups against the max-pool
   backups (``_pooled_backups``), the latter, for batches above 16, in passes of 16 and of
   64 samples (``_POOLED_CHUNK``);
-- ``dvin-tf``'s relay forecast CNN at inference: the default memory layout against
-  channels-last (``DVIN.relay_logits``), with the largest difference of their logits;
+- ``dvin-tf``'s relay forecast CNN (``DVIN.relay_logits``, default memory layout) against
+  the same CNN on a channels-last input, with the largest difference of their logits (an
+  experiment: not used, as it would make inference and training round differently);
 - a 3x3 max over a ``(16, 34, 34)`` map: ``max_pool2d`` against a max over rows then
   columns (``_pooled_backups``' form);
 - torch's cost of one small operation (``torch.maximum`` of two ``(1, 34, 34)`` maps).
@@ -142,8 +143,9 @@ def main() -> None:
             forecast_in = torch.cat(parts, dim=1)
             assert tf.forecaster is not None
             layouts: dict[str, Callable[[], Any]] = {
-                "dvin-tf forecast: default layout": partial(tf.forecaster, forecast_in),
-                "dvin-tf forecast: channels-last": partial(tf.relay_logits, tf_x[:b])}
+                "dvin-tf forecast: default layout": partial(tf.relay_logits, tf_x[:b]),
+                "dvin-tf forecast: channels-last": partial(
+                    tf.forecaster, forecast_in.contiguous(memory_format=torch.channels_last))}
             gap = (layouts["dvin-tf forecast: default layout"]()
                    - layouts["dvin-tf forecast: channels-last"]()).abs().max().item()
             for name, ms in best_ms(layouts, dict.fromkeys(layouts, b), args.repeats).items():

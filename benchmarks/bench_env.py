@@ -85,7 +85,8 @@ def field_us_per_world(batch: int, compiled: bool, repeats: int = 20) -> float:
             connectivity.fnc_field(others, world.links, g, active)
     else:
         def run() -> None:
-            connectivity._field_numpy(others, world.links, g, active, None)
+            connectivity._field_numpy(others, world.links, g, active, None,
+                                      connectivity._integer_reach(others, g))
     run()
     best = float("inf")
     for _ in range(repeats):

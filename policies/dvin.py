@@ -429,14 +429,7 @@ class DVIN(nn.Module):
         parts = [x[:, :2], x[:, 4:]]
         if not self.config.coords:
             parts.append(_coordinates(x))
-        inputs = torch.cat(parts, dim=1)
-        if torch.is_grad_enabled():
-            return self.forecaster(inputs)
-        # inference: oneDNN's channels-last convolutions are faster here (one sample 1.5x,
-        # its dilated convolutions are slow in the default layout; batches 1.1x;
-        # benchmarks/bench_backups.py); the logits agree to about 3e-6, as batch sizes do
-        logits = self.forecaster(inputs.contiguous(memory_format=torch.channels_last))
-        return logits.contiguous()
+        return self.forecaster(torch.cat(parts, dim=1))
 
     def time_value_iteration(self, x: torch.Tensor,
                              steps_left: torch.Tensor | np.ndarray | None = None) -> torch.Tensor:

@@ -214,9 +214,49 @@ def test_compiled_fnc_field_equals_the_numpy_path_to_the_bit(batch, grid, given_
     no node, no active node, nodes off the grid, the caller's labels or its own."""
     pos, active = batch
     labels = component_labels(pos, links, active) if given_labels else None
-    want = connectivity._field_numpy(pos, links, grid, active, labels) if pos.shape[1] else (
-        np.ones((pos.shape[0], grid, grid)))
+    if pos.shape[1] == 0:  # no other node: a relay alone is a network of one
+        want = np.ones((pos.shape[0], grid, grid))
+    else:
+        reach = connectivity._integer_reach(pos, grid)
+        want = connectivity._field_numpy(pos, links, grid, active, labels, reach)
     np.testing.assert_array_equal(fnc_field(pos, links, grid, active, labels), want)
+    np.testing.assert_array_equal(fnc_field(pos.astype(float), links, grid, active, labels),
+                                  want)  # the numpy path itself, on float positions
+
+
+@pytest.mark.parametrize("pos, comm_range, grid", [
+    ([[50_000, 0], [0, 0]], 1.0, 3),  # far off the grid: int32 squares would overflow
+    ([[1, 1], [2, 2], [0, 3]], 1e10, 4),  # a range past int64's squares
+    ([[-(2**20), 0], [0, 0]], 2.0, 5),  # the furthest coordinate allowed
+])
+def test_fnc_field_far_cells_and_huge_ranges_are_exact(pos, comm_range, grid):
+    pos = np.array(pos, np.int64)
+    want = brute_field(pos, comm_range, grid)
+    np.testing.assert_allclose(fnc_field(pos, comm_range, grid), want, atol=1e-12)
+    np.testing.assert_allclose(fnc_field(pos.astype(float), comm_range, grid), want,
+                               atol=1e-12)
+
+
+def test_fnc_field_refuses_what_it_cannot_compute_exactly():
+    ok = np.zeros((2, 2), np.int64)
+    for far in (np.array([[2**20 + 1, 0], [0, 0]]), np.array([[0, 0], [2**63, 0]], np.uint64)):
+        with pytest.raises(ValueError, match=r"within ±2\*\*20 cells, got"):
+            fnc_field(far, 6.0, 4)
+    with pytest.raises(ValueError, match="labels must be integers, got dtype float64"):
+        fnc_field(ok, 6.0, 4, labels=np.array([0.2, 0.7]))
+    with pytest.raises(ValueError, match=r"labels must be in 0..1 \(B \* n\), got 5"):
+        fnc_field(ok, 6.0, 4, labels=np.array([0, 5]))
+    with pytest.raises(ValueError, match="one entry per node"):
+        fnc_field(ok, 6.0, 4, labels=np.array([0, 0, 1]))
+
+
+def test_fnc_field_reads_labels_it_may_not_write():
+    pos = np.array([[0, 0], [1, 0], [5, 5]])
+    labels = np.array([0, 0, 2], np.int64)
+    labels.setflags(write=False)  # e.g. a view of another array
+    want = fnc_field(pos, 6.0, 4)
+    np.testing.assert_array_equal(fnc_field(pos, 6.0, 4, labels=labels), want)
+    np.testing.assert_array_equal(labels, [0, 0, 2])
 
 
 def test_fnc_field_of_cells_takes_the_compiled_path(monkeypatch):

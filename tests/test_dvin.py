@@ -736,21 +736,6 @@ def test_relay_forecast_enters_the_step_maps_as_a_relay_probability():
         prior.relay_logits(x)
 
 
-def test_shipped_relay_forecast_at_inference_is_the_training_forward_in_another_layout():
-    """``relay_logits`` runs channels-last without gradients: the same convolutions, so
-    the same logits up to float rounding, in the default layout for the step maps."""
-    from policies.dvin import ForecastDVINPolicy
-
-    model = ForecastDVINPolicy(threads=None).model
-    x = _forecast_inputs(model, n=3)[0]
-    with torch.no_grad():
-        fast = model.relay_logits(x)
-    trained = model.relay_logits(x)  # grad mode: the training path, default layout
-    assert trained.requires_grad and fast.is_contiguous()
-    torch.testing.assert_close(fast, trained.detach(), rtol=0, atol=1e-4)
-    assert fast.abs().max() > 1  # real logits, not a trivial zero map
-
-
 def test_relay_forecast_targets_are_the_replays_relay_maps():
     """The samples' targets are the FNC field of the replay's true positions after each
     step ahead at or above the threshold, computed here from the trajectories."""

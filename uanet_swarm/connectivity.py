@@ -350,6 +350,13 @@ def fnc_field(
 
     Component sizes and distances only: no graph search per cell.
 
+    Args:
+        positions: ``(n, 2)`` or ``(B, n, 2)``; integer coordinates within ``±2**20``.
+        active: optional bool ``(n,)`` / ``(B, n)``; inactive nodes are out of the network.
+        labels: optional component labels ``(B, n)`` of the active nodes' link graph, as
+            :func:`component_labels` gives them (integers in ``0..B*n-1``; nodes of a world
+            with one label are one component); found here when not given.
+
     Returns:
         float64 ``(H, W)`` for ``(n, 2)`` input, ``(B, H, W)`` for a batch.
     """
@@ -357,22 +364,60 @@ def fnc_field(
     links = _links(comm_range)
     b, n, _ = pos.shape
     act = np.ones((b, n), bool) if active is None else np.asarray(active, bool).reshape(b, n)
-    radius = _disk_radius(links)
-    if numba is not None and radius is not None and pos.dtype.kind in "iu":
-        # disk links on cells (the env's case): one compiled pass, about 10x faster
+    if labels is not None:
+        labels = _checked_labels(labels, b, n)
+    integer, radius = pos.dtype.kind in "iu", _disk_radius(links)
+    if n == 0:
+        field = np.ones((b, grid_size, grid_size))  # a relay alone is a network of one
+    elif numba is not None and radius is not None and integer:
+        # disk links on cells (the env's case): one compiled pass, 7-19x faster
         field = np.empty((b, grid_size, grid_size))
         find = labels is None  # the kernel labels the components itself
-        lab = np.empty((b, n), np.int64) if find else np.asarray(labels, np.int64).reshape(b, n)
-        _field_disk(pos[..., 0].astype(np.int64), pos[..., 1].astype(np.int64),
-                    act.astype(np.int64), lab, find, int(_limit(radius, np.int64)), field)
+        lab = np.empty((b, n), np.int64) if labels is None else labels
+        if _field_disk(pos[..., 0].astype(np.int64), pos[..., 1].astype(np.int64),
+                       act.astype(np.int64), lab, find, int(_limit(radius, np.int64)),
+                       _MAX_COORDINATE, field):
+            _integer_reach(pos, grid_size)  # a coordinate is too far: says which
     else:
-        field = _field_numpy(pos, links, grid_size, act, labels)
+        reach = _integer_reach(pos, grid_size) if integer else None
+        field = _field_numpy(pos, links, grid_size, act, labels, reach)
     return field[0] if single else field
 
 
+_MAX_COORDINATE = 2**20  # squared distances stay far inside int64, the disk table small
+
+
+def _integer_reach(pos: np.ndarray, grid_size: int) -> int:
+    """The largest row or column offset from a node at integer ``pos`` to a cell of the
+    grid; coordinates beyond ``±2**20`` are refused."""
+    if pos.size == 0:
+        return grid_size
+    low, high = int(pos.min()), int(pos.max())
+    if max(high, -low) > _MAX_COORDINATE:
+        raise ValueError(f"integer positions must be within ±2**20 cells, got "
+                         f"{low if -low > high else high}")
+    return max(high, -low) + grid_size
+
+
+def _checked_labels(labels: np.ndarray, b: int, n: int) -> np.ndarray:
+    """The caller's component labels as a fresh int64 ``(B, n)`` array, checked."""
+    lab = np.asarray(labels)
+    if lab.dtype.kind not in "iu":
+        raise ValueError(f"labels must be integers, got dtype {lab.dtype}")
+    if lab.size != b * n:
+        raise ValueError(f"labels must have one entry per node, shape ({b}, {n}), "
+                         f"got shape {lab.shape}")
+    out = lab.astype(np.int64).reshape(b, n)  # a copy: the kernel may write its own
+    if out.size and (out.min() < 0 or out.max() >= b * n):
+        bad = out.min() if out.min() < 0 else out.max()
+        raise ValueError(f"labels must be in 0..{b * n - 1} (B * n), got {bad}")
+    return out
+
+
 def _field_numpy(pos: np.ndarray, links: LinkModel, grid_size: int, act: np.ndarray,
-                 labels: np.ndarray | None) -> np.ndarray:
-    """``fnc_field`` of ``(B, n, 2)`` positions with numpy: any link model, any dtype."""
+                 labels: np.ndarray | None, reach: int | None) -> np.ndarray:
+    """``fnc_field`` of ``(B, n, 2)`` positions (n >= 1) with numpy: any link model, any
+    dtype; ``reach``: :func:`_integer_reach` of integer positions, else None."""
     b, n, _ = pos.shape
     if labels is None:
         labels = component_labels(pos, links, act)
@@ -388,7 +433,8 @@ def _field_numpy(pos: np.ndarray, links: LinkModel, grid_size: int, act: np.ndar
     s = np.add.reduceat(act_flat.astype(np.float64), starts)  # active nodes per component
 
     cells = np.arange(grid_size, dtype=np.int32)
-    pi = pos.astype(np.int32) if pos.dtype.kind != "f" else pos
+    # integers: int32 distances while their squares fit, the (B*n, H, W) sums dominate
+    pi = pos if reach is None else pos.astype(np.int32 if 2 * reach**2 < 2**31 else np.int64)
     dr = (pi[..., 0, None] - cells).reshape(b * n, grid_size)[order]
     dc = (pi[..., 1, None] - cells).reshape(b * n, grid_size)[order]
     in_range = links.linked(dr[:, :, None] ** 2 + dc[:, None, :] ** 2)  # (B*n, H, W)
@@ -409,30 +455,41 @@ def _field_numpy(pos: np.ndarray, links: LinkModel, grid_size: int, act: np.ndar
 
 def _field_disk(x: np.ndarray, y: np.ndarray,  # pragma: no cover - compiled
                 active: np.ndarray, labels: np.ndarray, find: bool, bound: int,
-                out: np.ndarray) -> None:
+                limit: int, out: np.ndarray) -> bool:
     """``fnc_field`` of B worlds of disk links, integer positions, into ``out`` (B, G, G).
 
     The same sums as the numpy path, world by world. With ``find`` the components are
-    found here (union-find over the pairs in range, written into ``labels``), else
-    ``labels`` are the caller's. Each component stamps the disks of its active nodes once
-    per cell (``mark`` holds the last component that touched a cell; a world's nodes are
-    visited grouped by component), so a cell adds ``s_k`` and ``s_k (s_k - 1)`` of every
-    component in range of it. Integers throughout, so the field is the numpy path's to
-    the bit.
+    found here (union-find over the pairs with squared distance ``<= bound``, written into
+    ``labels``), else ``labels`` are the caller's. Returns True, having done nothing, if a
+    coordinate is beyond ``±limit``. Each component stamps the disks of its active nodes
+    once per cell (``mark`` holds the last component that touched a cell; a world's nodes
+    are visited grouped by component), so a cell adds ``s_k`` and ``s_k (s_k - 1)`` of
+    every component in range of it. Integers throughout, so the field is the numpy path's
+    to the bit.
     """
     b, n = x.shape
     g = out.shape[1]
-    rad = int(np.sqrt(bound))
-    while (rad + 1) * (rad + 1) <= bound:
-        rad += 1
-    while rad * rad > bound:
-        rad -= 1
-    half = np.empty(2 * rad + 1, np.int64)  # the disk's half-width on row dr
-    for dr in range(-rad, rad + 1):
-        h = rad
-        while dr * dr + h * h > bound:
+    far = 0
+    for w in range(b):
+        for i in range(n):
+            if min(x[w, i], y[w, i]) < -limit or max(x[w, i], y[w, i]) > limit:
+                return True
+            far = max(far, abs(x[w, i]), abs(y[w, i]))
+    reach = far + g  # the largest offset from a node to a cell
+    half = np.empty(reach + 2, np.int64)  # half[d]: min(isqrt(bound - d * d), reach)
+    rad = -1
+    for d in range(reach + 1):
+        if d * d > bound:
+            break
+        rem = bound - d * d
+        h = min(int(np.sqrt(rem)), reach + 1)  # exact below: h * h stays small
+        while h * h > rem:
             h -= 1
-        half[dr + rad] = h
+        while h < reach and (h + 1) * (h + 1) <= rem:
+            h += 1
+        half[d] = min(h, reach)
+        rad = d
+    order = np.empty(n, np.int64)
     touch = np.empty((g, g), np.int64)
     pairs = np.empty((g, g), np.int64)
     mark = np.empty((g, g), np.int64)
@@ -460,7 +517,13 @@ def _field_disk(x: np.ndarray, y: np.ndarray,  # pragma: no cover - compiled
                             labels[w, max(ri, rj)] = min(ri, rj)
             for i in range(n):  # roots have smaller indices: one pass resolves them all
                 labels[w, i] = labels[w, labels[w, i]]
-        order = np.argsort(labels[w])
+        for i in range(n):  # nodes grouped by label: an insertion sort (n is small)
+            node = i
+            j = i
+            while j > 0 and labels[w, order[j - 1]] > labels[w, node]:
+                order[j] = order[j - 1]
+                j -= 1
+            order[j] = node
         base = 0
         n_act = 0
         run = 0
@@ -481,7 +544,7 @@ def _field_disk(x: np.ndarray, y: np.ndarray,  # pragma: no cover - compiled
                 xi = x[w, node]
                 yi = y[w, node]
                 for r in range(max(0, xi - rad), min(g - 1, xi + rad) + 1):
-                    h = half[r - xi + rad]
+                    h = half[abs(r - xi)]
                     for c in range(max(0, yi - h), min(g - 1, yi + h) + 1):
                         if mark[r, c] != run:
                             mark[r, c] = run
@@ -497,6 +560,7 @@ def _field_disk(x: np.ndarray, y: np.ndarray,  # pragma: no cover - compiled
             for c in range(g):
                 t = touch[r, c]
                 out[w, r, c] = float(base + (1 + t) * t - pairs[r, c]) / denom
+    return False
 
 
 if numba is not None:
