@@ -354,6 +354,24 @@ def test_grid_distances_match_a_plain_bfs():
     np.testing.assert_array_equal(dist, expect)
 
 
+def test_compiled_grid_distances_equal_the_numpy_frontier_loop(monkeypatch):
+    """Random maps, start cells free or not, non-square ones: the compiled queue BFS and
+    the numpy path it replaces give the same distances."""
+    import baselines.heuristics as heuristics
+
+    rng = np.random.default_rng(1)
+    cases = []
+    for _ in range(200):
+        shape = (int(rng.integers(1, 14)), int(rng.integers(1, 14)))
+        free = rng.random(shape) > rng.random()
+        cases.append((free, (int(rng.integers(shape[0])), int(rng.integers(shape[1])))))
+    assert heuristics.numba is not None, "numba is a dependency: the compiled BFS must load"
+    fast = [grid_distances(free, start) for free, start in cases]
+    monkeypatch.setattr(heuristics, "numba", None)
+    for (free, start), got in zip(cases, fast, strict=True):
+        np.testing.assert_array_equal(got, grid_distances(free, start))
+
+
 @pytest.mark.parametrize("policy_cls", [RandomPolicy, GreedyPolicy, FncBfsPolicy])
 def test_heuristics_never_crash_and_are_deterministic(policy_cls):
     runs = []
