@@ -137,10 +137,7 @@ def main() -> None:
             print(f"batch {b:3d}  conv2d == matrix and matrix == max-pool, bit for bit: {same}")
             for name, ms in best_ms(variants, dict.fromkeys(variants, b), args.repeats).items():
                 print(f"batch {b:3d}  {name:42s} {ms:8.3f}")
-            parts = [tf_x[:b, :2], tf_x[:b, 4:]]  # relay_logits' input, as it builds it
-            if not tf.config.coords:
-                parts.append(dvin._coordinates(tf_x[:b]))
-            forecast_in = torch.cat(parts, dim=1)
+            forecast_in = tf.forecast_input(tf_x[:b])
             assert tf.forecaster is not None
             layouts: dict[str, Callable[[], Any]] = {
                 "dvin-tf forecast: default layout": partial(tf.relay_logits, tf_x[:b]),

@@ -426,10 +426,15 @@ class DVIN(nn.Module):
         relay on this cell reaches the threshold after step j", j = 1..K."""
         if self.forecaster is None:
             raise ValueError("this DVIN has no relay forecast (relay_forecast=0)")
+        return self.forecaster(self.forecast_input(x))
+
+    def forecast_input(self, x: torch.Tensor) -> torch.Tensor:
+        """What the relay forecast reads: the model input without the goal and self
+        channels, with cell coordinates (``config.forecast_channels`` channels)."""
         parts = [x[:, :2], x[:, 4:]]
         if not self.config.coords:
             parts.append(_coordinates(x))
-        return self.forecaster(torch.cat(parts, dim=1))
+        return torch.cat(parts, dim=1)
 
     def time_value_iteration(self, x: torch.Tensor,
                              steps_left: torch.Tensor | np.ndarray | None = None) -> torch.Tensor:

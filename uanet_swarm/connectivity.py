@@ -377,7 +377,7 @@ def fnc_field(
         if _field_disk(pos[..., 0].astype(np.int64), pos[..., 1].astype(np.int64),
                        act.astype(np.int64), lab, find, int(_limit(radius, np.int64)),
                        _MAX_COORDINATE, field):
-            _integer_reach(pos, grid_size)  # a coordinate is too far: says which
+            raise _too_far(pos)  # the kernel checks the bound, the message names the value
     else:
         reach = _integer_reach(pos, grid_size) if integer else None
         field = _field_numpy(pos, links, grid_size, act, labels, reach)
@@ -392,11 +392,17 @@ def _integer_reach(pos: np.ndarray, grid_size: int) -> int:
     grid; coordinates beyond ``±2**20`` are refused."""
     if pos.size == 0:
         return grid_size
+    far = max(int(pos.max()), -int(pos.min()))
+    if far > _MAX_COORDINATE:
+        raise _too_far(pos)
+    return far + grid_size
+
+
+def _too_far(pos: np.ndarray) -> ValueError:
+    """The error for integer ``pos`` with a coordinate beyond ``±2**20``, naming it."""
     low, high = int(pos.min()), int(pos.max())
-    if max(high, -low) > _MAX_COORDINATE:
-        raise ValueError(f"integer positions must be within ±2**20 cells, got "
-                         f"{low if -low > high else high}")
-    return max(high, -low) + grid_size
+    return ValueError(f"integer positions must be within ±2**20 cells, got "
+                      f"{low if -low > high else high}")
 
 
 def _checked_labels(labels: np.ndarray, b: int, n: int) -> np.ndarray:
@@ -408,9 +414,10 @@ def _checked_labels(labels: np.ndarray, b: int, n: int) -> np.ndarray:
         raise ValueError(f"labels must have one entry per node, shape ({b}, {n}), "
                          f"got shape {lab.shape}")
     out = lab.astype(np.int64).reshape(b, n)  # a copy: the kernel may write its own
-    if out.size and (out.min() < 0 or out.max() >= b * n):
-        bad = out.min() if out.min() < 0 else out.max()
-        raise ValueError(f"labels must be in 0..{b * n - 1} (B * n), got {bad}")
+    low, high = (int(out.min()), int(out.max())) if out.size else (0, 0)
+    if low < 0 or high >= b * n:
+        raise ValueError(f"labels must be in 0..{b * n - 1} (B * n), got "
+                         f"{low if low < 0 else high}")
     return out
 
 
@@ -476,7 +483,7 @@ def _field_disk(x: np.ndarray, y: np.ndarray,  # pragma: no cover - compiled
                 return True
             far = max(far, abs(x[w, i]), abs(y[w, i]))
     reach = far + g  # the largest offset from a node to a cell
-    half = np.empty(reach + 2, np.int64)  # half[d]: min(isqrt(bound - d * d), reach)
+    half = np.empty(reach + 1, np.int64)  # half[d]: min(isqrt(bound - d * d), reach)
     rad = -1
     for d in range(reach + 1):
         if d * d > bound:
@@ -492,11 +499,11 @@ def _field_disk(x: np.ndarray, y: np.ndarray,  # pragma: no cover - compiled
     order = np.empty(n, np.int64)
     touch = np.empty((g, g), np.int64)
     pairs = np.empty((g, g), np.int64)
-    mark = np.empty((g, g), np.int64)
+    mark = np.full((g, g), -1, np.int64)  # never cleared: components are numbered anew
+    run = 0  # the component being stamped, counted over all worlds
     for w in range(b):
         touch[:] = 0
         pairs[:] = 0
-        mark[:] = -1
         if find:  # labels[w, i]: the root of node i, linking each root to the smaller one
             for i in range(n):
                 labels[w, i] = i
@@ -526,7 +533,6 @@ def _field_disk(x: np.ndarray, y: np.ndarray,  # pragma: no cover - compiled
             order[j] = node
         base = 0
         n_act = 0
-        run = 0
         i = 0
         while i < n:
             label = labels[w, order[i]]
