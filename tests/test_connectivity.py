@@ -248,6 +248,8 @@ def test_fnc_field_refuses_what_it_cannot_compute_exactly():
         fnc_field(ok, 6.0, 4, labels=np.array([0, 5]))
     with pytest.raises(ValueError, match="one entry per node"):
         fnc_field(ok, 6.0, 4, labels=np.array([0, 0, 1]))
+    empty = fnc_field(np.zeros((2, 0, 2), np.int16), 6.0, 3, labels=np.zeros((2, 0), int))
+    np.testing.assert_array_equal(empty, np.ones((2, 3, 3)))  # no node, no label: fine
 
 
 def test_fnc_field_reads_labels_it_may_not_write():

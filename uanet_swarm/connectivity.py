@@ -414,10 +414,11 @@ def _checked_labels(labels: np.ndarray, b: int, n: int) -> np.ndarray:
         raise ValueError(f"labels must have one entry per node, shape ({b}, {n}), "
                          f"got shape {lab.shape}")
     out = lab.astype(np.int64).reshape(b, n)  # a copy: the kernel may write its own
-    low, high = (int(out.min()), int(out.max())) if out.size else (0, 0)
-    if low < 0 or high >= b * n:
-        raise ValueError(f"labels must be in 0..{b * n - 1} (B * n), got "
-                         f"{low if low < 0 else high}")
+    if out.size:
+        low, high = int(out.min()), int(out.max())
+        if low < 0 or high >= b * n:
+            raise ValueError(f"labels must be in 0..{b * n - 1} (B * n), got "
+                             f"{low if low < 0 else high}")
     return out
 
 
