@@ -18,6 +18,7 @@ JSON written by :func:`write_json` (``schema`` = ``"uanet-swarm/compare/1"``)::
     {
       "schema": "uanet-swarm/compare/1",
       "created": ISO-8601 time, "seed": S, "n_episodes": N, "split": "test",
+      "platform": {the host: uanet_swarm.paths.platform_info(); added to schema 1 later},
       "env": {overrides given}, "config": {every EnvConfig field, JSON-able},
       "planners": [planner names, in order],
       "summary": [            # one row per planner, see SUMMARY_FIELDS
@@ -55,7 +56,7 @@ from policies.registry import as_planner, split_specs
 from uanet_swarm.config import EnvConfig
 from uanet_swarm.core import is_int
 from uanet_swarm.env import UanetParallelEnv
-from uanet_swarm.paths import folders_removed_on_error, output_file, writable_path
+from uanet_swarm.paths import folders_removed_on_error, output_file, platform_info, writable_path
 from uanet_swarm.scenario import Episode, check_seed, generate_episode
 
 __all__ = [
@@ -164,6 +165,7 @@ class ComparisonResults:
         return {
             "schema": SCHEMA,
             "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "platform": platform_info(),
             "seed": self.seed,
             "n_episodes": self.n_episodes,
             "split": self.split,

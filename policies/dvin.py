@@ -66,7 +66,7 @@ from uanet_swarm.core import (
     reaches_threshold,
     short_repr,
 )
-from uanet_swarm.paths import atomic_write, strict_json
+from uanet_swarm.paths import atomic_write, platform_info, strict_json
 
 #: ``format`` key of every DVIN checkpoint's safetensors metadata.
 CHECKPOINT_FORMAT = "uanet-swarm-dvin"
@@ -835,6 +835,7 @@ def save_checkpoint(path: str | Path, model: DVIN, extra_tensors: dict[str, torc
     """Write ``model`` (and e.g. optimizer state) atomically (``uanet_swarm.paths.atomic_write``):
     a crash mid-write leaves the previous file at ``path`` untouched, and so does a
     tensor with non-finite values (a diverged run), refused with a ``ValueError``.
+    ``metadata["platform"]`` is this host's ``platform_info()`` unless given.
     """
     from safetensors.torch import save_file
 
@@ -858,6 +859,7 @@ def save_checkpoint(path: str | Path, model: DVIN, extra_tensors: dict[str, torc
     path.parent.mkdir(parents=True, exist_ok=True)
     header = {k: v if isinstance(v, str) else strict_json(v)
               for k, v in (metadata or {}).items()}
+    header.setdefault("platform", strict_json(platform_info()))  # the host, unless given
     header.update({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
                    "dvin_config": json.dumps(asdict(model.config))})
     header["sha256"] = checkpoint_digest(tensors, header)

@@ -54,7 +54,7 @@ from uanet_swarm.core import (
     reaches_threshold,
     short_repr,
 )
-from uanet_swarm.paths import atomic_write, strict_json, writable_path
+from uanet_swarm.paths import atomic_write, platform_info, strict_json, writable_path
 from uanet_swarm.scenario import check_seed
 from uanet_swarm.world import World
 
@@ -854,7 +854,8 @@ def export_weights(checkpoint: str | Path, weights: str | Path, command: str = "
     """Ship a run's model: ``weights`` (safetensors, model only) and a JSON sidecar.
 
     The sidecar ``weights.with_suffix(".json")`` holds the model and training configs, the
-    epoch and its log row, and the command that trained it.
+    epoch and its log row, the command that trained it and the host it was trained on
+    (``platform``, from the checkpoint; files older than that record have none).
     """
     from policies.dvin import load_checkpoint
 
@@ -863,7 +864,7 @@ def export_weights(checkpoint: str | Path, weights: str | Path, command: str = "
                          "being exported: export somewhere else")
     model, metadata = load_checkpoint(checkpoint)
     info: dict[str, Any] = {"command": command}
-    for key in ("train_config", "epoch", "log"):
+    for key in ("train_config", "epoch", "log", "platform"):  # platform: the training host
         if key in metadata:
             info[key] = json.loads(metadata[key])
     return save_weights(weights, model, info)
@@ -888,13 +889,15 @@ def check_weights_path(weights: str | Path, run_dir: str | Path | None = None) -
 
 def save_weights(weights: str | Path, model: DVIN, info: dict[str, Any]) -> Path:
     """``weights`` (safetensors, ``info`` in its metadata) and the JSON sidecar
-    ``weights.with_suffix(".json")``: the model's config and ``info``, written atomically.
+    ``weights.with_suffix(".json")``: the model's config and ``info`` (with ``platform``,
+    this host's ``platform_info()`` unless ``info`` has one), written atomically.
     A path not ending in ``.safetensors`` is refused (:func:`check_weights_path`)."""
     weights = check_weights_path(weights)
     if not isinstance(info, dict):
         raise ValueError(f"weights info must be a dict, got {info!r}")
     sidecar = writable_path(weights.with_suffix(".json"))  # both paths, before either file
     writable_path(weights)
+    info = {**info, "platform": info.get("platform", platform_info())}
     save_checkpoint(weights, model, metadata=info)
     with atomic_write(sidecar) as tmp:
         tmp.write_text(strict_json({"dvin_config": asdict(model.config), **info}, indent=2)

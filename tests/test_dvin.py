@@ -1383,3 +1383,30 @@ def test_cli_train_names_the_files_it_wrote_and_a_finished_resume(tmp_path, caps
     assert main(["train", "--out", str(tmp_path / "la"), "--lookahead", "1-100000"]) == 2
     err = capsys.readouterr().err
     assert "(tuple, 100000 items): must have <= 64 steps" in err and len(err) < 300
+
+
+def test_weights_and_checkpoints_record_the_host_they_were_trained_on(tmp_path):
+    """Every checkpoint records ``platform_info()`` (torch version, ATen CPU capability,
+    threads, CPU model and kernel-choosing features); an exported weights file and its
+    sidecar keep the training checkpoint's record, not the exporting host's."""
+    from policies.train import export_weights, save_weights
+    from uanet_swarm.paths import _CPU_FLAGS, platform_info
+
+    here = platform_info()
+    assert here["torch"] == torch.__version__
+    assert here["torch_threads"] == torch.get_num_threads()
+    assert here["torch_cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    assert here["cpu_flags"] is None or set(here["cpu_flags"]) <= set(_CPU_FLAGS)
+    assert json.loads(json.dumps(here)) == here
+    model = DVIN(DVINConfig(vi_iterations=2))
+    ckpt = tmp_path / "checkpoint.safetensors"
+    save_checkpoint(ckpt, model)
+    assert json.loads(load_checkpoint(ckpt)[1]["platform"]) == here
+    elsewhere = {**here, "cpu": "another host", "torch_cpu_capability": "AVX2"}
+    save_checkpoint(ckpt, model, metadata={"platform": elsewhere, "epoch": 0})
+    weights = export_weights(ckpt, tmp_path / "w.safetensors", command="uanet-swarm train")
+    sidecar = json.loads(weights.with_suffix(".json").read_text())
+    assert sidecar["platform"] == elsewhere
+    assert json.loads(load_checkpoint(weights)[1]["platform"]) == elsewhere
+    own = save_weights(tmp_path / "own.safetensors", model, {"command": "x"})
+    assert json.loads(own.with_suffix(".json").read_text())["platform"] == here

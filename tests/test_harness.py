@@ -94,6 +94,7 @@ def test_json_has_the_documented_schema(tmp_path):
     assert {"created", "seed", "n_episodes", "split", "env", "config", "planners", "summary",
             "episodes"} <= set(data)
     assert data["seed"] == 5 and data["n_episodes"] == 3 and data["split"] == "test"
+    assert data["platform"]["cpu_count"] >= 1 and "python" in data["platform"]  # the host
     assert data["env"] == SMALL and data["config"]["grid_size"] == 12
     assert data["planners"] == ["exhaustive", "greedy"]
     assert [row["planner"] for row in data["summary"]] == ["exhaustive", "greedy"]

@@ -1,12 +1,14 @@
 """Output paths checked before any work, so a long run never fails at its last write,
-files replaced atomically, so a crash mid-write never corrupts the last good one, and
-strict JSON."""
+files replaced atomically, so a crash mid-write never corrupts the last good one, strict
+JSON, and the host a result file was made on."""
 
 from __future__ import annotations
 
 import json
 import math
 import os
+import platform
+import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -138,3 +140,42 @@ def strict_json(value: Any, **kwargs: Any) -> str:
         return v
 
     return json.dumps(clean(value), allow_nan=False, **kwargs)
+
+
+#: CPU features that change which kernels torch (ATen, oneDNN) runs, hence the last bits
+#: of a training run (docs/dvin.md, "Reproducibility").
+_CPU_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "avx512_fp16", "amx_tile")
+
+
+def platform_info() -> dict[str, Any]:
+    """The host a result was made on, for the files that record one (weights, training
+    checkpoints, ``compare`` JSON): Python, numpy, the CPU (model, cores, the kernel-choosing
+    features of ``_CPU_FLAGS``) and, if torch was imported, its version, ATen CPU
+    capability and threads. Two records that differ explain timings that differ and, by
+the kernels torch picks, training runs that differ in their last bits."""
+    import numpy as np
+
+    info: dict[str, Any] = {"python": platform.python_version(), "numpy": np.__version__,
+                            "machine": platform.machine(), "cpu": platform.processor(),
+                            "cpu_count": os.cpu_count(), "cpu_flags": None}
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+            lines = f.read().splitlines()
+    except OSError:
+        lines = []
+    for key in ("model name", "flags"):
+        line = next((ln for ln in lines if ln.split(":")[0].strip() == key), None)
+        if line is None:
+            continue
+        value = line.partition(":")[2].strip()
+        if key == "model name":
+            info["cpu"] = value
+        else:
+            present = set(value.split())
+            info["cpu_flags"] = [f for f in _CPU_FLAGS if f in present]
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        info.update(torch=torch.__version__,
+                    torch_cpu_capability=torch.backends.cpu.get_cpu_capability(),
+                    torch_threads=torch.get_num_threads())
+    return info
