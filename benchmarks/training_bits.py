@@ -11,7 +11,7 @@ shipped weights record the host they were trained on (their JSON sidecar's
 in child processes with torch held to other CPU kernels (``ONEDNN_MAX_CPU_ISA=AVX2``:
 oneDNN's convolutions; ``ATEN_CPU_CAPABILITY=avx2``: ATen's own vectorised ops), which
 is what a host with other CPU features would pick, and says which digests change
-(docs/dvin.md, "Reproducibility"). About 45 s per run on the 2-core VM (2 min 20 s
+(docs/dvin.md, the ``dvin-tf`` rerun). About 45 s per run on the 2-core VM (2 min 20 s
 with ``--kernels``).
 """
 

@@ -23,6 +23,7 @@ import csv
 import json
 import math
 import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -604,7 +605,8 @@ def save_training_checkpoint(path: Path, model: DVIN, optimizer: torch.optim.Opt
 
 def load_training_checkpoint(path: Path, model: DVIN,
                              optimizer: torch.optim.Optimizer) -> dict[str, Any]:
-    """Restore model and Adam state in place from ``path``; returns its metadata (parsed).
+    """Restore model and Adam state in place from ``path``; returns its ``epoch``,
+    ``train_config`` and the ``platform`` that wrote it (None if it has no record).
 
     Everything is checked first (the file, the epoch: an int >= 0, the model's tensors,
     the optimizer's groups and each state tensor's name, shape, dtype and finiteness);
@@ -638,7 +640,12 @@ def load_training_checkpoint(path: Path, model: DVIN,
     except (RuntimeError, ValueError, KeyError) as err:
         raise CheckpointError(f"{path} does not fit this optimizer: {err}") from err
     model.load_state_dict(model_state)
-    return {"epoch": epoch, "train_config": train_config}
+    try:  # the host that wrote it (absent before 2026-12-17): only compared, never used
+        host = json.loads(metadata.get("platform", "null"))
+    except ValueError:
+        host = None
+    return {"epoch": epoch, "train_config": train_config,
+            "platform": host if isinstance(host, dict) else None}
 
 
 def _check_optimizer_state(path: Path, optimizer: torch.optim.Optimizer, groups: Any,
@@ -783,6 +790,7 @@ def train(config: TrainConfig, out_dir: str | Path, *, resume: bool = False,
     start_epoch, best = 0, -1.0
     if resume:
         meta = load_training_checkpoint(ckpt, model, optimizer)
+        _warn_if_other_host(ckpt, meta["platform"])
         start_epoch = meta["epoch"] + 1
         rows = _read_log(log_path)[:start_epoch]
         best = max((float(r["eval_success_rate"]) for r in rows), default=-1.0)
@@ -848,6 +856,21 @@ def train(config: TrainConfig, out_dir: str | Path, *, resume: bool = False,
             tqdm.write(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
                                 for k, v in row.items()))
     return model
+
+
+def _warn_if_other_host(ckpt: Path, saved: dict[str, Any] | None) -> None:
+    """Warn when a run resumes on a host other than the one that wrote ``ckpt``: it goes on,
+    but torch may pick other CPU kernels there, so its last bits may differ from those of
+    a run straight through on the first host (docs/dvin.md, the ``dvin-tf`` rerun)."""
+    if saved is None:
+        return
+    here = platform_info()
+    differ = [f"{k}={saved[k]!r} (now {here.get(k)!r})" for k in sorted(saved)
+              if k != "torch_threads" and saved[k] != here.get(k)]  # threads: TrainConfig's
+    if differ:
+        warnings.warn(f"resuming {ckpt} on another host: {', '.join(differ)}; the run goes "
+                      "on, but may differ in its last bits from one run straight through",
+                      stacklevel=3)
 
 
 def export_weights(checkpoint: str | Path, weights: str | Path, command: str = "") -> Path:

@@ -1410,3 +1410,18 @@ def test_weights_and_checkpoints_record_the_host_they_were_trained_on(tmp_path):
     assert json.loads(load_checkpoint(weights)[1]["platform"]) == elsewhere
     own = save_weights(tmp_path / "own.safetensors", model, {"command": "x"})
     assert json.loads(own.with_suffix(".json").read_text())["platform"] == here
+
+
+def test_a_resume_on_another_host_warns_and_goes_on(tmp_path, recwarn):
+    """A run resumed on the host that wrote its checkpoint is silent; one whose checkpoint
+    names another CPU and torch capability warns naming both, and still trains on."""
+    train(tiny_config(epochs=1), tmp_path, progress=False)
+    train(tiny_config(epochs=2), tmp_path, resume=True, progress=False)
+    assert not [w for w in recwarn if "another host" in str(w.message)]
+    ckpt = tmp_path / "checkpoint.safetensors"
+    _rewrite(ckpt, lambda t, m: m.update(platform=json.dumps(
+        {**json.loads(m["platform"]), "cpu": "Elsewhere CPU", "torch_cpu_capability": "AVX2"})))
+    with pytest.warns(UserWarning, match=r"another host: cpu='Elsewhere CPU' \(now .*"
+                                         r"torch_cpu_capability='AVX2'"):
+        train(tiny_config(epochs=3), tmp_path, resume=True, progress=False)
+    assert len((tmp_path / "log.csv").read_text().strip().splitlines()) == 4  # 3 epochs

@@ -143,7 +143,7 @@ def strict_json(value: Any, **kwargs: Any) -> str:
 
 
 #: CPU features that change which kernels torch (ATen, oneDNN) runs, hence the last bits
-#: of a training run (docs/dvin.md, "Reproducibility").
+#: of a training run (docs/dvin.md, the ``dvin-tf`` rerun).
 _CPU_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "avx512_fp16", "amx_tile")
 
 
@@ -152,7 +152,7 @@ def platform_info() -> dict[str, Any]:
     checkpoints, ``compare`` JSON): Python, numpy, the CPU (model, cores, the kernel-choosing
     features of ``_CPU_FLAGS``) and, if torch was imported, its version, ATen CPU
     capability and threads. Two records that differ explain timings that differ and, by
-the kernels torch picks, training runs that differ in their last bits."""
+    the kernels torch picks, training runs that differ in their last bits."""
     import numpy as np
 
     info: dict[str, Any] = {"python": platform.python_version(), "numpy": np.__version__,
