@@ -385,9 +385,12 @@ def format_table(results: ComparisonResults) -> str:
     lines = ["  ".join(cell.ljust(w) if i == 0 else cell.rjust(w)
                        for i, (cell, w) in enumerate(zip(row, widths))) for row in rows]
     lines.insert(1, "  ".join("-" * w for w in widths))
-    lines.append(f"{results.n_episodes} episodes, seeds {results.seed}.."
-                 f"{results.seed + results.n_episodes - 1} ({results.split} split); "
-                 f"* = privileged (knows the replay's future)")
+    n = results.n_episodes
+    seeds = (f"seed {results.seed}" if n == 1
+             else f"seeds {results.seed}..{results.seed + n - 1}")
+    starred = any(row["privileged"] for row in results.summary)
+    lines.append(f"{n} episode{'s' if n != 1 else ''}, {seeds} ({results.split} split)"
+                 + ("; * = privileged (knows the replay's future)" if starred else ""))
     for name in results.planners:  # why a planner failed, not only how often
         failed = [e for e in results.by_planner(name) if e.outcome == "error"]
         if failed:

@@ -606,7 +606,8 @@ def save_training_checkpoint(path: Path, model: DVIN, optimizer: torch.optim.Opt
 def load_training_checkpoint(path: Path, model: DVIN,
                              optimizer: torch.optim.Optimizer) -> dict[str, Any]:
     """Restore model and Adam state in place from ``path``; returns its ``epoch``,
-    ``train_config`` and the ``platform`` that wrote it (None if it has no record).
+    ``train_config``, the ``platform`` that wrote it (None if it has no record) and the
+    ``earlier_platforms`` the run was on before (a list).
 
     Everything is checked first (the file, the epoch: an int >= 0, the model's tensors,
     the optimizer's groups and each state tensor's name, shape, dtype and finiteness);
@@ -640,12 +641,17 @@ def load_training_checkpoint(path: Path, model: DVIN,
     except (RuntimeError, ValueError, KeyError) as err:
         raise CheckpointError(f"{path} does not fit this optimizer: {err}") from err
     model.load_state_dict(model_state)
-    try:  # the host that wrote it (absent before 2026-12-17): only compared, never used
-        host = json.loads(metadata.get("platform", "null"))
-    except ValueError:
-        host = None
+    hosts = {}
+    for key in ("platform", "earlier_platforms"):  # absent before 2026-12-17; never used
+        try:  # but to tell hosts apart, so a bad record is no record
+            hosts[key] = json.loads(metadata.get(key, "null"))
+        except ValueError:
+            hosts[key] = None
+    earlier = hosts["earlier_platforms"]
     return {"epoch": epoch, "train_config": train_config,
-            "platform": host if isinstance(host, dict) else None}
+            "platform": hosts["platform"] if isinstance(hosts["platform"], dict) else None,
+            "earlier_platforms": [h for h in earlier if isinstance(h, dict)]
+            if isinstance(earlier, list) else []}
 
 
 def _check_optimizer_state(path: Path, optimizer: torch.optim.Optimizer, groups: Any,
@@ -787,10 +793,10 @@ def train(config: TrainConfig, out_dir: str | Path, *, resume: bool = False,
     torch.manual_seed(config.seed)
     model = DVIN(config.dvin)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
-    start_epoch, best = 0, -1.0
+    start_epoch, best, earlier = 0, -1.0, []
     if resume:
         meta = load_training_checkpoint(ckpt, model, optimizer)
-        _warn_if_other_host(ckpt, meta["platform"])
+        earlier = _hosts_before(ckpt, meta["platform"], meta["earlier_platforms"])
         start_epoch = meta["epoch"] + 1
         rows = _read_log(log_path)[:start_epoch]
         best = max((float(r["eval_success_rate"]) for r in rows), default=-1.0)
@@ -847,30 +853,35 @@ def train(config: TrainConfig, out_dir: str | Path, *, resume: bool = False,
             "seconds": time.perf_counter() - started,
         }
         _write_log(log_path, _read_log(log_path) + [row])
+        hosts = {"earlier_platforms": earlier} if earlier else {}
         if ev is not None and ev.success_rate > best:
             best = ev.success_rate
             save_checkpoint(best_path, model, metadata={"train_config": config.to_dict(),
-                                                        "epoch": epoch, "log": row})
-        save_training_checkpoint(ckpt, model, optimizer, config, epoch, {"log": row})
+                                                        "epoch": epoch, "log": row, **hosts})
+        save_training_checkpoint(ckpt, model, optimizer, config, epoch, {"log": row, **hosts})
         if progress:
             tqdm.write(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
                                 for k, v in row.items()))
     return model
 
 
-def _warn_if_other_host(ckpt: Path, saved: dict[str, Any] | None) -> None:
-    """Warn when a run resumes on a host other than the one that wrote ``ckpt``: it goes on,
-    but torch may pick other CPU kernels there, so its last bits may differ from those of
+def _hosts_before(ckpt: Path, saved: dict[str, Any] | None,
+                  earlier: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The hosts a resumed run was on before this one: ``earlier`` (the checkpoint's), and
+    the host that wrote ``ckpt`` if it is another one. That case warns: the run goes on,
+    but torch may pick other CPU kernels here, so its last bits may differ from those of
     a run straight through on the first host (docs/dvin.md, the ``dvin-tf`` rerun)."""
     if saved is None:
-        return
+        return earlier
     here = platform_info()
     differ = [f"{k}={saved[k]!r} (now {here.get(k)!r})" for k in sorted(saved)
               if k != "torch_threads" and saved[k] != here.get(k)]  # threads: TrainConfig's
-    if differ:
-        warnings.warn(f"resuming {ckpt} on another host: {', '.join(differ)}; the run goes "
-                      "on, but may differ in its last bits from one run straight through",
-                      stacklevel=3)
+    if not differ:
+        return earlier
+    warnings.warn(f"resuming {ckpt} on another host: {', '.join(differ)}; the run goes on, "
+                  "but may differ in its last bits from one run straight through (the "
+                  "checkpoints keep the earlier host as earlier_platforms)", stacklevel=3)
+    return [*earlier, saved]
 
 
 def export_weights(checkpoint: str | Path, weights: str | Path, command: str = "") -> Path:
@@ -878,7 +889,8 @@ def export_weights(checkpoint: str | Path, weights: str | Path, command: str = "
 
     The sidecar ``weights.with_suffix(".json")`` holds the model and training configs, the
     epoch and its log row, the command that trained it and the host it was trained on
-    (``platform``, from the checkpoint; files older than that record have none).
+    (``platform``, and ``earlier_platforms`` if it was resumed on another host; both
+    from the checkpoint, null for one written before 2026-12-17, which had no record).
     """
     from policies.dvin import load_checkpoint
 
@@ -887,9 +899,12 @@ def export_weights(checkpoint: str | Path, weights: str | Path, command: str = "
                          "being exported: export somewhere else")
     model, metadata = load_checkpoint(checkpoint)
     info: dict[str, Any] = {"command": command}
-    for key in ("train_config", "epoch", "log", "platform"):  # platform: the training host
+    for key in ("train_config", "epoch", "log"):
         if key in metadata:
             info[key] = json.loads(metadata[key])
+    info["platform"] = json.loads(metadata.get("platform", "null"))  # the training host
+    if "earlier_platforms" in metadata:  # and those it ran on before a resume elsewhere
+        info["earlier_platforms"] = json.loads(metadata["earlier_platforms"])
     return save_weights(weights, model, info)
 
 

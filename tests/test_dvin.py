@@ -1385,10 +1385,11 @@ def test_cli_train_names_the_files_it_wrote_and_a_finished_resume(tmp_path, caps
     assert "(tuple, 100000 items): must have <= 64 steps" in err and len(err) < 300
 
 
-def test_weights_and_checkpoints_record_the_host_they_were_trained_on(tmp_path):
+def test_weights_and_checkpoints_record_the_host_they_were_trained_on(tmp_path, monkeypatch):
     """Every checkpoint records ``platform_info()`` (torch version, ATen CPU capability,
-    threads, CPU model and kernel-choosing features); an exported weights file and its
-    sidecar keep the training checkpoint's record, not the exporting host's."""
+    threads, CPU model and kernel-choosing features; torch's None in a run without it);
+    an exported weights file and its sidecar keep the training checkpoint's record, not
+    the exporting host's, and null for a checkpoint with no record."""
     from policies.train import export_weights, save_weights
     from uanet_swarm.paths import _CPU_FLAGS, platform_info
 
@@ -1410,18 +1411,43 @@ def test_weights_and_checkpoints_record_the_host_they_were_trained_on(tmp_path):
     assert json.loads(load_checkpoint(weights)[1]["platform"]) == elsewhere
     own = save_weights(tmp_path / "own.safetensors", model, {"command": "x"})
     assert json.loads(own.with_suffix(".json").read_text())["platform"] == here
+    _rewrite(ckpt, lambda t, m: m.pop("platform"))  # as written before 2026-12-17
+    old = export_weights(ckpt, tmp_path / "old.safetensors")
+    assert json.loads(old.with_suffix(".json").read_text())["platform"] is None
+    assert load_checkpoint(old)[1]["platform"] == "null"
+    import sys
+
+    monkeypatch.delitem(sys.modules, "torch")
+    without = platform_info()
+    assert [without[k] for k in ("torch", "torch_cpu_capability", "torch_threads")] == [None] * 3
+    assert {k: v for k, v in without.items() if not k.startswith("torch")} == {
+        k: v for k, v in here.items() if not k.startswith("torch")}
 
 
 def test_a_resume_on_another_host_warns_and_goes_on(tmp_path, recwarn):
     """A run resumed on the host that wrote its checkpoint is silent; one whose checkpoint
-    names another CPU and torch capability warns naming both, and still trains on."""
+    names another CPU and torch capability warns naming both, trains on, and its later
+    checkpoints (and their export) keep that host as ``earlier_platforms``."""
     train(tiny_config(epochs=1), tmp_path, progress=False)
     train(tiny_config(epochs=2), tmp_path, resume=True, progress=False)
     assert not [w for w in recwarn if "another host" in str(w.message)]
     ckpt = tmp_path / "checkpoint.safetensors"
     _rewrite(ckpt, lambda t, m: m.update(platform=json.dumps(
         {**json.loads(m["platform"]), "cpu": "Elsewhere CPU", "torch_cpu_capability": "AVX2"})))
+    elsewhere = json.loads(read_checkpoint(ckpt)[1]["platform"])
     with pytest.warns(UserWarning, match=r"another host: cpu='Elsewhere CPU' \(now .*"
                                          r"torch_cpu_capability='AVX2'"):
         train(tiny_config(epochs=3), tmp_path, resume=True, progress=False)
     assert len((tmp_path / "log.csv").read_text().strip().splitlines()) == 4  # 3 epochs
+    from policies.train import export_weights
+    from uanet_swarm.paths import platform_info
+
+    metadata = read_checkpoint(ckpt)[1]  # this host, and the earlier one
+    assert json.loads(metadata["platform"]) == platform_info()
+    assert json.loads(metadata["earlier_platforms"]) == [elsewhere]
+    sidecar = export_weights(ckpt, tmp_path / "w.safetensors").with_suffix(".json")
+    assert json.loads(sidecar.read_text())["earlier_platforms"] == [elsewhere]
+    recwarn.clear()
+    train(tiny_config(epochs=4), tmp_path, resume=True, progress=False)  # here again: quiet
+    assert not [w for w in recwarn if "another host" in str(w.message)]
+    assert json.loads(read_checkpoint(ckpt)[1]["earlier_platforms"]) == [elsewhere]

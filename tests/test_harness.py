@@ -758,3 +758,13 @@ def test_a_spec_that_gives_no_planner_names_its_type(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="planner 'not_a_planner:Thing' gave a Thing, which "
                                          "is neither a Policy"):
         make_planners("not_a_planner:Thing")
+
+
+def test_the_table_footer_counts_in_words_and_stars_only_a_privileged_row():
+    one = format_table(compare(["greedy"], episodes=1, seed=5, env_overrides=SMALL))
+    assert one.splitlines()[-1] == "1 episode, seed 5 (test split)"
+    two = format_table(compare(["greedy", "exhaustive"], episodes=2, seed=5,
+                               env_overrides=SMALL)).splitlines()
+    assert two[-1] == ("2 episodes, seeds 5..6 (test split); * = privileged (knows the "
+                       "replay's future)")
+    assert any(line.startswith("exhaustive *") for line in two)

@@ -477,3 +477,33 @@ def test_sweep_checks_the_first_seed_before_making_output_folders(tmp_path, caps
                  "--episodes", "1"]) == 2
     assert list(tmp_path.iterdir()) == []  # no d/a, no d/b
     assert "--first-seed must be a non-negative int, got -1" in capsys.readouterr().err
+
+
+def test_the_first_steps_decision_time_is_told_apart_from_the_median(tmp_path, monkeypatch,
+                                                                     capsys):
+    """On a scripted clock (the policy's first decision 5 s, the others 1, 2, 1, 2, ...
+    s), the summary's total, first step and median of the later steps are those times,
+    and the printed summary gives the first and the median on their own line."""
+    import uanet_swarm.video as video
+    from uanet_swarm.commands.record import print_summary
+
+    clock = [0.0]
+    calls = [0]
+
+    def act(observations):
+        calls[0] += 1
+        clock[0] += 5.0 if calls[0] == 1 else (1.0 if calls[0] % 2 == 0 else 2.0)
+        return {a: 0 for a in observations}
+
+    monkeypatch.setattr(video.time, "perf_counter", lambda: clock[0])
+    summary = record_episode({**SMALL, "split": "test"}, FunctionPolicy(act),
+                             tmp_path / "e.mp4", seed=1, fps=4)
+    steps = summary["steps"]
+    assert steps == calls[0] >= 3
+    later = [1.0 if k % 2 == 0 else 2.0 for k in range(2, steps + 1)]
+    assert summary["decision_time_s"] == 5.0 + sum(later)
+    assert summary["decision_time_first_s"] == 5.0
+    assert summary["decision_time_median_s"] == float(np.median(later))
+    print_summary(summary)
+    assert (f"the first step 5000.0 ms (with one-time set-up), then a median of "
+            f"{np.median(later) * 1e3:.2f} ms") in capsys.readouterr().out

@@ -150,9 +150,10 @@ _CPU_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "avx512_fp16", "a
 def platform_info() -> dict[str, Any]:
     """The host a result was made on, for the files that record one (weights, training
     checkpoints, ``compare`` JSON): Python, numpy, the CPU (model, cores, the kernel-choosing
-    features of ``_CPU_FLAGS``) and, if torch was imported, its version, ATen CPU
-    capability and threads. Two records that differ explain timings that differ and, by
-    the kernels torch picks, training runs that differ in their last bits."""
+    features of ``_CPU_FLAGS``; None where unknown) and torch's version, ATen CPU
+    capability and threads (None if the run never imported torch). Two records that
+    differ explain timings that differ and, by the kernels torch picks, training runs
+    that differ in their last bits."""
     import numpy as np
 
     info: dict[str, Any] = {"python": platform.python_version(), "numpy": np.__version__,
@@ -173,9 +174,8 @@ def platform_info() -> dict[str, Any]:
         else:
             present = set(value.split())
             info["cpu_flags"] = [f for f in _CPU_FLAGS if f in present]
-    torch = sys.modules.get("torch")
-    if torch is not None:
-        info.update(torch=torch.__version__,
-                    torch_cpu_capability=torch.backends.cpu.get_cpu_capability(),
-                    torch_threads=torch.get_num_threads())
+    torch = sys.modules.get("torch")  # None (not used) for a run that never imported it
+    info.update(torch=torch and torch.__version__,
+                torch_cpu_capability=torch and torch.backends.cpu.get_cpu_capability(),
+                torch_threads=torch and torch.get_num_threads())
     return info

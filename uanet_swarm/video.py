@@ -63,10 +63,13 @@ def record_episode(
     Returns:
         ``{"policy", "seed", "split", "outcome", "steps", "initial_fnc", "fnc",
         "fnc_per_step", "steps_above", "frames", "decision_time_s",
-        "decision_time_per_step_s", "path"}``; ``fnc_per_step[t]`` is the FNC after ``t``
-        steps, ``steps_above`` the steps that ended at/above the threshold (in continuous
-        mode, how long the swarm stayed connected), ``decision_time_s`` the total
-        time spent in ``policy.act``.
+        "decision_time_per_step_s", "decision_time_first_s", "decision_time_median_s",
+        "path"}``; ``fnc_per_step[t]`` is the FNC after ``t`` steps, ``steps_above`` the
+        steps that ended at/above the threshold (in continuous mode, how long the swarm
+        stayed connected), ``decision_time_s`` the total time spent in ``policy.act``,
+        ``decision_time_first_s`` the first step's (with the policy's one-time set-up:
+        loading compiled kernels, torch's first calls) and ``decision_time_median_s`` the
+        median of the later steps' (the first's if there is no other; 0.0 with no step).
     """
     path = Path(path)
     suffix = path.suffix.lower()
@@ -95,7 +98,7 @@ def record_episode(
             env.close()
         raise
     name = getattr(policy, "name", type(policy).__name__)
-    frames, frame, decision_time, fnc_per_step = 0, None, 0.0, []
+    frames, frame, decision_time, fnc_per_step, elapsed_by_step = 0, None, 0.0, [], []
     try:  # written beside path and renamed at the end: a failed run leaves the old file
         with output_file(path) as tmp:
             writer = _GifWriter(tmp, fps) if suffix == ".gif" else _Mp4Writer(tmp, fps)
@@ -104,6 +107,7 @@ def record_episode(
                     world = env.world
                     assert world is not None  # play_episode yields after env.reset
                     decision_time = elapsed
+                    elapsed_by_step.append(elapsed)
                     fnc_per_step.append(float(world.fnc[0]))
                     frame = renderer.draw(world, 0, env.episode, caption=f"policy {name}")
                     writer.append_data(frame)
@@ -121,6 +125,8 @@ def record_episode(
     world = env.world
     assert world is not None
     steps = world.t
+    per_step = np.diff(elapsed_by_step)  # each step's time in policy.act
+    first = float(per_step[0]) if per_step.size else 0.0
     return {
         "policy": name,
         "seed": int(seed),
@@ -134,6 +140,9 @@ def record_episode(
         "frames": frames,
         "decision_time_s": decision_time,
         "decision_time_per_step_s": decision_time / max(steps, 1),
+        "decision_time_first_s": first,
+        "decision_time_median_s": float(np.median(per_step[1:])) if per_step.size > 1
+        else first,
         "path": str(path),
     }
 

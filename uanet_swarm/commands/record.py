@@ -78,6 +78,10 @@ def print_summary(summary: dict, starts_solved: bool = False) -> None:
     print(f"at threshold:  {summary['steps_above']} of {_steps(summary['steps'])}")
     print(f"decision time: {summary['decision_time_s'] * 1e3:.1f} ms in all, "
           f"{summary['decision_time_per_step_s'] * 1e3:.2f} ms per step")
+    if summary["steps"] > 1:
+        print(f"               the first step {summary['decision_time_first_s'] * 1e3:.1f} ms "
+              "(with one-time set-up), then a median of "
+              f"{summary['decision_time_median_s'] * 1e3:.2f} ms")
     print(f"video:         {summary['path']} ({summary['frames']} frames)")
 
 
