@@ -206,9 +206,10 @@ def _check_options(spec: str, factory: Any, options: dict[str, Any],
     if not takes_any and set(options) - set(params):
         known = [n for n, p in params.items() if p.kind in (
             inspect.Parameter.KEYWORD_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)]
+        takes = [n for n in known if n != "weights"]
         raise ValueError(f"planner {spec!r}: unknown option(s) "
-                         f"{sorted(set(options) - set(known))}; it takes "
-                         f"{[n for n in known if n != 'weights']}")
+                         f"{sorted(set(options) - set(known))}; "
+                         + (f"it takes {takes}" if takes else "it takes no options"))
     try:
         signature.bind(**fixed, **options)
     except TypeError as err:

@@ -371,7 +371,7 @@ def test_a_planner_missing_a_required_argument_is_a_named_error(monkeypatch, tmp
     ("nsga2[pop_size]", r"bad planner 'nsga2\[pop_size\]' option item 'pop_size'"),
     ("random[seed=1,seed=2]", r"'seed' given twice"),
     ("nsga2[pop_size=1]", r"NSGA2Policy pop_size must be >= 2, got 1"),
-    ("stay[x=1]", r"unknown option\(s\) \['x'\]; it takes \[\]"),
+    ("stay[x=1]", r"unknown option\(s\) \['x'\]; it takes no options"),
     ("fnc-bfs@w.safetensors", r"takes no weights file"),
     ("nsga2-rh[pop=3]", r"unknown option\(s\) \['pop'\]"),  # a subclass's own signature
     ("random[seed=none]", r"planner 'random\[seed=none\]': options \{'seed': None\}"),
