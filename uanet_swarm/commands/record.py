@@ -63,7 +63,8 @@ def play(env_settings: dict[str, Any], policy: Any, out: Path, seed: int, fps: i
 
 def print_summary(summary: dict, starts_solved: bool = False) -> None:
     """The episode in a few lines: policy, outcome, steps, FNC at the start and after each
-    step, decision time, file; and, if ``starts_solved``, a note that it started solved."""
+    step, decision time (the first step's apart from the median of the rest), file; and,
+    if ``starts_solved``, a note that it started solved."""
     start, *after = (f"{value:.3f}" for value in summary["fnc_per_step"])
     by_step = f"start {start}" + (f", then {' '.join(after)}" if after else "")
     print(f"policy:        {summary['policy']}")
@@ -79,9 +80,9 @@ def print_summary(summary: dict, starts_solved: bool = False) -> None:
     print(f"decision time: {summary['decision_time_s'] * 1e3:.1f} ms in all, "
           f"{summary['decision_time_per_step_s'] * 1e3:.2f} ms per step")
     if summary["steps"] > 1:
-        print(f"               the first step {summary['decision_time_first_s'] * 1e3:.1f} ms "
-              "(with one-time set-up), then a median of "
-              f"{summary['decision_time_median_s'] * 1e3:.2f} ms")
+        print(f"first step:    {summary['decision_time_first_s'] * 1e3:.1f} ms (with "
+              "one-time set-up), then a median of "
+              f"{summary['decision_time_median_s'] * 1e3:.2f} ms per step")
     print(f"video:         {summary['path']} ({summary['frames']} frames)")
 
 
