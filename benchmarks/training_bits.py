@@ -18,7 +18,6 @@ with ``--kernels``).
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
 import subprocess
@@ -27,7 +26,7 @@ import tempfile
 
 import torch
 
-from policies.dvin import DVIN, time_expanded_prior
+from policies.dvin import DVIN, checkpoint_digest, time_expanded_prior
 from policies.train import TrainConfig, train, train_relay_forecast
 from uanet_swarm.paths import platform_info
 
@@ -37,12 +36,9 @@ KERNEL_SETTINGS = {"oneDNN held to AVX2": {"ONEDNN_MAX_CPU_ISA": "AVX2"},
 
 
 def digest(model: DVIN) -> str:
-    """SHA-256 prefix of the model's tensors, in name order."""
-    h = hashlib.sha256()
-    for name, tensor in sorted(model.state_dict().items()):
-        h.update(name.encode())
-        h.update(tensor.detach().contiguous().numpy().tobytes())
-    return h.hexdigest()[:16]
+    """A prefix of the model tensors' SHA-256 (``checkpoint_digest``: names, dtypes,
+    shapes and bytes)."""
+    return checkpoint_digest(model.state_dict(), {})[:16]
 
 
 def digests(threads: int) -> dict[str, str]:

@@ -859,7 +859,8 @@ def save_checkpoint(path: str | Path, model: DVIN, extra_tensors: dict[str, torc
     path.parent.mkdir(parents=True, exist_ok=True)
     header = {k: v if isinstance(v, str) else strict_json(v)
               for k, v in (metadata or {}).items()}
-    header.setdefault("platform", strict_json(platform_info()))  # the host, unless given
+    if "platform" not in header:  # the host, unless given
+        header["platform"] = strict_json(platform_info())
     header.update({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
                    "dvin_config": json.dumps(asdict(model.config))})
     header["sha256"] = checkpoint_digest(tensors, header)

@@ -935,7 +935,8 @@ def save_weights(weights: str | Path, model: DVIN, info: dict[str, Any]) -> Path
         raise ValueError(f"weights info must be a dict, got {info!r}")
     sidecar = writable_path(weights.with_suffix(".json"))  # both paths, before either file
     writable_path(weights)
-    info = {**info, "platform": info.get("platform", platform_info())}
+    if "platform" not in info:  # the host, unless given (an export's training host)
+        info = {**info, "platform": platform_info()}
     save_checkpoint(weights, model, metadata=info)
     with atomic_write(sidecar) as tmp:
         tmp.write_text(strict_json({"dvin_config": asdict(model.config), **info}, indent=2)

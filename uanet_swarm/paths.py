@@ -164,16 +164,15 @@ def platform_info() -> dict[str, Any]:
             lines = f.read().splitlines()
     except OSError:
         lines = []
-    for key in ("model name", "flags"):
-        line = next((ln for ln in lines if ln.split(":")[0].strip() == key), None)
-        if line is None:
-            continue
-        value = line.partition(":")[2].strip()
-        if key == "model name":
-            info["cpu"] = value
-        else:
-            present = set(value.split())
-            info["cpu_flags"] = [f for f in _CPU_FLAGS if f in present]
+    fields: dict[str, str] = {}  # the first CPU's "key : value" lines
+    for line in lines:
+        key, _, value = line.partition(":")
+        fields.setdefault(key.strip(), value.strip())
+    if "model name" in fields:
+        info["cpu"] = fields["model name"]
+    if "flags" in fields:
+        present = set(fields["flags"].split())
+        info["cpu_flags"] = [f for f in _CPU_FLAGS if f in present]
     torch = sys.modules.get("torch")  # None (not used) for a run that never imported it
     info.update(torch=torch and torch.__version__,
                 torch_cpu_capability=torch and torch.backends.cpu.get_cpu_capability(),

@@ -98,7 +98,7 @@ def record_episode(
             env.close()
         raise
     name = getattr(policy, "name", type(policy).__name__)
-    frames, frame, decision_time, fnc_per_step, elapsed_by_step = 0, None, 0.0, [], []
+    frames, frame, fnc_per_step, elapsed_by_step = 0, None, [], []
     try:  # written beside path and renamed at the end: a failed run leaves the old file
         with output_file(path) as tmp:
             writer = _GifWriter(tmp, fps) if suffix == ".gif" else _Mp4Writer(tmp, fps)
@@ -106,8 +106,7 @@ def record_episode(
                 for elapsed in play_episode(env, policy, seed):
                     world = env.world
                     assert world is not None  # play_episode yields after env.reset
-                    decision_time = elapsed
-                    elapsed_by_step.append(elapsed)
+                    elapsed_by_step.append(elapsed)  # time in policy.act so far
                     fnc_per_step.append(float(world.fnc[0]))
                     frame = renderer.draw(world, 0, env.episode, caption=f"policy {name}")
                     writer.append_data(frame)
@@ -125,6 +124,7 @@ def record_episode(
     world = env.world
     assert world is not None
     steps = world.t
+    decision_time = elapsed_by_step[-1]  # play_episode yields after the reset at least
     per_step = np.diff(elapsed_by_step)  # each step's time in policy.act
     first = float(per_step[0]) if per_step.size else 0.0
     return {
