@@ -501,7 +501,14 @@ def test_policies_are_asked_only_about_live_agents():
     (["compare", "--env", "mobility=nowhere.npz"], "no such file"),
     (["sweep", "--weights", __file__, "--csv", "sw/x.csv", "--out", "sw/x.png",
       "--episodes", "1"], "test_harness.py"),
-    (["record", "--policy", "stay", "--seed", "-1", "--out", "sub/x.gif"], "seed"),
+    # the episode-seed commands word a bad --seed alike
+    (["record", "--policy", "stay", "--seed", "-1", "--out", "sub/x.gif"],
+     "--seed must be a non-negative int, got -1"),
+    (["demo", "--seed", "-1", "--out", "sub/x.gif"], "--seed must be a non-negative int, got -1"),
+    (["compare", "--planners", "stay", "--seed", "-1", "--json", "sub/x.json"],
+     "--seed must be a non-negative int, got -1"),
+    (["plot", "value-map", "--seed", "-1", "--out", "sub/v.png"],
+     "--seed must be a non-negative int, got -1"),
 ])
 def test_cli_errors_name_the_bad_value_before_any_work(argv, needle, capsys, tmp_path,
                                                        monkeypatch):

@@ -59,13 +59,13 @@ def run(args: argparse.Namespace) -> int:
     from policies.registry import split_specs
     from uanet_swarm.config import EnvConfig
     from uanet_swarm.paths import writable_path
+    from uanet_swarm.scenario import check_seed
 
     env_settings = parse_env_overrides(args.env)
     split = split_of(args.split, env_settings)
     if args.episodes <= 0:
         raise ValueError(f"--episodes must be positive, got {args.episodes}")
-    if args.seed < 0:
-        raise ValueError(f"--seed must be >= 0, got {args.seed}")
+    check_seed(args.seed, "--seed")
     EnvConfig.from_kwargs(**env_settings, split=split)  # bad settings fail before any work
     planners = make_planners(args.planners)  # so do unknown planner names
     versus = args.versus

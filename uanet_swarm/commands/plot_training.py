@@ -60,8 +60,10 @@ def _plot_value_map(args: argparse.Namespace) -> int:
     from policies.dvin import DVINPolicy, TimeExpandedDVINPolicy, observe_for
     from policies.figures import figure_path, plot_value_map
     from uanet_swarm.config import EnvConfig
+    from uanet_swarm.scenario import check_seed
     from uanet_swarm.world import World
 
+    check_seed(args.seed, "--seed")
     if not 0 <= args.step <= EnvConfig().max_steps:
         raise ValueError(f"--step must be in 0..{EnvConfig().max_steps} (the episode's steps), "
                          f"got {args.step}")

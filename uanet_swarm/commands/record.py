@@ -91,7 +91,10 @@ def _steps(n: int) -> str:
 
 
 def check_video_flags(args: argparse.Namespace) -> None:
-    """``--fps`` >= 1 and ``--hold`` >= 0, named as the user typed them."""
+    """``--seed`` >= 0, ``--fps`` >= 1 and ``--hold`` >= 0, named as the user typed them."""
+    from uanet_swarm.scenario import check_seed
+
+    check_seed(args.seed, "--seed")
     if args.fps < 1:
         raise ValueError(f"--fps must be >= 1, got {args.fps}")
     if getattr(args, "hold", 0) < 0:
