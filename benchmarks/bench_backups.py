@@ -6,8 +6,9 @@ On real model inputs (the shipped DVIN's reward maps, ``dvin-te``'s step maps, t
 episode starts) it prints the best milliseconds per sample of:
 
 - the paper's module, K = 40 backups: ``conv2d`` over ``[R, V]`` then the max over the
-  action channels (Eqs. 1-2, the plain form), against ``_backups`` (the convolution as a
-  (9 actions x 9 taps) matrix times V's 9 shifts, in preallocated buffers);
+  action channels (Eqs. 1-2, the plain form), against ``_backups``' torch loop (the
+  convolution as a (9 actions x 9 taps) matrix times V's 9 shifts, in preallocated
+  buffers; training's forward) and its compiled loop (numba, ``_fma_backups``: inference);
 - the time-expanded module with the grid's moves as kernels (``dvin-te``, 20 steps left;
   ``q_values``, so its step maps are included): the matrix backups against the max-pool
   backups (``_pooled_backups``), the latter, for batches above 16, in passes of 16 and of
@@ -120,21 +121,29 @@ def main() -> None:
                     return te.q_values(x, c, left[:b])
             return run
 
+        def matrix(r: torch.Tensor = r) -> torch.Tensor:
+            with mock.patch.object(dvin, "_compiled_backups", None):  # the torch loop
+                return dvin._backups(r, weight, k, outside)[0]
+
         variants: dict[str, Callable[[], Any]] = {
             "paper's module: conv2d backups": partial(conv_backups, r, weight, k, outside),
-            "paper's module: _backups (matrix)": partial(dvin._backups, r, weight, k, outside),
+            "paper's module: _backups (matrix)": matrix,
             "dvin-te: matrix backups": matrix_te,
         }
+        if dvin._compiled_backups is not None:
+            variants["paper's module: compiled loop (numba)"] = partial(
+                dvin._backups, r, weight, k, outside)
         if b > 16:  # batches of 16 or fewer run in one pass
             variants["dvin-te: max-pool backups, passes of 16"] = pooled(16)
             variants["dvin-te: max-pool backups, passes of 64"] = pooled(64)
         else:
             variants["dvin-te: max-pool backups"] = pooled(64)
         with torch.no_grad():
-            same = (torch.equal(conv_backups(r, weight, k, outside).reshape(-1),
-                            dvin._backups(r, weight, k, outside)[0])
+            same = (torch.equal(conv_backups(r, weight, k, outside).reshape(-1), matrix())
+                    and torch.equal(matrix(), dvin._backups(r, weight, k, outside)[0])
                     and torch.equal(matrix_te(), pooled(64)()))
-            print(f"batch {b:3d}  conv2d == matrix and matrix == max-pool, bit for bit: {same}")
+            print(f"batch {b:3d}  conv2d == matrix == compiled loop and matrix == max-pool, "
+                  f"bit for bit: {same}")
             for name, ms in best_ms(variants, dict.fromkeys(variants, b), args.repeats).items():
                 print(f"batch {b:3d}  {name:42s} {ms:8.3f}")
             forecast_in = tf.forecast_input(tf_x[:b])

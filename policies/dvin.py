@@ -73,6 +73,13 @@ CHECKPOINT_FORMAT = "uanet-swarm-dvin"
 #: Version 2 holds a SHA-256 of its metadata and tensors (``checkpoint_digest``);
 #: version 1 files (written before it) still load, without that check.
 CHECKPOINT_VERSION = "2"
+numba: Any
+try:
+    import numba
+    from numba.extending import intrinsic
+except ImportError:  # pragma: no cover - numba is a dependency; this keeps the torch loop
+    numba = None
+
 _LEGACY_VERSIONS = ("1",)
 _RESERVED_METADATA = ("format", "version", "dvin_config", "sha256")
 #: The weights shipped with the package (trained by the command in docs/dvin.md).
@@ -374,9 +381,10 @@ class DVIN(nn.Module):
         ends), so a backup towards the edge values a move off the map as a crash. The
         backups are the 3x3 convolution ``self.vi`` written as a (9 actions x 9 taps) matrix
         times the map's 9 shifts (:func:`_backups`; 1.2-2.4x faster than ``conv2d`` on
-        CPU, and bit-identical to it: ``benchmarks/bench_backups.py``); when training,
-        :class:`_ValueIteration` adds its hand-written backward (about 2x faster than
-        autograd through 40 layers).
+        CPU, and bit-identical to it: ``benchmarks/bench_backups.py``); at inference they
+        run as one compiled loop (:func:`_fma_backups`, the same bits again); when
+        training, :class:`_ValueIteration` adds its hand-written backward (about 2x faster
+        than autograd through 40 layers).
         """
         if reward.shape[0] > _VI_CHUNK:
             return torch.cat([self.value_iteration(part) for part in reward.split(_VI_CHUNK)])
@@ -578,12 +586,19 @@ def _backups(reward: torch.Tensor, weight: torch.Tensor, k: int, outside: float,
 
     V lives inside a buffer with a border of zeros (V off the map) and each backup writes
     into preallocated taps and Q: three torch calls per iteration instead of about ten,
-    the same arithmetic (about 1.7x faster for one sample, docs/dvin.md)."""
+    the same arithmetic (about 1.7x faster for one sample, docs/dvin.md). Without
+    ``keep`` (inference), the backups run in one compiled loop,
+    :func:`_compiled_backups`, when numba is there."""
     n, g = reward.shape[0], reward.shape[-1]
     w = g + 2
     w_reward, w_value = weight[:, 0].reshape(9, 9), weight[:, 1].reshape(9, 9)
     reward_taps = _shifts(reward[:, 0], outside)
     q_reward = w_reward @ reward_taps
+    if (not keep and _compiled_backups is not None and not q_reward.requires_grad
+            and q_reward.dtype == torch.float32 and q_reward.device.type == "cpu"):
+        value = _compiled_backups(q_reward.view(9, n, g, g).numpy(),
+                                  w_value.detach().contiguous().numpy(), k)
+        return torch.from_numpy(value).view(-1), reward_taps, [], []
     padded = reward.new_zeros(n, w, w)
     value = padded[:, 1:-1, 1:-1]  # a view: V, bordered by zeros
     windows = padded.as_strided((3, 3, n, g, g), (w, 1, w * w, w, 1))  # as in _shifts
@@ -604,6 +619,50 @@ def _backups(reward: torch.Tensor, weight: torch.Tensor, k: int, outside: float,
         else:
             torch.amax(q_maps, dim=0, out=value)  # Eq. 2
     return value.reshape(-1), reward_taps, values, picks
+
+
+def _fma_backups(q_reward: np.ndarray, w_value: np.ndarray, k: int) -> np.ndarray:
+    """:func:`_backups`' loop, inference only, compiled: ``(9, N, G, G)`` ``W_R * R`` and
+    the ``(9, 9)`` V kernels -> V after ``k`` backups ``(N, G, G)``, one sample at a time
+    in cache. Q sums V's 9 taps in tap order with fused multiply-adds, then adds
+    ``W_R * R``: the order and rounding of torch's (MKL's) ``addmm`` in ``_backups``,
+    so V is the same to the bit there (``benchmarks/bench_backups.py`` checks), 4x
+    faster for one sample."""
+    n, g = q_reward.shape[1], q_reward.shape[-1]
+    out = np.empty((n, g, g), np.float32)
+    for s in range(n):
+        v = np.zeros((g + 2, g + 2), np.float32)  # V with its border of zeros (off the map)
+        nv = np.zeros((g + 2, g + 2), np.float32)
+        for _ in range(k):
+            for r in range(g):
+                for c in range(g):
+                    best = np.float32(-np.inf)
+                    for a in range(9):  # Eq. 1 for action a, then Eq. 2's max
+                        acc = w_value[a, 0] * v[r, c]
+                        for t in range(1, 9):  # tap t is V[r + t // 3 - 1, c + t % 3 - 1]
+                            acc = _fma(w_value[a, t], v[r + t // 3, c + t % 3], acc)
+                        q = q_reward[a, s, r, c] + acc
+                        if q > best or q != q:  # a NaN stays, as in torch.amax
+                            best = q
+                    nv[r + 1, c + 1] = best
+            v, nv = nv, v
+        out[s] = v[1:-1, 1:-1]
+    return out
+
+
+def _fma_typing(typingctx: Any, a: Any, b: Any, c: Any) -> Any:
+    """numba intrinsic: float32 ``a * b + c`` rounded once (LLVM's fma)."""
+    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+        return builder.fma(*args)
+    f32 = numba.types.float32
+    return f32(f32, f32, f32), codegen
+
+
+_fma: Any = None
+_compiled_backups: Any = None
+if numba is not None:
+    _fma = intrinsic(_fma_typing)
+    _compiled_backups = numba.njit(cache=True, nogil=True, boundscheck=False)(_fma_backups)
 
 
 class _ValueIteration(torch.autograd.Function):

@@ -12,6 +12,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+import policies.dvin as dvin_module
 from policies.dvin import (
     DVIN,
     CheckpointError,
@@ -25,6 +26,7 @@ from policies.dvin import (
     save_checkpoint,
 )
 from policies.train import TrainConfig, evaluate, load_training_checkpoint, train
+from uanet_swarm import EnvConfig, World
 from uanet_swarm.core import ACTION_DELTAS
 
 torch.set_num_threads(2)
@@ -71,6 +73,38 @@ def test_vi_module_equals_classical_value_iteration(grad):
     with torch.set_grad_enabled(grad):
         v = model.value_iteration(r)[0, 0].detach().numpy()
     np.testing.assert_allclose(v, classical_value_iteration(reward, GAMMA, k), atol=1e-4)
+
+
+@pytest.mark.skipif(dvin_module._compiled_backups is None, reason="needs numba")
+@pytest.mark.parametrize("weights", ["shipped", "random"])
+def test_compiled_backups_match_the_torch_loop(weights, monkeypatch):
+    """Inference's compiled VI loop against the torch loop it replaces (training's forward),
+    on real reward maps: the same values (to the bit on this project's machines, where it
+    sums in MKL's order; ``benchmarks/bench_backups.py`` prints that check) and decisions;
+    a NaN propagates as in ``torch.amax``."""
+    compiled_backups = dvin_module._compiled_backups
+    policy = DVINPolicy(threads=None)
+    model = policy.model
+    if weights == "random":
+        torch.manual_seed(0)
+        model = DVIN(policy.config)
+    world = World.from_seeds(EnvConfig(split="test"), range(20))
+    x = model_input(observe_for(world, model.config)[:, 0], model.config, 1.0)
+    cells = torch.as_tensor(world.agent_pos[:, 0])
+    with torch.no_grad():
+        compiled = model.value_iteration(model.reward_map(x))
+        q_compiled = model.action_values(compiled[:, 0], cells)
+        monkeypatch.setattr(dvin_module, "_compiled_backups", None)
+        loop = model.value_iteration(model.reward_map(x))
+        q_loop = model.action_values(loop[:, 0], cells)
+    torch.testing.assert_close(compiled, loop, rtol=0, atol=2e-6)
+    assert torch.equal(q_compiled.argmax(1), q_loop.argmax(1))
+    q_reward = np.zeros((9, 1, 4, 4), np.float32)
+    q_reward[3, 0, 1, 2] = np.nan
+    value = compiled_backups(q_reward, np.full((9, 9), 0.1, np.float32), 2)
+    want = torch.amax(torch.from_numpy(q_reward[:, 0]), 0)  # one backup from V = 0 ...
+    assert np.isnan(value[0, 1, 2]) and torch.isnan(want[1, 2])
+    assert np.isnan(value).sum() > 1  # ... and the second spreads it to the neighbours
 
 
 def test_move_kernels_give_each_action_its_own_cell():
