@@ -18,6 +18,7 @@ from uanet_swarm.core import (
     N_ACTIONS,
     STAY,
     as_int,
+    compile_kernel,
     king_dilate,
     reaches_threshold,
 )
@@ -170,7 +171,7 @@ def _queue_bfs(free: np.ndarray, r0: int, c0: int,  # pragma: no cover - compile
 
 
 if numba is not None:
-    _queue_bfs = numba.njit(cache=True, nogil=True)(_queue_bfs)
+    _queue_bfs = compile_kernel(_queue_bfs)
 
 
 def _first_move(free: np.ndarray, pos: tuple[int, int], target: tuple[int, int]) -> int:

@@ -61,6 +61,7 @@ from uanet_swarm.core import (
     N_ACTIONS,
     STAY,
     as_int,
+    compile_kernel,
     is_finite_real,
     is_int,
     reaches_threshold,
@@ -68,11 +69,6 @@ from uanet_swarm.core import (
 )
 from uanet_swarm.paths import atomic_write, platform_info, strict_json
 
-#: ``format`` key of every DVIN checkpoint's safetensors metadata.
-CHECKPOINT_FORMAT = "uanet-swarm-dvin"
-#: Version 2 holds a SHA-256 of its metadata and tensors (``checkpoint_digest``);
-#: version 1 files (written before it) still load, without that check.
-CHECKPOINT_VERSION = "2"
 numba: Any
 try:
     import numba
@@ -80,6 +76,11 @@ try:
 except ImportError:  # pragma: no cover - numba is a dependency; this keeps the torch loop
     numba = None
 
+#: ``format`` key of every DVIN checkpoint's safetensors metadata.
+CHECKPOINT_FORMAT = "uanet-swarm-dvin"
+#: Version 2 holds a SHA-256 of its metadata and tensors (``checkpoint_digest``);
+#: version 1 files (written before it) still load, without that check.
+CHECKPOINT_VERSION = "2"
 _LEGACY_VERSIONS = ("1",)
 _RESERVED_METADATA = ("format", "version", "dvin_config", "sha256")
 #: The weights shipped with the package (trained by the command in docs/dvin.md).
@@ -381,8 +382,9 @@ class DVIN(nn.Module):
         ends), so a backup towards the edge values a move off the map as a crash. The
         backups are the 3x3 convolution ``self.vi`` written as a (9 actions x 9 taps) matrix
         times the map's 9 shifts (:func:`_backups`; 1.2-2.4x faster than ``conv2d`` on
-        CPU, and bit-identical to it: ``benchmarks/bench_backups.py``); at inference they
-        run as one compiled loop (:func:`_fma_backups`, the same bits again); when
+        CPU, and bit-identical to it: ``benchmarks/bench_backups.py``); at inference
+        (float32 on the CPU, no gradient, numba there) they run as one compiled loop
+        (:func:`_fma_backups`, the same bits with MKL's AVX-512 kernels); when
         training, :class:`_ValueIteration` adds its hand-written backward (about 2x faster
         than autograd through 40 layers).
         """
@@ -587,8 +589,8 @@ def _backups(reward: torch.Tensor, weight: torch.Tensor, k: int, outside: float,
     V lives inside a buffer with a border of zeros (V off the map) and each backup writes
     into preallocated taps and Q: three torch calls per iteration instead of about ten,
     the same arithmetic (about 1.7x faster for one sample, docs/dvin.md). Without
-    ``keep`` (inference), the backups run in one compiled loop,
-    :func:`_compiled_backups`, when numba is there."""
+    ``keep``, for float32 CPU tensors that need no gradient, the backups run in one
+    compiled loop instead (:func:`_fma_backups`, when numba is there)."""
     n, g = reward.shape[0], reward.shape[-1]
     w = g + 2
     w_reward, w_value = weight[:, 0].reshape(9, 9), weight[:, 1].reshape(9, 9)
@@ -625,9 +627,10 @@ def _fma_backups(q_reward: np.ndarray, w_value: np.ndarray, k: int) -> np.ndarra
     """:func:`_backups`' loop, inference only, compiled: ``(9, N, G, G)`` ``W_R * R`` and
     the ``(9, 9)`` V kernels -> V after ``k`` backups ``(N, G, G)``, one sample at a time
     in cache. Q sums V's 9 taps in tap order with fused multiply-adds, then adds
-    ``W_R * R``: the order and rounding of torch's (MKL's) ``addmm`` in ``_backups``,
-    so V is the same to the bit there (``benchmarks/bench_backups.py`` checks), 4x
-    faster for one sample."""
+    ``W_R * R``: the order and rounding of ``addmm`` in ``_backups`` with MKL's AVX-512
+    kernels, so there V is the same to the bit (but for the sign of a zero or a NaN;
+    ``benchmarks/bench_backups.py`` checks); with MKL's AVX2 kernels it differs by
+    a few 1e-7. 2-3x faster than the torch loop (``bench_backups.py``)."""
     n, g = q_reward.shape[1], q_reward.shape[-1]
     out = np.empty((n, g, g), np.float32)
     for s in range(n):
@@ -651,18 +654,22 @@ def _fma_backups(q_reward: np.ndarray, w_value: np.ndarray, k: int) -> np.ndarra
 
 
 def _fma_typing(typingctx: Any, a: Any, b: Any, c: Any) -> Any:
-    """numba intrinsic: float32 ``a * b + c`` rounded once (LLVM's fma)."""
+    """numba intrinsic: float32 ``a * b + c`` rounded once (LLVM's fma); other types do
+    not type (no silent float32)."""
+    f32 = numba.types.float32
+    if (a, b, c) != (f32, f32, f32):
+        return None
+
     def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
         return builder.fma(*args)
-    f32 = numba.types.float32
     return f32(f32, f32, f32), codegen
 
 
 _fma: Any = None
 _compiled_backups: Any = None
-if numba is not None:
+if numba is not None and not numba.config.DISABLE_JIT:  # an intrinsic has no Python form
     _fma = intrinsic(_fma_typing)
-    _compiled_backups = numba.njit(cache=True, nogil=True, boundscheck=False)(_fma_backups)
+    _compiled_backups = compile_kernel(_fma_backups)
 
 
 class _ValueIteration(torch.autograd.Function):

@@ -119,6 +119,32 @@ def test_compiled_path_is_in_use():
     assert connectivity._disk_radius(LogDistanceLinks()) == LogDistanceLinks().max_range
 
 
+def test_kernels_compile_without_a_writable_cache(monkeypatch):
+    """Where numba finds no cache location (it raises at decoration), a kernel is
+    compiled per process instead of failing the import."""
+    import numba
+
+    from uanet_swarm.core import compile_kernel
+
+    njit = numba.njit
+
+    def no_cache_dir(*args, **options):
+        if options.get("cache"):
+            raise RuntimeError("cannot cache function 'total': no locator available")
+        return njit(*args, **options)
+
+    monkeypatch.setattr(numba, "njit", no_cache_dir)
+
+    def total(x):
+        s = 0
+        for v in x:
+            s += v
+        return s
+
+    kernel = compile_kernel(total)
+    assert kernel(np.arange(5)) == 10 and kernel is not total
+
+
 def test_without_numba_the_dense_path_gives_the_same_connectivity(monkeypatch):
     rng = np.random.default_rng(3)
     batch = rng.integers(0, 32, (16, 50, 2)).astype(np.int16)

@@ -105,6 +105,10 @@ def test_compiled_backups_match_the_torch_loop(weights, monkeypatch):
     want = torch.amax(torch.from_numpy(q_reward[:, 0]), 0)  # one backup from V = 0 ...
     assert np.isnan(value[0, 1, 2]) and torch.isnan(want[1, 2])
     assert np.isnan(value).sum() > 1  # ... and the second spreads it to the neighbours
+    import numba
+
+    with pytest.raises(numba.core.errors.TypingError):  # float32 only, never a silent cast
+        compiled_backups(q_reward.astype(np.float64), np.full((9, 9), 0.1), 2)
 
 
 def test_move_kernels_give_each_action_its_own_cell():

@@ -28,6 +28,8 @@ from numpy.typing import DTypeLike
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
+from uanet_swarm.core import compile_kernel
+
 try:  # the kernel behind connected_components; the public call is the fallback
     from scipy.sparse.csgraph._traversal import (
         _connected_components_undirected as _cc_undirected,
@@ -242,7 +244,7 @@ def _csr_disk(x: np.ndarray, y: np.ndarray,  # pragma: no cover - compiled
 
 
 if numba is not None:
-    _csr_disk = numba.njit(cache=True, nogil=True, boundscheck=False)(_csr_disk)
+    _csr_disk = compile_kernel(_csr_disk, boundscheck=False)
 
 
 def _disk_radius(links: LinkModel) -> float | None:
@@ -571,4 +573,4 @@ def _field_disk(x: np.ndarray, y: np.ndarray,  # pragma: no cover - compiled
 
 
 if numba is not None:
-    _field_disk = numba.njit(cache=True, nogil=True, boundscheck=False)(_field_disk)
+    _field_disk = compile_kernel(_field_disk, boundscheck=False)

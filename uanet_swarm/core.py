@@ -1,4 +1,5 @@
-"""Constants of the grid world: the nine actions of the paper's ``poss`` set, and outcomes."""
+"""Constants of the grid world: the nine actions of the paper's ``poss`` set, and outcomes;
+the small checks and helpers every module shares."""
 
 from __future__ import annotations
 
@@ -104,3 +105,16 @@ def king_dilate(mask: np.ndarray) -> np.ndarray:
     out[..., :, 1:] |= rows[..., :, :-1]
     out[..., :, :-1] |= rows[..., :, 1:]
     return out
+
+
+def compile_kernel(fn: Any, **options: Any) -> Any:
+    """``numba.njit(cache=True, nogil=True, **options)(fn)``: compiled on first use and
+    cached on disk. Where numba finds no writable cache location it is compiled afresh
+    in each process instead, and with ``NUMBA_DISABLE_JIT=1`` numba gives back ``fn``
+    itself (numba must be importable; callers keep their path without it)."""
+    import numba
+
+    try:
+        return numba.njit(cache=True, nogil=True, **options)(fn)
+    except RuntimeError:  # numba: "cannot cache function ...: no locator available"
+        return numba.njit(nogil=True, **options)(fn)
