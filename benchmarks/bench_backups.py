@@ -11,8 +11,8 @@ episode starts) it prints the best milliseconds per sample of:
   buffers; training's forward) and its compiled loop (numba, ``_fma_backups``: inference);
 - the time-expanded module with the grid's moves as kernels (``dvin-te``, 20 steps left;
   ``q_values``, so its step maps are included): the matrix backups against the max-pool
-  backups (``_pooled_backups``), the latter, for batches above 16, in passes of 16 and of
-  64 samples (``_POOLED_CHUNK``);
+  backups (``_pooled_backups``; compiled, ``_pooling_loop``, for batches above 16 in
+  passes of 16 and of 64 samples, ``_POOLED_CHUNK``; and its torch loop);
 - ``dvin-tf``'s relay forecast CNN (``DVIN.relay_logits``, default memory layout) against
   the same CNN on a channels-last input, with the largest difference of their logits (an
   experiment: not used, as it would make inference and training round differently);
@@ -114,10 +114,12 @@ def main() -> None:
             with no_gamma:
                 return te.q_values(x, c, left[:b])
 
-        def pooled(size: int, x: torch.Tensor = x, c: torch.Tensor = c, b: int = b
-                   ) -> Callable[[], Any]:
+        def pooled(size: int, x: torch.Tensor = x, c: torch.Tensor = c, b: int = b,
+                   compiled: bool = True) -> Callable[[], Any]:
             def run() -> Any:
-                with mock.patch.object(dvin, "_POOLED_CHUNK", size):
+                loop = dvin._compiled_pooling if compiled else None
+                with (mock.patch.object(dvin, "_POOLED_CHUNK", size),
+                      mock.patch.object(dvin, "_compiled_pooling", loop)):
                     return te.q_values(x, c, left[:b])
             return run
 
@@ -138,12 +140,14 @@ def main() -> None:
             variants["dvin-te: max-pool backups, passes of 64"] = pooled(64)
         else:
             variants["dvin-te: max-pool backups"] = pooled(64)
+        variants["dvin-te: max-pool backups, torch loop"] = pooled(64, compiled=False)
         with torch.no_grad():
             same = (torch.equal(conv_backups(r, weight, k, outside).reshape(-1), matrix())
                     and torch.equal(matrix(), dvin._backups(r, weight, k, outside)[0])
-                    and torch.equal(matrix_te(), pooled(64)()))
-            print(f"batch {b:3d}  conv2d == matrix == compiled loop and matrix == max-pool, "
-                  f"bit for bit: {same}")
+                    and torch.equal(matrix_te(), pooled(64)())
+                    and torch.equal(pooled(64)(), pooled(64, compiled=False)()))
+            print(f"batch {b:3d}  conv2d == matrix == compiled loop and matrix == max-pool "
+                  f"(compiled == torch loop), bit for bit: {same}")
             for name, ms in best_ms(variants, dict.fromkeys(variants, b), args.repeats).items():
                 print(f"batch {b:3d}  {name:42s} {ms:8.3f}")
             forecast_in = tf.forecast_input(tf_x[:b])

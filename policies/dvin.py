@@ -723,6 +723,28 @@ def _pooled_backups(rewards: torch.Tensor, conts: torch.Tensor, gamma: torch.Ten
     V_{j+1}`` (``outside`` off the map), so ``V_j = max_a Q_j`` is a 3x3 max-pool of
     ``M_j`` (Eq. 3, classical value iteration). The same arithmetic as the matrix form,
     bit for bit, without its 81 products per cell. Returns ``Q_1`` ``(N, 9, G, G)``.
+    Without gradients, for float32 CPU tensors, the backups run as one compiled loop
+    (:func:`_pooling_loop`), else in torch (:func:`_torch_pooling`)."""
+    horizon, n, g = rewards.shape[1], rewards.shape[0], rewards.shape[-1]
+    if (_compiled_pooling is not None and rewards.dtype == conts.dtype == torch.float32
+            and rewards.device.type == "cpu" and not torch.is_grad_enabled()):
+        cuts = np.ones((horizon + 1, n), np.float32)
+        applied = np.zeros(horizon + 1, np.bool_)
+        for j, cut in enumerate(mask or ()):
+            if cut is not None:
+                cuts[j], applied[j] = cut.reshape(-1).numpy(), True
+        backed = torch.from_numpy(_compiled_pooling(
+            rewards.detach().contiguous().numpy(), conts.detach().contiguous().numpy(),
+            np.float32(gamma.item()),
+            np.float32(outside), cuts, applied))[:, 1:-1, 1:-1]
+    else:
+        backed = _torch_pooling(rewards, conts, gamma, outside, mask)
+    return _shifts(backed, outside).view(9, n, g, g)[_ACTION_TAPS].transpose(0, 1)
+
+
+def _torch_pooling(rewards: torch.Tensor, conts: torch.Tensor, gamma: torch.Tensor,
+                   outside: float, mask: list[torch.Tensor | None] | None) -> torch.Tensor:
+    """:func:`_pooled_backups`' loop in torch: ``M_1`` ``(N, G, G)``.
 
     ``M_j`` is written inside a buffer bordered by ``outside``, and the 3x3 max, over rows
     then columns (exact; 4-12x faster than ``max_pool2d`` on CPU), into preallocated maps
@@ -749,7 +771,52 @@ def _pooled_backups(rewards: torch.Tensor, conts: torch.Tensor, gamma: torch.Ten
         cut = None if mask is None else mask[j]
         if cut is not None:  # some episodes end before step j
             value.mul_(cut)
-    return _shifts(backed, outside).view(9, n, g, g)[_ACTION_TAPS].transpose(0, 1)
+    return backed
+
+
+def _pooling_loop(rewards: np.ndarray, conts: np.ndarray, gamma: np.float32,
+                  outside: np.float32, cuts: np.ndarray, applied: np.ndarray) -> np.ndarray:
+    """:func:`_pooled_backups`' loop, inference only, compiled: ``(N, H, G, G)`` R_j and
+    C_j -> ``M_1`` ``(N, G + 2, G + 2)`` bordered by ``outside``; ``cuts[j]`` ``(N,)``
+    multiplies ``V_j`` where ``applied[j]``. The torch loop's operations one by one
+    (products and sums rounded alike, a NaN carried as ``torch.maximum`` carries it), so
+    ``M_1`` is the same to the bit on any CPU (a test, and ``bench_backups.py``)."""
+    n, h, g = rewards.shape[0], rewards.shape[1], rewards.shape[-1]
+    out = np.full((n, g + 2, g + 2), outside, np.float32)
+    value = np.zeros((g, g), np.float32)
+    rows = np.empty((g + 2, g), np.float32)  # max over each row's 3 neighbours
+    for s in range(n):
+        m = out[s]
+        value[:] = 0.0
+        for j in range(h, 0, -1):
+            for r in range(g):
+                for c in range(g):  # M_j = R_j + (C_j V_{j+1}) gamma
+                    m[r + 1, c + 1] = rewards[s, j - 1, r, c] + (
+                        conts[s, j - 1, r, c] * value[r, c]) * gamma
+            if j == 1:
+                break
+            for r in range(g + 2):  # V_j = the 3x3 max of M_j (Eq. 3), rows then columns
+                for c in range(g):
+                    a, b = m[r, c], m[r, c + 1]
+                    best = a if a > b or a != a else b
+                    b = m[r, c + 2]
+                    rows[r, c] = best if best > b or best != best else b
+            for r in range(g):
+                for c in range(g):
+                    a, b = rows[r, c], rows[r + 1, c]
+                    best = a if a > b or a != a else b
+                    b = rows[r + 2, c]
+                    value[r, c] = best if best > b or best != best else b
+            if applied[j]:  # the episode has ended before step j: V_j = 0
+                for r in range(g):
+                    for c in range(g):
+                        value[r, c] = value[r, c] * cuts[j, s]
+    return out
+
+
+_compiled_pooling: Any = None
+if numba is not None and not numba.config.DISABLE_JIT:
+    _compiled_pooling = compile_kernel(_pooling_loop)
 
 
 def move_kernels(gamma: float) -> torch.Tensor:

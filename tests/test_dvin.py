@@ -518,7 +518,10 @@ def test_max_pool_backups_equal_the_matrix_backups_bit_for_bit():
     """VI kernels that are the grid's moves back up by a 3x3 max-pool at inference
     (``_pooled_backups``); with gradients on, or any other kernels, the (9 actions x 9
     taps) matrix backups run. Same Q_1 bit for bit, for every horizon and steps left
-    (0 included), in one pass or in the passes of a large batch."""
+    (0 included), in one pass or in the passes of a large batch; and the compiled
+    max-pool loop is the torch one to the bit."""
+    from unittest import mock
+
     from policies.dvin import _move_discount
 
     torch.manual_seed(3)
@@ -533,10 +536,12 @@ def test_max_pool_backups_equal_the_matrix_backups_bit_for_bit():
         with torch.no_grad():
             assert model._move_gamma() is not None and model._pass_size() > 16
             pooled = model.time_value_iteration(x, left), model.q_values(x, cells, left)
+        with torch.no_grad(), mock.patch.object(dvin_module, "_compiled_pooling", None):
+            torch_pooled = model.time_value_iteration(x, left), model.q_values(x, cells, left)
         assert model._move_gamma() is None  # gradients on: the matrix path
         matrix = model.time_value_iteration(x, left), model.q_values(x, cells, left)
-        for a, b in zip(pooled, matrix):
-            assert torch.equal(a, b.detach())
+        for a, b, c in zip(pooled, matrix, torch_pooled):
+            assert torch.equal(a, b.detach()) and torch.equal(a, c)
     moves = move_kernels(0.93)
     assert float(_move_discount(moves)) == pytest.approx(0.93)
     for bad in (torch.zeros_like(moves), moves[:, :1]):
