@@ -644,13 +644,17 @@ def _fma_backups(q_reward: np.ndarray, w_value: np.ndarray, k: int) -> np.ndarra
                         acc = w_value[a, 0] * v[r, c]
                         for t in range(1, 9):  # tap t is V[r + t // 3 - 1, c + t % 3 - 1]
                             acc = _fma(w_value[a, t], v[r + t // 3, c + t % 3], acc)
-                        q = q_reward[a, s, r, c] + acc
-                        if q > best or q != q:  # a NaN stays, as in torch.amax
-                            best = q
+                        best = _nan_max(q_reward[a, s, r, c] + acc, best)
                     nv[r + 1, c + 1] = best
             v, nv = nv, v
         out[s] = v[1:-1, 1:-1]
     return out
+
+
+def _nan_max(a: Any, b: Any) -> Any:
+    """The larger of ``a`` and ``b``, a NaN carried as ``torch.amax`` and
+    ``torch.maximum`` carry it (``b`` on a tie): the compiled loops' max."""
+    return a if a > b or a != a else b
 
 
 def _fma_typing(typingctx: Any, a: Any, b: Any, c: Any) -> Any:
@@ -669,6 +673,7 @@ _fma: Any = None
 _compiled_backups: Any = None
 if numba is not None and not numba.config.DISABLE_JIT:  # an intrinsic has no Python form
     _fma = intrinsic(_fma_typing)
+    _nan_max = compile_kernel(_nan_max)
     _compiled_backups = compile_kernel(_fma_backups)
 
 
@@ -735,8 +740,7 @@ def _pooled_backups(rewards: torch.Tensor, conts: torch.Tensor, gamma: torch.Ten
                 cuts[j], applied[j] = cut.reshape(-1).numpy(), True
         backed = torch.from_numpy(_compiled_pooling(
             rewards.detach().contiguous().numpy(), conts.detach().contiguous().numpy(),
-            np.float32(gamma.item()),
-            np.float32(outside), cuts, applied))[:, 1:-1, 1:-1]
+            np.float32(gamma.item()), np.float32(outside), cuts, applied))[:, 1:-1, 1:-1]
     else:
         backed = _torch_pooling(rewards, conts, gamma, outside, mask)
     return _shifts(backed, outside).view(9, n, g, g)[_ACTION_TAPS].transpose(0, 1)
@@ -797,16 +801,10 @@ def _pooling_loop(rewards: np.ndarray, conts: np.ndarray, gamma: np.float32,
                 break
             for r in range(g + 2):  # V_j = the 3x3 max of M_j (Eq. 3), rows then columns
                 for c in range(g):
-                    a, b = m[r, c], m[r, c + 1]
-                    best = a if a > b or a != a else b
-                    b = m[r, c + 2]
-                    rows[r, c] = best if best > b or best != best else b
+                    rows[r, c] = _nan_max(_nan_max(m[r, c], m[r, c + 1]), m[r, c + 2])
             for r in range(g):
                 for c in range(g):
-                    a, b = rows[r, c], rows[r + 1, c]
-                    best = a if a > b or a != a else b
-                    b = rows[r + 2, c]
-                    value[r, c] = best if best > b or best != best else b
+                    value[r, c] = _nan_max(_nan_max(rows[r, c], rows[r + 1, c]), rows[r + 2, c])
             if applied[j]:  # the episode has ended before step j: V_j = 0
                 for r in range(g):
                     for c in range(g):
