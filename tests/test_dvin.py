@@ -5,6 +5,9 @@ from __future__ import annotations
 import copy
 import json
 import math
+import os
+import subprocess
+import sys
 from dataclasses import replace
 
 import numpy as np
@@ -1494,3 +1497,37 @@ def test_a_resume_on_another_host_warns_and_goes_on(tmp_path, recwarn):
     train(tiny_config(epochs=4), tmp_path, resume=True, progress=False)  # here again: quiet
     assert not [w for w in recwarn if "another host" in str(w.message)]
     assert json.loads(read_checkpoint(ckpt)[1]["earlier_platforms"]) == [elsewhere]
+
+
+_PLAY_TWO_EPISODES = """
+import json
+import policies.dvin as d
+from baselines.harness import compare
+results = compare(["dvin", "dvin-te"], episodes=2, seed=39)  # test seeds both plan to success
+print(json.dumps({"compiled": [d._compiled_backups is not None, d._compiled_pooling is not None],
+                  "episodes": [[e.planner, e.outcome, e.steps, e.peak_fnc, e.final_fnc]
+                               for e in results.episodes]}))
+"""
+
+
+@pytest.mark.skipif(dvin_module._compiled_backups is None, reason="needs numba")
+def test_numba_disable_jit_runs_the_torch_loops_and_plays_the_same():
+    """With ``NUMBA_DISABLE_JIT=1`` (numba's debugging switch) every kernel runs as
+    Python and the VI modules take their torch loops (an LLVM intrinsic has no Python
+    form): the same episodes are played as with the compiled kernels."""
+    runs = {}
+    for flag in ("0", "1"):
+        env = {**os.environ, "NUMBA_DISABLE_JIT": flag}
+        out = subprocess.run([sys.executable, "-c", _PLAY_TWO_EPISODES], env=env,
+                             capture_output=True, text=True, timeout=600)
+        assert out.returncode == 0, out.stderr
+        runs[flag] = json.loads(out.stdout.strip().splitlines()[-1])
+    assert runs["0"]["compiled"] == [True, True]
+    assert runs["1"]["compiled"] == [False, False]
+    compiled, python = runs["0"]["episodes"], runs["1"]["episodes"]
+    # 39 and 40: both planners connect the swarm in 7-10 steps, where staying or moving
+    # at random does not (Table 1's run), so the moves themselves are compared
+    assert [e[:3] for e in compiled] == [["dvin", "success", 10], ["dvin-te", "success", 8],
+                                         ["dvin", "success", 7], ["dvin-te", "success", 7]]
+    assert [e[:3] for e in python] == [e[:3] for e in compiled]  # planner, outcome, steps
+    np.testing.assert_allclose([e[3:] for e in python], [e[3:] for e in compiled], atol=1e-9)
