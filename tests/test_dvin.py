@@ -1449,7 +1449,7 @@ def test_weights_and_checkpoints_record_the_host_they_were_trained_on(tmp_path, 
     ckpt = tmp_path / "checkpoint.safetensors"
     save_checkpoint(ckpt, model)
     assert json.loads(load_checkpoint(ckpt)[1]["platform"]) == here
-    elsewhere = {**here, "cpu": "another host", "torch_cpu_capability": "AVX2"}
+    elsewhere = {**here, "cpu": "another host", "torch_cpu_capability": "VSX"}
     save_checkpoint(ckpt, model, metadata={"platform": elsewhere, "epoch": 0})
     weights = export_weights(ckpt, tmp_path / "w.safetensors", command="uanet-swarm train")
     sidecar = json.loads(weights.with_suffix(".json").read_text())
@@ -1478,11 +1478,12 @@ def test_a_resume_on_another_host_warns_and_goes_on(tmp_path, recwarn):
     train(tiny_config(epochs=2), tmp_path, resume=True, progress=False)
     assert not [w for w in recwarn if "another host" in str(w.message)]
     ckpt = tmp_path / "checkpoint.safetensors"
+    # VSX: a POWER CPU's torch capability, which no x86 host running this test has
     _rewrite(ckpt, lambda t, m: m.update(platform=json.dumps(
-        {**json.loads(m["platform"]), "cpu": "Elsewhere CPU", "torch_cpu_capability": "AVX2"})))
+        {**json.loads(m["platform"]), "cpu": "Elsewhere CPU", "torch_cpu_capability": "VSX"})))
     elsewhere = json.loads(read_checkpoint(ckpt)[1]["platform"])
     with pytest.warns(UserWarning, match=r"another host: cpu='Elsewhere CPU' \(now .*"
-                                         r"torch_cpu_capability='AVX2'"):
+                                         r"torch_cpu_capability='VSX'"):
         train(tiny_config(epochs=3), tmp_path, resume=True, progress=False)
     assert len((tmp_path / "log.csv").read_text().strip().splitlines()) == 4  # 3 epochs
     from policies.train import export_weights
