@@ -384,7 +384,7 @@ class DVIN(nn.Module):
         times the map's 9 shifts (:func:`_backups`; 1.2-2.4x faster than ``conv2d`` on
         CPU, and bit-identical to it: ``benchmarks/bench_backups.py``); at inference
         (float32 on the CPU, no gradient, numba there) they run as one compiled loop
-        (:func:`_fma_backups`, the same bits with MKL's AVX-512 kernels); when
+        (:func:`_fma_backups`, the same bits on the hosts measured, not on every CPU); when
         training, :class:`_ValueIteration` adds its hand-written backward (about 2x faster
         than autograd through 40 layers).
         """
@@ -628,9 +628,10 @@ def _fma_backups(q_reward: np.ndarray, w_value: np.ndarray, k: int) -> np.ndarra
     the ``(9, 9)`` V kernels -> V after ``k`` backups ``(N, G, G)``, one sample at a time
     in cache. Q sums V's 9 taps in tap order with fused multiply-adds, then adds
     ``W_R * R``: the order and rounding of ``addmm`` in ``_backups`` with MKL's AVX-512
-    kernels, so there V is the same to the bit (but for the sign of a zero or a NaN;
-    ``benchmarks/bench_backups.py`` checks); with MKL's AVX2 kernels it differs by
-    a few 1e-7. 2-3x faster than the torch loop (``bench_backups.py``)."""
+    kernels on a Xeon and its AVX2 kernels on an AMD EPYC, so there V is the same to the
+    bit (but for the sign of a zero or a NaN; ``benchmarks/bench_backups.py`` checks);
+    on the Xeon with MKL held to AVX2 it differs by a few 1e-7. 2-3x faster than the
+    torch loop (``bench_backups.py``)."""
     n, g = q_reward.shape[1], q_reward.shape[-1]
     out = np.empty((n, g, g), np.float32)
     for s in range(n):
