@@ -9,6 +9,7 @@ import os
 import subprocess
 import sys
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -1500,14 +1501,26 @@ def test_a_resume_on_another_host_warns_and_goes_on(tmp_path, recwarn):
     assert json.loads(read_checkpoint(ckpt)[1]["earlier_platforms"]) == [elsewhere]
 
 
-_PLAY_TWO_EPISODES = """
+_PLAY_THREE_EPISODES = """
 import json
 import policies.dvin as d
-from baselines.harness import compare
-results = compare(["dvin", "dvin-te"], episodes=2, seed=39)  # test seeds both plan to success
+import uanet_swarm
+from baselines.harness import make_planners
+from policies.base import decide
+env = uanet_swarm.parallel_env(split="test")
+episodes = []
+for policy in make_planners(["dvin", "dvin-te"]):
+    for seed in (0, 39, 40):
+        obs, infos = env.reset(seed=seed)
+        policy.reset(env)
+        fnc = []
+        while env.agents:
+            obs, _, _, _, infos = env.step(decide(policy, env, obs, infos))
+            fnc.append(float(env.world.fnc[0]))
+        path = env.world.agent_path[0, :env.world.t + 1, 0].tolist()
+        episodes.append([policy.name, seed, env.world.outcome(0), path, fnc])
 print(json.dumps({"compiled": [d._compiled_backups is not None, d._compiled_pooling is not None],
-                  "episodes": [[e.planner, e.outcome, e.steps, e.peak_fnc, e.final_fnc]
-                               for e in results.episodes]}))
+                  "episodes": episodes}))
 """
 
 
@@ -1515,20 +1528,23 @@ print(json.dumps({"compiled": [d._compiled_backups is not None, d._compiled_pool
 def test_numba_disable_jit_runs_the_torch_loops_and_plays_the_same():
     """With ``NUMBA_DISABLE_JIT=1`` (numba's debugging switch) every kernel runs as
     Python and the VI modules take their torch loops (an LLVM intrinsic has no Python
-    form): the same episodes are played as with the compiled kernels."""
+    form): the agent makes the same moves, step by step, as with the compiled kernels."""
+    root = Path(__file__).resolve().parents[1]
     runs = {}
     for flag in ("0", "1"):
-        env = {**os.environ, "NUMBA_DISABLE_JIT": flag}
-        out = subprocess.run([sys.executable, "-c", _PLAY_TWO_EPISODES], env=env,
+        env = {**os.environ, "NUMBA_DISABLE_JIT": flag,
+               "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])}
+        out = subprocess.run([sys.executable, "-c", _PLAY_THREE_EPISODES], env=env, cwd=root,
                              capture_output=True, text=True, timeout=600)
         assert out.returncode == 0, out.stderr
         runs[flag] = json.loads(out.stdout.strip().splitlines()[-1])
     assert runs["0"]["compiled"] == [True, True]
     assert runs["1"]["compiled"] == [False, False]
     compiled, python = runs["0"]["episodes"], runs["1"]["episodes"]
-    # 39 and 40: both planners connect the swarm in 7-10 steps, where staying or moving
-    # at random does not (Table 1's run), so the moves themselves are compared
-    assert [e[:3] for e in compiled] == [["dvin", "success", 10], ["dvin-te", "success", 8],
-                                         ["dvin", "success", 7], ["dvin-te", "success", 7]]
-    assert [e[:3] for e in python] == [e[:3] for e in compiled]  # planner, outcome, steps
-    np.testing.assert_allclose([e[3:] for e in python], [e[3:] for e in compiled], atol=1e-9)
+    # test episode 0 times out for both; in 39 and 40 both connect the swarm in 7-10
+    # steps, where staying or moving at random does not (Table 1's run)
+    assert [e[:3] for e in compiled] == [
+        ["dvin", 0, "timeout"], ["dvin", 39, "success"], ["dvin", 40, "success"],
+        ["dvin-te", 0, "timeout"], ["dvin-te", 39, "success"], ["dvin-te", 40, "success"]]
+    assert all(len({tuple(c) for c in e[3]}) > 2 for e in compiled)  # the agent moves
+    assert python == compiled  # every cell of every path, every step's FNC
