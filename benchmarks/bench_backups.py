@@ -1,4 +1,5 @@
-"""The value iteration's backups, each form beside the one it replaced (docs/dvin.md).
+"""The value iteration's backups, each form beside the one it replaced (docs/dvin.md,
+Decision time; every run in docs/performance.md).
 
     python benchmarks/bench_backups.py [--batches 1 16 64] [--repeats 15] [--threads 1]
 

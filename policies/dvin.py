@@ -588,7 +588,8 @@ def _backups(reward: torch.Tensor, weight: torch.Tensor, k: int, outside: float,
 
     V lives inside a buffer with a border of zeros (V off the map) and each backup writes
     into preallocated taps and Q: three torch calls per iteration instead of about ten,
-    the same arithmetic (about 1.7x faster for one sample, docs/dvin.md). Without
+    the same arithmetic (about 1.7x faster for one sample; docs/performance.md, the DVIN
+    decision-time record). Without
     ``keep``, for float32 CPU tensors that need no gradient, the backups run in one
     compiled loop instead (:func:`_fma_backups`, when numba is there)."""
     n, g = reward.shape[0], reward.shape[-1]
@@ -627,10 +628,10 @@ def _fma_backups(q_reward: np.ndarray, w_value: np.ndarray, k: int) -> np.ndarra
     """:func:`_backups`' loop, inference only, compiled: ``(9, N, G, G)`` ``W_R * R`` and
     the ``(9, 9)`` V kernels -> V after ``k`` backups ``(N, G, G)``, one sample at a time
     in cache. Q sums V's 9 taps in tap order with fused multiply-adds, then adds
-    ``W_R * R``: the order and rounding of ``addmm`` in ``_backups`` with MKL's AVX-512
-    kernels on a Xeon and its AVX2 kernels on an AMD EPYC, so there V is the same to the
-    bit (but for the sign of a zero or a NaN; ``benchmarks/bench_backups.py`` checks);
-    on the Xeon with MKL held to AVX2 it differs by a few 1e-7. 2-3x faster than the
+    ``W_R * R``: on the hosts measured (a Xeon with AVX-512, an AMD EPYC with AVX2) that
+    is the order and rounding of ``addmm`` in ``_backups``, so V is the same to the bit
+    (but for the sign of a zero or a NaN; ``benchmarks/bench_backups.py`` checks); on the
+    Xeon with MKL held to AVX2 it differs by a few 1e-7. 2-3x faster than the
     torch loop (``bench_backups.py``)."""
     n, g = q_reward.shape[1], q_reward.shape[-1]
     out = np.empty((n, g, g), np.float32)
