@@ -9,9 +9,10 @@ planner raises or answers badly (:class:`PolicyError`), that episode is recorded
 ``"error"``, with the message, and the comparison goes on.
 
 Timing: ``planner_s`` is the planner's own time in an episode (``reset`` plus every
-``act``), ``wall_s`` the whole episode including the simulator. Table 1's "time per
-episode" is the mean ``planner_s``; "time per decision" is the planner time over the
-decisions taken.
+``act``), ``wall_s`` the whole episode including the simulator. Neither counts the
+planner's one-time ``prepare`` (compiling kernels), run before its first episode.
+Table 1's "time per episode" is the mean ``planner_s``; "time per decision" is the
+planner time over the decisions taken.
 
 JSON written by :func:`write_json` (``schema`` = ``"uanet-swarm/compare/1"``)::
 
@@ -274,7 +275,8 @@ def compare(planners: Sequence[Any] | str, episodes: int, seed: int = 0,
         for index in range(int(episodes)):
             episode = generate_episode(env.config, int(seed) + index, env.mobility)
             for policy in policies:
-                results.episodes.append(_play(env, policy, episode, index))
+                results.episodes.append(_play(env, policy, episode, index,
+                                              prepare=index == 0))
                 if progress is not None:
                     progress(1)
         if json_path is not None:
@@ -283,7 +285,7 @@ def compare(planners: Sequence[Any] | str, episodes: int, seed: int = 0,
 
 
 def _play(env: UanetParallelEnv, policy: Policy, episode: Episode,
-          index: int) -> EpisodeResult:
+          index: int, prepare: bool = False) -> EpisodeResult:
     start = time.perf_counter()
     observations, infos = env.reset(options={"episode": episode})
     world = env.world
@@ -291,6 +293,14 @@ def _play(env: UanetParallelEnv, policy: Policy, episode: Episode,
     planner_s, decisions, peak, first = 0.0, 0, -math.inf, None
     error = None
     try:
+        if prepare:  # one-time set-up (compiling kernels): neither planner_s nor wall_s
+            tic = time.perf_counter()
+            try:
+                policy.prepare(env)
+            except Exception as err:  # a user's planner may raise anything
+                raise PolicyError(f"policy {policy.name!r} raised {type(err).__name__} in "
+                                  f"prepare: {err}") from err
+            start += time.perf_counter() - tic
         tic = time.perf_counter()
         try:
             policy.reset(env)

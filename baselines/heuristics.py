@@ -123,6 +123,10 @@ class FncBfsPolicy(WorldPolicy):
 
     name = "fnc-bfs"
 
+    def prepare(self, env: UanetParallelEnv) -> None:
+        super().prepare(env)
+        grid_distances(np.ones((2, 2), bool), (0, 0))  # compiles the BFS
+
     def act(self, observations: Observations, infos: Infos) -> Actions:
         world = self.world
         cfg = world.config

@@ -4,6 +4,8 @@ A policy sees the live agents' observations and infos (what ``ParallelEnv.reset/
 return) and answers one action per live agent. ``reset(env)`` is called after every
 ``env.reset``; planners with privileged knowledge (the exhaustive oracle knows the
 replay's future) read it from ``env`` there, and declare ``privileged = True``.
+``prepare(env)``, optional, is one-time set-up (compiling kernels) that ``compare`` runs
+before its clock starts.
 """
 
 from __future__ import annotations
@@ -37,6 +39,12 @@ class Policy:
     #: True when the policy uses more than the observations (e.g. the replay's future).
     privileged: bool = False
 
+    def prepare(self, env: UanetParallelEnv) -> None:
+        """One-time set-up, such as compiling kernels or a first forward pass, called by
+        ``compare`` once before the policy's first episode (after ``env.reset``) and not
+        timed: a machine's first run then does not count it as the planner's time. Never
+        required: ``reset`` and ``act`` must work without it."""
+
     def reset(self, env: UanetParallelEnv) -> None:
         """Called after ``env.reset``; ``env`` is the :class:`UanetParallelEnv`."""
 
@@ -50,6 +58,12 @@ class Policy:
 class WorldPolicy(Policy):
     """A planner that reads the env's simulator state (``env.world``) rather than the
     observations: ``reset`` keeps the env and each agent's node index."""
+
+    def prepare(self, env: UanetParallelEnv) -> None:
+        """Compiles (or loads from numba's disk cache) the FNC field that these planners
+        read (``World.relay_field``)."""
+        if env.world is not None:
+            env.world.relay_field(0)
 
     def reset(self, env: UanetParallelEnv) -> None:
         self._env = env

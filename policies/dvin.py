@@ -1155,15 +1155,19 @@ class DVINPolicy(Policy):
         """Raise ``CheckpointError`` unless this planner can run a model of ``config``
         (any DVIN here; subclasses narrow it)."""
 
-    def reset(self, env: Any) -> None:
-        self.env = env
+    def prepare(self, env: Any) -> None:
+        """The first forward at the env's grid size: it sets up torch's CPU kernels and
+        compiles (or loads) the VI loops, about 0.3 s, or several with an empty numba
+        cache (``reset`` does it too, if it has not run)."""
         g = getattr(getattr(env, "config", None), "grid_size", None)
         if g is not None and g not in self._warm:
-            # the first forward at a new shape sets up CPU kernels (~0.3 s): do it here,
-            # not in the first timed decision
             self._warm.add(g)
             with torch.no_grad():
                 self.model(torch.zeros(1, self.config.in_channels, g, g))
+
+    def reset(self, env: Any) -> None:
+        self.env = env
+        self.prepare(env)  # not in the first timed decision
 
     @torch.no_grad()
     def decide(self, obs: np.ndarray, fnc: np.ndarray, threshold: float,

@@ -191,6 +191,54 @@ def test_failing_planners_are_recorded_and_comparison_continues():
     assert "planner exploded" in table and "greedy: " not in table
 
 
+class Preparing(Policy):
+    """Stays put; its one-time ``prepare`` costs 100 s of a fake clock, each ``act`` 1 s."""
+
+    name = "preparing"
+
+    def __init__(self, clock: list[float]):
+        self.clock, self.calls = clock, []
+
+    def prepare(self, env):
+        self.calls.append(("prepare", env.episode.seed))
+        self.clock[0] += 100.0
+
+    def reset(self, env):
+        self.calls.append(("reset", env.episode.seed))
+
+    def act(self, observations, infos):
+        self.clock[0] += 1.0
+        return {a: 0 for a in observations}
+
+
+class RaisingPrepare(Preparing):
+    name = "raising-prepare"
+
+    def prepare(self, env):
+        raise RuntimeError("no compiler")
+
+
+def test_prepare_runs_once_before_the_first_episode_and_is_not_timed(monkeypatch):
+    """``compare`` calls a planner's ``prepare`` once, after the first ``env.reset`` and
+    before its ``reset``, outside both ``planner_s`` and ``wall_s``; one that raises
+    costs that episode (an error naming it), and the comparison goes on."""
+    import baselines.harness as harness
+
+    clock = [0.0]
+    monkeypatch.setattr(harness.time, "perf_counter", lambda: clock[0])
+    preparing, raising = Preparing(clock), RaisingPrepare(clock)
+    res = compare([preparing, raising, "fnc-bfs"], episodes=3, seed=5, env_overrides=SMALL)
+    assert preparing.calls == [("prepare", 5), ("reset", 5), ("reset", 6), ("reset", 7)]
+    runs = res.by_planner("preparing")
+    assert [e.planner_s for e in runs] == [float(e.decisions) for e in runs] == [5.0] * 3
+    assert [e.wall_s for e in runs] == [5.0] * 3  # the simulator takes no fake time
+    failed = res.by_planner("raising-prepare")
+    assert [e.outcome for e in failed] == ["error", "timeout", "timeout"]
+    assert "'raising-prepare' raised RuntimeError in prepare: no compiler" in failed[0].error
+    assert raising.calls == [("reset", 6), ("reset", 7)]
+    assert all(e.outcome != "error" for e in res.by_planner("fnc-bfs"))
+
+
 @pytest.mark.parametrize(("kwargs", "error", "match"), [
     ({"planners": ["greedy", "no-such-planner"]}, ValueError, "unknown planner"),
     ({"planners": ["greedy"], "episodes": 0}, ValueError, "positive"),
