@@ -293,10 +293,11 @@ def _play(env: UanetParallelEnv, policy: Policy, episode: Episode,
     planner_s, decisions, peak, first = 0.0, 0, -math.inf, None
     error = None
     try:
-        if prepare:  # one-time set-up (compiling kernels): neither planner_s nor wall_s
+        set_up = getattr(policy, "prepare", None)  # a duck-typed user planner may lack it
+        if prepare and set_up is not None:  # one-time (compiling kernels): not timed
             tic = time.perf_counter()
             try:
-                policy.prepare(env)
+                set_up(env)
             except Exception as err:  # a user's planner may raise anything
                 raise PolicyError(f"policy {policy.name!r} raised {type(err).__name__} in "
                                   f"prepare: {err}") from err
