@@ -293,21 +293,12 @@ def _play(env: UanetParallelEnv, policy: Policy, episode: Episode,
     planner_s, decisions, peak, first = 0.0, 0, -math.inf, None
     error = None
     try:
-        set_up = getattr(policy, "prepare", None)  # a duck-typed user planner may lack it
-        if prepare and set_up is not None:  # one-time (compiling kernels): not timed
+        if prepare:  # one-time set-up (compiling kernels): neither planner_s nor wall_s
             tic = time.perf_counter()
-            try:
-                set_up(env)
-            except Exception as err:  # a user's planner may raise anything
-                raise PolicyError(f"policy {policy.name!r} raised {type(err).__name__} in "
-                                  f"prepare: {err}") from err
+            _call_hook(policy, "prepare", policy.prepare, env)
             start += time.perf_counter() - tic
         tic = time.perf_counter()
-        try:
-            policy.reset(env)
-        except Exception as err:  # a user's planner may raise anything
-            raise PolicyError(f"policy {policy.name!r} raised {type(err).__name__} in "
-                              f"reset: {err}") from err
+        _call_hook(policy, "reset", policy.reset, env)
         planner_s += time.perf_counter() - tic
         while env.agents:
             tic = time.perf_counter()
@@ -329,6 +320,17 @@ def _play(env: UanetParallelEnv, policy: Policy, episode: Episode,
         initial_fnc=float(episode.initial_fnc), planner_s=planner_s,
         wall_s=time.perf_counter() - start, decisions=decisions, error=error,
         crashed_agents=int((~world.alive[0]).sum()))
+
+
+def _call_hook(policy: Policy, hook: str, call: Callable[[UanetParallelEnv], None],
+               env: UanetParallelEnv) -> None:
+    """``call(env)``; what it raises becomes a :class:`PolicyError` naming the policy and
+    the hook (a user's planner may raise anything)."""
+    try:
+        call(env)
+    except Exception as err:
+        raise PolicyError(f"policy {policy.name!r} raised {type(err).__name__} in "
+                          f"{hook}: {err}") from err
 
 
 def mcnemar(a: Sequence[bool] | np.ndarray, b: Sequence[bool] | np.ndarray
