@@ -114,7 +114,11 @@ def split_specs(text: str) -> list[str]:
     if depth:
         raise ValueError(f"unbalanced brackets in planners {text!r}: a '[' is not closed")
     specs.append(text[start:])
-    return [s.strip() for s in specs if s.strip()]
+    specs = [s.strip() for s in specs]
+    if not all(specs):
+        raise ValueError(f"planners {text!r}: planner {specs.index('') + 1} is empty (a "
+                         "stray comma?); give names separated by single commas")
+    return specs
 
 
 def make_policy(spec: str, **options: Any) -> Policy:

@@ -230,6 +230,16 @@ def test_planner_specs_must_be_strings(bad):
         with pytest.raises(ValueError, match=re.escape(f"got {bad!r} ({type(bad).__name__})")):
             read(bad)
 
+@pytest.mark.parametrize("text, position", [("greedy,,random", 2), ("greedy,", 2),
+                                             (",greedy", 1), ("", 1)])
+def test_an_empty_planner_in_a_list_is_refused_with_its_position(text, position):
+    with pytest.raises(ValueError, match=re.escape(f"planners {text!r}: planner {position} "
+                                                   "is empty")):
+        registry.split_specs(text)
+    assert registry.split_specs("greedy, nsga2[pop_size=8,n_gen=2]") == [
+        "greedy", "nsga2[pop_size=8,n_gen=2]"]
+
+
 # --- Stable-Baselines3 through SuperSuit ---------------------------------------------------
 def test_sb3_view_keeps_crashed_agents_until_the_episode_ends(user_path):
     pytest.importorskip("supersuit")
