@@ -62,7 +62,8 @@ class World:
         self.trajectories = np.stack([e.mobility.positions for e in episodes])
         self.obstacles = np.stack([e.obstacles for e in episodes])
         # obstacles with a one-cell border of "off the map": one gather gives the mask
-        self._blocked = np.pad(self.obstacles, ((0, 0), (1, 1), (1, 1)), constant_values=True)
+        self._blocked = np.ones((b, config.grid_size + 2, config.grid_size + 2), bool)
+        self._blocked[:, 1:-1, 1:-1] = self.obstacles
         self.agent_path = np.zeros((b, t_max + 1, k, 2), np.int16)
         self.agent_path[:, 0] = np.stack([e.agent_start for e in episodes])
         self.t = 0
@@ -269,11 +270,17 @@ class World:
     def outcome(self, index: int | None = None) -> np.ndarray | str:
         """Outcome "success", "crash" (no agent left), "timeout" or "running": an object
         array over worlds, or the string of world ``index``."""
+        if index is not None:  # one world, without the arrays (the env asks every step)
+            if self.success[index] and (self.done[index] or not self.config.continuous):
+                return "success"
+            if not self.done[index]:
+                return "running"
+            return "timeout" if self.alive[index].any() else "crash"
         out = np.full(self.batch_size, "running", dtype=object)
         out[self.done & ~self.success] = "timeout"
         out[self.done & ~self.success & ~self.alive.any(axis=1)] = "crash"
         out[self.success & (self.done | (not self.config.continuous))] = "success"
-        return out if index is None else str(out[index])
+        return out
 
     # --- derived views for planners and renderers ---------------------------------------
     def clone(self) -> World:

@@ -400,6 +400,13 @@ class _Pool:
     cells: list[np.ndarray]
     frames: int
     live: np.ndarray  # bool (frames, tracks): the track is in the air at that frame
+    # what ``episode`` reads in its loop, as Python ints and flat arrays (no numpy scalars)
+    by_length: np.ndarray  # a track's share of all frames
+    live_at: list[list[int]]  # the tracks in the air at each frame, ascending
+    flat_cells: np.ndarray  # every track's cells, one after the other
+    first_cell: list[int]  # where each track's cells start in ``flat_cells``
+    lengths: list[int]
+    starts: list[int]
 
 
 def _is_zip(path: Path) -> bool:
@@ -453,58 +460,75 @@ class ReplayMobility:
             start = tr.start[idx].astype(np.int64)
             end = (tr.start[idx] + tr.length[idx]).astype(np.int64)
             frame = np.arange(int(tr.frames[s]))[:, None]
+            length = tr.length[idx].astype(np.int64)
+            live = (start <= frame) & (frame < end)
             self._pools[key] = _Pool(
-                start=start, end=end, length=tr.length[idx].astype(np.int64),
-                pattern=tr.pattern[idx], cells=cells, frames=int(tr.frames[s]),
-                live=(start <= frame) & (frame < end))
+                start=start, end=end, length=length, pattern=tr.pattern[idx], cells=cells,
+                frames=int(tr.frames[s]), live=live, by_length=length / length.sum(),
+                live_at=[np.flatnonzero(row).tolist() for row in live],
+                flat_cells=np.concatenate(cells).astype(np.int16),
+                first_cell=np.concatenate([[0], np.cumsum(length)[:-1]]).tolist(),
+                lengths=length.tolist(), starts=start.tolist())
         return self._pools[key]
 
     def episode(self, rng: np.random.Generator, n_nodes: int, n_steps: int, grid_size: int,
                 split: Split) -> MobilityEpisode:
+        """One window of the split's time line from a random start frame (docs/mobility.md).
+
+        The aircraft in the air at the start frame fly their slots at their real time; the
+        other slots fly tracks drawn in proportion to their length, from a random point
+        (uniform over frames). When a slot's track ends, the slot takes a track in the air
+        at that frame that no slot flies, else a random track from its start (a
+        handover). The loop records each slot's pieces; one gather writes them all.
+        """
         pool = self._pool(split, grid_size)
-        n_tracks = pool.length.size
+        n_tracks = len(pool.lengths)
+        lengths, starts, first_cell = pool.lengths, pool.starts, pool.first_cell
         steps = n_steps + 1
-        positions = np.empty((steps, n_nodes, 2), np.int16)
         handover = np.zeros((steps, n_nodes), bool)
-        patterns = np.empty(n_nodes, np.int8)
-        in_use = np.zeros(n_tracks, bool)
-        current = np.zeros(n_nodes, np.int64)
+        in_use = [False] * n_tracks
+        current = [0] * n_nodes
+        pieces: list[tuple[int, int, int, int]] = []  # (slot, row, first cell, rows)
         events: list[tuple[int, int]] = []
         tau = int(rng.integers(pool.frames))
 
         def assign(slot: int, t: int, k: int, offset: int) -> None:
-            take = min(int(pool.length[k]) - offset, steps - t)
-            positions[t:t + take, slot] = pool.cells[k][offset:offset + take]
+            take = min(lengths[k] - offset, steps - t)
+            pieces.append((slot, t, first_cell[k] + offset, take))
             in_use[k] = True
             current[slot] = k
             if t + take < steps:
                 heapq.heappush(events, (t + take, slot))
 
-        def flying(frame: int) -> np.ndarray:
-            return np.flatnonzero(pool.live[frame] & ~in_use)
+        def flying(frame: int) -> list[int]:
+            return [k for k in pool.live_at[frame] if not in_use[k]]
 
-        by_length = pool.length / pool.length.sum()
         real = flying(tau)
-        if real.size > n_nodes:
-            real = np.sort(rng.choice(real, n_nodes, replace=False))
+        if len(real) > n_nodes:
+            real = np.sort(rng.choice(real, n_nodes, replace=False)).tolist()
         for slot, k in enumerate(real):
-            assign(slot, 0, int(k), tau - int(pool.start[k]))
-        fill = rng.choice(n_tracks, n_nodes - real.size, p=by_length)  # uniform over frames
+            assign(slot, 0, k, tau - starts[k])
+        fill = rng.choice(n_tracks, n_nodes - len(real), p=pool.by_length)  # uniform over frames
         offsets = rng.integers(pool.length[fill])
-        for slot, k, offset in zip(range(real.size, n_nodes), fill, offsets):
-            assign(slot, 0, int(k), int(offset))
-        patterns[:] = pool.pattern[current]
+        for slot, k, offset in zip(range(len(real), n_nodes), fill.tolist(), offsets.tolist()):
+            assign(slot, 0, k, offset)
+        patterns = pool.pattern[current].astype(np.int8)
         while events:
             t, slot = heapq.heappop(events)
             in_use[current[slot]] = False
             frame = (tau + t) % pool.frames
             real = flying(frame)
-            if real.size:
-                k = int(real[rng.integers(real.size)])
-                assign(slot, t, k, frame - int(pool.start[k]))
+            if real:
+                k = real[rng.integers(len(real))]
+                assign(slot, t, k, frame - starts[k])
             else:
                 assign(slot, t, int(rng.integers(n_tracks)), 0)
             handover[t, slot] = True
+        slot_of, row_of, cell_of, rows = np.array(pieces, np.int64).reshape(-1, 4).T
+        within = np.arange(int(rows.sum())) - np.repeat(np.cumsum(rows) - rows, rows)
+        positions = np.empty((steps, n_nodes, 2), np.int16)
+        positions[np.repeat(row_of, rows) + within, np.repeat(slot_of, rows)] = (
+            pool.flat_cells[np.repeat(cell_of, rows) + within])
         airports = np.clip(np.floor(self.tracks.airports * grid_size), 0, grid_size - 1)
         return MobilityEpisode(positions, patterns, airports.astype(np.int16), handover)
 
