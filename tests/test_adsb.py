@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import gzip
 import json
+import re
 import string
 from pathlib import Path
 
@@ -122,24 +123,26 @@ def test_empty_list_loads_nothing(tmp_path: Path) -> None:
     assert len(load_reports(write_json(tmp_path / "e.json", []))) == 0
 
 
-@pytest.mark.parametrize("field,value,why", [
+BAD_VALUES = [  # (field, value, why); CSV fields are strings, so CSV gets its own list
     ("latitude", "north", "not a number"),
     ("longitude", 181.0, "181.0 is outside [-180, 180]"),
     ("latitude", -90.5, "-90.5 is outside [-90, 90]"),
-    ("altitude", [1, 2], "expected a number"),
-    ("latitude", True, "expected a number"),
     ("timestamp", "yesterday", "ISO 8601"),
     ("onground", "maybe", "not a boolean"),
-    ("icao24", {"a": 1}, "expected a string"),
+]
+
+
+@pytest.mark.parametrize("suffix,field,value,why", [
+    *((".json", *case) for case in BAD_VALUES),
+    (".json", "altitude", [1, 2], "expected a number"),
+    (".json", "latitude", True, "expected a number"),
+    (".json", "icao24", {"a": 1}, "expected a string"),
+    *((".csv", f, v if isinstance(v, str) else str(v), why) for f, v, why in BAD_VALUES),
+    (".csv", "altitude", "abc", "'abc' is not a number"),
+    (".csv", "latitude", "yes", "'yes' is not a number"),
 ])
-@pytest.mark.parametrize("suffix", [".json", ".csv"])
-def test_bad_value_names_file_row_and_field(tmp_path: Path, field: str, value, why: str,
-                                            suffix: str) -> None:
-    if suffix == ".csv" and not isinstance(value, str):
-        if field in ("latitude", "longitude"):
-            value = str(value) if not isinstance(value, bool) else "yes"
-        else:
-            pytest.skip("CSV fields are strings")
+def test_bad_value_names_file_row_and_field(tmp_path: Path, suffix: str, field: str, value,
+                                            why: str) -> None:
     rows = records()
     rows[2] = {**rows[2], field: value}
     path = write_any(tmp_path / f"bad{suffix}", rows)
@@ -147,8 +150,7 @@ def test_bad_value_names_file_row_and_field(tmp_path: Path, field: str, value, w
         load_reports(path)
     msg = str(err.value)
     assert str(path) in msg and "row 3" in msg and repr(field) in msg, msg
-    if not (suffix == ".csv" and value == "yes"):
-        assert why in msg
+    assert why in msg, msg
 
 
 def test_missing_required_column(tmp_path: Path) -> None:
@@ -173,7 +175,7 @@ def test_malformed_json_is_rejected(tmp_path: Path, text: str) -> None:
 def test_bad_gzip_is_rejected(tmp_path: Path) -> None:
     path = tmp_path / "x.json.gz"
     path.write_bytes(gzip.compress(json.dumps(records()).encode())[:60])
-    with pytest.raises(ReportFormatError):
+    with pytest.raises(ReportFormatError, match=f"{re.escape(str(path))}: unreadable"):
         load_reports(path)
 
 

@@ -16,6 +16,7 @@ from baselines.harness import compare
 from baselines.heuristics import FncBfsPolicy, GreedyPolicy, RandomPolicy, grid_distances
 from baselines.nsga2 import NSGA2Policy, nsga2_plan, rollout
 from policies.base import checked_actions
+from tests.test_env import hand_episode
 from uanet_swarm.config import EnvConfig
 from uanet_swarm.env import UanetParallelEnv
 from uanet_swarm.scenario import generate_episode
@@ -158,25 +159,46 @@ def test_two_agent_joint_search_equals_brute_force(seed):
     assert _play(cfg, episode, plan.actions).key()[:3] == plan.key()[:3]
 
 
-def test_many_agents_best_response_is_valid_and_not_worse_than_staying():
+def test_many_agents_best_response_plays_as_planned():
     cfg = EnvConfig(n_nodes=20, n_agents=3, grid_size=12, max_steps=6, comm_range=3.0,
                     split="test")
     for seed in range(3):
         episode = generate_episode(cfg, seed)
         plan = optimal_plan(cfg, episode)
         assert not plan.exact
-        stay = _play(cfg, episode, np.zeros((cfg.max_steps, 3), np.int64))
-        assert plan.key() <= stay.key()
         assert _play(cfg, episode, plan.actions).key() == plan.key()
 
 
-def test_exhaustive_is_fast_and_batched_equals_single():
+@pytest.mark.parametrize("seed", [81, 101])
+def test_three_agent_best_response_finds_the_brute_force_optimum(seed):
+    """Three agents, two steps: staying fails, and the best-response search finds a
+    success at step 2 in which every agent moves, as good as all 9 ** 6 sequences."""
+    cfg = EnvConfig(n_nodes=12, n_agents=3, grid_size=8, max_steps=2, comm_range=2.5,
+                    obstacle_density=0.1, split="test")
+    episode = generate_episode(cfg, seed)
+    plan, brute = optimal_plan(cfg, episode), brute_force_plan(cfg, episode)
+    stay = _play(cfg, episode, np.zeros((cfg.max_steps, 3), np.int64))
+    assert not plan.exact and stay.success_step is None
+    assert plan.key()[:3] == brute.key()[:3] == (0, 2, 0.0)
+    assert (plan.actions != 0).any(axis=0).all()
+    assert _play(cfg, episode, plan.actions).key() == plan.key()
+
+
+@pytest.mark.parametrize("chunk", [1, 4])
+def test_exhaustive_batched_equals_single(monkeypatch, chunk):
+    """Planning six worlds at once gives each its own plan, with the FNC fields computed a
+    world at a time (the default) or four at a time."""
+    from baselines import exhaustive
     from baselines.exhaustive import optimal_plans
 
     cfg = EnvConfig(split="test")
     episodes = [generate_episode(cfg, s) for s in range(6)]
+    single = [optimal_plan(cfg, e) for e in episodes]
+    monkeypatch.setattr(exhaustive, "_CHUNK", chunk)
     batched = optimal_plans(World(cfg, episodes))
-    assert [p.key() for p in batched] == [optimal_plan(cfg, e).key() for e in episodes]
+    assert [p.key() for p in batched] == [p.key() for p in single]
+    assert [p.actions.tolist() for p in batched] == [p.actions.tolist() for p in single]
+    assert len({p.key() for p in single}) > 1  # the episodes differ
 
 
 def test_exhaustive_never_beaten():
@@ -383,19 +405,46 @@ def test_heuristics_never_crash_and_are_deterministic(policy_cls):
     assert runs[0] == runs[1]
 
 
-def test_greedy_takes_the_best_neighbouring_cell():
-    env = UanetParallelEnv(split="test")
-    obs, infos = env.reset(seed=4)
-    policy = GreedyPolicy()
+def play_hand_episode(policy, env, episode):
+    """Play ``episode`` (one agent): outcome, steps, actions and the agent's cells."""
+    obs, infos = env.reset(options={"episode": episode})
     policy.reset(env)
-    action = policy.act(obs, infos)["uav_0"]
-    field = env.world.relay_field(0)[0]
-    from uanet_swarm.core import ACTION_DELTAS
+    actions, path = [], [tuple(env.world.agent_pos[0, 0].tolist())]
+    while env.agents:
+        act = checked_actions(policy, obs, infos)
+        actions.append(act["uav_0"])
+        obs, _, _, _, infos = env.step(act)
+        path.append(tuple(env.world.agent_pos[0, 0].tolist()))
+    return infos["uav_0"]["outcome"], infos["uav_0"]["step"], actions, path
 
-    pos = env.world.agent_pos[0, 0]
-    mask = obs["uav_0"]["action_mask"]
-    values = [field[tuple(pos + ACTION_DELTAS[a])] for a in range(9) if mask[a]]
-    assert mask[action] and field[tuple(pos + ACTION_DELTAS[action])] == max(values)
+
+# two static nodes 4 cells apart on row 5; at range 2 only (5, 3) links both
+STATIC_PAIR = np.tile(np.array([[[5, 1], [5, 5]]]), (9, 1, 1))
+
+
+@pytest.mark.parametrize(("comm_range", "start", "action"), [
+    (2.0, (6, 2), 2),  # NE to (5, 3) links both (FNC 1); staying links one (1/3)
+    (2.5, (5, 2), 2),  # NE, E and SE all reach FNC 1: the lowest action number
+    (2.0, (9, 3), 0),  # every move and staying give FNC 0: stay
+])
+def test_greedy_takes_the_best_neighbouring_cell(comm_range, start, action):
+    env = UanetParallelEnv(n_nodes=3, grid_size=10, comm_range=comm_range, max_steps=8)
+    outcome, steps, actions, _ = play_hand_episode(GreedyPolicy(), env,
+                                                   hand_episode(STATIC_PAIR, start))
+    assert actions[0] == action
+    assert (outcome, steps) == (("success", 1) if action else ("timeout", 8))
+
+
+def test_fnc_bfs_walks_a_shortest_path_round_an_obstacle_to_the_relay_cell():
+    """The relay cell (5, 3) is 4 king moves away, the straight way north blocked at (8, 3):
+    fnc-bfs walks there (first moves in action order among shortest paths) and succeeds
+    at step 4, where the one-step greedy sees FNC 0 everywhere around it and stays."""
+    env = UanetParallelEnv(n_nodes=3, grid_size=10, comm_range=2.0, max_steps=8)
+    episode = hand_episode(STATIC_PAIR, (9, 3), obstacles=[(8, 3)])
+    outcome, steps, actions, path = play_hand_episode(FncBfsPolicy(), env, episode)
+    assert (outcome, steps) == ("success", 4)
+    assert actions == [2, 1, 1, 8] and path == [(9, 3), (8, 4), (7, 4), (6, 4), (5, 3)]
+    assert play_hand_episode(GreedyPolicy(), env, episode)[:2] == ("timeout", 8)
 
 
 @pytest.mark.parametrize("make", [GreedyPolicy, FncBfsPolicy, ExhaustivePolicy,

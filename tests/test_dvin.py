@@ -917,9 +917,22 @@ def test_fnc_shaping_changes_each_return_by_minus_c_fnc_only():
     assert torch.equal(plain.actions, shaped.actions)  # shaping does not change the play
     outcomes = set(shaped_world.outcome())
     assert "crash" in outcomes or (~shaped_world.alive).any()  # crashes are covered
-    first = len(seeds) * 2  # step 0: every agent of every world acts, in (world, agent) order
-    expected = plain.returns[:first] - c * torch.as_tensor(np.repeat(fnc0, 2), dtype=torch.float32)
-    assert torch.allclose(shaped.returns[:first], expected, atol=1e-5)
+    # replay the sampled actions: samples come step by step, in (world, agent) order of
+    # the agents still acting, so each one's own step's FNC is read off the replay
+    replay, fnc_of_sample, i = World.from_seeds(cfg, seeds), [], 0
+    np.testing.assert_array_equal(replay.fnc, fnc0)
+    while not replay.done.all():
+        acting = replay.alive & ~replay.done[:, None]
+        w, _ = np.nonzero(acting)
+        actions = np.zeros(acting.shape, np.int64)
+        actions[acting] = plain.actions[i:i + w.size].numpy()
+        fnc_of_sample.append(replay.fnc[w])
+        replay.step(actions)
+        i += w.size
+    assert i == len(plain.returns) and replay.t > 2  # every sample, over several steps
+    expected = plain.returns - c * torch.as_tensor(np.concatenate(fnc_of_sample),
+                                                   dtype=torch.float32)
+    assert torch.allclose(shaped.returns, expected, atol=1e-5)
 
 
 def test_evaluate_reports_an_agents_reward_whatever_the_number_of_agents():

@@ -264,7 +264,7 @@ def test_unwritable_output_fails_before_any_work(tmp_path):
     (tmp_path / "a_file").write_text("x")
     with pytest.raises(NotADirectoryError, match="a_file"):
         compare([counter], 2, json_path=tmp_path / "a_file" / "out.json")
-    with pytest.raises(IsADirectoryError):
+    with pytest.raises(IsADirectoryError, match=f"{re.escape(repr(str(tmp_path)))} is a dir"):
         compare([counter], 2, json_path=tmp_path)
     assert counter.resets == 0
     target = tmp_path / "new" / "folder" / "fine.json"  # missing folders are made
@@ -582,7 +582,7 @@ def test_writable_path_leaves_nothing_behind(tmp_path):
     assert writable_path(tmp_path / "a" / "b" / "c.png").parent.is_dir()  # folders made
     with pytest.raises(NotADirectoryError, match="a file stands"):
         writable_path(kept / "x.png")
-    with pytest.raises(IsADirectoryError):
+    with pytest.raises(IsADirectoryError, match=re.escape(f"{str(tmp_path / 'a')!r} is a dir")):
         writable_path(tmp_path / "a")
 
 

@@ -207,7 +207,7 @@ def test_callables_plug_in():
     assert seen == [False]
     assert checked_actions(AgentwisePolicy(lambda obs, *, verbose=False: 0), observations,
                            infos) == {"uav_0": 0, "uav_1": 0}
-    with pytest.raises(TypeError):
+    with pytest.raises(TypeError, match="cannot make a policy from int"):
         as_policy(42)
     with pytest.raises(PolicyError, match="'stay'.*'uav_0'"):
         checked_actions(AgentwisePolicy(lambda obs, info: "N", name="stay"), observations,

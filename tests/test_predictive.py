@@ -51,6 +51,28 @@ def test_predictive_never_crashes_and_never_beats_the_oracle():
     assert wins >= 1
 
 
+def test_predictive_meets_two_nodes_where_their_motion_will_line_them_up():
+    """Two nodes cross on rows 2 and 6 (east and west, a cell a step) and line up in
+    column 5 at step 5 only, where (4, 5) links both at range 2. Once their motion is seen
+    fnc-predict heads there and succeeds at step 5, as the exhaustive method does; the
+    present-only planners, which chase where the nodes are now, and staying all fail."""
+    from baselines.heuristics import FncBfsPolicy, GreedyPolicy
+    from policies import make_policy
+    from tests.test_baselines import play_hand_episode
+    from tests.test_env import hand_episode
+
+    max_steps = 8
+    nodes = np.array([[[2, t], [6, 10 - t]] for t in range(max_steps + 1)])
+    env = uanet_swarm.parallel_env(n_nodes=3, grid_size=12, comm_range=2.0,
+                                   max_steps=max_steps)
+    episode = hand_episode(nodes, (7, 5), g=12)
+    outcome, steps, _, path = play_hand_episode(PredictivePolicy(), env, episode)
+    assert (outcome, steps) == ("success", 5) and path[5] == (4, 5)
+    assert play_hand_episode(ExhaustivePolicy(), env, episode)[:2] == ("success", 5)
+    for other in (FncBfsPolicy(), GreedyPolicy(), make_policy("stay")):
+        assert play_hand_episode(other, env, episode)[:2] == ("timeout", max_steps)
+
+
 def test_stay_never_moves():
     from policies import make_policy
 
