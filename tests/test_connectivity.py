@@ -170,6 +170,10 @@ def test_connected_line_and_split_pair():
     assert network_connectivity(line, 6.0)[1] == 1.0
     nc, fnc = network_connectivity(line, 5.9)
     assert fnc == 0.0 and np.all(nc == 0)
+    pair = np.array([[0, 0], [3, 0]])  # 3 cells apart: range 2.9 squared is 8.41 < 9
+    for positions in (pair, pair.astype(float)):  # integer cells take the compiled path
+        assert network_connectivity(positions, 2.9)[1] == 0.0
+        assert network_connectivity(positions, 3.0)[1] == 1.0
     two_pairs = np.array([[0, 0], [0, 1], [20, 20], [20, 21]])
     nc, fnc = network_connectivity(two_pairs, 2.0)
     np.testing.assert_allclose(nc, 1 / 3)
@@ -203,6 +207,16 @@ def test_fnc_field_equals_brute_force_relay(seed):
     comm_range = float(rng.choice([1.5, 2.0, 3.0, 4.5]))
     field = fnc_field(others, comm_range, g, active=active)
     np.testing.assert_allclose(field, brute_field(others, comm_range, g, active), atol=1e-12)
+
+
+def test_an_inactive_node_does_not_bridge_the_field():
+    """Node 2 sits between nodes 0 and 1 but has crashed: the field is the one without
+    it (a relay far away leaves FNC 0, where a bridge through node 2 would give 1/3)."""
+    pos = np.array([[0, 0], [0, 4], [0, 2]])
+    for positions in (pos, pos.astype(float)):
+        field = fnc_field(positions, 2.0, 10, active=np.array([True, True, False]))
+        np.testing.assert_array_equal(field, fnc_field(positions[:2], 2.0, 10))
+        assert field[9, 9] == 0.0 and field[0, 2] == 1.0
 
 
 @pytest.mark.parametrize("links", [2.5, LogDistanceLinks(cell_size_m=125.0)],

@@ -988,6 +988,29 @@ def test_run_time_action_is_the_best_allowed_one_whatever_the_temperature(tau):
     assert probs.sum().item() == pytest.approx(1.0)
 
 
+def test_softmax_temperature_and_epsilon_greedy_act_as_eqs_8_and_9_say():
+    """Eq. 8: p(a) / p(b) = exp((q_a - q_b) / tau); a boxed-in agent (every move masked)
+    may still stay. Eq. 9: a share epsilon of the actions is drawn uniformly over all
+    nine, so about epsilon * 8/9 of them are not the greedy one."""
+    from policies.dvin import action_probabilities, select_actions
+
+    q = torch.tensor([[1.0, 0, 0, 0, 0, 0, 0, 0, 0]])
+    for tau in (0.5, 2.0):
+        p = action_probabilities(q, DVINConfig(temperature=tau))[0]
+        assert (p[0] / p[1]).item() == pytest.approx(np.exp(1 / tau), rel=1e-5)
+    boxed_in = np.zeros((1, 9), np.int8)
+    assert action_probabilities(q[:, [1, 0, 2, 3, 4, 5, 6, 7, 8]], DVINConfig(),
+                                boxed_in)[0].tolist() == [1.0] + [0.0] * 8
+    n = 20_000
+    greedy = torch.zeros((n, 9))
+    greedy[:, 3] = 1.0
+    for epsilon in (0.2, 0.6):
+        acts = select_actions(greedy, np.zeros(n, bool), DVINConfig(), epsilon=epsilon,
+                              rng=np.random.default_rng(0))
+        assert (acts != 3).mean() == pytest.approx(epsilon * 8 / 9, abs=0.015)
+        assert set(acts.tolist()) == set(range(9))
+
+
 def test_episodic_returns_are_the_discounted_sums_of_the_rewards_after_each_step():
     """Eq. 12 by hand: rewards -0.05, -0.05, 1 (success), then 0 after the episode's end;
     a second agent crashes at once."""

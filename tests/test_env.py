@@ -246,12 +246,42 @@ def test_continuous_mode_keeps_running_and_counts_steps_above():
     env.reset(options={"episode": hand_episode(nodes, (6, 3))})
     _, rew, term, _, info = env.step({"uav_0": 1})  # to (5, 3): connected
     assert rew["uav_0"] == 1.0 and not term["uav_0"]
+    # a success is reported once the episode is over: until then it is running
+    assert info["uav_0"]["outcome"] == "running" and env.world.outcome(0) == "running"
+    assert env.world.outcome().tolist() == ["running"] and env.world.success[0]
+    assert info["uav_0"]["steps_above"] == 1 and info["uav_0"]["fraction_above"] == 1.0
     _, rew, _, _, info = env.step({"uav_0": 0})  # stay: still connected
     _, rew, _, _, info = env.step({"uav_0": 5})  # away: disconnected
     assert rew["uav_0"] == pytest.approx(-0.05)
     _, _, _, trunc, info = env.step({"uav_0": 0})
     assert trunc["uav_0"] and info["uav_0"]["outcome"] == "success"
+    assert env.world.outcome().tolist() == ["success"]
     assert info["uav_0"]["steps_above"] == 2 and info["uav_0"]["fraction_above"] == 0.5
+
+
+def test_a_success_on_the_last_step_terminates_and_is_not_truncated():
+    nodes = np.tile(np.array([[[5, 1], [5, 5]]]), (5, 1, 1))
+    env = small_env()  # max_steps 4
+    env.reset(options={"episode": hand_episode(nodes, (8, 3))})
+    for action in (0, 1, 1):
+        env.step({"uav_0": action})
+    _, rew, term, trunc, info = env.step({"uav_0": 1})  # (5, 3) at step 4: connected
+    assert rew["uav_0"] == 1.0 and term["uav_0"] and not trunc["uav_0"]
+    assert info["uav_0"]["outcome"] == "success"
+
+
+def test_a_world_that_has_succeeded_counts_no_more_steps_above():
+    """A batch of two: world 0 succeeds at step 1 and is frozen (its FNC stays 1); the
+    three steps world 1 still plays add nothing to world 0's steps above."""
+    nodes = np.tile(np.array([[[5, 1], [5, 5]]]), (5, 1, 1))
+    cfg = EnvConfig(n_nodes=3, grid_size=10, comm_range=2.0, max_steps=4)
+    world = World(cfg, [hand_episode(nodes, (6, 3)), hand_episode(nodes, (9, 9))])
+    world.step(np.array([[1], [0]]))
+    for _ in range(3):
+        world.step(np.array([[0], [0]]))
+    assert world.steps_above.tolist() == [1, 0] and world.fnc[0] == 1.0
+    assert world.end_step.tolist() == [1, 4] and world.outcome().tolist() == ["success",
+                                                                               "timeout"]
 
 
 def test_crashed_agent_leaves_the_network():
@@ -265,6 +295,10 @@ def test_crashed_agent_leaves_the_network():
     # uav_1 connects the two replayed nodes: FNC over the 3 nodes left is 1.
     assert info["uav_1"]["fnc"] == 1.0 and rew["uav_1"] == 1.0
     assert info["uav_1"]["nc"][0] == 0.0
+    env.reset(options={"episode": hand_episode(nodes, (9, 9), (8, 3))})
+    _, _, term, _, info = env.step({"uav_0": 4, "uav_1": 0})  # uav_1 flies on, unlinked
+    assert term["uav_0"] and not term["uav_1"] and env.agents == ["uav_1"]
+    assert info["uav_0"]["outcome"] == "crash" and info["uav_1"]["outcome"] == "running"
 
 
 def test_a_world_whose_agents_all_crashed_is_a_crash_even_if_the_rest_connects():
@@ -382,6 +416,19 @@ def test_history_channel_shows_previous_positions():
     # t-1 channel at step 1 shows all nodes at t = 0 (the agent's own cell included).
     own = obs0["uav_0"]["observation"][3]
     assert np.array_equal(prev, np.maximum(now0, own))
+
+
+def test_a_crashed_agent_leaves_the_history_channels_too():
+    """Crashed agents have left the network: a teammate's ``nodes_t-1`` channel does not
+    show the cell the crashed agent flew from, only the nodes still in the network."""
+    env = uanet_swarm.parallel_env(n_nodes=4, n_agents=2, grid_size=10, comm_range=2.0,
+                                   max_steps=4, history=1)
+    nodes = np.tile(np.array([[[5, 1], [5, 5]]]), (5, 1, 1))
+    env.reset(options={"episode": hand_episode(nodes, (9, 9), (8, 3))})
+    obs, *_ = env.step({"uav_0": 4, "uav_1": 0})  # uav_0 leaves the map from (9, 9)
+    past = obs["uav_1"]["observation"][4]
+    assert past[9, 9] == 0 and past[8, 3] == 1 and past[5, 1] == past[5, 5] == 1
+    assert past.sum() == 3
 
 
 def test_fnc_field_channel_is_the_fnc_with_the_agent_moved_there():
@@ -532,6 +579,36 @@ def test_bad_seed_or_episode_is_refused_and_the_running_episode_goes_on():
     assert env.world.t == 2
 
 
+def test_a_failed_unseeded_reset_does_not_use_up_a_seed_of_the_stream():
+    """``reset()`` draws the next episode seed of the stream; if building the episode
+    then fails, the stream is put back, so the next ``reset()`` plays the seed the failed
+    one would have (a fresh env seeded alike shows which)."""
+    from uanet_swarm.mobility.synthetic import SyntheticMobility
+
+    class Flaky(SyntheticMobility):
+        fail = False
+
+        def episode(self, *args, **kwargs):
+            if self.fail:
+                raise RuntimeError("mobility down")
+            return super().episode(*args, **kwargs)
+
+    config = dict(n_nodes=6, grid_size=10, max_steps=4)
+    flaky = Flaky()
+    env = uanet_swarm.parallel_env(mobility=flaky, **config)
+    env.reset(seed=1)
+    env.step({"uav_0": 0})
+    flaky.fail = True
+    with pytest.raises(RuntimeError, match="mobility down"):
+        env.reset()
+    assert env.world.t == 1 and env.episode.seed == 1  # the running episode is kept
+    flaky.fail = False
+    reference = uanet_swarm.parallel_env(mobility=Flaky(), **config)
+    reference.reset(seed=1)
+    expected = reference.reset()[1]["uav_0"]["seed"]
+    assert env.reset()[1]["uav_0"]["seed"] == expected != 1
+
+
 def test_step_after_the_end_is_refused():
     nodes = np.tile(np.array([[[5, 1], [5, 5]]]), (5, 1, 1))
     env = small_env()
@@ -566,6 +643,22 @@ def test_crashed_agents_do_not_block_cells():
     assert not env.world.alive[0, 0]
     env.step({"uav_1": 7})  # into (5, 0), where only the crashed uav_0 lies
     assert env.world.agent_pos[0, 1].tolist() == [5, 0]
+
+
+def test_the_look_ahead_of_an_ended_world_counts_from_its_last_step():
+    """World 0 of a batch crashes at step 1 and world 1 runs on; at step 2 the replay's
+    next step is row 2 for world 0 (it stays at its last step, 1) and row 3 for world 1.
+    Positions asked for beyond now are those of now."""
+    moving = np.stack([[[t, 1], [t, 5]] for t in range(5)])  # replayed nodes go south
+    cfg = EnvConfig(n_nodes=3, grid_size=10, comm_range=2.0, max_steps=4,
+                    lookahead=(1,), lookahead_source="replay")
+    world = World(cfg, [hand_episode(moving, (9, 9)), hand_episode(moving, (0, 3))])
+    np.testing.assert_array_equal(world.node_positions(3), world.node_positions())
+    world.step(np.array([[4], [0]]))  # world 0: off the map
+    world.step(np.array([[0], [0]]))
+    assert world.end_step.tolist() == [1, 4] and world.t == 2
+    ahead = world.replayed_at([1])[0]
+    assert ahead[0].tolist() == [[2, 1], [2, 5]] and ahead[1].tolist() == [[3, 1], [3, 5]]
 
 
 def test_ended_worlds_are_frozen():

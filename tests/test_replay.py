@@ -169,6 +169,35 @@ def test_split_episodes_replay_only_their_split() -> None:
         assert train.positions[..., 0].max() < 16 <= test.positions[..., 0].min()
 
 
+def test_a_handover_takes_the_flight_in_the_air_at_its_real_time() -> None:
+    """A 32-frame time line with two tracks, A on frames 0-19 and B on 12-31, each on its
+    own row, column = frame. One slot, 40 steps: it starts on a track in the air at the
+    start frame, and whenever its track ends it takes the other one at the same frame
+    (released when it ended), so its column follows the time line, wrapping round."""
+    frames, starts, rows = 32, [0, 12], [3, 19]
+    uv = np.concatenate([np.stack([np.full(20, (row + 0.5) / 32),
+                                   (start + np.arange(20) + 0.5) / frames], axis=1)
+                         for start, row in zip(starts, rows)])
+    tracks = ReplayTracks(
+        uv=uv.astype(np.float32), start=np.array(starts, np.int32),
+        length=np.full(2, 20, np.int32), split=np.zeros(2, np.int8),
+        pattern=np.zeros(2, np.int8), flight=np.arange(2, dtype=np.int32),
+        epoch=np.zeros(2), frames=np.array([frames, frames], np.int32),
+        airports=np.zeros((0, 2), np.float32), config=CFG)
+    mob = ReplayMobility(tracks)
+    starts_seen = set()
+    for seed in range(30):
+        ep = mob.episode(np.random.default_rng(seed), 1, 40, 32, "train")
+        row, col = ep.positions[:, 0, 0].astype(int), ep.positions[:, 0, 1].astype(int)
+        frame = (col[0] + np.arange(41)) % frames
+        np.testing.assert_array_equal(col, frame)
+        assert np.all(row[frame < 12] == rows[0]) and np.all(row[frame >= 20] == rows[1])
+        switched = np.flatnonzero(ep.handover[:, 0])
+        assert switched.size >= 1 and set(frame[switched]) <= {0, 20}
+        starts_seen.add(int(col[0]))
+    assert len(starts_seen) > 10  # random start frames
+
+
 def test_resolve_mobility_accepts_names_paths_and_objects(tmp_path: Path, paris) -> None:
     assert isinstance(resolve_mobility("paris"), ReplayMobility)
     assert resolve_mobility(paris) is paris
