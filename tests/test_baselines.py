@@ -465,3 +465,103 @@ def test_planners_asked_before_an_episode_say_so(make, reset):
     else:
         with pytest.raises(RuntimeError, match=message):
             policy.act(obs, {"uav_0": {}})
+
+
+def test_an_exhaustive_success_plan_is_a_shortest_path_that_moves_first_then_waits():
+    """The EM reaches its success cell by a shortest king-move path, its moves first,
+    then stays until the nodes come (the plan the module docstring describes)."""
+    from uanet_swarm.core import ACTION_DELTAS, STAY
+
+    cfg = EnvConfig(split="test")
+    checked = 0
+    for seed in range(30):
+        episode = generate_episode(cfg, seed)
+        plan = optimal_plan(cfg, episode)
+        if plan.success_step is None:
+            continue
+        actions = plan.actions[:, 0]
+        end = episode.agent_start[0].astype(int) + ACTION_DELTAS[actions].sum(axis=0)
+        distance = int(np.abs(end - episode.agent_start[0]).max())
+        moves = np.flatnonzero(actions != STAY)
+        assert moves.tolist() == list(range(distance)), (seed, actions.tolist())
+        checked += 1
+    assert checked >= 8
+
+
+NSGA_SMALL = dict(grid_size=12, n_nodes=15, max_steps=5, comm_range=3.5)
+
+
+def test_nsga2_peak_is_discounted_from_the_first_step():
+    """``rollout``'s peak is max_h discount ** (h - 1) FNC after step h: step 1 counts
+    in full."""
+    cfg = EnvConfig(**NSGA_SMALL)
+    episode = generate_episode(cfg, 3)
+    world, fncs = World(cfg, [episode]), []
+    while not world.done[0]:
+        world.step(np.zeros((1, 1), np.int64))
+        fncs.append(float(world.fnc[0]))
+    assert fncs[0] > 0
+    stays = np.zeros((1, cfg.max_steps, 1), np.int64)
+    for discount in (1.0, 0.5):
+        got = rollout(cfg, episode, stays, discount=discount).peak[0]
+        assert got == pytest.approx(max(discount ** h * f for h, f in enumerate(fncs)))
+
+
+def test_nsga2_picks_the_earliest_feasible_success_and_seeds_a_stay_member(monkeypatch):
+    """From the final population: crash-free members only, the earliest success first,
+    then the higher FNC (objectives ``(-peak, steps)``, constraint ``crashes <= 0``).
+    The first population holds the 'always stay' member."""
+    import baselines.nsga2 as nsga2_module
+
+    cfg = EnvConfig(**NSGA_SMALL)
+    episode = generate_episode(cfg, 3)
+    seen = {}
+
+    class Population:
+        def __init__(self, arrays):
+            self.arrays = arrays
+
+        def get(self, key):
+            return self.arrays[key]
+
+    def final_population(problem, algorithm, termination, seed, verbose):
+        seen["sampling"] = np.asarray(algorithm.initialization.sampling)
+        result = type("Result", (), {})()
+        result.pop = Population({
+            "X": np.stack([np.full(problem.n_var, v) for v in (1.0, 2.0, 3.0)]),
+            "F": np.array([[-0.95, 5.0], [-0.90, 3.0], [-0.99, 2.0]]),
+            "G": np.array([[0.0], [0.0], [1.0]])})  # the third member crashes
+        return result
+
+    monkeypatch.setattr(nsga2_module, "minimize", final_population)
+    plan = nsga2_plan(cfg, episode, pop_size=4, n_gen=1)
+    assert plan.shape == (cfg.max_steps, 1) and (plan == 2).all()
+    assert seen["sampling"].shape == (4, cfg.max_steps) and (seen["sampling"][0] == 0).all()
+
+
+def test_nsga2_receding_plans_the_steps_left_with_a_seed_per_episode_and_step(monkeypatch):
+    import baselines.nsga2 as nsga2_module
+
+    calls = []
+    plan = nsga2_module.nsga2_plan
+
+    def spy(config, episode, pop_size, n_gen, seed, discount):
+        calls.append((config.max_steps, seed))
+        return plan(config, episode, pop_size, n_gen, seed, discount)
+
+    monkeypatch.setattr(nsga2_module, "nsga2_plan", spy)
+    env = UanetParallelEnv(**NSGA_SMALL)
+    policy = NSGA2Policy(receding=True, pop_size=4, n_gen=1, horizon=3)
+    first_seeds = []
+    for seed in (1, 2):
+        calls.clear()
+        obs, infos = env.reset(seed=seed)
+        policy.reset(env)
+        steps = []
+        while env.agents:
+            steps.append(env.world.t)
+            obs, _, _, _, infos = env.step(policy.act(obs, infos))
+        assert [c[0] for c in calls] == [min(3, 5 - t) for t in steps]
+        assert len({c[1] for c in calls}) == len(calls)  # a seed per step
+        first_seeds.append(calls[0][1])
+    assert first_seeds[0] != first_seeds[1]  # and per episode

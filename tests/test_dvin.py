@@ -202,6 +202,67 @@ def _weights(model: DVIN) -> dict[str, torch.Tensor]:
     return {k: v.clone() for k, v in model.state_dict().items()}
 
 
+def _scripted_evaluation(monkeypatch, run: Path, rates: list[float]) -> None:
+    """``train``'s held-out evaluation replaced by ``rates[epoch]`` (the epoch read off
+    the run's log.csv, which gets its row after the evaluation)."""
+    import csv
+
+    import policies.train as train_module
+
+    def evaluation(policy, config, seeds, batch_worlds=100):
+        log = run / "log.csv"
+        epoch = len(list(csv.DictReader(log.open()))) if log.exists() else 0
+        return train_module.Evaluation(rates[epoch], -0.5, 3.0, {"timeout": len(seeds)},
+                                       np.zeros(len(seeds), bool))
+
+    monkeypatch.setattr(train_module, "evaluate", evaluation)
+
+
+def _best_epoch(run: Path) -> int:
+    return json.loads(read_checkpoint(run / "best.safetensors")[1]["epoch"])
+
+
+def _log_column(run: Path, column: str) -> list[str]:
+    import csv
+
+    return [row[column] for row in csv.DictReader((run / "log.csv").open())]
+
+
+SMALL_TRAIN = dict(dvin=DVINConfig(vi_iterations=3, hidden_channels=4), episodes_per_epoch=8,
+                   batch_worlds=4, train_episodes=8, eval_episodes=2, threads=1)
+
+
+def test_best_is_the_first_epoch_of_the_best_held_out_rate_across_resumes(tmp_path,
+                                                                         monkeypatch):
+    """best.safetensors: the epoch of the highest evaluation success, the first of equal
+    ones; a resumed run remembers the rates logged before it (a worse epoch after the
+    resume does not replace best); log.csv counts the episodes trained so far."""
+    run = tmp_path / "tie"
+    _scripted_evaluation(monkeypatch, run, [0.5, 0.5, 0.25])
+    train(tiny_config(epochs=3, **SMALL_TRAIN), run, progress=False)
+    assert _best_epoch(run) == 0
+    assert _log_column(run, "episodes") == ["8", "16", "24"]
+    assert _log_column(run, "eval_success_rate") == ["0.5", "0.5", "0.25"]
+    run = tmp_path / "resumed"
+    _scripted_evaluation(monkeypatch, run, [0.5, 0.25, 0.25])
+    train(tiny_config(epochs=1, **SMALL_TRAIN), run, progress=False)
+    train(tiny_config(epochs=3, **SMALL_TRAIN), run, resume=True, progress=False)
+    assert _best_epoch(run) == 0 and _log_column(run, "epoch") == ["1", "2", "3"]
+
+
+def test_a_resume_drops_log_rows_after_its_checkpoints_epoch(tmp_path, monkeypatch):
+    """A run whose last checkpoint is older than its log (epoch 2's row written, its
+    checkpoint lost) resumes from the checkpoint with one row per epoch."""
+    run = tmp_path / "run"
+    _scripted_evaluation(monkeypatch, run, [0.5, 0.25, 0.25])
+    train(tiny_config(epochs=1, **SMALL_TRAIN), run, progress=False)
+    epoch_1 = (run / "checkpoint.safetensors").read_bytes()
+    train(tiny_config(epochs=2, **SMALL_TRAIN), run, resume=True, progress=False)
+    (run / "checkpoint.safetensors").write_bytes(epoch_1)
+    train(tiny_config(epochs=2, **SMALL_TRAIN), run, resume=True, progress=False)
+    assert _log_column(run, "epoch") == ["1", "2"]
+
+
 def test_seeded_run_is_reproducible_and_resumes_exactly(tmp_path):
     torch.manual_seed(tiny_config().seed)
     initial = _weights(DVIN(tiny_config().dvin))  # train()'s seeded initial model
@@ -1098,12 +1159,36 @@ def test_train_config_floats_must_be_finite_numbers_but_no_clipping_is_allowed()
         with pytest.raises(ValueError, match=f"TrainConfig.{name}=inf"):
             tiny_config(**{name: math.inf})
     assert tiny_config(max_grad_norm=math.inf).max_grad_norm == math.inf  # no clipping
+    for bad in (1.5, -0.1):  # a probability
+        with pytest.raises(ValueError, match=f"TrainConfig.epsilon={bad}"):
+            tiny_config(epsilon=bad)
     from policies.dvin import time_expanded_prior
     from policies.train import train_relay_forecast
 
     with pytest.raises(ValueError, match="lr=inf"):  # before its samples are drawn
         train_relay_forecast(time_expanded_prior(relay_forecast=0.01), range(1),
                              lr=math.inf, progress=False)
+
+
+def test_time_expanded_planners_take_their_options_and_refuse_weights_of_another_kind(
+        tmp_path):
+    """The hand-set prior plans with the grid's moves at discount 0.99; ``dvin-te[...]``
+    options reach its reward map; ``dvin-tf`` refuses time-expanded weights that have no
+    relay forecast (they would play as ``dvin-te`` under its name)."""
+    from policies.dvin import ForecastDVINPolicy, time_expanded_prior
+    from policies.registry import make_policy
+
+    prior = time_expanded_prior()
+    assert prior.config.prior_discount == 0.99
+    assert torch.equal(prior.vi.weight, move_kernels(0.99))
+    te = make_policy("dvin-te[fnc_weight=0.01]")
+    assert te.config.prior_fnc_weight == 0.01
+    assert te.model.reward.weight[0, 2, 0, 0].item() == pytest.approx(-0.01)
+    assert make_policy("dvin-te").config.prior_fnc_weight != 0.01
+    path = tmp_path / "te.safetensors"
+    save_checkpoint(path, prior)  # relay_forecast = 0
+    with pytest.raises(CheckpointError, match="relay forecast"):
+        ForecastDVINPolicy(path)
 
 
 def test_a_diverged_model_is_never_saved_over_the_last_good_checkpoint(tmp_path):

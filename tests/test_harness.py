@@ -823,3 +823,36 @@ def test_the_table_footer_counts_in_words_and_stars_only_a_privileged_row():
     assert two[-1] == ("2 episodes, seeds 5..6 (test split); * = privileged (knows the "
                        "replay's future)")
     assert any(line.startswith("exhaustive *") for line in two)
+
+
+class CrashAtOnce(Policy):
+    """Takes a move the action mask forbids (off the map or onto an obstacle) at once."""
+
+    name = "crash-at-once"
+
+    def act(self, observations, infos):
+        out = {}
+        for agent, obs in observations.items():
+            forbidden = [a for a, ok in enumerate(obs["action_mask"]) if not ok]
+            out[agent] = forbidden[0] if forbidden else 1
+        return out
+
+
+def test_episode_records_success_step_and_the_peak_of_steps_with_an_agent_alive():
+    """``success_step`` is the step the threshold was reached (the last one, without
+    continuous mode); an episode whose only agent crashed on its first step had no step
+    with an agent alive, so its peak FNC is the initial one."""
+    res = compare(["exhaustive", "stay"], 10, seed=0)
+    won = [e for e in res.episodes if e.outcome == "success"]
+    assert len(won) >= 3 and all(e.success_step == e.steps for e in won)
+    assert all(e.success_step is None for e in res.episodes if e.outcome != "success")
+    res = compare([CrashAtOnce()], 40, seed=0)
+    at_once = [e for e in res.episodes if e.outcome == "crash" and e.steps == 1]
+    assert len(at_once) >= 5
+    assert all(e.peak_fnc == e.initial_fnc for e in at_once)
+
+
+def test_em_share_is_none_when_the_oracle_never_succeeds():
+    res = compare(["exhaustive", "stay"], 2, seed=1, env_overrides={**SMALL, "max_steps": 1})
+    assert res.summary[0]["successes"] == 0
+    assert [row["em_share"] for row in res.summary] == [None, None]

@@ -240,6 +240,14 @@ def test_an_empty_planner_in_a_list_is_refused_with_its_position(text, position)
         "greedy", "nsga2[pop_size=8,n_gen=2]"]
 
 
+@pytest.mark.parametrize(("text", "match"), [
+    ("nsga2[pop_size=[4,8]],dvin", "nested"), ("nsga2[pop_size=4", "not closed"),
+    ("nsga2]pop_size=4[", "unbalanced")])
+def test_brackets_in_a_planner_list_must_pair_up_one_deep(text, match):
+    with pytest.raises(ValueError, match=match):
+        registry.split_specs(text)
+
+
 # --- Stable-Baselines3 through SuperSuit ---------------------------------------------------
 def test_sb3_view_keeps_crashed_agents_until_the_episode_ends(user_path):
     pytest.importorskip("supersuit")

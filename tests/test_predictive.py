@@ -109,3 +109,48 @@ def test_predictive_bad_settings_are_named(kwargs, message):
             make_planners(spec)
     policy = PredictivePolicy(np.int64(3), window=2)
     assert (policy.horizon, policy.window) == (3, 2) and type(policy.horizon) is int
+
+
+def _one_node(rows):
+    """One node moving along the row axis, column 5: ``(T, 1, 2)``."""
+    return np.array([[[r, 5]] for r in rows], np.int16)
+
+
+@pytest.mark.parametrize(("rows", "ahead", "grid", "window", "want"), [
+    ([0, 0, 0, 0, 1, 2], 4, 30, 4, [2, 3, 4, 4]),  # the last 4 steps: 0.5 a step
+    ([0, 0, 0, 0, 1, 2], 2, 30, 2, [3, 4]),  # the last 2: 1 a step
+    ([0, 10, 11, 5, 5], 2, 30, 4, [5, 5]),  # measured after the last jump only: parked
+    ([7, 8, 9], 3, 10, 4, [9, 9, 9]),  # held at the map's last row
+])
+def test_forecast_uses_its_window_after_the_last_handover_inside_the_map(rows, ahead, grid,
+                                                                       window, want):
+    got = forecast(_one_node(rows), ahead, grid, 1, window=window)
+    assert got[:, 0, 0].tolist() == want and (got[:, 0, 1] == 5).all()
+
+
+def test_predictive_plans_the_steps_left_with_live_agents_only(monkeypatch):
+    """fnc-predict's search sees the replayed nodes and the other agents still alive, over
+    min(horizon, steps left) steps."""
+    import baselines.predictive as predictive
+
+    shapes = []
+    first_move = predictive.first_move
+    monkeypatch.setattr(predictive, "first_move", lambda nodes, *rest: (
+        shapes.append(nodes.shape), first_move(nodes, *rest))[1])
+    env = uanet_swarm.parallel_env(grid_size=12, n_nodes=15, max_steps=5, comm_range=3.5,
+                                   n_agents=3)
+    obs, infos = env.reset(seed=0)
+    policy = PredictivePolicy(horizon=12)
+    policy.reset(env)
+    replayed = env.world.trajectories.shape[2]
+    policy.act({"uav_0": obs["uav_0"]}, infos)
+    assert shapes == [(5, replayed + 2, 2)]  # both teammates, all 5 steps left
+    for _ in range(2):
+        obs, _, _, _, infos = env.step({a: 0 for a in env.agents})
+    shapes.clear()
+    policy.act({"uav_0": obs["uav_0"]}, infos)
+    assert shapes == [(3, replayed + 2, 2)]  # t = 2: three steps left
+    env.world._set_alive(np.array([[True, False, True]]))  # as if uav_1 had crashed
+    shapes.clear()
+    policy.act({"uav_0": obs["uav_0"]}, infos)
+    assert shapes == [(3, replayed + 1, 2)]

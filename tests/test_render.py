@@ -507,3 +507,32 @@ def test_the_first_steps_decision_time_is_told_apart_from_the_median(tmp_path, m
     print_summary(summary)
     assert (f"\nfirst step:    5000.0 ms (with one-time set-up), then a median of "
             f"{np.median(later) * 1e3:.2f} ms per step\n") in capsys.readouterr().out
+
+
+def test_component_colours_rank_components_by_size_and_grey_out_the_rest():
+    """The largest component gets its own colour, the others the palette by decreasing
+    size (ties by label); a node alone and an inactive node are grey."""
+    from uanet_swarm.render import (
+        COMPONENT_COLOURS,
+        ISOLATED,
+        LARGEST_COMPONENT,
+        component_colours,
+    )
+
+    labels = np.array([3, 3, 7, 7, 7, 9, 5, 4, 4, 5])
+    active = np.array([True] * 9 + [False])  # the last node's component is node 6 alone
+    assert component_colours(labels, active) == (
+        [COMPONENT_COLOURS[0]] * 2 + [LARGEST_COMPONENT] * 3 + [ISOLATED] * 2
+        + [COMPONENT_COLOURS[1]] * 2 + [ISOLATED])  # labels 3 and 4 tie: 3 first
+
+
+def test_a_crashed_agent_has_no_target_cell():
+    from uanet_swarm.config import EnvConfig
+    from uanet_swarm.render import agent_target
+    from uanet_swarm.world import World
+
+    world = World.from_seeds(EnvConfig(n_agents=2), [0])
+    world.step(np.array([[0, 0]]))
+    assert agent_target(world, 0, 0) is not None and agent_target(world, 0, 1) is not None
+    world._set_alive(np.array([[True, False]]))  # as if uav_1 had crashed
+    assert agent_target(world, 0, 1) is None and agent_target(world, 0, 0) is not None
