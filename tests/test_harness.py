@@ -856,3 +856,19 @@ def test_em_share_is_none_when_the_oracle_never_succeeds():
     res = compare(["exhaustive", "stay"], 2, seed=1, env_overrides={**SMALL, "max_steps": 1})
     assert res.summary[0]["successes"] == 0
     assert [row["em_share"] for row in res.summary] == [None, None]
+
+
+def test_json_records_write_non_finite_numbers_as_null():
+    """The JSON file is strict JSON (no NaN or Infinity tokens): a value that is not a
+    finite number is written as null, numpy scalars as plain numbers."""
+    import math
+
+    import numpy as np
+
+    from baselines.harness import _jsonable
+
+    record = {"fnc": math.nan, "ms": np.float32(np.inf), "steps": np.int64(3),
+              "peak": [0.5, -math.inf], 7: "seven"}
+    text = json.dumps(_jsonable(record), allow_nan=False)
+    assert json.loads(text) == {"fnc": None, "ms": None, "steps": 3, "peak": [0.5, None],
+                                "7": "seven"}
