@@ -237,3 +237,11 @@ def test_paris_file_loads() -> None:
     rep = load_reports(PARIS)
     assert len(rep) == 284505 and len(rep.icao24_names) == 213
     assert np.all(np.diff(rep.timestamp)[np.diff(rep.aircraft) == 0] > 0)
+
+
+def test_icao24_is_case_insensitive(tmp_path: Path) -> None:
+    rows = [{"icao24": "ABC123", "timestamp": 1633608000, "latitude": 49.0, "longitude": 2.5},
+            {"icao24": "abc123", "timestamp": 1633608006, "latitude": 49.01,
+             "longitude": 2.5}]
+    rep = load_reports(write_json(tmp_path / "r.json", rows))
+    assert rep.icao24_names.tolist() == ["abc123"] and rep.aircraft.tolist() == [0, 0]

@@ -951,3 +951,95 @@ def test_space_dicts_are_the_per_agent_spaces():
     for agent in env.possible_agents:
         assert env.observation_spaces[agent] is env.observation_space(agent)
         assert env.action_spaces[agent] is env.action_space(agent)
+
+
+def test_train_and_test_episodes_of_a_seed_come_from_separate_streams():
+    """Episode seed 0 of the test split is not seed 0 of the training split (the split
+    is part of the seed), for the synthetic generator as for the replay."""
+    from uanet_swarm.scenario import generate_episode
+
+    for mobility in ("synthetic", "paris"):
+        train, test = (generate_episode(EnvConfig(mobility=mobility, split=split), 0)
+                       for split in ("train", "test"))
+        assert not np.array_equal(train.mobility.positions, test.mobility.positions)
+        assert not np.array_equal(train.obstacles, test.obstacles)
+
+
+def test_a_start_that_already_reaches_the_threshold_is_drawn_again():
+    """At threshold 0.3 many first draws start connected enough: each is redrawn, so no
+    episode starts solved and nothing warns."""
+    import warnings
+
+    from uanet_swarm.scenario import StartsSolvedWarning, generate_episode
+
+    cfg = EnvConfig(mobility="synthetic", threshold=0.3, n_nodes=20)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", StartsSolvedWarning)
+        starts = [generate_episode(cfg, seed).initial_fnc for seed in range(40)]
+    assert max(starts) < 0.3
+
+
+def test_obstacles_keep_off_the_airports_even_when_dense():
+    from uanet_swarm.scenario import generate_episode
+
+    cfg = EnvConfig(mobility="synthetic", obstacle_density=0.9, n_nodes=3, max_steps=2)
+    for seed in range(30):
+        episode = generate_episode(cfg, seed)
+        airports = episode.mobility.airports
+        assert len(airports) and not episode.obstacles[airports[:, 0], airports[:, 1]].any()
+        assert episode.obstacles.mean() > 0.5
+
+
+def test_boundary_values_are_refused_by_name():
+    """Values one past the edge: an agent start on row G, an initial FNC above 1, a
+    pattern label len(PATTERNS), a hold probability of 1, more agents than a grid takes."""
+    from uanet_swarm.mobility import resolve_mobility
+    from uanet_swarm.mobility.base import check_episode
+    from uanet_swarm.mobility.synthetic import SyntheticMobility
+    from uanet_swarm.scenario import check_episode_fits, generate_episode
+
+    cfg = EnvConfig(mobility="synthetic")
+    mobility = resolve_mobility("synthetic")
+    episode = generate_episode(cfg, 0)
+    check_episode_fits(episode, cfg, mobility)
+    with pytest.raises(ValueError, match=r"agent_start \[\[32, 0\]\] is not 1 cells"):
+        check_episode_fits(replace(episode, agent_start=np.array([[32, 0]], np.int16)), cfg,
+                           mobility)
+    with pytest.raises(ValueError, match="initial_fnc must be a number in"):
+        check_episode_fits(replace(episode, initial_fnc=1.5), cfg, mobility)
+    with pytest.raises(ValueError, match=re.escape("patterns must index PATTERNS (0..3)")):
+        check_episode(MobilityEpisode(np.zeros((3, 2, 2), np.int16),
+                                      np.array([0, 4], np.int8)), 2, 2, 8, 1)
+    with pytest.raises(ValueError, match=re.escape("p_hold must be in [0, 1), got 1.0")):
+        SyntheticMobility(p_hold=1.0)
+    assert EnvConfig(grid_size=4, n_nodes=20, n_agents=8).n_agents == 8
+    with pytest.raises(ValueError, match="n_agents=9: too many agents for a 4x4 grid"):
+        EnvConfig(grid_size=4, n_nodes=20, n_agents=9)
+
+
+def test_env_values_read_as_the_docs_say():
+    """``--env`` values: true/false in any case are bools; a single look-ahead step is a
+    tuple of one; commands play the test split unless told otherwise."""
+    from uanet_swarm.commands._common import split_of
+    from uanet_swarm.config import parse_key_values
+
+    values = parse_key_values(["continuous=True", "fnc_field_channel=FALSE"], "--env")
+    assert values == {"continuous": True, "fnc_field_channel": False}
+    assert EnvConfig.from_kwargs(**parse_key_values(["lookahead=4"], "--env")).lookahead == (4,)
+    assert split_of(None, {}) == "test" and split_of("train", {}) == "train"
+
+
+def test_synthetic_patterns_label_their_flights_and_straight_flies_north():
+    """Each pattern weight alone labels every slot with it; "straight" flights enter at
+    the south edge and fly north (rows never grow between handovers)."""
+    from uanet_swarm.mobility.synthetic import SyntheticMobility
+
+    for label in range(4):
+        weights = tuple(float(i == label) for i in range(4))
+        ep = SyntheticMobility(pattern_weights=weights).episode(
+            np.random.default_rng(0), 10, 20, 32, "train")
+        assert ep.patterns.tolist() == [label] * 10
+    ep = SyntheticMobility(pattern_weights=(1, 0, 0, 0), p_hold=0.0).episode(
+        np.random.default_rng(1), 10, 40, 32, "train")
+    moves = np.diff(ep.positions[:, :, 0].astype(int), axis=0)[~ep.handover[1:]]
+    assert (moves <= 0).all() and moves.sum() < -50

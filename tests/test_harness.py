@@ -872,3 +872,10 @@ def test_json_records_write_non_finite_numbers_as_null():
     text = json.dumps(_jsonable(record), allow_nan=False)
     assert json.loads(text) == {"fnc": None, "ms": None, "steps": 3, "peak": [0.5, None],
                                 "7": "seven"}
+
+
+def test_cli_sweep_refuses_no_episodes_before_any_work(tmp_path, capsys):
+    assert main(["sweep", "--episodes", "0", "--thresholds", "1.0", "--comm-ranges", "6",
+                 "--csv", str(tmp_path / "s.csv"), "--out", str(tmp_path / "s.png")]) == 2
+    assert "--episodes must be >= 1" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())

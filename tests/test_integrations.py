@@ -536,3 +536,48 @@ def test_tianshou_pettingzoo_env_through_the_aec_env():
         if terminated or truncated:
             break
     assert terminated or truncated
+
+
+def test_sb3_view_truncates_an_episode_cut_at_max_steps():
+    """An episode that reaches the step limit is truncated, not terminated (SB3 then
+    bootstraps from its last observation), with ``TimeLimit.truncated`` in its infos."""
+    env = SB3View(uanet_swarm.parallel_env(mobility="synthetic", max_steps=3,
+                                           obstacle_density=0.0, n_nodes=40,
+                                           comm_range=1.0))
+    env.reset(seed=0)
+    steps = 0
+    while env.agents:
+        _, _, term, trunc, info = env.step({a: 0 for a in env.agents})
+        steps += 1
+    assert steps == 3 and all(trunc.values()) and not any(term.values())
+    assert all(i["TimeLimit.truncated"] for i in info.values())
+
+
+def test_gymnasium_view_keeps_its_stream_after_a_failed_reset():
+    """A seedless reset that fails leaves the view's seed stream as it was: the next one
+    plays the episode it would have played without the failure."""
+    from uanet_swarm.mobility.synthetic import SyntheticMobility
+
+    class Flaky:
+        max_speed = 1
+
+        def __init__(self):
+            self.inner, self.fail = SyntheticMobility(), False
+
+        def episode(self, *args):
+            if self.fail:
+                raise ValueError("mobility down")
+            return self.inner.episode(*args)
+
+    def next_observation(fail_once: bool) -> np.ndarray:
+        mobility = Flaky()
+        env = UanetGymEnv(mobility=mobility)
+        env.reset(seed=3)
+        if fail_once:
+            mobility.fail = True
+            with pytest.raises(ValueError, match="mobility down"):
+                env.reset()
+            mobility.fail = False
+        return env.reset()[0]["observation"]
+
+    np.testing.assert_array_equal(next_observation(False), next_observation(True))

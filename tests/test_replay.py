@@ -393,3 +393,21 @@ def test_plot_mobility_bounds_the_grid_as_the_env_does(capsys, tmp_path: Path) -
     assert capsys.readouterr().err == ("uanet-swarm plot mobility: error: --grid-size must be "
                                        "<= 1024, got 100000\n")
     assert not out.exists()
+
+
+def test_ground_reports_make_no_track_and_every_piece_is_long_enough() -> None:
+    """An aircraft that only taxis (on the ground) adds no flight; a flight cut at a
+    split change leaves no piece shorter than ``min_steps`` frames (here a 25 s test
+    piece is dropped)."""
+    t0 = 1633608000.0
+    air = line(t0 + 400, 400, (0.0, -26.0), (0.0, 26.0))
+    ground = line(t0 + 400, 300, (-5.0, 0.0), (5.0, 0.0), alt=(0.0, 0.0))
+    ground["og"] = np.ones(300, np.int8)
+    flights = build_tracks(reports_of([air])).flight
+    assert len(np.unique(build_tracks(reports_of([air, ground])).flight)) == len(
+        np.unique(flights)) == 1
+    anchor = line(t0, 400, (0.0, -26.0), (0.0, 26.0))  # anchors the time line at t0
+    cut = line(t0 + 700, 285, (-10.0, 0.0), (10.0, 0.0))  # across a block's edge
+    tracks = build_tracks(reports_of([anchor, cut]))
+    assert len(tracks.length) >= 2 and tracks.length.min() >= CFG.min_steps
+    assert 1 not in tracks.split.tolist()  # the short test-split piece was dropped
