@@ -879,3 +879,95 @@ def test_cli_sweep_refuses_no_episodes_before_any_work(tmp_path, capsys):
                  "--csv", str(tmp_path / "s.csv"), "--out", str(tmp_path / "s.png")]) == 2
     assert "--episodes must be >= 1" in capsys.readouterr().err
     assert not list(tmp_path.iterdir())
+
+
+def test_cli_defaults_are_the_documented_ones():
+    """compare plays 100 episodes; sweep's grid is thresholds 0.6-1.0 by ranges 4-8;
+    plot reward draws mean_reward with the held-out eval_mean_reward; record plays random;
+    train's prior discount is 0.7, or 0.99 for the time-expanded module."""
+    from uanet_swarm.cli import build_parser
+    from uanet_swarm.commands.train import _config
+
+    parser = build_parser()
+    assert parser.parse_args(["compare"]).episodes == 100
+    sweep = parser.parse_args(["sweep"])
+    assert sweep.comm_ranges == [4.0, 5.0, 6.0, 7.0, 8.0]
+    assert sweep.thresholds == [0.6, 0.7, 0.8, 0.9, 1.0]
+    reward = parser.parse_args(["plot", "reward"])
+    assert (reward.column, reward.eval_column, reward.out) == (
+        "mean_reward", "eval_mean_reward", "figures/fig7_reward.png")
+    assert parser.parse_args(["record"]).policy == "random"
+    assert _config(parser.parse_args(["train"])).dvin.prior_discount == 0.7
+    assert _config(parser.parse_args(["train", "--fnc-field", "--time-expanded",
+                                      "--lookahead", "1-4"])).dvin.prior_discount == 0.99
+
+
+def test_cli_sweep_plays_the_seeds_from_first_seed(tmp_path, monkeypatch):
+    import policies.train as train_module
+
+    seen = []
+
+    def evaluation(policy, config, seeds, batch_worlds=100):
+        seen.append(list(seeds))
+        return train_module.Evaluation(0.5, -0.5, 3.0, {"timeout": 3}, [False] * 3)
+
+    monkeypatch.setattr(train_module, "evaluate", evaluation)
+    assert main(["sweep", "--first-seed", "7", "--episodes", "3", "--thresholds", "0.9",
+                 "--comm-ranges", "5", "--csv", str(tmp_path / "s.csv"),
+                 "--out", str(tmp_path / "s.png")]) == 0
+    assert seen == [[7, 8, 9]]
+
+
+def test_cli_demo_and_record_pass_their_video_options(tmp_path, monkeypatch):
+    """demo plays the test split and holds its last frame for --fps frames; record
+    --no-field leaves the FNC field out of the frames."""
+    import uanet_swarm.video as video
+
+    calls = []
+
+    class Stop(Exception):
+        pass
+
+    def record_episode(env, policy, out, seed=0, fps=4, hold_last=0, show_field=True):
+        calls.append(dict(split=dict(env)["split"], fps=fps, hold=hold_last, field=show_field))
+        raise Stop
+
+    monkeypatch.setattr(video, "record_episode", record_episode)
+    out = str(tmp_path / "x.gif")
+    for argv in (["demo", "--policy", "random", "--fps", "5", "--out", out],
+                 ["record", "--no-field", "--out", out], ["record", "--out", out]):
+        with pytest.raises(Stop):
+            main(argv)
+    demo, no_field, with_field = calls
+    assert demo == dict(split="test", fps=5, hold=5, field=True)
+    assert no_field["field"] is False and with_field["field"] is True
+
+
+def test_episode_summary_counts_the_steps_at_threshold(capsys):
+    from uanet_swarm.commands.record import print_summary
+
+    print_summary(dict(
+        policy="p", seed=0, split="test", outcome="success", steps=5, initial_fnc=0.5,
+        fnc=0.9, fnc_per_step=[0.5, 0.6, 0.7, 0.8, 0.85, 0.9], steps_above=2,
+        decision_time_s=0.01, decision_time_per_step_s=0.002, decision_time_first_s=0.005,
+        decision_time_median_s=0.001, path="x.mp4", frames=6))
+    out = capsys.readouterr().out
+    assert "at threshold:  2 of 5 steps" in out
+    assert "FNC by step:   start 0.500, then 0.600 0.700 0.800 0.850 0.900" in out
+
+
+def test_cli_train_forecast_takes_a_whole_episode_of_steps(tmp_path, monkeypatch):
+    import policies.train as train_module
+
+    class Reached(Exception):
+        pass
+
+    def train_relay_forecast(*args, **kwargs):
+        raise Reached
+
+    monkeypatch.setattr(train_module, "train_relay_forecast", train_relay_forecast)
+    with pytest.raises(Reached):
+        main(["train-forecast", "--out", str(tmp_path / "f.safetensors"), "--steps", "20",
+              "--no-progress"])
+    assert main(["train-forecast", "--out", str(tmp_path / "f.safetensors"), "--steps",
+                 "21", "--no-progress"]) == 2

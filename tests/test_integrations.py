@@ -581,3 +581,129 @@ def test_gymnasium_view_keeps_its_stream_after_a_failed_reset():
         return env.reset()[0]["observation"]
 
     np.testing.assert_array_equal(next_observation(False), next_observation(True))
+
+
+def test_torchrl_adapter_lines_up_actions_with_agents_when_one_has_crashed():
+    """The module sees every agent's row; a crashed agent's (uav_0 here) is all zeros
+    with an all-True action mask and ``mask`` False, and its answer row is skipped, so
+    uav_1 gets row 1. ``exploration`` sets the module's exploration type."""
+    torch = pytest.importorskip("torch")
+    pytest.importorskip("torchrl")
+    from torchrl.envs.utils import ExplorationType, exploration_type
+
+    from policies.adapters import TorchRLPolicy
+
+    env = uanet_swarm.parallel_env(n_agents=2, **SMALL)
+    obs, infos = env.reset(seed=1)
+    seen = {}
+
+    def module(td):
+        seen.update({key: td[key].clone() for key in td.keys(True, True)})
+        seen["exploration"] = exploration_type()
+        td["uav", "action"] = torch.tensor([3, 4])
+        return td
+
+    policy = TorchRLPolicy(module)
+    policy.reset(env)
+    assert policy.act({"uav_1": obs["uav_1"]}, {"uav_1": infos["uav_1"]}) == {"uav_1": 4}
+    assert seen["uav", "mask"].tolist() == [False, True]
+    assert seen["uav", "action_mask"][0].all()
+    assert not seen["uav", "observation", "observation"][0].any()
+    for name, kind in (("random", ExplorationType.RANDOM),
+                       ("deterministic", ExplorationType.DETERMINISTIC)):
+        policy = TorchRLPolicy(module, exploration=name)
+        policy.reset(env)
+        assert policy.act(obs, infos) == {"uav_0": 3, "uav_1": 4}
+        assert seen["exploration"] == kind
+
+
+def test_sb3_adapter_samples_when_not_deterministic_and_keeps_to_the_mask():
+    """``deterministic=False`` samples the policy's distribution (over the moves the mask
+    allows); ``True`` is its most probable move; unmasked, the flag goes to ``predict``."""
+    pytest.importorskip("stable_baselines3")
+    import torch
+    from stable_baselines3 import PPO
+
+    from policies.adapters import SB3Policy
+
+    env = uanet_swarm.parallel_env(**SMALL)
+    obs, infos = env.reset(seed=1)
+
+    class Box(gymnasium.Env):
+        observation_space = env.observation_space("uav_0")["observation"]
+        action_space = gymnasium.spaces.Discrete(9)
+
+    torch.manual_seed(0)
+    model = PPO("MlpPolicy", Box(), n_steps=8, batch_size=8, device="cpu", seed=0)
+    sampled = {SB3Policy(model, deterministic=False).act(obs, infos)["uav_0"]
+               for _ in range(60)}
+    assert len({SB3Policy(model).act(obs, infos)["uav_0"] for _ in range(10)}) == 1
+    assert len(sampled) > 1 and all(obs["uav_0"]["action_mask"][a] for a in sampled)
+
+    class Fake:
+        observation_space = Box.observation_space
+
+        def __init__(self):
+            self.calls = []
+
+        def predict(self, observation, deterministic=True):
+            self.calls.append(deterministic)
+            return np.zeros(len(observation), int), None
+
+    for flag in (True, False):
+        fake = Fake()
+        SB3Policy(fake, use_mask=False, deterministic=flag).act(obs, infos)
+        assert fake.calls == [flag]
+
+
+def test_callables_get_the_infos_however_they_take_them():
+    """A function of (observations, infos), of ``*args`` or positional-only gets the
+    infos; an agent-wise one gets its own agent's; ``policy(obs, infos)`` is ``act``; an
+    answer that is not a dict is a PolicyError naming the planner and the type."""
+    from policies.base import n_positional_args
+
+    env = uanet_swarm.parallel_env(n_agents=2, **SMALL)
+    obs, infos = env.reset(seed=1)
+    seen = []
+
+    def positional_only(o, i, /):
+        seen.append(i)
+        return {a: 0 for a in o}
+
+    for function in (lambda o, i: seen.append(i) or {a: 0 for a in o},
+                     lambda *args: seen.append(args[1]) or {a: 0 for a in args[0]},
+                     positional_only):
+        assert n_positional_args(function) == 2
+        seen.clear()
+        policy = FunctionPolicy(function)
+        assert checked_actions(policy, obs, infos) == {"uav_0": 0, "uav_1": 0}
+        assert policy(obs, infos) == {"uav_0": 0, "uav_1": 0}
+        assert seen == [infos, infos] and seen[0] is infos
+    own = {}
+    checked_actions(AgentwisePolicy(lambda o, info: own.setdefault(id(o), info) and 0),
+                    obs, infos)
+    assert all(own[id(obs[a])] is infos[a] for a in obs)
+    for bad, kind in ((0, "int"), (("uav_0", "uav_1"), "tuple")):
+        with pytest.raises(PolicyError, match=f"policy 'bad' returned {kind}, expected a dict"):
+            checked_actions(FunctionPolicy(lambda o, i, b=bad: b, name="bad"), obs, infos)
+
+
+def test_torchrl_modules_and_one_hot_answers_are_understood():
+    torch = pytest.importorskip("torch")
+    pytest.importorskip("torchrl")
+    from tensordict.nn import TensorDictModule
+
+    from policies.adapters import TorchRLPolicy
+
+    module = TensorDictModule(torch.nn.Identity(), in_keys=["x"], out_keys=["y"])
+    assert isinstance(as_policy(module), TorchRLPolicy)
+    env = uanet_swarm.parallel_env(n_agents=2, **SMALL)
+    obs, infos = env.reset(seed=1)
+
+    def one_hot(td):
+        td["uav", "action"] = torch.nn.functional.one_hot(torch.tensor([2, 7]), 9)
+        return td
+
+    policy = TorchRLPolicy(one_hot)
+    policy.reset(env)
+    assert policy.act(obs, infos) == {"uav_0": 2, "uav_1": 7}

@@ -536,3 +536,79 @@ def test_a_crashed_agent_has_no_target_cell():
     assert agent_target(world, 0, 0) is not None and agent_target(world, 0, 1) is not None
     world._set_alive(np.array([[True, False]]))  # as if uav_1 had crashed
     assert agent_target(world, 0, 1) is None and agent_target(world, 0, 0) is not None
+
+
+@pytest.fixture
+def drawn(monkeypatch):
+    """What the figures draw: each saved figure's lines, images and scatter offsets."""
+    import policies.figures as figures
+
+    captured = []
+    save = figures._save
+
+    def capture(fig, out):
+        ax = fig.axes[0]
+        captured.append({
+            "lines": [(line.get_label(), [float(x) for x in line.get_xdata()],
+                       [float(y) for y in line.get_ydata()]) for line in ax.lines],
+            "images": [image.get_array() for image in ax.get_images()],
+            "points": {c.get_label(): c.get_offsets().tolist() for c in ax.collections}})
+        return save(fig, out)
+
+    monkeypatch.setattr(figures, "_save", capture)
+    return captured
+
+
+def test_figure_data_are_the_numbers_given(tmp_path, drawn):
+    """Fig. 7 draws the training column and the held-out one; Fig. 8 one line per range,
+    success in %, by threshold; Fig. 3 masks V on obstacles only and draws cells (row,
+    col) at x = col, y = row."""
+    from policies.figures import plot_sweep, plot_training_curve, plot_value_map
+
+    rows = [{"epoch": 1, "mean_reward": -1.0, "eval_mean_reward": 0.5},
+            {"epoch": 2, "mean_reward": -0.5, "eval_mean_reward": 0.7}]
+    plot_training_curve(rows, "mean_reward", "r", "t", tmp_path / "a.png",
+                        eval_column="eval_mean_reward")
+    assert [line[1:] for line in drawn[-1]["lines"]] == [([1, 2], [-1.0, -0.5]),
+                                                         ([1, 2], [0.5, 0.7])]
+    plot_sweep([{"comm_range": 4.0, "threshold": 0.9, "success_rate": 0.25},
+                {"comm_range": 4.0, "threshold": 0.6, "success_rate": 0.75},
+                {"comm_range": 6.0, "threshold": 0.6, "success_rate": 1.0}],
+               tmp_path / "b.png")
+    assert drawn[-1]["lines"] == [("range 4", [0.6, 0.9], [75.0, 25.0]),
+                                  ("range 6", [0.6], [100.0])]
+    obstacles = np.zeros((4, 4), bool)
+    obstacles[1, 2] = True
+    plot_value_map(np.arange(16.0).reshape(4, 4), obstacles, np.array([[0, 3], [2, 1]]),
+                   np.array([[3, 0], [2, 0], [1, 1]]), tmp_path / "v.png", step=1)
+    image, points = drawn[-1]["images"][0], drawn[-1]["points"]
+    assert np.ma.getmaskarray(image).tolist() == obstacles.tolist()
+    assert image[0, 0] == 0 and image[3, 3] == 15
+    assert points["nodes"] == [[3, 0], [1, 2]] and points["obstacle"] == [[2, 1]]
+    assert points["agent at step 1"] == [[0, 2]]
+
+
+def test_plot_commands_cap_the_step_and_count_flights(tmp_path, monkeypatch):
+    """``plot value-map --step 20`` on an episode that ends at step 7 draws its last step;
+    the mobility panels count each pattern's flights as the data does."""
+    import re
+
+    import matplotlib.figure
+
+    from uanet_swarm.cli import main
+    from uanet_swarm.mobility.replay import SHIPPED, ReplayTracks
+
+    assert main(["plot", "value-map", "--seed", "1", "--step", "20",
+                 "--out", str(tmp_path / "v.png")]) == 0
+    titles = []
+    savefig = matplotlib.figure.Figure.savefig
+
+    def keep_titles(self, *args, **kwargs):
+        titles.extend(ax.get_title() for ax in self.axes)
+        return savefig(self, *args, **kwargs)
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", keep_titles)
+    assert main(["plot", "mobility", "--out", str(tmp_path / "m.png")]) == 0
+    flights = ReplayTracks.load(SHIPPED).flight_patterns()
+    counts = [int(re.search(r": (\d+) tracks", title)[1]) for title in titles]
+    assert counts == [int((flights == i).sum()) for i in range(4)]

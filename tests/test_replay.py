@@ -411,3 +411,19 @@ def test_ground_reports_make_no_track_and_every_piece_is_long_enough() -> None:
     tracks = build_tracks(reports_of([anchor, cut]))
     assert len(tracks.length) >= 2 and tracks.length.min() >= CFG.min_steps
     assert 1 not in tracks.split.tolist()  # the short test-split piece was dropped
+
+
+def test_solvable_share_counts_only_cells_off_the_obstacles(monkeypatch) -> None:
+    """``data stats --solvable``: a relay cannot stand on an obstacle, so with every cell
+    walled no episode is solvable."""
+    import dataclasses
+
+    import uanet_swarm.scenario as scenario
+    from uanet_swarm.commands.data import _solvable_share
+
+    mobility = ReplayMobility.paris()
+    assert _solvable_share(mobility, "test", 20) > 0.2
+    draw = scenario.generate_episode
+    monkeypatch.setattr(scenario, "generate_episode", lambda *args: dataclasses.replace(
+        draw(*args), obstacles=np.ones_like(draw(*args).obstacles)))
+    assert _solvable_share(mobility, "test", 20) == 0.0
