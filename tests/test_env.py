@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import pickle
 import re
 from dataclasses import asdict, replace
@@ -1043,3 +1044,29 @@ def test_synthetic_patterns_label_their_flights_and_straight_flies_north():
         np.random.default_rng(1), 10, 40, 32, "train")
     moves = np.diff(ep.positions[:, :, 0].astype(int), axis=0)[~ep.handover[1:]]
     assert (moves <= 0).all() and moves.sum() < -50
+
+
+def test_thresholds_are_met_with_fnc_eps_of_slack_and_actions_may_be_numpy_scalars():
+    """FNC is a mean of fractions, so a value a rounding error below the threshold meets
+    it (and one 1e-8 below does not), for floats, numpy arrays and torch tensors; an
+    action may come as a one-element integer array (what a batched policy hands back);
+    bools are not numbers."""
+    import torch
+
+    from uanet_swarm.core import as_action, is_finite_real, reaches_threshold
+
+    assert 1 - 0.9 < 0.1 and reaches_threshold(1 - 0.9, 0.1)
+    assert not reaches_threshold(0.1 - 1e-8, 0.1)
+    assert reaches_threshold(np.array([1 - 0.9, 0.05]), 0.1).tolist() == [True, False]
+    assert reaches_threshold(torch.tensor([1.0, 0.5], dtype=torch.float64),
+                             1.0).tolist() == [True, False]
+    assert as_action(np.array([3])) == 3 and as_action(np.array([[7]], np.uint8)) == 7
+    with pytest.raises(ValueError, match="must be an int"):
+        as_action(np.array([3.0]))
+    env = small_env()
+    nodes = np.tile(np.array([[[5, 1], [5, 5]]]), (5, 1, 1))
+    env.reset(options={"episode": hand_episode(nodes, (6, 3))})
+    env.step({"uav_0": np.array([1])})  # N, as the int 1
+    assert env.world.agent_pos[0, 0].tolist() == [5, 3]
+    assert [is_finite_real(v) for v in (1.5, 2, np.float32(0.5), True, np.bool_(True),
+                                        math.nan, math.inf)] == [True] * 3 + [False] * 4
