@@ -31,6 +31,9 @@ from uanet_swarm.mobility.base import check_array
 class StartsSolvedWarning(UserWarning):
     """No draw gave a start below the threshold: the episode is solved at t = 0.
 
+    Success is still judged after each step, when the nodes have moved, so a solved
+    start is likely, not certain, to succeed on the first step.
+
     The message names the settings, not the episode, so Python's default filter shows it
     once per setting, not once per episode; ``seed`` and ``fnc`` say which and how."""
 
