@@ -542,14 +542,15 @@ def relay_forecast_loss(model: DVIN, x: torch.Tensor, target: torch.Tensor,
 def train_relay_forecast(model: DVIN, seeds: Sequence[int] | np.ndarray, *, steps: int = 5,
                          epochs: int = 12, batch: int = 64, lr: float = 1e-3, seed: int = 0,
                          env: dict[str, Any] | None = None, agent_moves: str = "stay",
-                         progress: bool = True) -> list[float]:
+                         progress: bool = True, echo: bool | None = None) -> list[float]:
     """Fit ``model``'s relay forecast (only its weights) by Adam on
     :func:`relay_forecast_data` of training episodes ``seeds`` (``env``: other
     :class:`EnvConfig` settings; default scenario); the training loss of every epoch.
     ``agent_moves``: ``"stay"``, or ``"policy"``: the agent moves by the model's own
     run-time decisions as it is before training. Every random draw comes from ``seed``.
     The samples stay in memory: 53 kB per sample at the default grid (4.5 GiB for the
-    CLI's 18000 episodes x 5 steps), written in place (no second copy at the end)."""
+    CLI's 18000 episodes x 5 steps), written in place (no second copy at the end).
+    ``progress``: a progress bar; ``echo``: a line per epoch (default: as ``progress``)."""
     from tqdm import tqdm
 
     if model.forecaster is None:
@@ -581,7 +582,7 @@ def train_relay_forecast(model: DVIN, seeds: Sequence[int] | np.ndarray, *, step
             optimizer.step()
             total += loss.item() * len(rows)
         losses.append(total / len(x))
-        if progress:
+        if progress if echo is None else echo:
             tqdm.write(f"epoch {epoch + 1}: loss {losses[-1]:.5f}")
     model.eval()
     return losses
@@ -775,9 +776,12 @@ def _episode_seeds(config: TrainConfig, epoch: int, batch: int, n: int,
 
 
 def train(config: TrainConfig, out_dir: str | Path, *, resume: bool = False,
-          progress: bool = True) -> DVIN:
+          progress: bool = True, echo: bool | None = None) -> DVIN:
     """Train (or resume) a run in ``out_dir``: ``checkpoint.safetensors``, ``best.safetensors``
-    (best held-out success so far), ``log.csv``. Returns the final model."""
+    (best held-out success so far), ``log.csv``. Returns the final model.
+
+    ``progress`` shows a progress bar; ``echo`` prints each epoch's log row (default: as
+    ``progress``; the CLI's ``--no-progress`` keeps the rows for logs of batch jobs)."""
     from tqdm import tqdm
 
     check_run_folder(out_dir, config, resume)
@@ -859,7 +863,7 @@ def train(config: TrainConfig, out_dir: str | Path, *, resume: bool = False,
             save_checkpoint(best_path, model, metadata={"train_config": config.to_dict(),
                                                         "epoch": epoch, "log": row, **hosts})
         save_training_checkpoint(ckpt, model, optimizer, config, epoch, {"log": row, **hosts})
-        if progress:
+        if progress if echo is None else echo:
             tqdm.write(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
                                 for k, v in row.items()))
     return model

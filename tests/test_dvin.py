@@ -1533,7 +1533,8 @@ def test_training_entry_points_refuse_bad_arguments_before_any_work(tmp_path):
 
 
 def test_cli_train_names_the_files_it_wrote_and_a_finished_resume(tmp_path, capsys):
-    """Without held-out episodes no best.safetensors is written, so none is named; a
+    """Each epoch's row is printed without the progress bar too; without held-out
+    episodes no best.safetensors is written, so none is named; a
     resume of a run that has its --epochs says there is nothing to train; a look-ahead
     of 100000 steps is refused in one short line."""
     from uanet_swarm.cli import main
@@ -1543,8 +1544,9 @@ def test_cli_train_names_the_files_it_wrote_and_a_finished_resume(tmp_path, caps
              "--eval-episodes", "0", "--vi-iterations", "2", "--hidden-channels", "4",
              "--no-progress"]
     assert main(["train", *small]) == 0
-    assert capsys.readouterr().out.endswith(
-        f"run written to {run}/ (log.csv, checkpoint.safetensors)\n")
+    out = capsys.readouterr().out
+    assert out.startswith("epoch=1 episodes=2 updates=1 loss=")  # no bar, the row still
+    assert out.endswith(f"run written to {run}/ (log.csv, checkpoint.safetensors)\n")
     assert not (run / "best.safetensors").exists()
     assert main(["train", *small, "--resume"]) == 0
     assert "has run its --epochs 1 already: nothing to train" in capsys.readouterr().out

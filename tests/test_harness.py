@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
+from pathlib import Path
 
 import pytest
 
@@ -20,6 +21,8 @@ from baselines.harness import (
 from policies.base import Policy
 from uanet_swarm.cli import main
 from uanet_swarm.env import UanetParallelEnv
+
+ROOT = Path(__file__).resolve().parents[1]
 
 SMALL = {"grid_size": 12, "n_nodes": 15, "max_steps": 5, "comm_range": 3.5}
 
@@ -536,7 +539,8 @@ def test_policies_are_asked_only_about_live_agents():
     (["data", "stats", "--solvable", "-5"], "--solvable must be >= 0, got -5"),
     (["plot", "mobility", "--tracks", __file__], "not a replay dataset"),
     (["plot", "loss", "--log", __file__], "not a training log.csv"),
-    (["plot", "loss"], "docs/results/dvin_default_log.csv"),  # no run yet: says where one is
+    # no run yet: says where the shipped one is, a path that works from any folder
+    (["plot", "loss"], f"--log {ROOT / 'docs' / 'results' / 'dvin_default_log.csv'}"),
     (["plot", "value-map", "--out", "v.txt"], "figure path 'v.txt' must end in"),
     (["plot", "mobility", "--out", "m.txt"], "figure path 'm.txt' must end in"),
     (["sweep", "--out", "s.txt", "--episodes", "1"], "figure path 's.txt' must end in"),
@@ -545,7 +549,10 @@ def test_policies_are_asked_only_about_live_agents():
      "--seed must be in 0..18446744073709551615, got -1"),
     (["train", "--seed", str(2**64), "--out", "big"], "seed (--seed)=18446744073709551616"),
     (["sweep", "--thresholds", "0.9,1.5", "--episodes", "1"], "threshold=1.5"),
-    (["compare", "--env", "continuous=no"], "continuous='no'"),
+    (["compare", "--env", "continuous=no"], "continuous='no': must be True or False (true or "
+                                            "false in --env)"),
+    (["compare", "--env", "comm_range=5,5"], "comm_range=(5, 5): must be a finite number, not "
+                                             "a tuple (in --env a comma separates"),
     (["compare", "--env", "mobility=nowhere.npz"], "no such file"),
     (["sweep", "--weights", __file__, "--csv", "sw/x.csv", "--out", "sw/x.png",
       "--episodes", "1"], "test_harness.py"),
@@ -947,12 +954,12 @@ def test_episode_summary_counts_the_steps_at_threshold(capsys):
     from uanet_swarm.commands.record import print_summary
 
     print_summary(dict(
-        policy="p", seed=0, split="test", outcome="success", steps=5, initial_fnc=0.5,
-        fnc=0.9, fnc_per_step=[0.5, 0.6, 0.7, 0.8, 0.85, 0.9], steps_above=2,
+        policy="p", seed=0, split="test", threshold=0.9, outcome="success", steps=5,
+        initial_fnc=0.5, fnc=0.9, fnc_per_step=[0.5, 0.6, 0.7, 0.8, 0.85, 0.9], steps_above=2,
         decision_time_s=0.01, decision_time_per_step_s=0.002, decision_time_first_s=0.005,
         decision_time_median_s=0.001, path="x.mp4", frames=6))
     out = capsys.readouterr().out
-    assert "at threshold:  2 of 5 steps" in out
+    assert "at threshold:  2 of 5 steps (FNC >= 0.90)\n" in out
     assert "FNC by step:   start 0.500, then 0.600 0.700 0.800 0.850 0.900" in out
 
 
@@ -963,6 +970,7 @@ def test_cli_train_forecast_takes_a_whole_episode_of_steps(tmp_path, monkeypatch
         pass
 
     def train_relay_forecast(*args, **kwargs):
+        assert (kwargs["progress"], kwargs["echo"]) == (False, True)  # no bar, the lines
         raise Reached
 
     monkeypatch.setattr(train_module, "train_relay_forecast", train_relay_forecast)

@@ -305,9 +305,10 @@ def test_record_and_demo_note_a_start_solved_episode_in_one_line(tmp_path, capsy
     assert captured.err == ""
     notes = [line for line in captured.out.splitlines() if "starts solved" in line]
     assert len(notes) == 1 and notes[0].startswith("note:          the episode starts solved")
+    assert notes[0].endswith("success is still judged after each step, when the nodes have moved")
     if command == "record":
         assert "outcome:       success after 1 step\n" in captured.out
-        assert "at threshold:  1 of 1 step\n" in captured.out
+        assert "at threshold:  1 of 1 step (FNC >= " in captured.out
 
 
 def test_plot_value_map_says_it_shows_the_step_it_is_given(capsys):

@@ -178,7 +178,10 @@ class EnvConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(
                     value):
-                fail(name, "must be a finite number")
+                fail(name, "must be a finite number" + (
+                    ", not a tuple (in --env a comma separates a tuple's items; the "
+                    "decimal mark is a point)"
+                    if isinstance(value, tuple) else ""))
         if self.comm_range <= 0:
             fail("comm_range", "must be > 0")
         if not 0.0 <= self.threshold <= 1.0:
@@ -194,7 +197,7 @@ class EnvConfig:
         for name in ("continuous", "fnc_field_channel"):
             value = getattr(self, name)
             if not isinstance(value, (bool, np.bool_)):
-                fail(name, "must be True or False")
+                fail(name, "must be True or False (true or false in --env)")
             object.__setattr__(self, name, bool(value))
         if self.links is not None and not isinstance(self.links, LinkModel):
             fail("links", "must implement uanet_swarm.connectivity.LinkModel")

@@ -61,7 +61,7 @@ def record_episode(
     before any file or folder is made.
 
     Returns:
-        ``{"policy", "seed", "split", "outcome", "steps", "initial_fnc", "fnc",
+        ``{"policy", "seed", "split", "threshold", "outcome", "steps", "initial_fnc", "fnc",
         "fnc_per_step", "steps_above", "frames", "decision_time_s",
         "decision_time_per_step_s", "decision_time_first_s", "decision_time_median_s",
         "path"}``; ``fnc_per_step[t]`` is the FNC after ``t`` steps, ``steps_above`` the
@@ -131,6 +131,7 @@ def record_episode(
         "policy": name,
         "seed": int(seed),
         "split": env.config.split,
+        "threshold": env.config.threshold,
         "outcome": str(world.outcome()[0]),
         "steps": steps,
         "initial_fnc": fnc_per_step[0],

@@ -21,7 +21,13 @@ DEFAULT_PLANNERS = "exhaustive,nsga2,fnc-bfs,greedy,random"
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "compare", help="run planners on the same episodes and print Table 1 "
-                        "(success rate, time per episode and decision, steps, FNC)")
+                        "(success rate, time per episode and decision, steps, FNC)",
+        description="The paper's Table 1 for any planners: each plays the same held-out "
+                    "episodes (episode i is reset(seed=--seed + i) of the test split), "
+                    "and the table gives its success rate, time per episode and per "
+                    "decision, steps and FNC; --versus adds paired (McNemar) tests "
+                    "against one planner, --json every episode. Planners that know the "
+                    "future (exhaustive, nsga2) are marked *.")
     parser.add_argument("--planners", default=DEFAULT_PLANNERS,
                         help="comma-separated registry names (exhaustive, nsga2, fnc-bfs, "
                              "greedy, random, dvin, dvin-te, dvin-tf, ...), module:Class, "

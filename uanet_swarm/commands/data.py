@@ -38,8 +38,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     stats.add_argument("--tracks", type=Path, default=None,
                        help="a built .npz (default: the shipped Paris replay)")
     stats.add_argument("--raw", type=Path, default=None,
-                       help=f"ADS-B file to time the import of (default: the shipped "
-                            f"replay's source, {RAW_PARIS}, if it is there)")
+                       help="ADS-B file to time the import of (default: the shipped "
+                            "replay's source, ../shared/data/adsb/paris_2021-10-07.json.gz "
+                            "beside the clone" + (f", here {RAW_PARIS})" if RAW_PARIS.exists()
+                                                  else ", not on this machine: no timing)"))
     stats.add_argument("--n-nodes", type=int, default=49,
                        help=f"replayed nodes per episode, 1..{MAX_SIZES['n_nodes']}")
     stats.add_argument("--n-steps", type=int, default=20,

@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from uanet_swarm.config import SPLITS
+
+#: The shipped DVIN's training log, in the clone's docs/ (not in an installed wheel).
+SHIPPED_LOG = Path(__file__).resolve().parents[2] / "docs" / "results" / "dvin_default_log.csv"
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -43,9 +47,10 @@ def _plot_curve(args: argparse.Namespace) -> int:
     try:
         rows = read_log(args.log)
     except FileNotFoundError as err:
+        shipped = SHIPPED_LOG if SHIPPED_LOG.exists() else \
+            "docs/results/dvin_default_log.csv of a clone"
         raise FileNotFoundError(f"{err}: train first (uanet-swarm train --out runs/dvin) "
-                                "or, in a clone, plot the shipped model's run: --log "
-                                "docs/results/dvin_default_log.csv") from None
+                                f"or plot the shipped model's run: --log {shipped}") from None
     ylabel = "average loss (Eq. 10)" if args.column == "loss" else "average episode reward"
     out = plot_training_curve(rows, args.column, ylabel,
                               f"{args.fig}: DVIN training {args.plot}", args.out,

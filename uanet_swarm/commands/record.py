@@ -71,12 +71,13 @@ def print_summary(summary: dict, starts_solved: bool = False) -> None:
     print(f"episode:       seed {summary['seed']} ({summary['split']} split)")
     if starts_solved:
         print(f"note:          the episode starts solved: no draw gave a start below the "
-              f"threshold (FNC {summary['initial_fnc']:.3f} at t = 0), so its first step "
-              "pays the success reward whatever the policy does")
+              f"threshold (FNC {summary['initial_fnc']:.3f} at t = 0); success is still "
+              "judged after each step, when the nodes have moved")
     print(f"outcome:       {summary['outcome']} after {_steps(summary['steps'])}")
     print(f"FNC:           {summary['initial_fnc']:.3f} -> {summary['fnc']:.3f}")
     print(f"FNC by step:   {by_step}")
-    print(f"at threshold:  {summary['steps_above']} of {_steps(summary['steps'])}")
+    print(f"at threshold:  {summary['steps_above']} of {_steps(summary['steps'])} "
+          f"(FNC >= {summary['threshold']:.2f})")
     print(f"decision time: {summary['decision_time_s'] * 1e3:.1f} ms in all, "
           f"{summary['decision_time_per_step_s'] * 1e3:.2f} ms per step")
     if summary["steps"] > 1:

@@ -89,7 +89,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--export", metavar="WEIGHTS",
                    help="after training, write OUT/best.safetensors to WEIGHTS "
                         "(.safetensors, + a .json sidecar)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bar (each epoch's line is still printed)")
     p.set_defaults(func=run)
 
 
@@ -153,7 +154,7 @@ def run(args: argparse.Namespace) -> int:
     if args.resume and log.exists() and len(read_log(log)) >= config.epochs:
         print(f"the run in {args.out}/ has run its --epochs {config.epochs} already: "
               "nothing to train (a larger --epochs continues it)")
-    train(config, args.out, resume=args.resume, progress=not args.no_progress)
+    train(config, args.out, resume=args.resume, progress=not args.no_progress, echo=True)
     files = [f for f in ("log.csv", "checkpoint.safetensors", "best.safetensors")
              if (out / f).exists()]  # no best.safetensors without held-out episodes
     print(f"run written to {args.out}/ ({', '.join(files)})")

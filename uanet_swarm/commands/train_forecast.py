@@ -35,7 +35,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "own run-time decisions (its trail in the history channels)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2, help="torch threads")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bar (each epoch's line is still printed)")
     p.set_defaults(func=run)
 
 
@@ -70,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
     losses = train_relay_forecast(model, range(args.episodes), steps=args.steps,
                                   epochs=args.epochs, batch=args.batch, lr=args.lr,
                                   seed=args.seed, agent_moves=args.agent_moves,
-                                  progress=not args.no_progress)
+                                  progress=not args.no_progress, echo=True)
     save_weights(out, model, {"command": command_line(), "losses": losses})
     print(f"relay forecast trained (loss {losses[0]:.5f} -> {losses[-1]:.5f}); "
           f"weights written to {out} and {out.with_suffix('.json')}")
