@@ -54,7 +54,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from policies.base import Actions, Infos, Observations, Policy
+from policies.base import Actions, Infos, Observations, Policy, checked_actions
 from uanet_swarm.config import EnvConfig, reject_unknown_fields
 from uanet_swarm.core import (
     ACTION_DELTAS,
@@ -1106,17 +1106,25 @@ class DVINPolicy(Policy):
     If the env's observation is not what the model reads (history, FNC field, look-ahead
     fields and their source), it is built from the env's current world state
     (:func:`observe_for`).
+
+    Algorithm 1, line 12: while FNC >= threshold an agent stays, "or performs its own
+    task": ``task`` is that task's planner (anything ``compare`` takes: a ``Policy``, a
+    registry name or ``module:Class``, a callable), asked every step for every live agent
+    so that it can keep its own state, and played by the agents while the swarm is
+    connected; DVIN moves them when it is not. It matters in continuous mode (otherwise
+    success ends the episode). In the registry: ``dvin-tf[task=greedy]``.
     """
 
     name = "dvin"
 
     def __init__(self, weights: str | Path | None = None, *, model: DVIN | None = None,
                  temperature: float | None = None, respect_action_mask: bool | None = None,
-                 threads: int | None = 1):
+                 threads: int | None = 1, task: Any = None):
         """``threads``: torch's intra-op threads for the process (``None`` leaves them).
         One thread by default: a decision for a few agents is small, and two threads
         contending with the simulator on a 2-core machine were 20x slower on average
-        (83 vs 3.8 ms per decision, measured on this project's VM)."""
+        (83 vs 3.8 ms per decision, measured on this project's VM). ``task``: the planner
+        agents follow while FNC >= threshold (None: they stay)."""
         if threads is not None and (not is_int(threads) or threads < 1):
             raise ValueError(f"invalid DVINPolicy threads={threads!r}: must be None or an "
                              "int >= 1")
@@ -1134,6 +1142,7 @@ class DVINPolicy(Policy):
             self.metadata = {}
         else:
             raise ValueError(f"invalid DVINPolicy model={model!r}: must be a policies.dvin.DVIN")
+        self.task = None if task is None else _task_planner(task)
         changes = {k: v for k, v in (("temperature", temperature),
                                      ("respect_action_mask", respect_action_mask))
                    if v is not None}
@@ -1142,6 +1151,8 @@ class DVINPolicy(Policy):
         self.model = model.eval()
         #: True for a model that reads the replay's future (``lookahead_source="replay"``)
         self.privileged = bool(self.config.lookahead) and self.config.lookahead_source == "replay"
+        if self.task is not None:  # a task that reads the future makes the pair privileged
+            self.privileged = self.privileged or bool(getattr(self.task, "privileged", False))
         if threads is not None:
             torch.set_num_threads(threads)
         self.env: Any = None  # the env of the episode, set by reset
@@ -1159,6 +1170,8 @@ class DVINPolicy(Policy):
         """The first forward at the env's grid size: it sets up torch's CPU kernels and
         compiles (or loads) the VI loops, about 0.3 s, or several with an empty numba
         cache (``reset`` does it too, if it has not run)."""
+        if self.task is not None:
+            self.task.prepare(env)
         g = getattr(getattr(env, "config", None), "grid_size", None)
         if g is not None and g not in self._warm:
             self._warm.add(g)
@@ -1167,7 +1180,11 @@ class DVINPolicy(Policy):
 
     def reset(self, env: Any) -> None:
         self.env = env
-        self.prepare(env)  # not in the first timed decision
+        if self.task is not None:
+            self.task.reset(env)
+        g = getattr(getattr(env, "config", None), "grid_size", None)
+        if g not in self._warm:
+            self.prepare(env)  # not in the first timed decision
 
     @torch.no_grad()
     def decide(self, obs: np.ndarray, fnc: np.ndarray, threshold: float,
@@ -1193,6 +1210,9 @@ class DVINPolicy(Policy):
 
     def act_world(self, world: Any) -> np.ndarray:
         """Actions ``(B, k)`` for every agent of every world (one forward pass)."""
+        if self.task is not None:
+            raise ValueError(f"policy {self.name!r} has a task ({self.task.name!r}), which "
+                             "plays through act(observations, infos), not act_world")
         obs = observe_for(world, self.config)
         b, k = obs.shape[:2]
         fnc = np.repeat(world.fnc, k)
@@ -1218,7 +1238,13 @@ class DVINPolicy(Policy):
         fnc = np.array([infos[a]["fnc"] for a in agents])
         threshold = self._threshold()
         actions = self.decide(obs, fnc, threshold, mask, self._steps_left(agents, infos))
-        return {a: int(x) for a, x in zip(agents, actions)}
+        out = {a: int(x) for a, x in zip(agents, actions)}
+        if self.task is not None:  # Algorithm 1, line 12: "or perform its own task"
+            own = checked_actions(self.task, observations, infos)
+            for a, reached in zip(agents, reaches_threshold(fnc, threshold)):
+                if reached:
+                    out[a] = own[a]
+        return out
 
     def _steps_left(self, agents: list[str], infos: Infos) -> np.ndarray | None:
         """Steps left in the env's episode (the time-expanded module's horizon): from
@@ -1247,6 +1273,17 @@ class DVINPolicy(Policy):
         return observe_for(world, self.config)[0, [index[a] for a in agents]]
 
 
+def _task_planner(task: Any) -> Policy:
+    """``DVINPolicy``'s ``task`` as a planner (:func:`policies.registry.as_planner`), or a
+    ``ValueError`` naming it."""
+    from policies.registry import as_planner
+
+    try:
+        return as_planner(task)
+    except ValueError as err:
+        raise ValueError(f"invalid DVINPolicy task={task!r}: {err}") from None
+
+
 def time_expanded_prior(lookahead: int = 4, source: str = "forecast",
                         horizon: int = 20, fnc_weight: float = 0.004, history: int = 0,
                         relay_forecast: float = 0.0, forecast_hidden: int = 16) -> DVIN:
@@ -1272,9 +1309,9 @@ class TimeExpandedDVINPolicy(DVINPolicy):
     name = "dvin-te"
 
     def __init__(self, lookahead: int = 4, source: str = "forecast", horizon: int = 20,
-                 fnc_weight: float = 0.004, threads: int | None = 1):
+                 fnc_weight: float = 0.004, threads: int | None = 1, task: Any = None):
         super().__init__(model=time_expanded_prior(lookahead, source, horizon, fnc_weight),
-                         threads=threads)
+                         threads=threads, task=task)
 
 
 FORECAST_WEIGHTS = Path(__file__).with_name("weights") / "dvin_tf.safetensors"
@@ -1289,8 +1326,9 @@ class ForecastDVINPolicy(DVINPolicy):
     def _default_weights(self) -> Path:
         return FORECAST_WEIGHTS
 
-    def __init__(self, weights: str | Path | None = None, *, threads: int | None = 1):
-        super().__init__(weights, threads=threads)
+    def __init__(self, weights: str | Path | None = None, *, threads: int | None = 1,
+                 task: Any = None):
+        super().__init__(weights, threads=threads, task=task)
 
     def _check_model(self, config: DVINConfig, weights: str | Path | None) -> None:
         if not (config.time_expanded and config.relay_forecast > 0):

@@ -17,6 +17,7 @@ import torch
 import torch.nn.functional as F
 
 import policies.dvin as dvin_module
+from policies.base import Policy
 from policies.dvin import (
     DVIN,
     CheckpointError,
@@ -1671,3 +1672,78 @@ def test_numba_disable_jit_runs_the_torch_loops_and_plays_the_same():
         ["dvin-te", 0, "timeout"], ["dvin-te", 39, "success"], ["dvin-te", 40, "success"]]
     assert all(len({tuple(c) for c in e[3]}) > 2 for e in compiled)  # the agent moves
     assert python == compiled  # every cell of every path, every step's FNC
+
+
+class _FirstMove(Policy):
+    """A task for the tests: the lowest allowed move other than staying; counts its calls."""
+
+    name = "first-move"
+
+    def __init__(self):
+        self.calls, self.resets, self.prepared = [], 0, 0
+
+    def prepare(self, env):
+        self.prepared += 1
+
+    def reset(self, env):
+        self.resets += 1
+
+    def act(self, observations, infos):
+        self.calls.append(sorted(observations))
+        return {a: int(np.flatnonzero(o["action_mask"][1:])[0]) + 1
+                for a, o in observations.items()}
+
+
+def test_a_task_is_played_while_connected_and_dvin_moves_the_agents_when_not():
+    """Algorithm 1, line 12 ("stay or perform its own task"): with ``task``, the agents
+    play the task's move at every step with FNC >= threshold and DVIN's own move at every
+    other step; the task is asked every step for every live agent (so it can keep its
+    state) and reset with the policy."""
+    from uanet_swarm import parallel_env
+
+    task = _FirstMove()
+    policy, plain = DVINPolicy(task=task), DVINPolicy()
+    env = parallel_env(split="test", continuous=True, threshold=0.8, n_agents=2)
+    kinds, steps = set(), 0
+    for seed in range(3):
+        observations, infos = env.reset(seed=seed)
+        policy.reset(env), plain.reset(env)
+        while env.agents:
+            actions = policy.act(observations, infos)
+            own = plain.act(observations, infos)
+            connected = infos["uav_0"]["fnc"] >= 0.8 - 1e-9
+            expected = own
+            if connected:
+                expected = task.act(observations, infos)
+                task.calls.pop()  # the test's own call
+            assert actions == expected
+            kinds.add(connected)
+            steps += 1
+            observations, _, _, _, infos = env.step(actions)
+    assert kinds == {True, False}  # both branches were played
+    assert task.resets == 3 and task.prepared == 1
+    assert len(task.calls) == steps  # asked every step, connected or not
+    assert all(agents == ["uav_0", "uav_1"] for agents in task.calls)
+
+
+def test_a_task_is_checked_named_and_carried_by_the_registry():
+    from policies.base import PolicyError
+    from policies.registry import make_policy
+    from uanet_swarm import parallel_env
+
+    with pytest.raises(ValueError, match="invalid DVINPolicy task=42: planner 42: cannot make"):
+        DVINPolicy(task=42)
+    with pytest.raises(ValueError, match="task='nosuch': unknown planner 'nosuch'"):
+        make_policy("dvin-tf[task=nosuch]")
+    policy = make_policy("dvin-tf[task=greedy]")
+    assert policy.name == "dvin-tf[task=greedy]" and policy.task.name == "greedy"
+    assert not policy.privileged and make_policy("dvin[task=exhaustive]").privileged
+    assert make_policy("dvin-te[task=stay]").task.name == "stay"
+    with pytest.raises(ValueError, match="has a task .'greedy'.*act_world"):
+        policy.act_world(World.from_seeds(EnvConfig(split="test"), [0]))
+    bad = DVINPolicy(task=lambda observations, infos: {a: 9 for a in observations})
+    env = parallel_env(split="test", continuous=True, threshold=0.0)  # always connected
+    observations, infos = env.reset(seed=0)
+    bad.reset(env)
+    with pytest.raises(PolicyError, match="returned invalid action 9 for agent 'uav_0'"):
+        bad.act(observations, infos)

@@ -111,6 +111,25 @@ def test_custom_policy_example_runs_in_compare(user_path, capsys):
     assert "seek-disconnected" in table and "random" in table
 
 
+def test_mission_example_flies_the_task_while_connected(user_path, capsys):
+    """examples/mission.py: the mission alone always reaches its goal, DVIN alone (it
+    stays while connected) is the most connected, and DVIN with the mission as its task
+    (Algorithm 1, line 12) lies between them on both."""
+    mission = example("mission")
+    assert mission.main(["--episodes", "6"]) == 0
+    out = capsys.readouterr().out
+    rows = {line[:20].strip(): [float(x) for x in line[20:].split()]
+            for line in out.splitlines()[1:4]}
+    assert list(rows) == ["mission", "dvin-tf", "dvin-tf + mission"]
+    (m_conn, m_goal, m_crash), (d_conn, d_goal, _), (b_conn, b_goal, b_crash) = rows.values()
+    assert m_goal == 100.0 and d_goal < b_goal <= 100.0
+    assert m_conn <= b_conn <= d_conn and m_crash == b_crash == 0.0
+    assert "6 continuous-mode test episodes from seed 0, threshold 0.8" in out
+    with pytest.raises(SystemExit):
+        mission.main(["--distance", "0"])
+    assert "--episodes and --distance must be >= 1, got 100 and 0" in capsys.readouterr().err
+
+
 def test_module_class_planner_runs_in_compare(user_path):
     report = run_compare(user_path, "custom_policy:SeekDisconnected,random", 4,
                          "--env=n_agents=2", *SMALL_FLAGS)
