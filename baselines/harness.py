@@ -26,14 +26,17 @@ JSON written by :func:`write_json` (``schema`` = ``"uanet-swarm/compare/1"``)::
         {"planner", "privileged", "episodes", "successes", "success_rate" (%),
          "em_share" (% of the exhaustive method's successes, null without it),
          "mean_episode_s", "mean_decision_ms", "mean_steps", "mean_final_fnc",
-         "mean_peak_fnc", "crashes", "timeouts", "errors"}
+         "mean_peak_fnc", "crashes", "timeouts", "errors",
+         "mean_share_above" (% of an episode's steps that ended at/above the threshold,
+         the measure of continuous mode; added to schema 1 later)}
       ],
       "episodes": [           # one record per (planner, episode), see EPISODE_FIELDS
         {"planner", "index", "seed", "outcome" ("success"|"crash"|"timeout"|"error"),
          "steps", "success_step" (null unless success), "final_fnc", "peak_fnc",
          "initial_fnc", "planner_s", "wall_s", "decisions", "error" (null or message),
          "crashed_agents" (a success can have some: the others connected without them;
-         added to schema 1 later, absent from older files)}
+         added to schema 1 later, absent from older files), "steps_above" (the steps that
+         ended at/above the threshold: more than 1 only in continuous mode; added later)}
       ]
     }
 """
@@ -96,12 +99,14 @@ class EpisodeResult:
     decisions: int
     error: str | None = None
     crashed_agents: int = 0
+    steps_above: int = 0
 
 
 EPISODE_FIELDS = tuple(f.name for f in fields(EpisodeResult))
 SUMMARY_FIELDS = ("planner", "privileged", "episodes", "successes", "success_rate",
                   "em_share", "mean_episode_s", "mean_decision_ms", "mean_steps",
-                  "mean_final_fnc", "mean_peak_fnc", "crashes", "timeouts", "errors")
+                  "mean_final_fnc", "mean_peak_fnc", "crashes", "timeouts", "errors",
+                  "mean_share_above")
 
 
 @dataclass
@@ -158,6 +163,8 @@ class ComparisonResults:
                 "crashes": sum(e.outcome == "crash" for e in runs),
                 "timeouts": sum(e.outcome == "timeout" for e in runs),
                 "errors": sum(e.outcome == "error" for e in runs),
+                "mean_share_above": _mean([100.0 * e.steps_above / e.steps
+                                           for e in played if e.steps]),
             })
         return rows
 
@@ -319,7 +326,7 @@ def _play(env: UanetParallelEnv, policy: Policy, episode: Episode,
         peak_fnc=peak if math.isfinite(peak) else float(episode.initial_fnc),
         initial_fnc=float(episode.initial_fnc), planner_s=planner_s,
         wall_s=time.perf_counter() - start, decisions=decisions, error=error,
-        crashed_agents=int((~world.alive[0]).sum()))
+        crashed_agents=int((~world.alive[0]).sum()), steps_above=int(world.steps_above[0]))
 
 
 def _call_hook(policy: Policy, hook: str, call: Callable[[UanetParallelEnv], None],
@@ -379,9 +386,11 @@ def write_json(results: ComparisonResults, path: str | Path) -> Path:
 
 
 def format_table(results: ComparisonResults) -> str:
-    """The Table 1 columns as aligned text, one row per planner."""
+    """The Table 1 columns as aligned text, one row per planner; in continuous mode also
+    the share of steps at/above the threshold (success is then "reached it once")."""
+    continuous = bool(results.config.continuous)
     head = ("planner", "success %", "s/episode", "ms/decision", "steps", "final FNC",
-            "% of EM", "errors")
+            "% of EM", "errors") + (("steps at threshold %",) if continuous else ())
     rows = [head]
     for r in results.summary:
         rows.append((
@@ -393,7 +402,7 @@ def format_table(results: ComparisonResults) -> str:
             _fmt(r["mean_final_fnc"], "{:.3f}"),
             _fmt(r["em_share"], "{:.1f}"),
             str(r["errors"]),
-        ))
+        ) + ((_fmt(r["mean_share_above"], "{:.1f}"),) if continuous else ()))
     widths = [max(len(row[i]) for row in rows) for i in range(len(head))]
     lines = ["  ".join(cell.ljust(w) if i == 0 else cell.rjust(w)
                        for i, (cell, w) in enumerate(zip(row, widths))) for row in rows]
@@ -403,6 +412,8 @@ def format_table(results: ComparisonResults) -> str:
              else f"seeds {results.seed}..{results.seed + n - 1}")
     starred = any(row["privileged"] for row in results.summary)
     lines.append(f"{n} episode{'s' if n != 1 else ''}, {seeds} ({results.split} split)"
+                 + ("; continuous mode: success = at the threshold at least once"
+                    if continuous else "")
                  + ("; * = privileged (knows the replay's future)" if starred else ""))
     for name in results.planners:  # why a planner failed, not only how often
         failed = [e for e in results.by_planner(name) if e.outcome == "error"]

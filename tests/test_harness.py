@@ -7,6 +7,7 @@ import json
 import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from baselines.harness import (
@@ -979,3 +980,33 @@ def test_cli_train_forecast_takes_a_whole_episode_of_steps(tmp_path, monkeypatch
               "--no-progress"])
     assert main(["train-forecast", "--out", str(tmp_path / "f.safetensors"), "--steps",
                  "21", "--no-progress"]) == 2
+
+
+def test_continuous_mode_reports_the_share_of_steps_at_threshold():
+    """In continuous mode success only says "at the threshold once"; each record counts
+    the steps that ended at/above it (here counted again by hand from the env's FNC), the
+    summary averages their share, and the table shows it. Without continuous mode the
+    count is 0 or 1 and the table has no such column."""
+    settings = {**SMALL, "continuous": True, "threshold": 0.6, "max_steps": 8}
+    res = compare(["stay", "greedy"], 6, seed=0, env_overrides=settings)
+    env = UanetParallelEnv(**settings, split="test")
+    for record in res.episodes:
+        if record.planner != "stay":
+            continue
+        env.reset(seed=record.seed)
+        above = 0
+        while env.agents:
+            _, _, _, _, infos = env.step({a: 0 for a in env.agents})
+            above += infos["uav_0"]["fnc"] >= 0.6 - 1e-9
+        assert record.steps_above == above
+    counts = [e.steps_above for e in res.by_planner("stay")]
+    assert 0 < sum(counts) and max(counts) > 1  # more than one step counts here
+    share = np.mean([100 * e.steps_above / e.steps for e in res.by_planner("stay")])
+    assert res.summary[0]["mean_share_above"] == pytest.approx(share)
+    table = format_table(res)
+    assert "steps at threshold %" in table.splitlines()[0]
+    assert f"{share:.1f}" in table.splitlines()[2]
+    assert "continuous mode: success = at the threshold at least once" in table
+    plain = compare(["stay"], 6, seed=0, env_overrides={**SMALL, "threshold": 0.6})
+    assert all(e.steps_above == (e.outcome == "success") for e in plain.episodes)
+    assert "steps at threshold" not in format_table(plain)
