@@ -93,8 +93,8 @@ def play(policy: Policy, mission: Mission, seed: int, **env_settings: Any) -> di
         reached = reached or mission.at_goal("uav_0")
     world = env.world
     assert world is not None
-    return {"connected": float(world.steps_above[0]) / world.t, "goal": float(reached),
-            "crash": float(not world.alive[0, 0])}
+    return {"connected": 100.0 * int(world.steps_above[0]) / world.t,  # as compare's
+            "goal": 100.0 * reached, "crash": 100.0 * (not world.alive[0, 0])}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -115,11 +115,11 @@ def main(argv: list[str] | None = None) -> int:
                           "dvin-tf + mission": ForecastDVINPolicy(task=mission)}[label]
         results = [play(policy, mission, seed, threshold=args.threshold)
                    for seed in range(args.seed, args.seed + args.episodes)]
-        rows[label] = {k: np.mean([r[k] for r in results]) for k in results[0]}
+        rows[label] = {k: float(np.mean([r[k] for r in results])) for k in results[0]}
     print(f"{'planner':<20} {'steps connected %':>17} {'goal reached %':>14} {'crashes %':>9}")
     for label, row in rows.items():
-        print(f"{label:<20} {100 * row['connected']:>17.1f} {100 * row['goal']:>14.1f} "
-              f"{100 * row['crash']:>9.1f}")
+        print(f"{label:<20} {row['connected']:>17.1f} {row['goal']:>14.1f} "
+              f"{row['crash']:>9.1f}")
     print(f"{args.episodes} continuous-mode test episodes from seed {args.seed}, threshold "
           f"{args.threshold:g}, goal {args.distance} king moves from the start")
     return 0

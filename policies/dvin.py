@@ -1143,6 +1143,8 @@ class DVINPolicy(Policy):
         else:
             raise ValueError(f"invalid DVINPolicy model={model!r}: must be a policies.dvin.DVIN")
         self.task = None if task is None else _task_planner(task)
+        if self.task is not None:  # beside the plain planner in one table
+            self.name = f"{type(self).name}[task={self.task.name}]"
         changes = {k: v for k, v in (("temperature", temperature),
                                      ("respect_action_mask", respect_action_mask))
                    if v is not None}
@@ -1180,11 +1182,11 @@ class DVINPolicy(Policy):
 
     def reset(self, env: Any) -> None:
         self.env = env
-        if self.task is not None:
-            self.task.reset(env)
         g = getattr(getattr(env, "config", None), "grid_size", None)
         if g not in self._warm:
-            self.prepare(env)  # not in the first timed decision
+            self.prepare(env)  # not in the first timed decision; the task's too
+        if self.task is not None:
+            self.task.reset(env)
 
     @torch.no_grad()
     def decide(self, obs: np.ndarray, fnc: np.ndarray, threshold: float,

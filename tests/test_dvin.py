@@ -1686,6 +1686,7 @@ class _FirstMove(Policy):
         self.prepared += 1
 
     def reset(self, env):
+        assert self.prepared, "reset before prepare"
         self.resets += 1
 
     def act(self, observations, infos):
@@ -1739,6 +1740,14 @@ def test_a_task_is_checked_named_and_carried_by_the_registry():
     assert policy.name == "dvin-tf[task=greedy]" and policy.task.name == "greedy"
     assert not policy.privileged and make_policy("dvin[task=exhaustive]").privileged
     assert make_policy("dvin-te[task=stay]").task.name == "stay"
+    from baselines.harness import compare
+    from policies.dvin import ForecastDVINPolicy
+
+    named = ForecastDVINPolicy(task="greedy")  # from Python: named by its task too
+    assert named.name == "dvin-tf[task=greedy]"
+    assert DVINPolicy(task="stay").name == "dvin[task=stay]"
+    rows = compare([ForecastDVINPolicy(), named], 1, seed=0).summary  # one table, two rows
+    assert [r["planner"] for r in rows] == ["dvin-tf", "dvin-tf[task=greedy]"]
     with pytest.raises(ValueError, match="has a task .'greedy'.*act_world"):
         policy.act_world(World.from_seeds(EnvConfig(split="test"), [0]))
     bad = DVINPolicy(task=lambda observations, infos: {a: 9 for a in observations})
