@@ -19,6 +19,11 @@ step, ``K`` futures in which every handed-over slot flies a random *training-spl
 from its start (what a planner could learn of where flights appear); the first move
 maximises the mean over the futures of ``0.9 ** (steps to the first success)``, and
 without a reachable success in any of them it is the held plan's first move.
+``--agents 2`` asks what coordination is worth at each ``L``: two agents planned
+*independently* (each the exact one-agent search, the other agent held where it is now,
+as the shared DVIN policies see it) against the exact *joint* search of both
+(``baselines.exhaustive``'s two-agent plan), both re-planned every step on the same
+``L`` steps of true future.
 """
 
 from __future__ import annotations
@@ -28,7 +33,7 @@ import time
 
 import numpy as np
 
-from baselines.exhaustive import fnc_fields
+from baselines.exhaustive import fnc_fields, optimal_plans
 from baselines.harness import mcnemar
 from baselines.predictive import first_move
 from uanet_swarm import EnvConfig, World
@@ -80,6 +85,44 @@ def vote_move(futures: np.ndarray, world: World, threshold: float) -> int | None
     return int(np.argmax(scores)) if scores.max() > 0 else None
 
 
+def known_future(world: World, lookahead: int) -> np.ndarray:
+    """``(H, m, 2)``: the replay's true cells for the next ``lookahead`` steps, then held
+    at the last of them (world 0)."""
+    t, horizon = world.t, world.config.max_steps - world.t
+    seen = world.trajectories[0, t + 1:t + 1 + lookahead]
+    last = seen[-1:] if len(seen) else world.trajectories[0, t:t + 1]
+    return np.concatenate([seen, np.repeat(last, horizon - len(seen), axis=0)])
+
+
+def two_agent_success(cfg: EnvConfig, seeds: range, lookahead: int, joint: bool) -> np.ndarray:
+    """Bool per episode: two agents re-planned every step on ``lookahead`` steps of true
+    future, jointly (the exact two-agent search) or each alone (the other held now)."""
+    wins = []
+    for seed in seeds:
+        world = World.from_seeds(cfg, [seed])
+        free = ~world.obstacles[0]
+        while not world.done[0]:
+            future = known_future(world, lookahead)
+            if joint:
+                sim = world.clone()
+                sim.trajectories[0, world.t + 1:] = future
+                plan = optimal_plans(sim)[0]
+                row = plan.actions[0] if len(plan.actions) else np.zeros(2, np.int64)
+            else:
+                row = np.zeros(2, np.int64)
+                for i in np.flatnonzero(world.alive[0]):
+                    others = world.agent_pos[0, [j for j in range(2) if j != i]]
+                    if not world.alive[0, 1 - i]:
+                        others = others[:0]
+                    nodes = np.concatenate(
+                        [future, np.repeat(others[None], len(future), axis=0)], axis=1)
+                    row[i] = first_move(nodes, free, world.agent_pos[0, i], world.links,
+                                        cfg.threshold)
+            world.step(np.asarray(row, np.int64)[None])
+        wins.append(bool(world.success[0]))
+    return np.array(wins)
+
+
 def success_rate(cfg: EnvConfig, seeds: range, lookahead: int | str | None,
                  samples: int = 0) -> np.ndarray:
     """``lookahead=None``: the constant-velocity forecast of ``fnc-predict`` (window 4);
@@ -102,9 +145,7 @@ def success_rate(cfg: EnvConfig, seeds: range, lookahead: int | str | None,
                 future = current_flights(world, t)
             else:
                 assert isinstance(lookahead, int)
-                seen = world.trajectories[0, t + 1:t + 1 + lookahead]
-                last = seen[-1:] if len(seen) else world.trajectories[0, t:t + 1]
-                future = np.concatenate([seen, np.repeat(last, horizon - len(seen), axis=0)])
+                future = known_future(world, lookahead)
             action = None
             if lookahead == "sampled":
                 action = vote_move(sampled_flights(world, t, future, tracks, samples, rng),
@@ -129,13 +170,32 @@ def main() -> None:
                              "the training tracks (paris mobility only)")
     parser.add_argument("--mobility", default="paris",
                         help="EnvConfig.mobility: paris (default), synthetic or a file")
+    parser.add_argument("--agents", type=int, default=1, choices=(1, 2),
+                        help="2: independent against joint planning of two agents at each "
+                             "--lookahead (about 1 s per joint episode)")
     args = parser.parse_args()
     if args.sampled_handovers and args.mobility != "paris":
         parser.error("--sampled-handovers samples the Paris training tracks: paris mobility only")
     cfg = EnvConfig(split="test", mobility=args.mobility)
     seeds = range(args.seed, args.seed + args.episodes)
     print(f"{args.episodes} test episodes (seeds {seeds.start}..{seeds.stop - 1}), "
-          f"mobility {args.mobility}")
+          f"mobility {args.mobility}" + (", two agents" if args.agents == 2 else ""))
+    if args.agents == 2:
+        if args.current_flights or args.sampled_handovers:
+            parser.error("--agents 2 takes --lookahead rows only")
+        cfg = EnvConfig(split="test", mobility=args.mobility, n_agents=2)
+        for lookahead in args.lookahead:
+            found = {}
+            for joint in (False, True):
+                start = time.perf_counter()
+                found[joint] = two_agent_success(cfg, seeds, lookahead, joint)
+                name = f"L={lookahead}, {'joint' if joint else 'independent'}"
+                print(f"{name:28s} success {100 * found[joint].mean():5.1f} %   "
+                      f"({time.perf_counter() - start:.0f} s)")
+            won, lost, p = mcnemar(found[True], found[False])
+            print(f"  joint against independent: {won} won, {lost} lost, exact McNemar "
+                  f"p = {p:.3g}")
+        return
     rows = [None, *args.lookahead] + (["flights"] if args.current_flights else []) + \
         (["sampled"] if args.sampled_handovers else [])
     wins: dict[int | str | None, np.ndarray] = {}
