@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -11,6 +13,7 @@ from baselines.exhaustive import (
     brute_force_plan,
     optimal_action_values,
     optimal_plan,
+    optimal_plans,
 )
 from baselines.harness import compare
 from baselines.heuristics import FncBfsPolicy, GreedyPolicy, RandomPolicy, grid_distances
@@ -565,3 +568,32 @@ def test_nsga2_receding_plans_the_steps_left_with_a_seed_per_episode_and_step(mo
         assert len({c[1] for c in calls}) == len(calls)  # a seed per step
         first_seeds.append(calls[0][1])
     assert first_seeds[0] != first_seeds[1]  # and per episode
+
+
+def test_foresight_benchmark_joint_planning_with_the_whole_future_is_the_oracle():
+    """benchmarks/foresight.py --agents 2: re-planned on the whole true future, the joint
+    search succeeds exactly where the two-agent exhaustive plan does, and wherever the
+    independent planners succeed (their moves are one plan the oracle considers)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "foresight", Path(__file__).resolve().parents[1] / "benchmarks" / "foresight.py")
+    foresight = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(foresight)
+    cfg = EnvConfig(split="test", n_agents=2, n_nodes=12, grid_size=10, max_steps=4,
+                    comm_range=2.5)
+    seeds = range(20)  # 14 joint successes, 10 independent ones, 4 of them joint only
+    joint = foresight.two_agent_success(cfg, seeds, cfg.max_steps, joint=True)
+    alone = foresight.two_agent_success(cfg, seeds, cfg.max_steps, joint=False)
+    oracle = [optimal_plans(World.from_seeds(cfg, [s]))[0].success_step is not None
+              for s in seeds]
+    assert joint.tolist() == oracle and 0 < sum(oracle) < len(seeds)
+    assert not (alone & ~joint).any() and (joint & ~alone).any()
+    world = World.from_seeds(cfg, [0])
+    world.step(np.zeros((1, 2), np.int64))  # t = 1: three steps left
+    traj = world.trajectories[0]
+    now, one = foresight.known_future(world, 0), foresight.known_future(world, 1)
+    assert now.shape == one.shape == (3, 10, 2)
+    assert (now == traj[1]).all()  # the present, held
+    assert (one == traj[2]).all()  # one true step, then held there
+    np.testing.assert_array_equal(foresight.known_future(world, 9), traj[2:])
