@@ -30,8 +30,11 @@ turn gets the exact single-agent plan with the others' planned paths treated as 
 nodes, and, under "block", their cells as forbidden). Each round never makes the plan
 worse, but the joint optimum is not guaranteed: ``Plan.exact`` is False.
 
-Continuous mode (``continuous=True``) uses the same objective (first success), not the
-number of steps spent above the threshold.
+Continuous mode (``continuous=True``, the running phase: success does not end the
+episode) with one agent: the most steps that end at/above the threshold
+(:func:`steps_above_plans`, backward induction over (step, cell), exact; the tests check
+it against every action sequence). With several agents it keeps the first-success
+objective above.
 """
 
 from __future__ import annotations
@@ -58,7 +61,7 @@ from uanet_swarm.scenario import Episode
 from uanet_swarm.world import World
 
 __all__ = ["ExhaustivePolicy", "Plan", "brute_force_plan", "fnc_fields", "optimal_action_values",
-           "optimal_plan", "optimal_plans", "single_agent_plans"]
+           "optimal_plan", "optimal_plans", "single_agent_plans", "steps_above_plans"]
 
 _CHUNK = 1  # worlds per fnc_field call: its cost per world grows with the batch (cache)
 
@@ -158,6 +161,46 @@ def single_agent_plans(fields: np.ndarray, free: np.ndarray, start: np.ndarray,
             continue
         plans.append(_best_peak_plan(fields[w], masked[w], reach[w], free[w],
                                      None if forbidden is None else forbidden[w]))
+    return plans
+
+
+def steps_above_plans(fields: np.ndarray, free: np.ndarray, start: np.ndarray,
+                      threshold: float) -> list[Plan]:
+    """Continuous mode: for B worlds, the plan with the most steps that end with FNC >=
+    threshold; ``fields`` ``(B, H, G, G)`` is the FNC after steps 1..H.
+
+    ``A_h(c)``, the most such steps from step ``h + 1`` on for an agent that ends step
+    ``h + 1`` on ``c``, is ``hit_h(c) + max A_{h+1}`` over the king neighbours of ``c``
+    (stay included; obstacles and the map's edge excluded), from ``A_H = 0``. The plan
+    takes, step by step, the move to the neighbour of highest ``A`` (stay first, then the
+    lowest action, among equals), for all H steps: nothing ends at the threshold here."""
+    b, horizon, g, _ = fields.shape
+    if horizon == 0:
+        return [Plan(np.zeros((0, 1), np.int64), None, float("nan"), float("nan"))] * b
+    hit = np.asarray(reaches_threshold(fields, threshold))
+    best = np.empty((b, horizon, g, g))
+    later = np.zeros((b, g, g))
+    padded = np.full((b, g + 2, g + 2), -np.inf)
+    for h in range(horizon - 1, -1, -1):
+        best[:, h] = np.where(free, hit[:, h] + later, -np.inf)
+        padded[:, 1:-1, 1:-1] = best[:, h]
+        later = np.max([padded[:, 1 + dr:1 + dr + g, 1 + dc:1 + dc + g]
+                        for dr, dc in ACTION_DELTAS], axis=0)
+    plans = []
+    for w in range(b):
+        cell, actions, fnc, first = np.asarray(start[w]), [], [], None
+        for h in range(horizon):
+            target = cell + ACTION_DELTAS
+            inside = np.all((target >= 0) & (target < g), axis=1)
+            value = np.full(N_ACTIONS, -np.inf)
+            value[inside] = best[w, h, target[inside, 0], target[inside, 1]]
+            a = int(np.argmax(value))  # the first of the best: stay (0) first
+            cell = target[a]
+            actions.append(a)
+            fnc.append(float(fields[w, h, cell[0], cell[1]]))
+            if first is None and hit[w, h, cell[0], cell[1]]:
+                first = h + 1
+        plans.append(Plan(np.array(actions, np.int64)[:, None], first, max(fnc), fnc[-1]))
     return plans
 
 
@@ -378,7 +421,8 @@ def _evaluate(world: World, w: int, actions: np.ndarray, exact: bool) -> Plan:
 def optimal_plans(world: World) -> list[Plan]:
     """The EM plan of every world of ``world`` from its current step (worlds batched).
 
-    One agent: exact, the FNC fields computed world by world (``_CHUNK``). Two agents with
+    One agent: exact, the FNC fields computed world by world (``_CHUNK``); in continuous
+    mode the plan of most steps at the threshold (:func:`steps_above_plans`). Two agents with
     ``agent_collision="allow"``: exact joint search, world by world. Otherwise:
     best-response rounds (``exact=False``). Ended worlds get an empty plan.
     """
@@ -393,9 +437,9 @@ def optimal_plans(world: World) -> list[Plan]:
     if k == 1:
         for part in np.array_split(running, -(-running.size // _CHUNK)):
             fields = fnc_fields(world.trajectories[part, t0 + 1:], cfg.link_model, cfg.grid_size)
-            found = single_agent_plans(fields, ~world.obstacles[part],
-                                       world.agent_pos[part, 0].astype(np.int64),
-                                       cfg.threshold)
+            planner = steps_above_plans if cfg.continuous else single_agent_plans
+            found = planner(fields, ~world.obstacles[part],
+                            world.agent_pos[part, 0].astype(np.int64), cfg.threshold)
             for w, plan in zip(part, found):
                 plans[w] = plan
         return plans

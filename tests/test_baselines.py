@@ -597,3 +597,38 @@ def test_foresight_benchmark_joint_planning_with_the_whole_future_is_the_oracle(
     assert (now == traj[1]).all()  # the present, held
     assert (one == traj[2]).all()  # one true step, then held there
     np.testing.assert_array_equal(foresight.known_future(world, 9), traj[2:])
+
+
+@pytest.mark.parametrize("n_nodes, grid_size, max_steps, comm_range, threshold", [
+    (10, 8, 3, 2.5, 0.6), (12, 10, 4, 3.0, 0.8), (14, 9, 3, 3.5, 0.9)])
+def test_continuous_mode_oracle_has_the_most_steps_at_threshold_of_all_sequences(
+        n_nodes, grid_size, max_steps, comm_range, threshold):
+    """Continuous mode, one agent: the EM plan spans every step and ends as many of them
+    at/above the threshold as the best of all 9^T action sequences, simulated literally
+    in one batched World; played in the env it gets that count."""
+    import itertools
+
+    cfg = EnvConfig(n_nodes=n_nodes, grid_size=grid_size, max_steps=max_steps,
+                    comm_range=comm_range, threshold=threshold, continuous=True,
+                    split="test", mobility="synthetic")
+    seqs = np.array(list(itertools.product(range(9), repeat=max_steps)), np.int64)
+    counts = []
+    for seed in range(6):
+        episode = World.from_seeds(cfg, [seed]).episodes[0]
+        every = World(cfg, [episode] * len(seqs))
+        for h in range(max_steps):
+            every.step(seqs[:, h:h + 1])
+        best = int(np.where(every.alive[:, 0], every.steps_above, -1).max())
+        plan = optimal_plan(cfg, episode)
+        assert plan.actions.shape == (max_steps, 1) and plan.exact
+        env = UanetParallelEnv(
+            n_nodes=n_nodes, grid_size=grid_size, max_steps=max_steps, comm_range=comm_range,
+            threshold=threshold, continuous=True, split="test", mobility="synthetic")
+        policy = ExhaustivePolicy()
+        observations, infos = env.reset(options={"episode": episode})
+        policy.reset(env)
+        while env.agents:
+            observations, _, _, _, infos = env.step(policy.act(observations, infos))
+        assert infos["uav_0"]["steps_above"] == best
+        counts.append(best)
+    assert len(set(counts)) > 1  # episodes of several kinds
