@@ -31,10 +31,11 @@ nodes, and, under "block", their cells as forbidden). Each round never makes the
 worse, but the joint optimum is not guaranteed: ``Plan.exact`` is False.
 
 Continuous mode (``continuous=True``, the running phase: success does not end the
-episode) with one agent: the most steps that end at/above the threshold
-(:func:`steps_above_plans`, backward induction over (step, cell), exact; the tests check
-it against every action sequence). With several agents it keeps the first-success
-objective above.
+episode): the most steps that end at/above the threshold. One agent: exact, by backward
+induction over (step, cell) (:func:`steps_above_plans`; the tests check it against every
+action sequence). Several agents: best-response rounds with that objective (each agent
+in turn gets the exact one-agent plan with the others' planned paths as nodes), not
+guaranteed optimal (``Plan.exact`` False).
 """
 
 from __future__ import annotations
@@ -165,7 +166,7 @@ def single_agent_plans(fields: np.ndarray, free: np.ndarray, start: np.ndarray,
 
 
 def steps_above_plans(fields: np.ndarray, free: np.ndarray, start: np.ndarray,
-                      threshold: float) -> list[Plan]:
+                      threshold: float, forbidden: np.ndarray | None = None) -> list[Plan]:
     """Continuous mode: for B worlds, the plan with the most steps that end with FNC >=
     threshold; ``fields`` ``(B, H, G, G)`` is the FNC after steps 1..H.
 
@@ -173,7 +174,9 @@ def steps_above_plans(fields: np.ndarray, free: np.ndarray, start: np.ndarray,
     ``h + 1`` on ``c``, is ``hit_h(c) + max A_{h+1}`` over the king neighbours of ``c``
     (stay included; obstacles and the map's edge excluded), from ``A_H = 0``. The plan
     takes, step by step, the move to the neighbour of highest ``A`` (stay first, then the
-    lowest action, among equals), for all H steps: nothing ends at the threshold here."""
+    lowest action, among equals), for all H steps: nothing ends at the threshold here.
+    ``forbidden`` optional bool ``(B, H + 1, G, G)``: cells that may not be entered at
+    step ``h`` (as :func:`single_agent_plans`)."""
     b, horizon, g, _ = fields.shape
     if horizon == 0:
         return [Plan(np.zeros((0, 1), np.int64), None, float("nan"), float("nan"))] * b
@@ -182,7 +185,8 @@ def steps_above_plans(fields: np.ndarray, free: np.ndarray, start: np.ndarray,
     later = np.zeros((b, g, g))
     padded = np.full((b, g + 2, g + 2), -np.inf)
     for h in range(horizon - 1, -1, -1):
-        best[:, h] = np.where(free, hit[:, h] + later, -np.inf)
+        allowed = free if forbidden is None else free & ~forbidden[:, h + 1]
+        best[:, h] = np.where(allowed, hit[:, h] + later, -np.inf)
         padded[:, 1:-1, 1:-1] = best[:, h]
         later = np.max([padded[:, 1 + dr:1 + dr + g, 1 + dc:1 + dc + g]
                         for dr, dc in ACTION_DELTAS], axis=0)
@@ -394,6 +398,60 @@ def _best_response_plan(world: World, w: int, rounds: int = 3) -> Plan:
     return best
 
 
+def _steps_above_response_plan(world: World, w: int, rounds: int = 3) -> Plan:
+    """Continuous mode, several agents: best-response rounds on the steps at threshold."""
+    cfg, t0 = world.config, world.t
+    horizon, g, k = cfg.max_steps - t0, cfg.grid_size, cfg.n_agents
+    alive = np.flatnonzero(world.alive[w])
+    free = ~world.obstacles[w]
+    replay = world.trajectories[w, t0:]  # (H + 1, m, 2)
+    paths = np.repeat(world.agent_pos[w][None], horizon + 1, axis=0).astype(np.int64)
+    actions = np.zeros((horizon, k), np.int64)
+    best, count = _simulate(world, w, actions)
+    for _ in range(rounds):
+        improved = False
+        for i in alive:
+            others = [j for j in alive if j != i]
+            nodes = np.concatenate([paths[:, others], replay], axis=1)  # (H + 1, n', 2)
+            forbidden = None
+            if cfg.agent_collision == "block" and others:
+                forbidden = np.zeros((1, horizon + 1, g, g), bool)
+                for j in others:
+                    forbidden[0, np.arange(horizon + 1), paths[:, j, 0], paths[:, j, 1]] = True
+            field = fnc_fields(nodes[None, 1:], cfg.link_model, g)
+            plan = steps_above_plans(field, free[None], paths[0, i][None], cfg.threshold,
+                                     forbidden)[0]
+            trial = actions.copy()
+            trial[:, i] = plan.actions[:, 0]
+            result, trial_count = _simulate(world, w, trial)
+            if trial_count > count:
+                best, count, actions, improved = result, trial_count, trial, True
+                paths[:, i] = paths[0, i] + np.cumsum(
+                    np.concatenate([[[0, 0]], ACTION_DELTAS[trial[:, i]]]), axis=0)
+        if not improved:
+            break
+    return best
+
+
+def _simulate(world: World, w: int, actions: np.ndarray) -> tuple[Plan, int]:
+    """Continuous mode: world ``w`` played with ``actions``, all of them (nothing ends at
+    the threshold): the plan (``exact`` False) and its steps at the threshold."""
+    sim = world.clone()
+    peak, final, success = -np.inf, float(sim.fnc[w]), None
+    for h, row in enumerate(actions):
+        if sim.done[w]:
+            break
+        full = np.zeros((sim.batch_size, sim.config.n_agents), np.int64)
+        full[w] = row
+        sim.step(full)
+        if sim.alive[w].any():
+            peak, final = max(peak, float(sim.fnc[w])), float(sim.fnc[w])
+        if success is None and sim.success[w]:
+            success = h + 1
+    count = int(sim.steps_above[w]) - int(world.steps_above[w])
+    return Plan(np.asarray(actions, np.int64), success, float(peak), final, False), count
+
+
 # --- checking a plan by simulation ------------------------------------------------------
 def _evaluate(world: World, w: int, actions: np.ndarray, exact: bool) -> Plan:
     """Replay ``actions`` in a copy of world ``w`` and report what they achieve."""
@@ -422,7 +480,8 @@ def optimal_plans(world: World) -> list[Plan]:
     """The EM plan of every world of ``world`` from its current step (worlds batched).
 
     One agent: exact, the FNC fields computed world by world (``_CHUNK``); in continuous
-    mode the plan of most steps at the threshold (:func:`steps_above_plans`). Two agents with
+    mode the plan of most steps at the threshold (:func:`steps_above_plans`; several
+    agents: best-response rounds on that objective). Otherwise two agents with
     ``agent_collision="allow"``: exact joint search, world by world. Otherwise:
     best-response rounds (``exact=False``). Ended worlds get an empty plan.
     """
@@ -444,7 +503,9 @@ def optimal_plans(world: World) -> list[Plan]:
                 plans[w] = plan
         return plans
     for w in map(int, running):
-        if k == 2 and cfg.agent_collision == "allow" and world.alive[w].all():
+        if cfg.continuous:
+            plans[w] = _steps_above_response_plan(world, w)
+        elif k == 2 and cfg.agent_collision == "allow" and world.alive[w].all():
             plans[w] = _two_agent_plan(world, w)
         else:
             plans[w] = _best_response_plan(world, w)

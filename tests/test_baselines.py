@@ -632,3 +632,33 @@ def test_continuous_mode_oracle_has_the_most_steps_at_threshold_of_all_sequences
         assert infos["uav_0"]["steps_above"] == best
         counts.append(best)
     assert len(set(counts)) > 1  # episodes of several kinds
+
+
+def test_continuous_mode_oracle_of_two_agents_is_a_best_response_near_brute_force():
+    """Continuous mode, two agents: best-response rounds on the steps at threshold. Their
+    plan spans every step, never has more such steps than the best of all 81^2 joint
+    sequences (simulated literally) nor fewer than both agents staying, and matches the
+    best in 21 of these 24 episodes (it is not guaranteed optimal: ``exact`` False)."""
+    import itertools
+
+    seqs = np.array(list(itertools.product(range(9), repeat=4)), np.int64).reshape(-1, 2, 2)
+    found = []
+    for n_nodes, grid_size, comm_range, threshold in [(10, 8, 2.5, 0.6), (12, 10, 3.0, 0.8),
+                                                       (14, 9, 3.5, 0.9)]:
+        cfg = EnvConfig(n_nodes=n_nodes, n_agents=2, grid_size=grid_size, max_steps=2,
+                        comm_range=comm_range, threshold=threshold, continuous=True,
+                        split="test", mobility="synthetic")
+        for seed in range(8):
+            episode = World.from_seeds(cfg, [seed]).episodes[0]
+            every, stay, played = (World(cfg, [episode] * len(seqs)), World(cfg, [episode]),
+                                   World(cfg, [episode]))
+            plan = optimal_plan(cfg, episode)
+            assert plan.actions.shape == (2, 2) and not plan.exact
+            for h in range(2):
+                every.step(seqs[:, h])
+                stay.step(np.zeros((1, 2), np.int64))
+                played.step(plan.actions[h][None])
+            best, got = int(every.steps_above.max()), int(played.steps_above[0])
+            assert int(stay.steps_above[0]) <= got <= best
+            found.append(got == best)
+    assert sum(found) == 21
