@@ -136,6 +136,23 @@ class ComparisonResults:
         """:func:`mcnemar` of ``name`` against ``versus`` on these episodes."""
         return mcnemar(self.successes(name), self.successes(versus))
 
+    def steps_above(self, name: str) -> np.ndarray:
+        """int per episode, in episode order: the steps ``name`` ended at/above the
+        threshold (the measure of continuous mode; 0 for an episode that failed)."""
+        if name not in self.planners:
+            raise ValueError(f"no planner {name!r} in these results: {self.planners}")
+        runs = sorted(self.by_planner(name), key=lambda e: e.index)
+        return np.array([0 if e.outcome == "error" else e.steps_above for e in runs])
+
+    def paired_steps_above(self, name: str, versus: str) -> tuple[int, int, float]:
+        """Episodes where ``name`` spent more steps at/above the threshold than ``versus``,
+        fewer, and the two-sided p of an exact sign test on those (1.0 when none differ)."""
+        from scipy.stats import binomtest
+
+        a, b = self.steps_above(name), self.steps_above(versus)
+        more, fewer = int((a > b).sum()), int((a < b).sum())
+        return more, fewer, (binomtest(more, more + fewer).pvalue if more + fewer else 1.0)
+
     @property
     def summary(self) -> list[dict[str, Any]]:
         counts = {p: sum(e.outcome == "success" for e in self.by_planner(p))
@@ -364,12 +381,21 @@ def mcnemar(a: Sequence[bool] | np.ndarray, b: Sequence[bool] | np.ndarray
 
 
 def format_paired(results: ComparisonResults, versus: str) -> str:
-    """One line per other planner: episodes won and lost against ``versus``, exact p."""
+    """One line per other planner: episodes won and lost against ``versus``, exact p; in
+    continuous mode also the episodes with more and fewer steps at the threshold (exact
+    sign test)."""
     lines = [f"paired against {versus} on the same episodes (won : lost, exact McNemar p):"]
     for name in results.planners:
         if name != versus:
             won, lost, p = results.paired(name, versus)
             lines.append(f"  {name}: {won} : {lost}, p = {p:.2g}")
+    if results.config.continuous:
+        lines.append(f"steps at threshold against {versus} (episodes with more : fewer, "
+                     "exact sign test p):")
+        for name in results.planners:
+            if name != versus:
+                more, fewer, p = results.paired_steps_above(name, versus)
+                lines.append(f"  {name}: {more} : {fewer}, p = {p:.2g}")
     return "\n".join(lines)
 
 

@@ -1113,18 +1113,22 @@ class DVINPolicy(Policy):
     so that it can keep its own state, and played by the agents while the swarm is
     connected; DVIN moves them when it is not. It matters in continuous mode (otherwise
     success ends the episode). In the registry: ``dvin-tf[task=greedy]``.
+    ``keep_planning=True`` drops line 12 instead: DVIN plans at every step, connected or
+    not (not the paper's; in continuous mode it keeps the swarm at the threshold longer,
+    docs/dvin.md).
     """
 
     name = "dvin"
 
     def __init__(self, weights: str | Path | None = None, *, model: DVIN | None = None,
                  temperature: float | None = None, respect_action_mask: bool | None = None,
-                 threads: int | None = 1, task: Any = None):
+                 threads: int | None = 1, task: Any = None, keep_planning: bool = False):
         """``threads``: torch's intra-op threads for the process (``None`` leaves them).
         One thread by default: a decision for a few agents is small, and two threads
         contending with the simulator on a 2-core machine were 20x slower on average
         (83 vs 3.8 ms per decision, measured on this project's VM). ``task``: the planner
-        agents follow while FNC >= threshold (None: they stay)."""
+        agents follow while FNC >= threshold (None: they stay); ``keep_planning``: DVIN
+        moves them then too."""
         if threads is not None and (not is_int(threads) or threads < 1):
             raise ValueError(f"invalid DVINPolicy threads={threads!r}: must be None or an "
                              "int >= 1")
@@ -1142,9 +1146,18 @@ class DVINPolicy(Policy):
             self.metadata = {}
         else:
             raise ValueError(f"invalid DVINPolicy model={model!r}: must be a policies.dvin.DVIN")
+        if not isinstance(keep_planning, (bool, np.bool_)):
+            raise ValueError(f"invalid DVINPolicy keep_planning={keep_planning!r}: must be "
+                             "True or False")
+        if keep_planning and task is not None:
+            raise ValueError(f"DVINPolicy takes a task or keep_planning=True, not both (task="
+                             f"{task!r}): with a task the task flies the connected steps")
+        self.keep_planning = bool(keep_planning)
         self.task = None if task is None else _task_planner(task)
         if self.task is not None:  # beside the plain planner in one table
             self.name = f"{type(self).name}[task={self.task.name}]"
+        elif self.keep_planning:
+            self.name = f"{type(self).name}[keep_planning=true]"
         changes = {k: v for k, v in (("temperature", temperature),
                                      ("respect_action_mask", respect_action_mask))
                    if v is not None}
@@ -1201,7 +1214,7 @@ class DVINPolicy(Policy):
             return np.zeros(0, np.int64)
         x = model_input(obs, self.config, threshold)
         q = self.model.q_values(x, agent_cells(obs), steps_left)
-        reached = reaches_threshold(np.asarray(fnc), threshold)
+        reached = reaches_threshold(np.asarray(fnc), threshold) & (not self.keep_planning)
         return select_actions(q, reached, self.config, mask=mask)
 
     @torch.no_grad()
@@ -1311,9 +1324,10 @@ class TimeExpandedDVINPolicy(DVINPolicy):
     name = "dvin-te"
 
     def __init__(self, lookahead: int = 4, source: str = "forecast", horizon: int = 20,
-                 fnc_weight: float = 0.004, threads: int | None = 1, task: Any = None):
+                 fnc_weight: float = 0.004, threads: int | None = 1, task: Any = None,
+                 keep_planning: bool = False):
         super().__init__(model=time_expanded_prior(lookahead, source, horizon, fnc_weight),
-                         threads=threads, task=task)
+                         threads=threads, task=task, keep_planning=keep_planning)
 
 
 FORECAST_WEIGHTS = Path(__file__).with_name("weights") / "dvin_tf.safetensors"
@@ -1329,8 +1343,8 @@ class ForecastDVINPolicy(DVINPolicy):
         return FORECAST_WEIGHTS
 
     def __init__(self, weights: str | Path | None = None, *, threads: int | None = 1,
-                 task: Any = None):
-        super().__init__(weights, threads=threads, task=task)
+                 task: Any = None, keep_planning: bool = False):
+        super().__init__(weights, threads=threads, task=task, keep_planning=keep_planning)
 
     def _check_model(self, config: DVINConfig, weights: str | Path | None) -> None:
         if not (config.time_expanded and config.relay_forecast > 0):

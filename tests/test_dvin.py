@@ -1756,3 +1756,27 @@ def test_a_task_is_checked_named_and_carried_by_the_registry():
     bad.reset(env)
     with pytest.raises(PolicyError, match="returned invalid action 9 for agent 'uav_0'"):
         bad.act(observations, infos)
+
+
+def test_keep_planning_moves_agents_at_the_threshold_as_below_it():
+    """``keep_planning=True`` drops Algorithm 1's line 12: an agent at the threshold gets
+    the move DVIN would make below it (the plain policy stays); it is a bool, excludes a
+    task, names the policy and is read from registry specs."""
+    from policies.registry import make_policy
+
+    world = World.from_seeds(EnvConfig(split="test"), range(6))
+    plain, keep = DVINPolicy(), DVINPolicy(keep_planning=True)
+    obs = observe_for(world, plain.config)[:, 0]
+    mask = world.action_mask()[:, 0]
+    at, below = np.ones(6), np.zeros(6)
+    moves = plain.decide(obs, below, 1.0, mask)
+    assert (plain.decide(obs, at, 1.0, mask) == 0).all() and (moves != 0).any()
+    np.testing.assert_array_equal(keep.decide(obs, at, 1.0, mask), moves)
+    np.testing.assert_array_equal(keep.decide(obs, below, 1.0, mask), moves)
+    assert keep.name == "dvin[keep_planning=true]"
+    with pytest.raises(ValueError, match="invalid DVINPolicy keep_planning='yes'"):
+        DVINPolicy(keep_planning="yes")
+    with pytest.raises(ValueError, match="a task or keep_planning=True, not both"):
+        DVINPolicy(task="stay", keep_planning=True)
+    assert make_policy("dvin-tf[keep_planning=true]").keep_planning
+    assert make_policy("dvin-te[keep_planning=true]").name == "dvin-te[keep_planning=true]"

@@ -1010,3 +1010,29 @@ def test_continuous_mode_reports_the_share_of_steps_at_threshold():
     plain = compare(["stay"], 6, seed=0, env_overrides={**SMALL, "threshold": 0.6})
     assert all(e.steps_above == (e.outcome == "success") for e in plain.episodes)
     assert "steps at threshold" not in format_table(plain)
+
+
+def test_paired_steps_at_threshold_are_a_sign_test_printed_in_continuous_mode_only():
+    """``paired_steps_above``: the episodes where one planner spent more steps at the
+    threshold than the other, fewer, and the exact two-sided sign test on them, counted
+    here again by hand; ``format_paired`` prints it in continuous mode only."""
+    from scipy.stats import binomtest
+
+    from baselines.harness import format_paired
+
+    settings = {**SMALL, "continuous": True, "threshold": 0.6, "max_steps": 8}
+    res = compare(["stay", "greedy"], 12, seed=0, env_overrides=settings)
+    stay = [e.steps_above for e in sorted(res.by_planner("stay"), key=lambda e: e.index)]
+    greedy = [e.steps_above for e in sorted(res.by_planner("greedy"), key=lambda e: e.index)]
+    assert res.steps_above("stay").tolist() == stay
+    more = sum(g > s for g, s in zip(greedy, stay))
+    fewer = sum(g < s for g, s in zip(greedy, stay))
+    assert more + fewer > 0
+    assert res.paired_steps_above("greedy", "stay") == (
+        more, fewer, pytest.approx(binomtest(more, more + fewer).pvalue))
+    text = format_paired(res, "stay")
+    assert f"  greedy: {more} : {fewer}, p = " in text.split("steps at threshold")[1]
+    with pytest.raises(ValueError, match="no planner 'nope'"):
+        res.steps_above("nope")
+    plain = compare(["stay", "greedy"], 3, seed=0, env_overrides=SMALL)
+    assert "steps at threshold" not in format_paired(plain, "stay")
