@@ -33,9 +33,11 @@ worse, but the joint optimum is not guaranteed: ``Plan.exact`` is False.
 Continuous mode (``continuous=True``, the running phase: success does not end the
 episode): the most steps that end at/above the threshold. One agent: exact, by backward
 induction over (step, cell) (:func:`steps_above_plans`; the tests check it against every
-action sequence). Several agents: best-response rounds with that objective (each agent
-in turn gets the exact one-agent plan with the others' planned paths as nodes), not
-guaranteed optimal (``Plan.exact`` False).
+action sequence). Two agents that may share a cell: exact among the plans where neither
+crashes, by the same induction over pairs of cells (about 1.7 s per default episode).
+Otherwise best-response rounds with that objective (each agent in turn gets the exact
+one-agent plan with the others' planned paths as nodes), not guaranteed optimal
+(``Plan.exact`` False).
 """
 
 from __future__ import annotations
@@ -65,6 +67,9 @@ __all__ = ["ExhaustivePolicy", "Plan", "brute_force_plan", "fnc_fields", "optima
            "optimal_plan", "optimal_plans", "single_agent_plans", "steps_above_plans"]
 
 _CHUNK = 1  # worlds per fnc_field call: its cost per world grows with the batch (cache)
+#: Most (step, cell pair) entries of the exact two-agent continuous-mode table (one byte
+#: each, two past 126 steps); larger grids or horizons use best-response rounds.
+_PAIR_TABLE_CELLS = 200_000_000
 
 
 @dataclass(frozen=True)
@@ -73,7 +78,8 @@ class Plan:
 
     Attributes:
         actions: int64 ``(H, k)``, one row per step; rows after a success are not needed
-            (the episode ends there) and are absent.
+            (the episode ends there) and are absent, except in continuous mode, where
+            every step is kept.
         success_step: steps until FNC >= threshold (1-based), or None.
         peak_fnc: highest FNC after any step of the plan.
         final_fnc: FNC after the plan's last step.
@@ -398,6 +404,60 @@ def _best_response_plan(world: World, w: int, rounds: int = 3) -> Plan:
     return best
 
 
+def _two_agent_steps_above_plan(world: World, w: int) -> Plan:
+    """Continuous mode, two agents, ``agent_collision="allow"``: the plan with the most
+    steps at the threshold among those where neither agent crashes, exact. Backward
+    induction over pairs of cells, ``A_h(c1, c2) = hit_h(c1, c2) + max A_{h+1}`` over both
+    agents' king neighbours (the max splits: agent 2's neighbours, then agent 1's), with
+    ``hit`` from :func:`_pair_fnc`; then the best joint move step by step."""
+    cfg, t0 = world.config, world.t
+    horizon, g = cfg.max_steps - t0, cfg.grid_size
+    replay = world.trajectories[w, t0 + 1:]  # (H, m, 2)
+    free = ~world.obstacles[w]
+    cells = np.arange(g * g)
+    valid = free.ravel()[:, None] & free.ravel()[None, :]  # (G*G, G*G)
+    dtype = np.int8 if horizon < 127 else np.int16
+    best = np.empty((horizon, g * g, g * g), dtype)  # -1: a cell no agent may be on
+    later = np.zeros((g * g, g * g), dtype)
+    for h in range(horizon - 1, -1, -1):
+        hit = np.asarray(reaches_threshold(_pair_fnc(replay[h], cfg.link_model, g, cells,
+                                                     cells), cfg.threshold))
+        best[h] = np.where(valid, hit + later, -1)
+        later = _pair_dilate(best[h], g)
+    actions = np.zeros((horizon, 2), np.int64)
+    pos = world.agent_pos[w].astype(np.int64)
+    moves = np.array([(a1, a2) for a1 in range(N_ACTIONS) for a2 in range(N_ACTIONS)])
+    for h in range(horizon):
+        t1, t2 = pos[0] + ACTION_DELTAS[moves[:, 0]], pos[1] + ACTION_DELTAS[moves[:, 1]]
+        inside = np.all((t1 >= 0) & (t1 < g) & (t2 >= 0) & (t2 < g), axis=1)
+        value = np.full(len(moves), -2)
+        value[inside] = best[h, t1[inside, 0] * g + t1[inside, 1],
+                             t2[inside, 0] * g + t2[inside, 1]]
+        a = int(np.argmax(value))  # the first of the best: both stay first
+        actions[h] = moves[a]
+        pos = np.stack([t1[a], t2[a]])
+    plan, _ = _simulate(world, w, actions)
+    return Plan(plan.actions, plan.success_step, plan.peak_fnc, plan.final_fnc, True)
+
+
+def _pair_dilate(values: np.ndarray, g: int) -> np.ndarray:
+    """``(G*G, G*G)`` -> the max over both agents' king moves (stay included) from each
+    pair of cells; off the map counts as -1."""
+    v = values.reshape(g, g, g, g)
+    for axes in ((2, 3), (0, 1)):
+        pad = [(0, 0)] * 4
+        pad[axes[0]] = pad[axes[1]] = (1, 1)
+        padded = np.pad(v, pad, constant_values=-1)
+        out = np.full_like(v, -1)
+        for dr, dc in ACTION_DELTAS:
+            index = [slice(None)] * 4
+            index[axes[0]] = slice(1 + dr, 1 + dr + g)
+            index[axes[1]] = slice(1 + dc, 1 + dc + g)
+            np.maximum(out, padded[tuple(index)], out=out)
+        v = out
+    return v.reshape(g * g, g * g)
+
+
 def _steps_above_response_plan(world: World, w: int, rounds: int = 3) -> Plan:
     """Continuous mode, several agents: best-response rounds on the steps at threshold."""
     cfg, t0 = world.config, world.t
@@ -443,10 +503,11 @@ def _simulate(world: World, w: int, actions: np.ndarray) -> tuple[Plan, int]:
             break
         full = np.zeros((sim.batch_size, sim.config.n_agents), np.int64)
         full[w] = row
+        before = int(sim.steps_above[w])
         sim.step(full)
         if sim.alive[w].any():
             peak, final = max(peak, float(sim.fnc[w])), float(sim.fnc[w])
-        if success is None and sim.success[w]:
+        if success is None and sim.steps_above[w] > before:  # this step, not an earlier one
             success = h + 1
     count = int(sim.steps_above[w]) - int(world.steps_above[w])
     return Plan(np.asarray(actions, np.int64), success, float(peak), final, False), count
@@ -479,11 +540,13 @@ def _evaluate(world: World, w: int, actions: np.ndarray, exact: bool) -> Plan:
 def optimal_plans(world: World) -> list[Plan]:
     """The EM plan of every world of ``world`` from its current step (worlds batched).
 
-    One agent: exact, the FNC fields computed world by world (``_CHUNK``); in continuous
-    mode the plan of most steps at the threshold (:func:`steps_above_plans`; several
-    agents: best-response rounds on that objective). Otherwise two agents with
+    One agent: exact, the FNC fields computed world by world (``_CHUNK``). Two agents with
     ``agent_collision="allow"``: exact joint search, world by world. Otherwise:
-    best-response rounds (``exact=False``). Ended worlds get an empty plan.
+    best-response rounds (``exact=False``). Continuous mode: the plan of most steps at the
+    threshold, exact for one agent (:func:`steps_above_plans`) and for two that may share
+    a cell (among plans where neither crashes; a table of ``G**4`` cell pairs per step, up
+    to ``_PAIR_TABLE_CELLS`` entries), else best-response rounds on that objective. Ended
+    worlds get an empty plan.
     """
     cfg = world.config
     b, k, t0 = world.batch_size, cfg.n_agents, world.t
@@ -503,7 +566,10 @@ def optimal_plans(world: World) -> list[Plan]:
                 plans[w] = plan
         return plans
     for w in map(int, running):
-        if cfg.continuous:
+        if cfg.continuous and k == 2 and cfg.agent_collision == "allow" and \
+                world.alive[w].all() and cfg.grid_size ** 4 * horizon <= _PAIR_TABLE_CELLS:
+            plans[w] = _two_agent_steps_above_plan(world, w)
+        elif cfg.continuous:
             plans[w] = _steps_above_response_plan(world, w)
         elif k == 2 and cfg.agent_collision == "allow" and world.alive[w].all():
             plans[w] = _two_agent_plan(world, w)

@@ -634,11 +634,13 @@ def test_continuous_mode_oracle_has_the_most_steps_at_threshold_of_all_sequences
     assert len(set(counts)) > 1  # episodes of several kinds
 
 
-def test_continuous_mode_oracle_of_two_agents_is_a_best_response_near_brute_force():
-    """Continuous mode, two agents: best-response rounds on the steps at threshold. Their
-    plan spans every step, never has more such steps than the best of all 81^2 joint
-    sequences (simulated literally) nor fewer than both agents staying, and matches the
-    best in 21 of these 24 episodes (it is not guaranteed optimal: ``exact`` False)."""
+@pytest.mark.parametrize("collision", ["allow", "block"])
+def test_continuous_mode_oracle_of_two_agents_against_every_joint_sequence(collision):
+    """Continuous mode, two agents: the plan spans every step. Agents that may share a
+    cell ("allow"): exactly the most steps at threshold of all 81^2 joint sequences in
+    which neither crashes (simulated literally), on all 24 episodes. Under "block":
+    best-response rounds, never above the best sequence nor below both staying, and
+    the best in 21 of the 24 (not guaranteed: ``exact`` False)."""
     import itertools
 
     seqs = np.array(list(itertools.product(range(9), repeat=4)), np.int64).reshape(-1, 2, 2)
@@ -647,18 +649,49 @@ def test_continuous_mode_oracle_of_two_agents_is_a_best_response_near_brute_forc
                                                        (14, 9, 3.5, 0.9)]:
         cfg = EnvConfig(n_nodes=n_nodes, n_agents=2, grid_size=grid_size, max_steps=2,
                         comm_range=comm_range, threshold=threshold, continuous=True,
-                        split="test", mobility="synthetic")
+                        split="test", mobility="synthetic", agent_collision=collision)
         for seed in range(8):
             episode = World.from_seeds(cfg, [seed]).episodes[0]
             every, stay, played = (World(cfg, [episode] * len(seqs)), World(cfg, [episode]),
                                    World(cfg, [episode]))
             plan = optimal_plan(cfg, episode)
-            assert plan.actions.shape == (2, 2) and not plan.exact
+            assert plan.actions.shape == (2, 2) and plan.exact == (collision == "allow")
             for h in range(2):
                 every.step(seqs[:, h])
                 stay.step(np.zeros((1, 2), np.int64))
                 played.step(plan.actions[h][None])
-            best, got = int(every.steps_above.max()), int(played.steps_above[0])
-            assert int(stay.steps_above[0]) <= got <= best
+            best = int(np.where(every.alive.all(axis=1), every.steps_above, -1).max())
+            got = int(played.steps_above[0])
+            assert played.alive[0].all() and int(stay.steps_above[0]) <= got <= best
             found.append(got == best)
-    assert sum(found) == 21
+    assert sum(found) == (24 if collision == "allow" else 21)
+
+
+def test_continuous_mode_plans_made_after_a_success_count_their_own_first_success():
+    """Planning mid-episode in continuous mode, after the threshold was reached once (the
+    world's ``success`` stays True): a plan's ``success_step`` is the first of its own
+    steps that ends at the threshold, as replaying it shows, for one and two agents."""
+    for n_agents, collision in ((1, "allow"), (2, "allow"), (2, "block")):
+        cfg = EnvConfig(n_nodes=14, n_agents=n_agents, grid_size=10, max_steps=6,
+                        comm_range=3.0, threshold=0.7, continuous=True, split="test",
+                        mobility="synthetic", agent_collision=collision)
+        checked = 0
+        for seed in range(40):
+            world = World.from_seeds(cfg, [seed])
+            first = optimal_plans(world)[0]
+            if first.success_step is None or first.success_step >= cfg.max_steps - 1:
+                continue
+            for row in first.actions[:first.success_step]:
+                world.step(row[None])
+            assert world.success[0]
+            again = optimal_plans(world)[0]
+            replay = world.clone()
+            above = []
+            for row in again.actions:
+                before = int(replay.steps_above[0])
+                replay.step(row[None])
+                above.append(int(replay.steps_above[0]) > before)
+            want = above.index(True) + 1 if any(above) else None
+            assert again.success_step == want, (n_agents, collision, seed)
+            checked += 1
+        assert checked >= 5
