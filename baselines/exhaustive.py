@@ -57,6 +57,7 @@ from uanet_swarm.core import (
     N_ACTIONS,
     as_real,
     king_dilate,
+    king_max,
     reaches_threshold,
 )
 from uanet_swarm.env import UanetParallelEnv
@@ -189,13 +190,10 @@ def steps_above_plans(fields: np.ndarray, free: np.ndarray, start: np.ndarray,
     hit = np.asarray(reaches_threshold(fields, threshold))
     best = np.empty((b, horizon, g, g))
     later = np.zeros((b, g, g))
-    padded = np.full((b, g + 2, g + 2), -np.inf)
     for h in range(horizon - 1, -1, -1):
         allowed = free if forbidden is None else free & ~forbidden[:, h + 1]
         best[:, h] = np.where(allowed, hit[:, h] + later, -np.inf)
-        padded[:, 1:-1, 1:-1] = best[:, h]
-        later = np.max([padded[:, 1 + dr:1 + dr + g, 1 + dc:1 + dc + g]
-                        for dr, dc in ACTION_DELTAS], axis=0)
+        later = king_max(best[:, h])
     plans = []
     for w in range(b):
         cell, actions, fnc, first = np.asarray(start[w]), [], [], None
@@ -369,6 +367,10 @@ def _survivor(i: int, j: int, cell: int) -> list[int | None]:
 
 # --- many agents: best-response rounds --------------------------------------------------
 def _best_response_plan(world: World, w: int, rounds: int = 3) -> Plan:
+    """Each live agent in turn gets the exact one-agent plan with the others' planned
+    paths as nodes (under "block", their cells forbidden), kept when the joint plan gets
+    better: earlier success, else higher peak (:meth:`Plan.key`), or in continuous mode
+    more steps at the threshold."""
     cfg, t0 = world.config, world.t
     horizon = cfg.max_steps - t0
     g, k = cfg.grid_size, cfg.n_agents
@@ -377,7 +379,16 @@ def _best_response_plan(world: World, w: int, rounds: int = 3) -> Plan:
     replay = world.trajectories[w, t0:]  # (H + 1, m, 2)
     paths = np.repeat(world.agent_pos[w][None], horizon + 1, axis=0).astype(np.int64)
     actions = np.zeros((horizon, k), np.int64)
-    best = _evaluate(world, w, actions, exact=False)
+    planner = steps_above_plans if cfg.continuous else single_agent_plans
+
+    def judged(trial: np.ndarray) -> tuple[Plan, tuple]:
+        if cfg.continuous:
+            plan, count = _simulate(world, w, trial)
+            return plan, (-count,)
+        plan = _evaluate(world, w, trial, exact=False)
+        return plan, plan.key()
+
+    best, best_key = judged(actions)
     for _ in range(rounds):
         improved = False
         for i in np.flatnonzero(alive):
@@ -389,14 +400,13 @@ def _best_response_plan(world: World, w: int, rounds: int = 3) -> Plan:
                 for j in others:
                     forbidden[0, np.arange(horizon + 1), paths[:, j, 0], paths[:, j, 1]] = True
             field = fnc_fields(nodes[None, 1:], cfg.link_model, g)
-            plan = single_agent_plans(field, free[None], paths[0, i][None], cfg.threshold,
-                                      forbidden)[0]
+            plan = planner(field, free[None], paths[0, i][None], cfg.threshold, forbidden)[0]
             trial = actions.copy()
             trial[:, i] = 0
             trial[:len(plan.actions), i] = plan.actions[:, 0]
-            result = _evaluate(world, w, trial, exact=False)
-            if result.key() < best.key():
-                best, actions, improved = result, trial, True
+            result, key = judged(trial)
+            if key < best_key:
+                best, best_key, actions, improved = result, key, trial, True
                 paths[:, i] = paths[0, i] + np.cumsum(
                     np.concatenate([[[0, 0]], ACTION_DELTAS[trial[:, i]]]), axis=0)
         if not improved:
@@ -442,55 +452,10 @@ def _two_agent_steps_above_plan(world: World, w: int) -> Plan:
 
 def _pair_dilate(values: np.ndarray, g: int) -> np.ndarray:
     """``(G*G, G*G)`` -> the max over both agents' king moves (stay included) from each
-    pair of cells; off the map counts as -1."""
-    v = values.reshape(g, g, g, g)
-    for axes in ((2, 3), (0, 1)):
-        pad = [(0, 0)] * 4
-        pad[axes[0]] = pad[axes[1]] = (1, 1)
-        padded = np.pad(v, pad, constant_values=-1)
-        out = np.full_like(v, -1)
-        for dr, dc in ACTION_DELTAS:
-            index = [slice(None)] * 4
-            index[axes[0]] = slice(1 + dr, 1 + dr + g)
-            index[axes[1]] = slice(1 + dc, 1 + dc + g)
-            np.maximum(out, padded[tuple(index)], out=out)
-        v = out
+    pair of cells, within the map: agent 2's neighbours, then agent 1's."""
+    v = king_max(values.reshape(g, g, g, g))  # agent 2's cell: the last two axes
+    v = np.moveaxis(king_max(np.moveaxis(v, (0, 1), (2, 3))), (2, 3), (0, 1))
     return v.reshape(g * g, g * g)
-
-
-def _steps_above_response_plan(world: World, w: int, rounds: int = 3) -> Plan:
-    """Continuous mode, several agents: best-response rounds on the steps at threshold."""
-    cfg, t0 = world.config, world.t
-    horizon, g, k = cfg.max_steps - t0, cfg.grid_size, cfg.n_agents
-    alive = np.flatnonzero(world.alive[w])
-    free = ~world.obstacles[w]
-    replay = world.trajectories[w, t0:]  # (H + 1, m, 2)
-    paths = np.repeat(world.agent_pos[w][None], horizon + 1, axis=0).astype(np.int64)
-    actions = np.zeros((horizon, k), np.int64)
-    best, count = _simulate(world, w, actions)
-    for _ in range(rounds):
-        improved = False
-        for i in alive:
-            others = [j for j in alive if j != i]
-            nodes = np.concatenate([paths[:, others], replay], axis=1)  # (H + 1, n', 2)
-            forbidden = None
-            if cfg.agent_collision == "block" and others:
-                forbidden = np.zeros((1, horizon + 1, g, g), bool)
-                for j in others:
-                    forbidden[0, np.arange(horizon + 1), paths[:, j, 0], paths[:, j, 1]] = True
-            field = fnc_fields(nodes[None, 1:], cfg.link_model, g)
-            plan = steps_above_plans(field, free[None], paths[0, i][None], cfg.threshold,
-                                     forbidden)[0]
-            trial = actions.copy()
-            trial[:, i] = plan.actions[:, 0]
-            result, trial_count = _simulate(world, w, trial)
-            if trial_count > count:
-                best, count, actions, improved = result, trial_count, trial, True
-                paths[:, i] = paths[0, i] + np.cumsum(
-                    np.concatenate([[[0, 0]], ACTION_DELTAS[trial[:, i]]]), axis=0)
-        if not improved:
-            break
-    return best
 
 
 def _simulate(world: World, w: int, actions: np.ndarray) -> tuple[Plan, int]:
@@ -566,13 +531,11 @@ def optimal_plans(world: World) -> list[Plan]:
                 plans[w] = plan
         return plans
     for w in map(int, running):
-        if cfg.continuous and k == 2 and cfg.agent_collision == "allow" and \
-                world.alive[w].all() and cfg.grid_size ** 4 * horizon <= _PAIR_TABLE_CELLS:
-            plans[w] = _two_agent_steps_above_plan(world, w)
-        elif cfg.continuous:
-            plans[w] = _steps_above_response_plan(world, w)
-        elif k == 2 and cfg.agent_collision == "allow" and world.alive[w].all():
+        pair = k == 2 and cfg.agent_collision == "allow" and world.alive[w].all()
+        if pair and not cfg.continuous:
             plans[w] = _two_agent_plan(world, w)
+        elif pair and cfg.grid_size ** 4 * horizon <= _PAIR_TABLE_CELLS:
+            plans[w] = _two_agent_steps_above_plan(world, w)
         else:
             plans[w] = _best_response_plan(world, w)
     return plans

@@ -37,7 +37,7 @@ from baselines.exhaustive import fnc_fields, optimal_plans
 from baselines.harness import mcnemar
 from baselines.predictive import first_move
 from uanet_swarm import EnvConfig, World
-from uanet_swarm.core import ACTION_DELTAS, reaches_threshold
+from uanet_swarm.core import ACTION_DELTAS, king_max, reaches_threshold
 from uanet_swarm.mobility.forecast import forecast
 from uanet_swarm.mobility.replay import ReplayMobility
 
@@ -75,10 +75,7 @@ def vote_move(futures: np.ndarray, world: World, threshold: float) -> int | None
     success = reaches_threshold(fnc_fields(futures, world.links, g), threshold) & free
     value = success[:, -1].astype(float)
     for h in range(success.shape[1] - 2, -1, -1):
-        pad = np.pad(value, ((0, 0), (1, 1), (1, 1)))
-        best = np.max([pad[:, 1 + dr:1 + dr + g, 1 + dc:1 + dc + g]
-                       for dr, dc in ACTION_DELTAS], axis=0)
-        value = np.where(success[:, h], 1.0, 0.9 * best) * free
+        value = np.where(success[:, h], 1.0, 0.9 * king_max(value)) * free
     targets = np.clip(world.agent_pos[0, 0] + ACTION_DELTAS, 0, g - 1)
     scores = np.where(world.action_mask()[0, 0] == 1,
                       value.mean(axis=0)[targets[:, 0], targets[:, 1]], -1.0)

@@ -96,15 +96,21 @@ def as_real(name: str, value: Any, low: float, high: float) -> float:
     return float(value)
 
 
+def king_max(values: np.ndarray) -> np.ndarray:
+    """The max of ``values`` ``(..., G, G)`` over each cell's king neighbours and itself,
+    within the map (separable: over the rows, then the columns)."""
+    out = values.copy()
+    np.maximum(out[..., 1:, :], values[..., :-1, :], out=out[..., 1:, :])
+    np.maximum(out[..., :-1, :], values[..., 1:, :], out=out[..., :-1, :])
+    rows = out.copy()
+    np.maximum(out[..., :, 1:], rows[..., :, :-1], out=out[..., :, 1:])
+    np.maximum(out[..., :, :-1], rows[..., :, 1:], out=out[..., :, :-1])
+    return out
+
+
 def king_dilate(mask: np.ndarray) -> np.ndarray:
     """Cells one king move (or stay) from ``mask``: bool ``(..., G, G)``, within the map."""
-    out = mask.copy()
-    out[..., 1:, :] |= mask[..., :-1, :]
-    out[..., :-1, :] |= mask[..., 1:, :]
-    rows = out.copy()
-    out[..., :, 1:] |= rows[..., :, :-1]
-    out[..., :, :-1] |= rows[..., :, 1:]
-    return out
+    return king_max(mask)
 
 
 def compile_kernel(fn: Any, **options: Any) -> Any:
