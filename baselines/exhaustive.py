@@ -355,7 +355,7 @@ def _two_agent_plan(world: World, w: int) -> Plan:
             path, acts = [divmod(target, g)], list[int]()
             _backtrack(reach[j], h, path[0], path, acts)
             actions[:h, j] = acts
-    return _evaluate(world, w, actions, exact=True)
+    return _evaluate(world, w, actions, exact=True)[0]
 
 
 def _survivor(i: int, j: int, cell: int) -> list[int | None]:
@@ -382,11 +382,8 @@ def _best_response_plan(world: World, w: int, rounds: int = 3) -> Plan:
     planner = steps_above_plans if cfg.continuous else single_agent_plans
 
     def judged(trial: np.ndarray) -> tuple[Plan, tuple]:
-        if cfg.continuous:
-            plan, count = _simulate(world, w, trial)
-            return plan, (-count,)
-        plan = _evaluate(world, w, trial, exact=False)
-        return plan, plan.key()
+        plan, count = _evaluate(world, w, trial, exact=False)
+        return plan, (-count,) if cfg.continuous else plan.key()
 
     best, best_key = judged(actions)
     for _ in range(rounds):
@@ -446,8 +443,7 @@ def _two_agent_steps_above_plan(world: World, w: int) -> Plan:
         a = int(np.argmax(value))  # the first of the best: both stay first
         actions[h] = moves[a]
         pos = np.stack([t1[a], t2[a]])
-    plan, _ = _simulate(world, w, actions)
-    return Plan(plan.actions, plan.success_step, plan.peak_fnc, plan.final_fnc, True)
+    return _evaluate(world, w, actions, exact=True)[0]
 
 
 def _pair_dilate(values: np.ndarray, g: int) -> np.ndarray:
@@ -458,29 +454,13 @@ def _pair_dilate(values: np.ndarray, g: int) -> np.ndarray:
     return v.reshape(g * g, g * g)
 
 
-def _simulate(world: World, w: int, actions: np.ndarray) -> tuple[Plan, int]:
-    """Continuous mode: world ``w`` played with ``actions``, all of them (nothing ends at
-    the threshold): the plan (``exact`` False) and its steps at the threshold."""
-    sim = world.clone()
-    peak, final, success = -np.inf, float(sim.fnc[w]), None
-    for h, row in enumerate(actions):
-        if sim.done[w]:
-            break
-        full = np.zeros((sim.batch_size, sim.config.n_agents), np.int64)
-        full[w] = row
-        before = int(sim.steps_above[w])
-        sim.step(full)
-        if sim.alive[w].any():
-            peak, final = max(peak, float(sim.fnc[w])), float(sim.fnc[w])
-        if success is None and sim.steps_above[w] > before:  # this step, not an earlier one
-            success = h + 1
-    count = int(sim.steps_above[w]) - int(world.steps_above[w])
-    return Plan(np.asarray(actions, np.int64), success, float(peak), final, False), count
-
-
 # --- checking a plan by simulation ------------------------------------------------------
-def _evaluate(world: World, w: int, actions: np.ndarray, exact: bool) -> Plan:
-    """Replay ``actions`` in a copy of world ``w`` and report what they achieve."""
+def _evaluate(world: World, w: int, actions: np.ndarray, exact: bool) -> tuple[Plan, int]:
+    """Replay ``actions`` in a copy of world ``w``: what they achieve, and their steps at
+    the threshold. The plan ends at its success, except in continuous mode, where every
+    row is kept and its success is the first of its own steps at the threshold (the
+    world's ``success`` may be set by an earlier one)."""
+    continuous = world.config.continuous
     sim = world.clone()
     peak, final, success = -np.inf, float(sim.fnc[w]), None
     used = 0
@@ -489,16 +469,19 @@ def _evaluate(world: World, w: int, actions: np.ndarray, exact: bool) -> Plan:
             break
         full = np.zeros((sim.batch_size, sim.config.n_agents), np.int64)
         full[w] = row
+        before = int(sim.steps_above[w])
         sim.step(full)
         used += 1
         if sim.alive[w].any():
             peak = max(peak, float(sim.fnc[w]))
             final = float(sim.fnc[w])
-        if sim.success[w] and success is None:
+        reached = sim.steps_above[w] > before if continuous else sim.success[w]
+        if reached and success is None:
             success = used
-    if success is not None:
+    if success is not None and not continuous:
         actions = actions[:success]
-    return Plan(np.asarray(actions, np.int64), success, float(peak), final, exact)
+    count = int(sim.steps_above[w]) - int(world.steps_above[w])
+    return Plan(np.asarray(actions, np.int64), success, float(peak), final, exact), count
 
 
 # --- public entry points ----------------------------------------------------------------

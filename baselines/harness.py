@@ -125,12 +125,15 @@ class ComparisonResults:
     def by_planner(self, name: str) -> list[EpisodeResult]:
         return [e for e in self.episodes if e.planner == name]
 
-    def successes(self, name: str) -> np.ndarray:
-        """bool per episode, in episode order: did ``name`` succeed (errors count as not)."""
+    def _in_order(self, name: str) -> list[EpisodeResult]:
+        """``name``'s records in episode order (``ValueError`` for a planner not here)."""
         if name not in self.planners:
             raise ValueError(f"no planner {name!r} in these results: {self.planners}")
-        runs = sorted(self.by_planner(name), key=lambda e: e.index)
-        return np.array([e.outcome == "success" for e in runs], bool)
+        return sorted(self.by_planner(name), key=lambda e: e.index)
+
+    def successes(self, name: str) -> np.ndarray:
+        """bool per episode, in episode order: did ``name`` succeed (errors count as not)."""
+        return np.array([e.outcome == "success" for e in self._in_order(name)], bool)
 
     def paired(self, name: str, versus: str) -> tuple[int, int, float]:
         """:func:`mcnemar` of ``name`` against ``versus`` on these episodes."""
@@ -139,10 +142,8 @@ class ComparisonResults:
     def steps_above(self, name: str) -> np.ndarray:
         """int per episode, in episode order: the steps ``name`` ended at/above the
         threshold (the measure of continuous mode; 0 for an episode that failed)."""
-        if name not in self.planners:
-            raise ValueError(f"no planner {name!r} in these results: {self.planners}")
-        runs = sorted(self.by_planner(name), key=lambda e: e.index)
-        return np.array([0 if e.outcome == "error" else e.steps_above for e in runs])
+        return np.array([0 if e.outcome == "error" else e.steps_above
+                         for e in self._in_order(name)])
 
     def paired_steps_above(self, name: str, versus: str) -> tuple[int, int, float]:
         """Episodes where ``name`` spent more steps at/above the threshold than ``versus``,

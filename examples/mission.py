@@ -49,10 +49,9 @@ class Mission(WorldPolicy):
         self.goals: dict[str, tuple[int, int]] = {}
         self._to_goal: dict[str, np.ndarray] = {}
         for agent, i in self._index.items():
-            start = _cell(world.agent_pos[0, i])
-            ring = np.argwhere(grid_distances(self._free, start) == self.distance)
+            dist = grid_distances(self._free, _cell(world.agent_pos[0, i]))
+            ring = np.argwhere(dist == self.distance)
             if len(ring) == 0:  # an obstacle pocket: the farthest reachable cells instead
-                dist = grid_distances(self._free, start)
                 ring = np.argwhere(dist == dist.max())
             goal = _cell(ring[rng.integers(len(ring))])
             self.goals[agent] = goal
