@@ -108,9 +108,8 @@ def two_agent_success(cfg: EnvConfig, seeds: range, lookahead: int, joint: bool)
             else:
                 row = np.zeros(2, np.int64)
                 for i in np.flatnonzero(world.alive[0]):
-                    others = world.agent_pos[0, [j for j in range(2) if j != i]]
-                    if not world.alive[0, 1 - i]:
-                        others = others[:0]
+                    other = 1 - i  # held where it is now, unless it has crashed
+                    others = world.agent_pos[0, [other] if world.alive[0, other] else []]
                     nodes = np.concatenate(
                         [future, np.repeat(others[None], len(future), axis=0)], axis=1)
                     row[i] = first_move(nodes, free, world.agent_pos[0, i], world.links,
