@@ -341,6 +341,21 @@ def test_blocked_agents_in_a_chain_all_stay():
     assert env.world.agent_pos[0].tolist() == [[5, 2], [5, 3], [5, 5]]
 
 
+def test_a_given_episode_with_two_agents_on_one_cell_is_refused_under_block():
+    """generate_episode draws distinct starts under "block"; an episode passed to reset
+    with two agents on one cell is refused by name, and the running episode is kept."""
+    kw = dict(n_nodes=4, n_agents=2, grid_size=10, comm_range=1.0, max_steps=4)
+    nodes = np.tile(np.array([[[0, 0], [9, 9]]]), (5, 1, 1))
+    shared = hand_episode(nodes, (5, 5), (5, 5))
+    uanet_swarm.parallel_env(**kw).reset(options={"episode": shared})  # "allow": fine
+    env = uanet_swarm.parallel_env(**kw, agent_collision="block")
+    env.reset(options={"episode": hand_episode(nodes, (5, 3), (5, 5))})
+    with pytest.raises(ValueError, match=re.escape(
+            "agent_start [[5, 5], [5, 5]] puts two agents on one cell")):
+        env.reset(options={"episode": shared})
+    assert env.world.agent_pos[0].tolist() == [[5, 3], [5, 5]]
+
+
 def test_blocking_agents_never_share_a_cell():
     """Ten agents on a 6x6 grid moving at random: chains of blocked moves happen."""
     cfg = EnvConfig(n_nodes=16, n_agents=10, grid_size=6, comm_range=2.0, max_steps=15,
@@ -654,7 +669,7 @@ def test_the_look_ahead_of_an_ended_world_counts_from_its_last_step():
     cfg = EnvConfig(n_nodes=3, grid_size=10, comm_range=2.0, max_steps=4,
                     lookahead=(1,), lookahead_source="replay")
     world = World(cfg, [hand_episode(moving, (9, 9)), hand_episode(moving, (0, 3))])
-    np.testing.assert_array_equal(world.node_positions(3), world.node_positions())
+    np.testing.assert_array_equal(world.node_positions(ago=3), world.node_positions())
     world.step(np.array([[4], [0]]))  # world 0: off the map
     world.step(np.array([[0], [0]]))
     assert world.end_step.tolist() == [1, 4] and world.t == 2
@@ -679,6 +694,39 @@ def test_ended_worlds_are_frozen():
         assert world.fnc[b] == fnc
         assert np.array_equal(world.node_positions()[b], pos)
         assert np.array_equal(world.labels[b], labels)
+
+
+def test_an_ended_worlds_observation_is_frozen_in_every_channel():
+    """History and look-ahead channels included: they count back and ahead from the ended
+    world's last step, not from the batch's step (history 2 shows its steps 0 and 1 below,
+    not 2 and 3 as the running world's would)."""
+    from uanet_swarm.observation import channel_names, observe
+    from uanet_swarm.scenario import generate_episode
+
+    cfg = EnvConfig(max_steps=8, history=2, fnc_field_channel=True, lookahead=(1, 3),
+                    mobility="synthetic")
+    episodes = [generate_episode(cfg, s) for s in range(8)]
+    row = int(np.flatnonzero(~episodes[0].obstacles[:, 0])[0])  # a free cell on the west edge
+    episodes[0] = replace(episodes[0], agent_start=np.array([[row, 0]], np.int16))
+    world = World(cfg, episodes)
+    world.step(np.zeros((8, 1), np.int64))
+    actions = np.zeros((8, 1), np.int64)
+    actions[0] = 7  # west, off the map at step 2
+    world.step(actions)
+    assert world.done[0] and world.end_step[0] == 2 and not world.done[1:].all()
+    at_end = observe(world)[0, 0]
+    for _ in range(2):
+        world.step(np.zeros((8, 1), np.int64))
+        np.testing.assert_array_equal(observe(world)[0, 0], at_end)
+    names = channel_names(cfg)
+    for j in (1, 2):
+        cells = world.node_positions(ago=j)[0][world.active[0]]
+        expected = np.zeros((cfg.grid_size,) * 2, np.float32)
+        expected[cells[:, 0], cells[:, 1]] = 1.0
+        np.testing.assert_array_equal(at_end[names.index(f"nodes_t-{j}")], expected)
+        step = 2 - j
+        rows = np.concatenate([world.agent_path[0, step], world.trajectories[0, step]])
+        np.testing.assert_array_equal(world.node_positions(ago=j)[0], rows)
 
 
 def test_too_few_open_cells_for_blocking_agents_is_named():

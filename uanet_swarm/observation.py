@@ -59,7 +59,7 @@ def observe(world: World) -> np.ndarray:
     obs[np.arange(b)[:, None], diag, 3, now[:, :k]] = 1.0
 
     for j in range(1, cfg.history + 1):
-        past = _flat_cells(world.node_positions(world.t - j), g)
+        past = _flat_cells(world.node_positions(ago=j), g)
         wb, wj = np.nonzero(active)
         seen = np.zeros((b, g * g), np.float32)
         seen[wb, past[wb, wj]] = 1.0

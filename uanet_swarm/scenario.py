@@ -102,6 +102,9 @@ def check_episode_fits(episode: Episode, config: EnvConfig, mobility: Mobility) 
         raise ValueError(f"episode agent_start {start.tolist()} is not {k} cells in the map")
     if obstacles[start[:, 0], start[:, 1]].any():
         raise ValueError(f"an agent starts on an obstacle: {start.tolist()}")
+    if config.agent_collision == "block" and len(np.unique(start, axis=0)) < k:
+        raise ValueError(f"episode agent_start {start.tolist()} puts two agents on one cell, "
+                         f"which agent_collision='block' forbids")
 
 
 def generate_episode(config: EnvConfig, seed: int, mobility: Mobility | None = None) -> Episode:

@@ -95,15 +95,19 @@ class World:
         """int16 ``(B, k, 2)`` current agent cells."""
         return self.agent_path[:, self.t]
 
-    def node_positions(self, t: int | None = None) -> np.ndarray:
-        """int16 ``(B, n, 2)`` cells of all nodes (agents first) after ``t`` steps.
+    def node_positions(self, ago: int = 0) -> np.ndarray:
+        """int16 ``(B, n, 2)`` cells of all nodes (agents first) ``ago`` steps before now
+        (no earlier than step 0).
 
-        A world whose episode has ended stays as it was at its last step.
+        A world whose episode has ended stays as it was at its last step, which is its
+        "now": ``ago`` counts back from there.
         """
-        t = self.t if t is None else min(max(t, 0), self.t)
+        if ago < 0:
+            raise ValueError(f"ago must be >= 0 steps, got {ago}")
         if not self._ended_early.any():
+            t = max(self.t - ago, 0)
             return np.concatenate([self.agent_path[:, t], self.trajectories[:, t]], axis=1)
-        rows = np.minimum(t, self.end_step)
+        rows = np.maximum(np.minimum(self.t, self.end_step) - ago, 0)
         w = np.arange(self.batch_size)
         return np.concatenate([self.agent_path[w, rows], self.trajectories[w, rows]], axis=1)
 
