@@ -12,7 +12,9 @@ Timing: ``planner_s`` is the planner's own time in an episode (``reset`` plus ev
 ``act``), ``wall_s`` the whole episode including the simulator. Neither counts the
 planner's one-time ``prepare`` (compiling kernels), run before its first episode.
 Table 1's "time per episode" is the mean ``planner_s``; "time per decision" is the
-planner time over the decisions taken.
+planner time over the decisions taken. Every planner of one comparison runs with the same
+number of torch intra-op threads (``threads``, one by default, as ``DVINPolicy`` sets it),
+so a torch planner's time does not depend on which other planners share the table.
 
 JSON written by :func:`write_json` (``schema`` = ``"uanet-swarm/compare/1"``)::
 
@@ -20,6 +22,8 @@ JSON written by :func:`write_json` (``schema`` = ``"uanet-swarm/compare/1"``)::
       "schema": "uanet-swarm/compare/1",
       "created": ISO-8601 time, "seed": S, "n_episodes": N, "split": "test",
       "platform": {the host: uanet_swarm.paths.platform_info(); added to schema 1 later},
+      "threads": torch's intra-op threads while the planners ran (null: torch was not
+                 loaded; added to schema 1 later),
       "env": {overrides given}, "config": {every EnvConfig field, JSON-able},
       "planners": [planner names, in order],
       "summary": [            # one row per planner, see SUMMARY_FIELDS
@@ -46,6 +50,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, fields
@@ -121,6 +126,8 @@ class ComparisonResults:
     planners: list[str]
     privileged: dict[str, bool]
     episodes: list[EpisodeResult] = field(default_factory=list)
+    #: torch's intra-op threads during the comparison (None: torch not loaded, or left)
+    threads: int | None = None
 
     def by_planner(self, name: str) -> list[EpisodeResult]:
         return [e for e in self.episodes if e.planner == name]
@@ -192,6 +199,7 @@ class ComparisonResults:
             "schema": SCHEMA,
             "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
             "platform": platform_info(),
+            "threads": self.threads,
             "seed": self.seed,
             "n_episodes": self.n_episodes,
             "split": self.split,
@@ -254,7 +262,8 @@ def make_planners(specs: Sequence[Any]) -> list[Policy]:
 def compare(planners: Sequence[Any] | str, episodes: int, seed: int = 0,
             split: str = "test", env_overrides: dict[str, Any] | None = None,
             progress: Callable[[int], None] | None = None,
-            json_path: str | Path | None = None) -> ComparisonResults:
+            json_path: str | Path | None = None,
+            threads: int | None = 1) -> ComparisonResults:
     """Play every planner on episodes ``seed .. seed + episodes - 1`` of ``split``.
 
     Args:
@@ -266,12 +275,19 @@ def compare(planners: Sequence[Any] | str, episodes: int, seed: int = 0,
         env_overrides: EnvConfig fields to change (``{"max_steps": 4}``).
         progress: called with 1 after each (planner, episode) run (a tqdm ``update``).
         json_path: if given, checked writable before any work and written at the end.
+        threads: torch's intra-op threads for every planner, set once the planners are
+            made (if torch is loaded by then: a planner without torch never loads it);
+            None leaves torch as the planners set it. One by default: a decision is small,
+            and two threads contending with the simulator on a 2-core machine made a torch
+            planner's decisions several times slower (docs/performance.md).
 
     Everything is validated before the first episode runs.
     """
     if not is_int(episodes) or episodes <= 0:
         raise ValueError(f"episodes must be a positive int, got {episodes!r}")
     check_seed(seed)
+    if threads is not None and (not is_int(threads) or threads < 1):
+        raise ValueError(f"threads must be None or an int >= 1, got {threads!r}")
     if progress is not None and not callable(progress):
         raise ValueError(f"progress must be a callable (e.g. a tqdm bar's update) or None, "
                          f"got {progress!r}")
@@ -289,6 +305,9 @@ def compare(planners: Sequence[Any] | str, episodes: int, seed: int = 0,
     overrides["split"] = split
     env = UanetParallelEnv(**overrides)  # validates every setting
     policies = make_planners(planners)
+    torch = sys.modules.get("torch")
+    if threads is not None and torch is not None:  # the same for every planner
+        torch.set_num_threads(int(threads))
     with folders_removed_on_error():  # stopped or failed: no empty JSON folder is left
         if json_path is not None:
             writable_path(json_path)
@@ -296,7 +315,8 @@ def compare(planners: Sequence[Any] | str, episodes: int, seed: int = 0,
                                     {k: v for k, v in overrides.items() if k != "split"},
                                     env.config, [p.name for p in policies],
                                     {p.name: bool(getattr(p, "privileged", False))
-                                     for p in policies})
+                                     for p in policies},
+                                    threads=None if torch is None else torch.get_num_threads())
         for index in range(int(episodes)):
             episode = generate_episode(env.config, int(seed) + index, env.mobility)
             for policy in policies:

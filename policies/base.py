@@ -42,8 +42,10 @@ class Policy:
     def prepare(self, env: UanetParallelEnv) -> None:
         """One-time set-up, such as compiling kernels or a first forward pass, called by
         ``compare`` once before the policy's first episode (after ``env.reset``) and not
-        timed: a machine's first run then does not count it as the planner's time. Never
-        required: ``reset`` and ``act`` must work without it."""
+        timed: a machine's first run then does not count it as the planner's time.
+        ``record`` and ``demo`` (``play_episode``) call it before their episode. Never
+        required: ``reset`` and ``act`` must work without it (a PettingZoo loop of your
+        own need not call it)."""
 
     def reset(self, env: UanetParallelEnv) -> None:
         """Called after ``env.reset``; ``env`` is the :class:`UanetParallelEnv`."""

@@ -1028,6 +1028,14 @@ def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str
     from safetensors.torch import load_file
 
     path = Path(path)
+    if path.is_dir():
+        inside = sorted(p.name for p in path.glob("*.safetensors"))
+        pick = "best.safetensors" if "best.safetensors" in inside else inside[0] if inside \
+            else None
+        hint = (f"; it holds {', '.join(inside)}: e.g. {path / pick}" if pick else
+                " (a train run's folder holds best.safetensors)")
+        raise FileNotFoundError(f"no DVIN checkpoint at {path}: a folder, not a weights "
+                                f"file{hint}")
     if not path.is_file():
         raise FileNotFoundError(f"no DVIN checkpoint at {path}")
     try:

@@ -6,6 +6,8 @@ import copy
 import json
 import math
 import os
+import re
+import shutil
 import subprocess
 import sys
 from dataclasses import replace
@@ -939,7 +941,7 @@ def test_cli_choices_are_the_library_constants():
     assert choices(parser, "train-forecast", "--agent-moves") == AGENT_MOVES
 
 
-def test_name_at_weights_specs_load_a_trained_dvin():
+def test_name_at_weights_specs_load_a_trained_dvin(tmp_path):
     from policies.dvin import DEFAULT_WEIGHTS, FORECAST_WEIGHTS, ForecastDVINPolicy
     from policies.registry import make_policy
 
@@ -956,6 +958,15 @@ def test_name_at_weights_specs_load_a_trained_dvin():
             make_policy(spec)
     with pytest.raises(FileNotFoundError, match="nope.safetensors"):
         make_policy("dvin@nope.safetensors")
+    run = tmp_path / "run"
+    run.mkdir()
+    with pytest.raises(FileNotFoundError, match=re.escape(
+            f"{run}: a folder, not a weights file (a train run's folder holds best")):
+        make_policy(f"dvin@{run}")
+    shutil.copy(DEFAULT_WEIGHTS, run / "best.safetensors")
+    with pytest.raises(FileNotFoundError, match=re.escape(
+            f"it holds best.safetensors: e.g. {run / 'best.safetensors'}")):
+        make_policy(f"dvin@{run}")
     with pytest.raises(CheckpointError, match="relay forecast"):
         make_policy(f"dvin-tf@{DEFAULT_WEIGHTS}")
 
@@ -1549,8 +1560,12 @@ def test_cli_train_names_the_files_it_wrote_and_a_finished_resume(tmp_path, caps
     assert out.startswith("epoch=1 episodes=2 updates=1 loss=")  # no bar, the row still
     assert out.endswith(f"run written to {run}/ (log.csv, checkpoint.safetensors)\n")
     assert not (run / "best.safetensors").exists()
+    written = {f.name: (f.read_bytes(), f.stat().st_mtime_ns) for f in run.iterdir()}
     assert main(["train", *small, "--resume"]) == 0
-    assert "has run its --epochs 1 already: nothing to train" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "has run its --epochs 1 already: nothing to train, no file changed" in out
+    assert "run written" not in out
+    assert {f.name: (f.read_bytes(), f.stat().st_mtime_ns) for f in run.iterdir()} == written
     assert main(["train", "--out", str(tmp_path / "la"), "--lookahead", "1-100000"]) == 2
     err = capsys.readouterr().err
     assert "(tuple, 100000 items): must have <= 64 steps" in err and len(err) < 300

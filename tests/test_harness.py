@@ -99,6 +99,7 @@ def test_json_has_the_documented_schema(tmp_path):
             "episodes"} <= set(data)
     assert data["seed"] == 5 and data["n_episodes"] == 3 and data["split"] == "test"
     assert data["platform"]["cpu_count"] >= 1 and "python" in data["platform"]  # the host
+    assert "threads" in data  # torch's threads (null if no planner loaded torch)
     assert data["env"] == SMALL and data["config"]["grid_size"] == 12
     assert data["planners"] == ["exhaustive", "greedy"]
     assert [row["planner"] for row in data["summary"]] == ["exhaustive", "greedy"]
@@ -220,6 +221,41 @@ class RaisingPrepare(Preparing):
 
     def prepare(self, env):
         raise RuntimeError("no compiler")
+
+
+class ThreadCounting(Policy):
+    """Stays put; notes torch's intra-op threads at every decision."""
+
+    name = "thread-counting"
+
+    def __init__(self):
+        import torch
+
+        self.torch, self.seen = torch, set()
+
+    def act(self, observations, infos):
+        self.seen.add(self.torch.get_num_threads())
+        return {a: 0 for a in observations}
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_every_planner_runs_with_the_same_torch_threads(threads):
+    """A torch planner is timed under ``threads`` whether or not a DVIN (which sets one
+    thread as it is made) shares the table; the count is recorded; bad counts named."""
+    import torch
+
+    before = torch.get_num_threads()
+    try:
+        for planners in ([], ["dvin"]):
+            counting = ThreadCounting()
+            res = compare([counting, *planners], episodes=2, env_overrides=SMALL,
+                          threads=threads)
+            assert counting.seen == {threads} and res.threads == threads
+            assert res.to_json()["threads"] == threads
+        with pytest.raises(ValueError, match="threads must be None or an int >= 1, got 0"):
+            compare(["stay"], episodes=1, env_overrides=SMALL, threads=0)
+    finally:
+        torch.set_num_threads(before)
 
 
 def test_prepare_runs_once_before_the_first_episode_and_is_not_timed(monkeypatch):
@@ -537,6 +573,7 @@ def test_policies_are_asked_only_about_live_agents():
     (["plot", "mobility", "--grid-size", "0"], "--grid-size must be >= 4, got 0"),
     (["data", "stats", "--n-steps", "-3"], "--n-steps must be >= 1, got -3"),
     (["data", "build", "--from", __file__, "--out", "tracks"], "--out 'tracks' must end in"),
+    (["compare", "--threads", "0", "--episodes", "1"], "--threads must be >= 1, got 0"),
     (["data", "stats", "--solvable", "-5"], "--solvable must be >= 0, got -5"),
     (["plot", "mobility", "--tracks", __file__], "not a replay dataset"),
     (["plot", "loss", "--log", __file__], "not a training log.csv"),
@@ -575,6 +612,17 @@ def test_cli_errors_name_the_bad_value_before_any_work(argv, needle, capsys, tmp
     command = " ".join(argv[:2]) if argv[0] == "plot" else argv[0]  # "plot loss", "train"
     assert err.startswith(f"uanet-swarm {command}: error: ")
     assert list(tmp_path.iterdir()) == []  # nothing written
+
+
+def test_data_build_never_replaces_the_shipped_replay_unasked(capsys):
+    from uanet_swarm.mobility.replay import SHIPPED
+
+    before = SHIPPED.stat().st_mtime_ns
+    with pytest.raises(SystemExit) as stop:
+        main(["data", "build", "--from", __file__])
+    assert stop.value.code == 2
+    assert "the following arguments are required: --out" in capsys.readouterr().err
+    assert SHIPPED.stat().st_mtime_ns == before
 
 
 def test_writable_path_leaves_nothing_behind(tmp_path):

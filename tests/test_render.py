@@ -191,6 +191,33 @@ def test_mp4_frames_are_the_frames_of_each_step(tmp_path):
     assert off_pixels(decoded[0], decoded[-1]) > 3 * tolerance
 
 
+def test_record_runs_a_policys_prepare_before_its_episode(tmp_path):
+    """A policy that sets itself up in ``prepare`` (as compare calls it) records too: prepare
+    after the reset, then reset, then its moves, and prepare's time is not decision time."""
+    from policies import Policy
+
+    class SetUpInPrepare(Policy):
+        name = "set-up-in-prepare"
+
+        def __init__(self):
+            self.calls = []
+
+        def prepare(self, env):
+            self.calls.append(("prepare", env.world.t))
+            self.move = 0
+
+        def reset(self, env):
+            self.calls.append(("reset", env.world.t))
+
+        def act(self, observations, infos):
+            return {a: self.move for a in observations}
+
+    small = {"n_nodes": 16, "grid_size": 16, "comm_range": 4.0, "max_steps": 3}
+    policy = SetUpInPrepare()
+    summary = record_episode(small, policy, tmp_path / "episode.gif", seed=1)
+    assert policy.calls == [("prepare", 0), ("reset", 0)] and summary["steps"] >= 1
+
+
 @pytest.mark.parametrize("suffix", [".mp4", ".gif"])
 def test_a_failed_recording_keeps_the_old_video_and_leaves_no_folder(tmp_path, suffix):
     """A policy that fails at step 3: the video already at the path is left as it was (no

@@ -153,8 +153,11 @@ def play_episode(env: UanetParallelEnv, policy: Policy, seed: int) -> Iterator[f
 
     Yields after the reset and after every step (the state is ``env.world``): the time
     spent in ``policy.act`` so far, in seconds. Actions go through ``policies.base.decide``.
+    ``policy.prepare`` (its one-time set-up) runs after the reset, as ``compare`` runs it
+    before a planner's first episode, and is not timed.
     """
     observations, infos = env.reset(seed=seed)
+    policy.prepare(env)
     policy.reset(env)
     decision_time = 0.0
     yield decision_time

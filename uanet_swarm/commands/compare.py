@@ -48,6 +48,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="also print, for every other planner, the episodes it wins and "
                              "loses against PLANNER (its name in the table, or its spec as "
                              "given to --planners) and an exact McNemar p")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch intra-op threads, the same for every planner "
+                             "(default: 1)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_env_option(parser)
     parser.set_defaults(func=run)
@@ -72,6 +75,8 @@ def run(args: argparse.Namespace) -> int:
     if args.episodes <= 0:
         raise ValueError(f"--episodes must be positive, got {args.episodes}")
     check_seed(args.seed, "--seed")
+    if args.threads < 1:
+        raise ValueError(f"--threads must be >= 1, got {args.threads}")
     EnvConfig.from_kwargs(**env_settings, split=split)  # bad settings fail before any work
     planners = make_planners(args.planners)  # so do unknown planner names
     versus = args.versus
@@ -87,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
     with tqdm(total=args.episodes * len(planners), desc="compare", unit="run",
               disable=args.no_progress, delay=1.0) as bar, solved_starts() as solved:
         results = compare(planners, args.episodes, args.seed, split, env_settings,
-                          progress=bar.update, json_path=args.json)
+                          progress=bar.update, json_path=args.json, threads=args.threads)
     print(format_table(results))
     if solved:
         print(solved_note(solved, args.episodes))

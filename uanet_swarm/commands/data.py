@@ -30,9 +30,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     build = sub.add_parser("build", help="process ADS-B reports into a replay dataset (.npz)")
     build.add_argument("--from", dest="source", type=Path, required=True,
                        help="ADS-B reports: JSON list (.json/.json.gz), CSV or Parquet")
-    build.add_argument("--out", type=Path, default=None,
-                       help="output .npz (default: overwrite the shipped uanet_swarm/data/"
-                            "paris_tracks.npz)")
+    build.add_argument("--out", type=Path, required=True,
+                       help="output .npz; to replace the shipped replay (which every "
+                            "number in the docs was measured on), give its path, "
+                            "uanet_swarm/data/paris_tracks.npz")
     build.set_defaults(func=_build)
     stats = sub.add_parser("stats", help="tracks per pattern, episodes per split, import cost")
     stats.add_argument("--tracks", type=Path, default=None,
@@ -56,16 +57,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _build(args: argparse.Namespace) -> int:
     from uanet_swarm.mobility.adsb import load_reports
-    from uanet_swarm.mobility.replay import SHIPPED, build_tracks
+    from uanet_swarm.mobility.replay import build_tracks
     from uanet_swarm.paths import atomic_write, writable_path
 
-    if args.out is not None and args.out.suffix != ".npz":
+    if args.out.suffix != ".npz":
         raise ValueError(f"--out {str(args.out)!r} must end in .npz")
     _check_input(args.source, "--from")
-    out = writable_path(args.out or SHIPPED)  # before the seconds of parsing
+    out = writable_path(args.out)  # before the seconds of parsing
     reports = load_reports(args.source)
     tracks = build_tracks(reports)
-    with atomic_write(out) as tmp:  # the shipped file by default: never left half written
+    with atomic_write(out) as tmp:  # never left half written (the shipped file, perhaps)
         tracks.save(tmp)
     print(f"{len(reports)} reports of {len(reports.icao24_names)} aircraft "
           f"({reports.dropped} dropped) -> {tracks.flight_patterns().size} tracks, cut at "

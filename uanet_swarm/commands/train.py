@@ -153,11 +153,12 @@ def run(args: argparse.Namespace) -> int:
     log = out / "log.csv"
     if args.resume and log.exists() and len(read_log(log)) >= config.epochs:
         print(f"the run in {args.out}/ has run its --epochs {config.epochs} already: "
-              "nothing to train (a larger --epochs continues it)")
-    train(config, args.out, resume=args.resume, progress=not args.no_progress, echo=True)
-    files = [f for f in ("log.csv", "checkpoint.safetensors", "best.safetensors")
-             if (out / f).exists()]  # no best.safetensors without held-out episodes
-    print(f"run written to {args.out}/ ({', '.join(files)})")
+              "nothing to train, no file changed (a larger --epochs continues it)")
+    else:
+        train(config, args.out, resume=args.resume, progress=not args.no_progress, echo=True)
+        files = [f for f in ("log.csv", "checkpoint.safetensors", "best.safetensors")
+                 if (out / f).exists()]  # no best.safetensors without held-out episodes
+        print(f"run written to {args.out}/ ({', '.join(files)})")
     if args.export:
         source = out / "best.safetensors"
         if not source.exists():
