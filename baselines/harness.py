@@ -31,8 +31,9 @@ JSON written by :func:`write_json` (``schema`` = ``"uanet-swarm/compare/1"``)::
          "em_share" (% of the exhaustive method's successes, null without it),
          "mean_episode_s", "mean_decision_ms", "mean_steps", "mean_final_fnc",
          "mean_peak_fnc", "crashes", "timeouts", "errors",
-         "mean_share_above" (% of an episode's steps that ended at/above the threshold,
-         the measure of continuous mode; added to schema 1 later)}
+         "mean_share_above" (% of an episode's max_steps steps that ended at/above the
+         threshold, the measure of continuous mode: steps after every agent crashed, and
+         error episodes, count as not; added to schema 1 later)}
       ],
       "episodes": [           # one record per (planner, episode), see EPISODE_FIELDS
         {"planner", "index", "seed", "outcome" ("success"|"crash"|"timeout"|"error"),
@@ -148,7 +149,8 @@ class ComparisonResults:
 
     def steps_above(self, name: str) -> np.ndarray:
         """int per episode, in episode order: the steps ``name`` ended at/above the
-        threshold (the measure of continuous mode; 0 for an episode that failed)."""
+        threshold (the measure of continuous mode; 0 for an episode that ended in an
+        error)."""
         return np.array([0 if e.outcome == "error" else e.steps_above
                          for e in self._in_order(name)])
 
@@ -188,8 +190,10 @@ class ComparisonResults:
                 "crashes": sum(e.outcome == "crash" for e in runs),
                 "timeouts": sum(e.outcome == "timeout" for e in runs),
                 "errors": sum(e.outcome == "error" for e in runs),
-                "mean_share_above": _mean([100.0 * e.steps_above / e.steps
-                                           for e in played if e.steps]),
+                # of every episode's max_steps: an episode cut short by a crash counts
+                # its missing steps as not at the threshold, an error episode all of them
+                "mean_share_above": (100.0 * sum(e.steps_above for e in played)
+                                     / (len(runs) * self.config.max_steps) if runs else None),
             })
         return rows
 

@@ -4,18 +4,24 @@
 
 * variables: every agent's action at every step, integers 0-8 (``x[h * k + i]``);
 * objectives (minimised): ``-max_h discount**(h-1) * FNC_h`` (the best FNC reached) and
-  the steps to reach the threshold (``H + 1`` when it is never reached);
-* constraint: the number of agents that crash must be 0 (pymoo's ``G <= 0``).
+  the steps to reach the threshold (``H + 1`` when it is never reached); in continuous
+  mode, where an episode is judged by how many of its steps end at the threshold, minus
+  that count instead of the steps to the first;
+* constraint: the number of agents that crash must be 0 (pymoo's ``G <= 0``). The
+  exhaustive method also searches plans that sacrifice an agent (a crash takes it out of
+  the network); NSGA-II does not.
 
 The whole population is evaluated at once: one batched :class:`World` holding
 ``pop_size`` copies of the episode, stepped ``H`` times. The chosen plan is the best
-feasible member of the final population: earliest success, else highest FNC reached.
+feasible member of the final population: earliest success (in continuous mode: most
+steps at the threshold), then highest FNC reached, then highest FNC at the end (as the
+exhaustive method breaks its ties).
 
 Two modes:
 
 * open loop (default, ``privileged``): one optimisation at ``reset`` over the whole
   episode with the replay's future known, as the paper's NSGA-II baseline must have had
-  (it optimises a path offline). Defaults ``pop_size=48``, ``n_gen=30``: about 1 s per
+  (it optimises a path offline). Defaults ``pop_size=48``, ``n_gen=30``: 0.3-0.5 s per
   default episode on one core of our 2-core machine (docs/baselines.md).
 * receding horizon (``receding=True``): re-plans every step over ``horizon`` steps with
   only what is known then: the nodes' current cells, extrapolated at their mean velocity
@@ -49,7 +55,8 @@ from uanet_swarm.mobility.forecast import forecast
 from uanet_swarm.scenario import Episode
 from uanet_swarm.world import World
 
-__all__ = ["ConnectivityProblem", "NSGA2Policy", "Rollouts", "nsga2_plan", "rollout"]
+__all__ = ["ConnectivityProblem", "NSGA2Policy", "Rollouts", "best_member", "nsga2_plan",
+           "nsga2_population", "rollout"]
 
 
 @dataclass(frozen=True)
@@ -60,6 +67,7 @@ class Rollouts:
     final: np.ndarray  # FNC after the last such step (0 if none)
     steps: np.ndarray  # steps to reach the threshold; H + 1 if never
     crashes: np.ndarray  # agents lost
+    above: np.ndarray  # steps that ended at/above the threshold (World.steps_above)
 
 
 def rollout(config: EnvConfig, episode: Episode, actions: np.ndarray,
@@ -78,11 +86,12 @@ def rollout(config: EnvConfig, episode: Episode, actions: np.ndarray,
         steps = np.where((steps > horizon) & world.success, h + 1, steps)
         if world.done.all():
             break
-    return Rollouts(peak, final, steps, (~world.alive).sum(axis=1))
+    return Rollouts(peak, final, steps, (~world.alive).sum(axis=1), world.steps_above.copy())
 
 
 class ConnectivityProblem(Problem):
-    """Maximise the FNC reached, minimise the steps to the threshold, never crash."""
+    """Maximise the FNC reached, minimise the steps to the threshold (continuous mode:
+    maximise the steps at it), never crash."""
 
     def __init__(self, config: EnvConfig, episode: Episode, discount: float = 1.0):
         self.config, self.episode, self.discount = config, episode, discount
@@ -93,7 +102,8 @@ class ConnectivityProblem(Problem):
     def _evaluate(self, x: np.ndarray, out: dict[str, Any], *args: Any, **kwargs: Any) -> None:
         actions = np.rint(x).astype(np.int64).reshape(-1, self.horizon, self.k)
         result = rollout(self.config, self.episode, actions, self.discount)
-        out["F"] = np.column_stack([-result.peak, result.steps.astype(np.float64)])
+        timing = -result.above if self.config.continuous else result.steps
+        out["F"] = np.column_stack([-result.peak, timing.astype(np.float64)])
         out["G"] = result.crashes[:, None].astype(np.float64)
 
 
@@ -107,9 +117,11 @@ def _check_search(what: str, pop_size: Any, n_gen: Any, seed: Any,
             as_real(f"{what} discount", discount, 0.0, 1.0))
 
 
-def nsga2_plan(config: EnvConfig, episode: Episode, pop_size: int = 48, n_gen: int = 30,
-               seed: int = 0, discount: float = 1.0) -> np.ndarray:
-    """The best action sequence ``(H, k)`` NSGA-II finds for ``episode`` from its start.
+def nsga2_population(config: EnvConfig, episode: Episode, pop_size: int = 48,
+                     n_gen: int = 30, seed: int = 0, discount: float = 1.0
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """NSGA-II's final population for ``episode`` from its start: plans int
+    ``(P, H, k)``, their objectives ``F`` ``(P, 2)`` and crash counts ``(P,)``.
 
     ``pop_size`` >= 2, ``n_gen`` >= 1, ``seed`` >= 0 (ints) and ``discount`` in [0, 1]
     are checked first, as by :class:`NSGA2Policy`."""
@@ -128,12 +140,26 @@ def nsga2_plan(config: EnvConfig, episode: Episode, pop_size: int = 48, n_gen: i
     )
     result = minimize(problem, algorithm, ("n_gen", n_gen), seed=int(seed), verbose=False)
     x, f, g = (result.pop.get(key) for key in ("X", "F", "G"))
-    feasible = g[:, 0] <= 0
-    if not feasible.any():  # pragma: no cover - the "stay" member is feasible and elitism keeps it
-        return np.zeros((problem.horizon, problem.k), np.int64)
-    # Earliest success first, then highest FNC reached; lexsort's last key is primary.
-    order = np.lexsort((f[:, 0], f[:, 1], ~feasible))
-    return np.rint(x[order[0]]).astype(np.int64).reshape(problem.horizon, problem.k)
+    plans = np.rint(x).astype(np.int64).reshape(-1, problem.horizon, problem.k)
+    return plans, f, g[:, 0]
+
+
+def best_member(objectives: np.ndarray, crashes: np.ndarray, final: np.ndarray) -> int:
+    """The chosen member: crash-free first, then the timing objective (earliest success,
+    or most steps at the threshold), then the highest FNC reached, then the highest final
+    FNC (``final``, as the exhaustive method breaks ties; not an objective)."""
+    return int(np.lexsort((-final, objectives[:, 0], objectives[:, 1], crashes > 0))[0])
+
+
+def nsga2_plan(config: EnvConfig, episode: Episode, pop_size: int = 48, n_gen: int = 30,
+               seed: int = 0, discount: float = 1.0) -> np.ndarray:
+    """The best action sequence ``(H, k)`` NSGA-II finds for ``episode`` from its start
+    (:func:`nsga2_population`, then :func:`best_member`)."""
+    plans, f, crashes = nsga2_population(config, episode, pop_size, n_gen, seed, discount)
+    if not (crashes <= 0).any():  # pragma: no cover - "stay" is feasible, elitism keeps it
+        return np.zeros(plans.shape[1:], np.int64)
+    final = rollout(config, episode, plans, discount).final
+    return plans[best_member(f, crashes, final)]
 
 
 def _sub_episode(world: World, positions: np.ndarray) -> tuple[EnvConfig, Episode]:

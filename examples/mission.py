@@ -92,7 +92,7 @@ def play(policy: Policy, mission: Mission, seed: int, **env_settings: Any) -> di
         reached = reached or mission.at_goal("uav_0")
     world = env.world
     assert world is not None
-    return {"connected": 100.0 * int(world.steps_above[0]) / world.t,  # as compare's
+    return {"connected": 100.0 * int(world.steps_above[0]) / world.config.max_steps,  # as compare's
             "goal": 100.0 * reached, "crash": 100.0 * (not world.alive[0, 0])}
 
 

@@ -17,7 +17,13 @@ from baselines.exhaustive import (
 )
 from baselines.harness import compare
 from baselines.heuristics import FncBfsPolicy, GreedyPolicy, RandomPolicy, grid_distances
-from baselines.nsga2 import NSGA2Policy, nsga2_plan, rollout
+from baselines.nsga2 import (
+    NSGA2Policy,
+    best_member,
+    nsga2_plan,
+    nsga2_population,
+    rollout,
+)
 from policies.base import checked_actions
 from tests.test_env import hand_episode
 from uanet_swarm.config import EnvConfig
@@ -317,7 +323,8 @@ def _tiny_cases():
 def test_nsga2_plan_is_the_brute_force_optimum_on_tiny_episodes(cfg, seed):
     """With 81 sequences, 24 x 8 generations find the best: the plan it returns, played in
     the env, has the brute-force optimum's success step, or its peak FNC (NSGA-II's two
-    objectives; the final FNC is not one of them), and so never loses to staying put."""
+    objectives) and then its final FNC (the tie-break among the final population), and
+    so never loses to staying put."""
     episode = generate_episode(cfg, seed)
     brute = brute_force_plan(cfg, episode)
     stay = _play(cfg, episode, np.zeros((cfg.max_steps, 1), np.int64))
@@ -325,7 +332,60 @@ def test_nsga2_plan_is_the_brute_force_optimum_on_tiny_episodes(cfg, seed):
     assert (brute.key()[:3] < stay.key()[:3]) == (seed not in (0, 101, 201, 302))
     plan = nsga2_plan(cfg, episode, pop_size=24, n_gen=8, seed=3)
     assert plan.shape == (cfg.max_steps, 1)
-    assert _play(cfg, episode, plan).key()[:3] == brute.key()[:3]
+    assert _play(cfg, episode, plan).key() == brute.key()
+
+
+def test_best_member_order():
+    """Crash-free first, then the timing objective, then the peak, then the final FNC."""
+    f = np.array([[-0.9, 2.0], [-0.5, 1.0], [-0.9, 1.0], [-0.9, 1.0], [-1.0, 1.0]])
+    crashes = np.array([0, 0, 0, 0, 1])
+    assert best_member(f, crashes, np.array([0.0, 0.0, 0.2, 0.7, 1.0])) == 3
+    assert best_member(f, crashes, np.array([0.0, 0.0, 0.7, 0.2, 1.0])) == 2
+    assert best_member(f[:2], crashes[:2], np.array([1.0, 0.0])) == 1  # timing before peak
+
+
+TIE_CFG = EnvConfig(n_nodes=12, grid_size=10, max_steps=4, comm_range=2.5, split="test",
+                    obstacle_density=0.1)
+
+
+@pytest.mark.parametrize("seed", [6, 7, 38])
+def test_nsga2_breaks_ties_of_its_objectives_by_the_final_fnc(seed):
+    """Among the final population's crash-free members with the best objectives, the plan
+    NSGA-II returns ends, played in the env, at the highest FNC; in these episodes some
+    tied member ends lower (so the tie-break decides)."""
+    episode = generate_episode(TIE_CFG, seed)
+    plans, f, crashes = nsga2_population(TIE_CFG, episode, pop_size=24, n_gen=8, seed=3)
+    played = [_play(TIE_CFG, episode, p) for p in plans]
+    best = min(tuple(f[i][::-1]) for i in range(len(plans)) if crashes[i] == 0)
+    tied = [i for i in range(len(plans)) if crashes[i] == 0 and tuple(f[i][::-1]) == best]
+    finals = [played[i].final_fnc for i in tied]
+    chosen = _play(TIE_CFG, episode, nsga2_plan(TIE_CFG, episode, pop_size=24, n_gen=8, seed=3))
+    assert chosen.final_fnc == max(finals) > min(finals)
+
+
+@pytest.mark.parametrize("seed", [7, 11, 12, 17, 19])
+def test_nsga2_in_continuous_mode_maximises_the_steps_at_the_threshold(seed):
+    """Continuous mode is judged by the steps that end at the threshold: NSGA-II's plan,
+    played in the env, has as many as the exact method's (tested against brute force).
+    In these episodes the first-success objective of the other mode gets one step fewer."""
+    cfg = TIE_CFG.replace(continuous=True, threshold=0.6)
+    episode = generate_episode(cfg, seed)
+
+    def steps_above(actions):
+        env = UanetParallelEnv(**{f: getattr(cfg, f) for f in (
+            "n_nodes", "grid_size", "max_steps", "comm_range", "split", "obstacle_density",
+            "continuous", "threshold")})
+        env.reset(options={"episode": episode})
+        for row in actions:
+            if not env.agents:
+                break
+            env.step({"uav_0": int(row[0])})
+        assert env.world.alive[0].all()
+        return int(env.world.steps_above[0])
+
+    em = optimal_plan(cfg, episode)
+    plan = nsga2_plan(cfg, episode, pop_size=24, n_gen=8, seed=3)
+    assert steps_above(plan) == steps_above(em.actions) >= 2
 
 
 @pytest.mark.parametrize("kwargs, message", [

@@ -1030,13 +1030,25 @@ def test_cli_train_forecast_takes_a_whole_episode_of_steps(tmp_path, monkeypatch
                  "21", "--no-progress"]) == 2
 
 
+class _QuitsAfterThreeSteps(Policy):
+    """Stays three steps, then flies north until it leaves the map."""
+
+    name = "quits-after-three-steps"
+
+    def act(self, observations, infos):
+        return {a: (0 if infos[a]["step"] < 3 else 1) for a in observations}
+
+
 def test_continuous_mode_reports_the_share_of_steps_at_threshold():
     """In continuous mode success only says "at the threshold once"; each record counts
     the steps that ended at/above it (here counted again by hand from the env's FNC), the
-    summary averages their share, and the table shows it. Without continuous mode the
-    count is 0 or 1 and the table has no such column."""
+    summary averages their share of the episode's max_steps (an episode cut short by a
+    crash counts its missing steps as not at the threshold: ending early is no gain), and
+    the table shows it. Without continuous mode the count is 0 or 1 and the table has no
+    such column."""
     settings = {**SMALL, "continuous": True, "threshold": 0.6, "max_steps": 8}
-    res = compare(["stay", "greedy"], 6, seed=0, env_overrides=settings)
+    res = compare(["stay", "greedy", _QuitsAfterThreeSteps()], 6, seed=0,
+                  env_overrides=settings)
     env = UanetParallelEnv(**settings, split="test")
     for record in res.episodes:
         if record.planner != "stay":
@@ -1049,8 +1061,12 @@ def test_continuous_mode_reports_the_share_of_steps_at_threshold():
         assert record.steps_above == above
     counts = [e.steps_above for e in res.by_planner("stay")]
     assert 0 < sum(counts) and max(counts) > 1  # more than one step counts here
-    share = np.mean([100 * e.steps_above / e.steps for e in res.by_planner("stay")])
+    share = np.mean([100 * e.steps_above / 8 for e in res.by_planner("stay")])
     assert res.summary[0]["mean_share_above"] == pytest.approx(share)
+    crashing = res.by_planner("quits-after-three-steps")
+    assert any(e.crashed_agents and 0 < e.steps_above < e.steps < 8 for e in crashing)
+    assert res.summary[2]["mean_share_above"] == pytest.approx(
+        np.mean([100 * e.steps_above / 8 for e in crashing]))
     table = format_table(res)
     assert "steps at threshold %" in table.splitlines()[0]
     assert f"{share:.1f}" in table.splitlines()[2]
