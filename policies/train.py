@@ -737,17 +737,71 @@ def check_run_folder(out_dir: str | Path, config: TrainConfig, resume: bool) -> 
     if resume:
         if not ckpt.exists():
             raise FileNotFoundError(f"nothing to resume: no {ckpt}")
-        _check_resumable(ckpt, config)
-        if (out / "log.csv").exists():
-            read_log(out / "log.csv")  # every column, every value a number, or it names both
-    elif ckpt.exists() or (out / "best.safetensors").exists() or _read_log(out / "log.csv"):
+        metadata = _check_resumable(ckpt, config)
+        _check_log_matches(out / "log.csv", ckpt, metadata)
+    elif ckpt.exists() or (out / "best.safetensors").exists() or _read_log_named(
+            out / "log.csv"):
         raise ValueError(f"{out} already holds a run (checkpoint, best weights or log); "
                          "resume it (--resume), choose another --out, or delete it first")
 
 
-def _check_resumable(ckpt: Path, config: TrainConfig) -> None:
+def completed_epochs(out_dir: str | Path) -> int:
+    """Epochs the run in ``out_dir`` has finished, as its checkpoint says (0 without one;
+    the log can hold one row more, written just before a checkpoint that never was)."""
+    ckpt = Path(out_dir) / "checkpoint.safetensors"
+    if not ckpt.exists():
+        return 0
+    return _checkpoint_epoch(ckpt, read_checkpoint(ckpt)[1]) + 1
+
+
+def _checkpoint_epoch(ckpt: Path, metadata: dict[str, str]) -> int:
+    try:
+        epoch = json.loads(metadata["epoch"])
+    except (KeyError, TypeError, ValueError) as err:
+        raise CheckpointError(f"{ckpt} is not a training checkpoint (missing {err})") from err
+    if isinstance(epoch, bool) or not isinstance(epoch, int) or epoch < 0:
+        raise CheckpointError(f"{ckpt}: bad training checkpoint epoch {epoch!r} (expected "
+                              "an int >= 0)")
+    return epoch
+
+
+def _check_log_matches(log: Path, ckpt: Path, metadata: dict[str, str]) -> None:
+    """A resume reads the best held-out success so far from ``log``: it must hold a row
+    for every epoch up to the checkpoint's (every column a number), the last of them the
+    row the checkpoint stored, or a ``ValueError`` names the file."""
+    epoch = _checkpoint_epoch(ckpt, metadata)
+    if not log.exists():
+        raise FileNotFoundError(f"no training log at {log}: a resume needs the run's log.csv "
+                                f"(its {epoch + 1} rows up to the checkpoint's epoch)")
+    rows = read_log(log)  # every column, every value a number, or it names both
+    if len(rows) < epoch + 1:
+        raise ValueError(f"{log} has {len(rows)} row(s), the checkpoint {ckpt} is of epoch "
+                         f"{epoch + 1}: the log is not this run's (or was cut)")
+    try:
+        stored = json.loads(metadata["log"])
+    except (KeyError, TypeError, ValueError):
+        return  # a checkpoint without its log row: nothing to compare with
+    row = rows[epoch]
+    if not isinstance(stored, dict) or any(
+            not _same_number(row.get(k), stored.get(k)) for k in CSV_FIELDS if k != "seconds"):
+        raise ValueError(f"{log}: row {epoch + 1} is not the one the checkpoint {ckpt} "
+                         "stored for its epoch: the log is not this run's (or was edited)")
+
+
+def _same_number(logged: Any, stored: Any) -> bool:
+    """A log.csv value (a float, NaN for "none") is the checkpoint's JSON one (None for
+    NaN)."""
+    if logged is None:
+        return False
+    if stored is None or isinstance(stored, float) and math.isnan(stored):
+        return math.isnan(logged)
+    return is_finite_real(stored) and logged == stored
+
+
+def _check_resumable(ckpt: Path, config: TrainConfig) -> dict[str, str]:
     """Raise ``ValueError`` naming every setting (``--epochs`` aside) in which ``config``
-    differs from the run that wrote ``ckpt``, before anything is loaded."""
+    differs from the run that wrote ``ckpt``, before anything is loaded; return the
+    checkpoint's metadata."""
     _, metadata = read_checkpoint(ckpt)
     try:
         saved = TrainConfig.from_dict(json.loads(metadata["train_config"]))
@@ -764,6 +818,7 @@ def _check_resumable(ckpt: Path, config: TrainConfig) -> None:
     if differ:
         raise ValueError(f"{ckpt} was written with other settings; resume with the same ones "
                          f"(only the epochs may change): {', '.join(differ)}")
+    return metadata
 
 
 def _episode_seeds(config: TrainConfig, epoch: int, batch: int, n: int,
@@ -916,16 +971,18 @@ def check_weights_path(weights: str | Path, run_dir: str | Path | None = None) -
     """``weights`` as a ``Path`` if it may be written by :func:`save_weights`, else a
     ``ValueError`` naming it: it must end in ``.safetensors`` (its JSON sidecar
     ``weights.with_suffix(".json")`` must be another file), and must not be the resumable
-    checkpoint of the run in ``run_dir``."""
+    checkpoint or the best weights of the run in ``run_dir``."""
     path = Path(weights)
     if path.suffix != ".safetensors":
         raise ValueError(f"weights path {str(weights)!r} must end in .safetensors (its JSON "
                          f"sidecar is {str(path.with_suffix('.json'))!r})")
     if run_dir is not None:
-        ckpt = Path(run_dir) / "checkpoint.safetensors"
-        if path.resolve() == ckpt.resolve():
-            raise ValueError(f"weights path {str(weights)!r} is the run's resumable "
-                             f"checkpoint {str(ckpt)!r}: export somewhere else")
+        for name, what in (("checkpoint.safetensors", "resumable checkpoint"),
+                           ("best.safetensors", "best weights (the file exported)")):
+            own = Path(run_dir) / name
+            if path.resolve() == own.resolve():
+                raise ValueError(f"weights path {str(weights)!r} is the run's {what} "
+                                 f"{str(own)!r}: export somewhere else")
     return path
 
 
@@ -970,6 +1027,15 @@ def _read_log(path: Path) -> list[dict[str, str]]:
         return []
     with path.open(newline="") as f:
         return list(csv.DictReader(f))
+
+
+def _read_log_named(path: Path) -> list[dict[str, str]]:
+    """:func:`_read_log`, with an error naming ``path`` for a file that is not text."""
+    try:
+        return _read_log(path)
+    except (OSError, UnicodeDecodeError, csv.Error) as err:
+        raise ValueError(f"{path}: not a training log.csv of `uanet-swarm train` "
+                         f"({err})") from None
 
 
 def _write_log(path: Path, rows: list[dict]) -> None:

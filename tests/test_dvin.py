@@ -266,6 +266,39 @@ def test_a_resume_drops_log_rows_after_its_checkpoints_epoch(tmp_path, monkeypat
     assert _log_column(run, "epoch") == ["1", "2"]
 
 
+def test_a_resume_refuses_a_log_that_is_not_its_runs(tmp_path):
+    """The best held-out success so far comes from the log: a missing, cut or edited
+    log.csv is refused on resume, naming it, and no file changes; the epochs done are the
+    checkpoint's, not the log's (which may hold one row more)."""
+    from policies.train import completed_epochs
+
+    run = tmp_path / "run"
+    train(tiny_config(epochs=1), run, progress=False)
+    epoch_1 = (run / "checkpoint.safetensors").read_bytes()
+    train(tiny_config(epochs=2), run, resume=True, progress=False)
+    assert completed_epochs(run) == 2 and completed_epochs(tmp_path / "none") == 0
+    log = (run / "log.csv").read_text()
+    header, first, second = log.strip().splitlines()
+    edited = second.split(",")
+    edited[3] = str(float(edited[3]) + 1.0)  # the loss of epoch 2
+    for text, match in [
+            (None, "no training log at .*log.csv: a resume needs the run's log.csv"),
+            (header + "\n", r"has 0 row\(s\), the checkpoint .* is of epoch 2"),
+            (f"{header}\n{first}\n", r"has 1 row\(s\)"),
+            (f"{header}\n{first}\n{','.join(edited)}\n", "row 2 is not the one the checkpoint")]:
+        if text is None:
+            (run / "log.csv").unlink()
+        else:
+            (run / "log.csv").write_text(text)
+        before = {f.name: f.read_bytes() for f in run.iterdir()}
+        with pytest.raises((ValueError, FileNotFoundError), match=match):
+            train(tiny_config(epochs=3), run, resume=True, progress=False)
+        assert {f.name: f.read_bytes() for f in run.iterdir()} == before
+    (run / "log.csv").write_text(log)
+    (run / "checkpoint.safetensors").write_bytes(epoch_1)  # epoch 2's checkpoint lost
+    assert completed_epochs(run) == 1  # with two log rows
+
+
 def test_seeded_run_is_reproducible_and_resumes_exactly(tmp_path):
     torch.manual_seed(tiny_config().seed)
     initial = _weights(DVIN(tiny_config().dvin))  # train()'s seeded initial model
@@ -1101,7 +1134,7 @@ def _tree(folder) -> dict:
             if f.is_file()}
 
 
-def test_an_export_path_that_is_its_own_sidecar_or_the_runs_checkpoint_is_refused(
+def test_an_export_path_that_is_its_own_sidecar_or_the_runs_own_file_is_refused(
         tmp_path, capsys):
     from policies.train import check_weights_path, save_weights
     from uanet_swarm.cli import main
@@ -1126,6 +1159,8 @@ def test_an_export_path_that_is_its_own_sidecar_or_the_runs_checkpoint_is_refuse
             (["train", "--export", str(tmp_path / "W.json")], "W.json' must end in"),
             (["train", "--export", str(run / "checkpoint.safetensors")],
              "run/checkpoint.safetensors' is the run's resumable checkpoint"),
+            (["train", "--export", str(run / "best.safetensors")],  # refused before training
+             "run/best.safetensors' is the run's best weights (the file exported)"),
             (["train-forecast", "--episodes", "1"], "run' must end in .safetensors")):
         # refused up front: the run would take seconds and write run/
         assert main([*argv, "--out", str(run), "--epochs", "1", "--no-progress"]) == 2
@@ -1134,7 +1169,7 @@ def test_an_export_path_that_is_its_own_sidecar_or_the_runs_checkpoint_is_refuse
     (tmp_path / "link.safetensors").symlink_to(run / "checkpoint.safetensors")
     with pytest.raises(ValueError, match="resumable checkpoint"):  # a link to it too
         check_weights_path(tmp_path / "link.safetensors", run)
-    assert check_weights_path(run / "best.safetensors", run).name == "best.safetensors"
+    assert check_weights_path(run / "other.safetensors", run).name == "other.safetensors"
 
 
 @pytest.mark.parametrize("argv, match", [

@@ -138,8 +138,8 @@ def run(args: argparse.Namespace) -> int:
     from policies.train import (
         check_run_folder,
         check_weights_path,
+        completed_epochs,
         export_weights,
-        read_log,
         train,
     )
 
@@ -150,8 +150,7 @@ def run(args: argparse.Namespace) -> int:
     if args.export:
         writable_path(args.export), writable_path(Path(args.export).with_suffix(".json"))
     out = Path(args.out)
-    log = out / "log.csv"
-    if args.resume and log.exists() and len(read_log(log)) >= config.epochs:
+    if args.resume and completed_epochs(out) >= config.epochs:  # as its checkpoint says
         print(f"the run in {args.out}/ has run its --epochs {config.epochs} already: "
               "nothing to train, no file changed (a larger --epochs continues it)")
     else:
