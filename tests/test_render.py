@@ -45,6 +45,57 @@ def test_pettingzoo_render_test(monkeypatch):
     render_test(uanet_swarm.env)
 
 
+def test_an_ended_world_of_a_batch_draws_the_same_frame_at_every_later_step():
+    """A world that ended is frozen, its header included (its own last step, not the
+    batch's)."""
+    from dataclasses import replace
+
+    from uanet_swarm import EnvConfig, World
+    from uanet_swarm.scenario import generate_episode
+
+    cfg = EnvConfig(split="test", max_steps=6)
+    episodes = [generate_episode(cfg, s) for s in range(4)]
+    row = int(np.flatnonzero(~episodes[3].obstacles[:, 1])[0])  # one cell from the west edge
+    episodes[3] = replace(episodes[3], agent_start=np.array([[row, 1]], np.int16))
+    world = World(cfg, episodes)
+    renderer = render.Renderer(cfg)
+    world.step(np.array([[0], [0], [0], [0]]))
+    world.step(np.array([[0], [0], [0], [7]]))  # world 3's agent: west, west, off the map
+    world.step(np.array([[0], [0], [0], [7]]))
+    assert world.done[3] and world.end_step[3] == 3 and not world.done[:3].all()
+    at_end = renderer.draw(world, 3, world.episodes[3])
+    world.step(np.zeros((4, 1), np.int64))
+    np.testing.assert_array_equal(renderer.draw(world, 3, world.episodes[3]), at_end)
+    renderer.close()
+
+
+def test_human_windows_share_the_one_display_and_the_last_closes_it(monkeypatch):
+    """pygame has one display per process: a second ``human`` env (or an ``rgb_array`` one
+    made between them) does not break the first's window, closing one leaves the other
+    drawing, and the last one shuts the display."""
+    import pygame
+
+    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
+    monkeypatch.setattr(render, "_set_dummy_driver", False)
+    monkeypatch.setattr(render, "_open_windows", 0)
+    first = uanet_swarm.parallel_env(render_mode="human", max_steps=3)
+    first.reset(seed=0)
+    frames = uanet_swarm.parallel_env(render_mode="rgb_array", max_steps=3)
+    frames.reset(seed=0)
+    frames.render()
+    second = uanet_swarm.parallel_env(render_mode="human", max_steps=3, grid_size=20)
+    second.reset(seed=0)  # another size: the shared window is resized for it
+    first.step({"uav_0": 0})
+    assert pygame.display.get_surface().get_size() == (first._renderer.width,
+                                                       first._renderer.height)
+    first.close()
+    second.step({"uav_0": 0})
+    assert pygame.display.get_init()
+    second.close()
+    assert not pygame.display.get_init() and render._open_windows == 0
+    assert frames.render().shape == (frames._renderer.height, frames._renderer.width, 3)
+
+
 def test_human_mode_with_a_failing_chosen_driver_draws_off_screen(monkeypatch):
     import os
 
@@ -415,7 +466,13 @@ def test_gif_hold_beyond_a_gif_frame_delay_is_refused_before_playing(tmp_path):
     with pytest.raises(ValueError, match="show_field must be a bool, got 'no'"):
         record_episode(SMALL, FunctionPolicy(never_called), tmp_path / "d" / "x.gif",
                        show_field="no")
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["long.gif", "long.mp4"]
+    # GIF delays are hundredths of a second, and browsers slow down those under 2
+    with pytest.raises(ValueError, match="fps=51 is too fast for a GIF.*fps <= 50"):
+        record_episode(SMALL, FunctionPolicy(never_called), tmp_path / "d" / "x.gif", fps=51)
+    record_episode(SMALL, FunctionPolicy(stay_policy), tmp_path / "fast.gif", fps=50)
+    with Image.open(tmp_path / "fast.gif") as gif:
+        assert gif.info["duration"] == 20
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fast.gif", "long.gif", "long.mp4"]
 
 
 @pytest.mark.parametrize("kwargs, needle", [

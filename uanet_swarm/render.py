@@ -96,6 +96,9 @@ LEGEND_PX = 24
 _disc = getattr(pygame.draw, "aacircle", pygame.draw.circle)
 
 _set_dummy_driver = False  # True when this module set SDL_VIDEODRIVER=dummy itself
+#: ``human`` renderers with a window open: pygame has one display per process, which they
+#: share (each draws its frame into it); the last one to close shuts it.
+_open_windows = 0
 
 
 def _outside_level() -> int:
@@ -309,7 +312,8 @@ class Renderer:
         fnc = float(world.fnc[b])
         outcome = str(world.outcome()[b])
         x = 10
-        for text, colour in ((f"step {world.t}/{cfg.max_steps}", HEADER_TEXT),
+        step = min(world.t, int(world.end_step[b]))  # an ended world stays at its last step
+        for text, colour in ((f"step {step}/{cfg.max_steps}", HEADER_TEXT),
                              (f"FNC {fnc:.3f}", HEADER_TEXT)):
             label = self.font.render(text, True, colour)
             s.blit(label, (x, 6))
@@ -376,13 +380,22 @@ class Renderer:
         if self.window is None or self.clock is None:
             self.window, self.clock = self._open_window()
         pygame.event.pump()
-        self.window.blit(self.surface, (0, 0))
+        window = pygame.display.get_surface()  # shared: another renderer may have resized it
+        if window is None or window.get_size() != (self.width, self.height):
+            window = pygame.display.set_mode((self.width, self.height))
+        self.window = window
+        window.blit(self.surface, (0, 0))
         pygame.display.flip()
         self.clock.tick(self.fps)
 
     def _open_window(self) -> tuple[pygame.Surface, pygame.time.Clock]:
-        """Open the display (off-screen when there is none): the window and its clock."""
-        global _set_dummy_driver
+        """Open the display (off-screen when there is none), or join the one another
+        ``human`` renderer has open: the window and its clock."""
+        global _set_dummy_driver, _open_windows
+        shared = pygame.display.get_surface() if pygame.display.get_init() else None
+        if _open_windows and shared is not None:
+            _open_windows += 1
+            return shared, pygame.time.Clock()
         if _set_dummy_driver:  # an earlier headless renderer chose it, not the user
             del os.environ["SDL_VIDEODRIVER"]
             _set_dummy_driver = False
@@ -405,12 +418,16 @@ class Renderer:
                 else:  # SDL read it at init: give the user's choice back for later windows
                     os.environ["SDL_VIDEODRIVER"] = chosen
         pygame.display.set_caption("uanet-swarm")
+        _open_windows += 1
         return window, pygame.time.Clock()
 
     def close(self) -> None:
+        global _open_windows
         if self.window is not None:
-            pygame.display.quit()
             self.window = None
+            _open_windows = max(_open_windows - 1, 0)
+            if not _open_windows:  # the last window of the process
+                pygame.display.quit()
 
 
 def component_colours(labels: np.ndarray, active: np.ndarray) -> list[tuple[int, int, int]]:

@@ -28,6 +28,7 @@ from uanet_swarm.scenario import check_seed
 
 VIDEO_SUFFIXES = (".mp4", ".gif")
 GIF_MAX_FRAME_MS = 655_350  # a GIF frame's delay is a 16-bit count of 10 ms units
+GIF_MAX_FPS = 50  # 20 ms frames: browsers show delays under 2 hundredths as 100 ms
 
 
 def record_episode(
@@ -51,7 +52,7 @@ def record_episode(
             replaced only once the episode has been played and written: on an error an
             existing file keeps its content and no new folder is left behind.
         seed: the episode (``env.reset(seed=seed)``).
-        fps: frames per second of the video.
+        fps: frames per second of the video (a GIF: at most ``GIF_MAX_FPS``, 50).
         hold_last: extra copies of the last frame, so the outcome stays on screen; in a
             GIF the last frame's ``(1 + hold_last) * 1000 / fps`` ms must fit a GIF frame
             delay (at most ``GIF_MAX_FRAME_MS``, 655.35 s).
@@ -80,6 +81,10 @@ def record_episode(
     if not is_int(hold_last) or hold_last < 0:
         raise ValueError(f"hold_last must be a non-negative int, got {hold_last!r}")
     fps, hold_last = int(fps), int(hold_last)  # numpy ints: plain
+    if suffix == ".gif" and fps > GIF_MAX_FPS:
+        raise ValueError(f"fps={fps!r} is too fast for a GIF: its frame delays are in "
+                         f"hundredths of a second and browsers show shorter ones than 2 as "
+                         f"slow frames; use fps <= {GIF_MAX_FPS}, or an .mp4")
     if suffix == ".gif" and (1 + hold_last) * 1000 > GIF_MAX_FRAME_MS * fps:
         raise ValueError(f"hold_last={hold_last!r} at fps={fps!r} shows the last GIF frame "
                          f"{(1 + hold_last) * 1000 / fps:g} ms; a GIF frame lasts at most "
