@@ -385,6 +385,23 @@ def test_data_build_checks_its_output_before_reading_reports(out, needle, capsys
     assert needle in capsys.readouterr().err
 
 
+def test_data_build_names_the_file_it_cannot_build_from(capsys, tmp_path: Path) -> None:
+    """No reports, or a timestamp decades off, is an error naming the file; a replay
+    dataset given as reports says what it is and how to play it; nothing is written."""
+    from uanet_swarm.cli import main
+    from uanet_swarm.mobility.replay import SHIPPED
+
+    empty = tmp_path / "empty.json"
+    empty.write_text("[]")
+    out = tmp_path / "t.npz"
+    assert main(["data", "build", "--from", str(empty), "--out", str(out)]) == 2
+    assert f"{empty}: no position reports to build tracks from" in capsys.readouterr().err
+    assert main(["data", "build", "--from", str(SHIPPED), "--out", str(out)]) == 2
+    assert (f"is a replay dataset (.npz), not ADS-B reports: play it with --env "
+            f"mobility={SHIPPED}") in capsys.readouterr().err
+    assert not out.exists()
+
+
 def test_plot_mobility_bounds_the_grid_as_the_env_does(capsys, tmp_path: Path) -> None:
     from uanet_swarm.cli import main
 

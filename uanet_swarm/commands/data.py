@@ -57,15 +57,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _build(args: argparse.Namespace) -> int:
     from uanet_swarm.mobility.adsb import load_reports
-    from uanet_swarm.mobility.replay import build_tracks
+    from uanet_swarm.mobility.replay import build_tracks, is_zip
     from uanet_swarm.paths import atomic_write, writable_path
 
     if args.out.suffix != ".npz":
         raise ValueError(f"--out {str(args.out)!r} must end in .npz")
     _check_input(args.source, "--from")
+    if args.source.suffix.lower() == ".npz" or is_zip(args.source):
+        raise ValueError(f"--from {str(args.source)!r} is a replay dataset (.npz), not ADS-B "
+                         f"reports: play it with --env mobility={args.source}")
     out = writable_path(args.out)  # before the seconds of parsing
     reports = load_reports(args.source)
-    tracks = build_tracks(reports)
+    try:
+        tracks = build_tracks(reports)
+    except ValueError as err:  # e.g. no reports, or a span of decades: say which file
+        raise ValueError(f"{args.source}: {err}") from None
     with atomic_write(out) as tmp:  # never left half written (the shipped file, perhaps)
         tracks.save(tmp)
     print(f"{len(reports)} reports of {len(reports.icao24_names)} aircraft "

@@ -17,8 +17,8 @@ Processing, from position reports (``adsb.Reports``) to a ``ReplayTracks`` datas
 scale onto the ``grid_size`` x ``grid_size`` map, and a node that would move more than
 ``max_speed`` cells in a step lags behind its track until it catches up. An episode starts
 at a random frame of its split's time line: the slots replay the tracks flying at that
-frame; when there are fewer than ``n_nodes`` (there usually are: the data has 7-25
-aircraft at a time in the region), the other slots replay tracks of the same split
+frame; when there are fewer than ``n_nodes`` (there always are: the data has 1-12
+aircraft at a time in the region, 6.1 on average), the other slots replay tracks of the same split
 time-shifted, from a random point of their flight (the paper "rescaled the number of
 nodes"). When a slot's flight leaves the region or lands, the slot is handed over to a
 real flight of that moment not yet replayed, or else to another track from its start.
@@ -409,7 +409,7 @@ class _Pool:
     starts: list[int]
 
 
-def _is_zip(path: Path) -> bool:
+def is_zip(path: Path) -> bool:
     """The file starts as a zip archive does (an ``.npz`` saved without its suffix)."""
     try:
         with path.open("rb") as f:
@@ -441,7 +441,7 @@ class ReplayMobility:
         """A built dataset (``.npz``, or any zip archive: numpy's format) or a file of ADS-B
         reports, processed with ``config``."""
         path = Path(path)
-        if path.suffix.lower() == ".npz" or (not path.suffix and _is_zip(path)):
+        if path.suffix.lower() == ".npz" or (not path.suffix and is_zip(path)):
             return cls(ReplayTracks.load(path))
         from uanet_swarm.mobility.adsb import load_reports
         return cls(build_tracks(load_reports(path), config))
