@@ -97,6 +97,26 @@ def test_gymnasium_view_plays_the_parallel_envs_episodes():
         np.testing.assert_array_equal(obs["observation"], swarm_obs["uav_0"]["observation"])
 
 
+def test_gymnasium_view_says_to_reset_first_and_after_the_end():
+    """Stepping a view never reset (or a copy, which is rebuilt, not yet reset) asks for
+    reset() first; stepping after the end says the episode has ended."""
+    import copy
+
+    env = UanetGymEnv(**SMALL)
+    with pytest.raises(RuntimeError, match=r"call reset\(\) before step\(\)"):
+        env.step(0)
+    env.reset(seed=0)
+    env.step(0)
+    with pytest.raises(RuntimeError, match=r"call reset\(\) before step\(\)"):
+        copy.deepcopy(env).step(0)
+    done = False
+    while not done:
+        _, _, terminated, truncated, _ = env.step(0)
+        done = terminated or truncated
+    with pytest.raises(RuntimeError, match="the episode has ended"):
+        env.step(0)
+
+
 def test_gymnasium_view_is_single_agent():
     with pytest.raises(ValueError, match="n_agents"):
         UanetGymEnv(n_agents=2)
