@@ -10,10 +10,11 @@ the next ``L`` steps: each step it plans on the replay's real positions for step
 the first move and re-plans. ``L = 0`` sees only the present (like ``fnc-bfs``); ``L`` at
 the episode length is the exhaustive method itself. Prints success rate per ``L`` on the
 same held-out test episodes, beside the present-only ``fnc-predict`` (a constant-velocity
-forecast instead of the truth). ``--current-flights`` adds the ceiling of any forecast of
-the nodes from what they are doing now: the true future of every slot's current flight to
-the episode's end, but a slot handed over to a new flight is held where its old flight
-was (which flight comes next, and where, is not in the present).
+forecast instead of the truth). ``--current-flights`` adds a planner that knows the true
+future of every slot's current flight to the episode's end, but holds a slot handed over
+to a new flight where its old flight was (which flight comes next, and where, is not in
+the present). Each row is a strong planner with that knowledge, not an upper bound on
+what any planner with it can do (docs/dvin.md).
 ``--sampled-handovers K`` adds the same with the new flights drawn instead of held: each
 step, ``K`` futures in which every handed-over slot flies a random *training-split* track
 from its start (what a planner could learn of where flights appear); the first move

@@ -659,6 +659,78 @@ def test_foresight_benchmark_joint_planning_with_the_whole_future_is_the_oracle(
     np.testing.assert_array_equal(foresight.known_future(world, 9), traj[2:])
 
 
+def _foresight():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "foresight", Path(__file__).resolve().parents[1] / "benchmarks" / "foresight.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_foresight_rows_whole_future_is_the_oracle_and_current_flights_are_held():
+    """One agent: re-planned on the whole true future it succeeds exactly where EM does;
+    ``current_flights`` is each slot's true cells up to its next handover and its last
+    cell before it after that (rebuilt here from the replay and its handover marks)."""
+    foresight = _foresight()
+    cfg = EnvConfig(split="test", n_nodes=14, grid_size=10, max_steps=5, comm_range=2.5)
+    seeds = range(24)
+    whole = foresight.success_rate(cfg, seeds, cfg.max_steps)
+    oracle = [optimal_plan(cfg, generate_episode(cfg, s)).success_step is not None
+              for s in seeds]
+    assert whole.tolist() == oracle and 0 < sum(oracle) < len(seeds)
+    world = World.from_seeds(EnvConfig(split="test"), [3])  # the default replay: handovers
+    world.step(np.zeros((1, 1), np.int64))
+    world.step(np.zeros((1, 1), np.int64))
+    t, traj = world.t, world.trajectories[0]
+    handover = world.episodes[0].mobility.handover
+    held = foresight.current_flights(world, t)
+    assert handover[t + 1:].any()  # some slot changes flight in what is left
+    for slot in range(traj.shape[1]):
+        later = np.flatnonzero(handover[t + 1:, slot])
+        end = t + 1 + later[0] if later.size else traj.shape[0]  # its next flight's row
+        expected = traj[t + 1:, slot].copy()
+        expected[end - t - 1:] = traj[end - 1, slot]
+        np.testing.assert_array_equal(held[:, slot], expected)
+    # sampled futures change a slot only from its next handover on, to a training track
+    tracks = [np.array([[0, 0], [0, 1]], np.int16), np.array([[5, 5]], np.int16)]
+    futures = foresight.sampled_flights(world, t, held, tracks, 3, np.random.default_rng(0))
+    first = np.where(handover[t + 1:].any(axis=0), handover[t + 1:].argmax(axis=0), len(held))
+    for slot in range(traj.shape[1]):
+        before = slice(0, first[slot])
+        assert (futures[:, before, slot] == held[None, before, slot]).all()
+        for k in range(3):
+            drawn = futures[k, first[slot]:, slot]
+            assert any(np.array_equal(drawn, track[np.minimum(np.arange(len(drawn)),
+                                                              len(track) - 1)])
+                       for track in tracks)  # from its start, held at its end
+
+
+def test_foresight_vote_move_on_the_true_future_is_an_optimal_first_move():
+    """Given only the true future, ``vote_move``'s move keeps the earliest success EM finds
+    (played on by EM from there), and it is None where no success is reachable."""
+    foresight = _foresight()
+    cfg = EnvConfig(split="test", n_nodes=14, grid_size=10, max_steps=5, comm_range=2.5)
+    seen = {True: 0, False: 0}
+    for seed in range(24):
+        episode = generate_episode(cfg, seed)
+        world = World(cfg, [episode])
+        best = optimal_plan(cfg, episode).success_step
+        move = foresight.vote_move(world.trajectories[0, 1:][None], world, cfg.threshold)
+        seen[best is not None] += 1
+        if best is None:
+            assert move is None
+            continue
+        world.step(np.array([[move]]))
+        if world.success[0]:
+            assert best == 1, seed
+        else:  # EM from step 1 on counts its steps from there
+            rest = optimal_plans(world)[0].success_step
+            assert rest is not None and 1 + rest == best, seed
+    assert seen[True] and seen[False]
+
+
 @pytest.mark.parametrize("n_nodes, grid_size, max_steps, comm_range, threshold", [
     (10, 8, 3, 2.5, 0.6), (12, 10, 4, 3.0, 0.8), (14, 9, 3, 3.5, 0.9)])
 def test_continuous_mode_oracle_has_the_most_steps_at_threshold_of_all_sequences(
