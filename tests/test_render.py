@@ -590,8 +590,8 @@ def test_the_first_steps_decision_time_is_told_apart_from_the_median(tmp_path, m
     assert summary["decision_time_first_s"] == 5.0
     assert summary["decision_time_median_s"] == float(np.median(later))
     print_summary(summary)
-    assert (f"\nfirst step:    5000.0 ms (with one-time set-up), then a median of "
-            f"{np.median(later) * 1e3:.2f} ms per step\n") in capsys.readouterr().out
+    assert (f"\nfirst step:    5000.0 ms, then a median of {np.median(later) * 1e3:.2f} ms "
+            "per step (the policy's one-time set-up not counted)\n") in capsys.readouterr().out
 
 
 def test_component_colours_rank_components_by_size_and_grey_out_the_rest():

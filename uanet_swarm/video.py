@@ -68,9 +68,10 @@ def record_episode(
         "path"}``; ``fnc_per_step[t]`` is the FNC after ``t`` steps, ``steps_above`` the
         steps that ended at/above the threshold (in continuous mode, how long the swarm
         stayed connected), ``decision_time_s`` the total time spent in ``policy.act``,
-        ``decision_time_first_s`` the first step's (with the policy's one-time set-up:
-        loading compiled kernels, torch's first calls) and ``decision_time_median_s`` the
-        median of the later steps' (the first's if there is no other; 0.0 with no step).
+        ``decision_time_first_s`` the first step's (the policy's ``prepare`` runs before
+        the clock, but a first call can still be slower) and ``decision_time_median_s``
+        the median of the later steps' (the first's if there is no other; 0.0 with no
+        step).
     """
     path = Path(path)
     suffix = path.suffix.lower()

@@ -81,9 +81,9 @@ def print_summary(summary: dict, starts_solved: bool = False) -> None:
     print(f"decision time: {summary['decision_time_s'] * 1e3:.1f} ms in all, "
           f"{summary['decision_time_per_step_s'] * 1e3:.2f} ms per step")
     if summary["steps"] > 1:
-        print(f"first step:    {summary['decision_time_first_s'] * 1e3:.1f} ms (with "
-              "one-time set-up), then a median of "
-              f"{summary['decision_time_median_s'] * 1e3:.2f} ms per step")
+        print(f"first step:    {summary['decision_time_first_s'] * 1e3:.1f} ms, then a "
+              f"median of {summary['decision_time_median_s'] * 1e3:.2f} ms per step "
+              "(the policy's one-time set-up not counted)")
     print(f"video:         {summary['path']} ({summary['frames']} frames)")
 
 
