@@ -412,6 +412,36 @@ def test_plot_mobility_bounds_the_grid_as_the_env_does(capsys, tmp_path: Path) -
     assert not out.exists()
 
 
+def test_stale_reports_after_touchdown_are_dropped_only_when_asked() -> None:
+    """A landing whose transponder then repeats its last position for 60 s, airborne: by
+    default the track keeps the held tail (as the shipped replay does); with ``stale_s``
+    the held reports count as on the ground, the run of 20 s or more only (a 10 s hold
+    stays), and a flight that never holds still is untouched."""
+    from uanet_swarm.mobility.replay import stale_reports
+
+    t0 = 1633608000.0 + 400
+    landing = line(t0, 200, (-26.0, 5.0), (-2.0, 1.0), alt=(6000, 300))
+    tail = {"t": t0 + 200 + np.arange(60.0), "x": np.full(60, -2.0), "y": np.full(60, 1.0),
+            "alt": np.full(60, 34000.0)}  # frozen, a nonsense altitude, onground 0
+    landing = {k: np.r_[landing[k], tail[k]] for k in ("t", "x", "y", "alt")}
+    brief = line(t0, 300, (26.0, -10.0), (-26.0, -10.0))
+    for k in ("x", "y"):  # a 10 s hold in mid-flight (still: equal positions)
+        brief[k][100:110] = brief[k][100]
+    through = line(t0, 400, (0.0, -26.0), (0.0, 26.0))
+    reports = reports_of([landing, brief, through])
+    stale = stale_reports(reports, 20.0)
+    held = np.r_[np.zeros(199, bool), np.ones(61, bool)]  # the tail and its first point
+    np.testing.assert_array_equal(stale, np.r_[held, np.zeros(300 + 400, bool)])
+    kept, cleaned = build_tracks(reports), build_tracks(reports, ReplayConfig(stale_s=20.0))
+    assert kept.length.sum() > cleaned.length.sum()
+    # the held tail's altitude made the landing a "fly_in"; without it, a landing
+    assert [PATTERNS[p] for p in kept.flight_patterns()][0] == "fly_in"
+    assert [PATTERNS[p] for p in cleaned.flight_patterns()][0] == "land"
+    assert kept.config.stale_s is None and cleaned.config.stale_s == 20.0
+    with pytest.raises(ValueError, match="invalid stale_s=0: must be None or a number > 0"):
+        ReplayConfig(stale_s=0)
+
+
 def test_ground_reports_make_no_track_and_every_piece_is_long_enough() -> None:
     """An aircraft that only taxis (on the ground) adds no flight; a flight cut at a
     split change leaves no piece shorter than ``min_steps`` frames (here a 25 s test

@@ -34,6 +34,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="output .npz; to replace the shipped replay (which every "
                             "number in the docs was measured on), give its path, "
                             "uanet_swarm/data/paris_tracks.npz")
+    build.add_argument("--stale-s", type=float, default=None, metavar="S",
+                       help="treat an aircraft that holds one position for S seconds or "
+                            "more as on the ground (stale reports after touchdown; 20 drops "
+                            "them from the Paris data; default: keep them, as the shipped "
+                            "replay does)")
     build.set_defaults(func=_build)
     stats = sub.add_parser("stats", help="tracks per pattern, episodes per split, import cost")
     stats.add_argument("--tracks", type=Path, default=None,
@@ -57,7 +62,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _build(args: argparse.Namespace) -> int:
     from uanet_swarm.mobility.adsb import load_reports
-    from uanet_swarm.mobility.replay import build_tracks, is_zip
+    from uanet_swarm.mobility.replay import ReplayConfig, build_tracks, is_zip
     from uanet_swarm.paths import atomic_write, writable_path
 
     if args.out.suffix != ".npz":
@@ -66,10 +71,11 @@ def _build(args: argparse.Namespace) -> int:
     if args.source.suffix.lower() == ".npz" or is_zip(args.source):
         raise ValueError(f"--from {str(args.source)!r} is a replay dataset (.npz), not ADS-B "
                          f"reports: play it with --env mobility={args.source}")
+    config = ReplayConfig(stale_s=args.stale_s) if args.stale_s is not None else None
     out = writable_path(args.out)  # before the seconds of parsing
     reports = load_reports(args.source)
     try:
-        tracks = build_tracks(reports)
+        tracks = build_tracks(reports, config)
     except ValueError as err:  # e.g. no reports, or a span of decades: say which file
         raise ValueError(f"{args.source}: {err}") from None
     with atomic_write(out) as tmp:  # never left half written (the shipped file, perhaps)

@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike
 
+from uanet_swarm.core import is_finite_real
 from uanet_swarm.mobility.adsb import Reports
 from uanet_swarm.mobility.base import PATTERNS, SPLITS, MobilityEpisode, Split
 
@@ -79,6 +80,11 @@ class ReplayConfig:
     """Every ``test_every``-th block is test time (paper: 1615 test vs 4440 train)."""
     guard_s: float = 60.0
     """Dropped at the start of every run of same-split blocks (s)."""
+    stale_s: float | None = None
+    """Reports of an aircraft that stays at exactly one position this long (s) or longer
+    are treated as on the ground: stale state vectors after touchdown, sent airborne
+    (docs/mobility.md, Known limits). None (the default, and the shipped replay's
+    setting): kept."""
 
     def __post_init__(self) -> None:
         for name in ("side_km", "step_s", "gap_s", "max_speed_kt", "block_s"):
@@ -90,6 +96,9 @@ class ReplayConfig:
             raise ValueError("test_every and min_steps must be >= 2")
         if not 0 <= self.guard_s < self.block_s:
             raise ValueError("guard_s must be in [0, block_s)")
+        if self.stale_s is not None and not (is_finite_real(self.stale_s)
+                                             and self.stale_s > 0):
+            raise ValueError(f"invalid stale_s={self.stale_s!r}: must be None or a number > 0")
 
 
 @dataclass(frozen=True)
@@ -182,10 +191,13 @@ class ReplayTracks:
         return ((start <= frames) & (frames < start + self.length[m][None])).sum(axis=1)
 
     def save(self, path: str | Path) -> None:
+        config = asdict(self.config)
+        if config["stale_s"] is None:  # a later setting, off: files as before it came
+            del config["stale_s"]
         np.savez_compressed(
             path, uv=self.uv, start=self.start, length=self.length, split=self.split,
             pattern=self.pattern, flight=self.flight, epoch=self.epoch, frames=self.frames,
-            airports=self.airports, config=np.array(json.dumps(asdict(self.config))))
+            airports=self.airports, config=np.array(json.dumps(config)))
 
     @classmethod
     def load(cls, path: str | Path) -> ReplayTracks:
@@ -286,6 +298,19 @@ def _check_span(reports: Reports) -> None:
                      f"({report(hi)}) has a wrong timestamp")
 
 
+def stale_reports(reports: Reports, stale_s: float) -> np.ndarray:
+    """bool per report: part of a run of one aircraft's reports at exactly one position
+    that lasts ``stale_s`` seconds or more (an aircraft in flight never holds still)."""
+    ac, t = reports.aircraft, reports.timestamp
+    same = np.r_[False, (ac[1:] == ac[:-1]) & (reports.latitude[1:] == reports.latitude[:-1])
+                 & (reports.longitude[1:] == reports.longitude[:-1])]
+    run = np.cumsum(~same)  # one id per run of identical positions (reports are sorted)
+    first = np.flatnonzero(~same)
+    last = np.r_[first[1:], len(t)] - 1
+    lasting = t[last] - t[first] >= stale_s
+    return lasting[run - 1]
+
+
 def build_tracks(reports: Reports, cfg: ReplayConfig | None = None) -> ReplayTracks:
     """Process position reports into replayable tracks (steps 1-6 of the module doc)."""
     cfg = cfg or ReplayConfig()
@@ -293,6 +318,8 @@ def build_tracks(reports: Reports, cfg: ReplayConfig | None = None) -> ReplayTra
         raise ValueError("no position reports to build tracks from")
     _check_span(reports)
     airborne = reports.onground != 1
+    if cfg.stale_s is not None:
+        airborne &= ~stale_reports(reports, cfg.stale_s)
     t_all = reports.timestamp[airborne]
     alt_all = np.where(reports.altitude[airborne] > cfg.max_altitude_ft, np.nan,
                        reports.altitude[airborne])
