@@ -280,8 +280,9 @@ def compare(planners: Sequence[Any] | str, episodes: int, seed: int = 0,
         progress: called with 1 after each (planner, episode) run (a tqdm ``update``).
         json_path: if given, checked writable before any work and written at the end.
         threads: torch's intra-op threads for every planner, set once the planners are
-            made (if torch is loaded by then: a planner without torch never loads it);
-            None leaves torch as the planners set it. One by default: a decision is small,
+            made (if torch is loaded by then: a planner without torch never loads it), and
+            given back as they were when ``compare`` was called (if torch was loaded
+            then); None leaves torch as the planners set it. One by default: a decision is small,
             and two threads contending with the simulator on a 2-core machine made a torch
             planner's decisions several times slower (docs/performance.md).
 
@@ -308,21 +309,34 @@ def compare(planners: Sequence[Any] | str, episodes: int, seed: int = 0,
         raise ValueError(f"split given twice: {split!r} and env split={overrides['split']!r}")
     overrides["split"] = split
     env = UanetParallelEnv(**overrides)  # validates every setting
+    loaded = sys.modules.get("torch")  # a process with torch gets its thread count back
+    saved = loaded.get_num_threads() if loaded is not None else None
     policies = make_planners(planners)
     torch = sys.modules.get("torch")
-    if threads is not None and torch is not None:  # the same for every planner
-        torch.set_num_threads(int(threads))
+    try:
+        if threads is not None and torch is not None:  # the same for every planner
+            torch.set_num_threads(int(threads))
+        return _compare(env, policies, int(episodes), int(seed), split, overrides, progress,
+                        json_path, None if torch is None else torch.get_num_threads())
+    finally:
+        if loaded is not None and saved is not None:
+            loaded.set_num_threads(saved)
+
+
+def _compare(env: UanetParallelEnv, policies: list[Policy], episodes: int, seed: int,
+             split: str, overrides: dict[str, Any], progress: Callable[[int], None] | None,
+             json_path: str | Path | None, threads: int | None) -> ComparisonResults:
+    """:func:`compare`'s episodes, its arguments checked."""
     with folders_removed_on_error():  # stopped or failed: no empty JSON folder is left
         if json_path is not None:
             writable_path(json_path)
-        results = ComparisonResults(int(seed), int(episodes), split,
+        results = ComparisonResults(seed, episodes, split,
                                     {k: v for k, v in overrides.items() if k != "split"},
                                     env.config, [p.name for p in policies],
                                     {p.name: bool(getattr(p, "privileged", False))
-                                     for p in policies},
-                                    threads=None if torch is None else torch.get_num_threads())
-        for index in range(int(episodes)):
-            episode = generate_episode(env.config, int(seed) + index, env.mobility)
+                                     for p in policies}, threads=threads)
+        for index in range(episodes):
+            episode = generate_episode(env.config, seed + index, env.mobility)
             for policy in policies:
                 results.episodes.append(_play(env, policy, episode, index,
                                               prepare=index == 0))

@@ -323,8 +323,8 @@ def _tiny_cases():
 def test_nsga2_plan_is_the_brute_force_optimum_on_tiny_episodes(cfg, seed):
     """With 81 sequences, 24 x 8 generations find the best: the plan it returns, played in
     the env, has the brute-force optimum's success step, or its peak FNC (NSGA-II's two
-    objectives) and then its final FNC (the tie-break among the final population), and
-    so never loses to staying put."""
+    objectives) and then its final FNC, and so never loses to staying put. (These cases
+    do not need the final-FNC tie-break; test_nsga2_breaks_ties_... tests it.)"""
     episode = generate_episode(cfg, seed)
     brute = brute_force_plan(cfg, episode)
     stay = _play(cfg, episode, np.zeros((cfg.max_steps, 1), np.int64))

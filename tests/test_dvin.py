@@ -32,7 +32,7 @@ from policies.dvin import (
     read_checkpoint,
     save_checkpoint,
 )
-from policies.train import TrainConfig, evaluate, load_training_checkpoint, train
+from policies.train import TrainConfig, evaluate, load_training_checkpoint, read_log, train
 from uanet_swarm import EnvConfig, World
 from uanet_swarm.core import ACTION_DELTAS
 
@@ -1601,6 +1601,16 @@ def test_cli_train_names_the_files_it_wrote_and_a_finished_resume(tmp_path, caps
     assert "has run its --epochs 1 already: nothing to train, no file changed" in out
     assert "run written" not in out
     assert {f.name: (f.read_bytes(), f.stat().st_mtime_ns) for f in run.iterdir()} == written
+    # epoch 2's log row written, its checkpoint lost: the run is not finished, it trains
+    epoch_1 = (run / "checkpoint.safetensors").read_bytes()
+    longer = [a if a != "1" else "2" for a in small]  # --epochs 2
+    assert main(["train", *longer, "--resume"]) == 0
+    (run / "checkpoint.safetensors").write_bytes(epoch_1)
+    capsys.readouterr()
+    assert main(["train", *longer, "--resume"]) == 0
+    out = capsys.readouterr().out
+    assert "nothing to train" not in out and out.startswith("epoch=2 ")
+    assert len(read_log(run / "log.csv")) == 2
     assert main(["train", "--out", str(tmp_path / "la"), "--lookahead", "1-100000"]) == 2
     err = capsys.readouterr().err
     assert "(tuple, 100000 items): must have <= 64 steps" in err and len(err) < 300

@@ -247,11 +247,13 @@ def test_every_planner_runs_with_the_same_torch_threads(threads):
     before = torch.get_num_threads()
     try:
         for planners in ([], ["dvin"]):
+            torch.set_num_threads(3)
             counting = ThreadCounting()
             res = compare([counting, *planners], episodes=2, env_overrides=SMALL,
                           threads=threads)
             assert counting.seen == {threads} and res.threads == threads
             assert res.to_json()["threads"] == threads
+            assert torch.get_num_threads() == 3  # the caller's count, given back
         with pytest.raises(ValueError, match="threads must be None or an int >= 1, got 0"):
             compare(["stay"], episodes=1, env_overrides=SMALL, threads=0)
     finally:

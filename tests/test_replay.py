@@ -386,8 +386,8 @@ def test_data_build_checks_its_output_before_reading_reports(out, needle, capsys
 
 
 def test_data_build_names_the_file_it_cannot_build_from(capsys, tmp_path: Path) -> None:
-    """No reports, or a timestamp decades off, is an error naming the file; a replay
-    dataset given as reports says what it is and how to play it; nothing is written."""
+    """No reports is an error naming the file; a replay dataset given as reports says
+    what it is and how to play it; nothing is written."""
     from uanet_swarm.cli import main
     from uanet_swarm.mobility.replay import SHIPPED
 

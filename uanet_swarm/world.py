@@ -95,7 +95,7 @@ class World:
         """int16 ``(B, k, 2)`` current agent cells."""
         return self.agent_path[:, self.t]
 
-    def node_positions(self, ago: int = 0) -> np.ndarray:
+    def node_positions(self, *, ago: int = 0) -> np.ndarray:
         """int16 ``(B, n, 2)`` cells of all nodes (agents first) ``ago`` steps before now
         (no earlier than step 0).
 

@@ -17,7 +17,7 @@ Processing, from position reports (``adsb.Reports``) to a ``ReplayTracks`` datas
 scale onto the ``grid_size`` x ``grid_size`` map, and a node that would move more than
 ``max_speed`` cells in a step lags behind its track until it catches up. An episode starts
 at a random frame of its split's time line: the slots replay the tracks flying at that
-frame; when there are fewer than ``n_nodes`` (there always are: the data has 1-12
+frame; when there are fewer than ``n_nodes`` (at the default 49 there always are: the data has 1-12
 aircraft at a time in the region, 6.1 on average), the other slots replay tracks of the same split
 time-shifted, from a random point of their flight (the paper "rescaled the number of
 nodes"). When a slot's flight leaves the region or lands, the slot is handed over to a
