@@ -166,7 +166,7 @@ def main() -> None:
                         help="add the row: current flights, new flights sampled K times from "
                              "the training tracks (paris mobility only)")
     parser.add_argument("--mobility", default="paris",
-                        help="EnvConfig.mobility: paris (default), synthetic or a file")
+                        help="EnvConfig.mobility: paris (default), paris-v2, synthetic or a file")
     parser.add_argument("--agents", type=int, default=1, choices=(1, 2),
                         help="2: independent against joint planning of two agents at each "
                              "--lookahead (about 1 s per joint episode)")

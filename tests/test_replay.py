@@ -198,6 +198,46 @@ def test_a_handover_takes_the_flight_in_the_air_at_its_real_time() -> None:
     assert len(starts_seen) > 10  # random start frames
 
 
+def test_distinct_slots_never_put_two_slots_on_one_track_at_one_point() -> None:
+    """Eight 10-point tracks, track k on row k, point j in column j, so a cell names its
+    (track, point). Six slots, 20 steps: with ``distinct_slots`` (paris-v2) no two slots
+    ever share a cell; as first shipped, some episodes put two on one (track, point)."""
+    frames, n_tracks, length = 45, 8, 10
+    starts = [5 * k for k in range(n_tracks)]
+    uv = np.concatenate([np.stack([np.full(length, (k + 0.5) / 16),
+                                   (np.arange(length) + 0.5) / 16], axis=1)
+                         for k in range(n_tracks)])
+    tracks = ReplayTracks(
+        uv=uv.astype(np.float32), start=np.array(starts, np.int32),
+        length=np.full(n_tracks, length, np.int32), split=np.zeros(n_tracks, np.int8),
+        pattern=np.zeros(n_tracks, np.int8), flight=np.arange(n_tracks, dtype=np.int32),
+        epoch=np.zeros(n_tracks), frames=np.array([frames, frames], np.int32),
+        airports=np.zeros((0, 2), np.float32), config=CFG)
+
+    def shared_cells(mob: ReplayMobility) -> int:
+        count = 0
+        for seed in range(60):
+            pos = mob.episode(np.random.default_rng(seed), 6, 20, 16, "train").positions
+            cells = pos[..., 0].astype(int) * 16 + pos[..., 1]
+            count += sum(len(row) - len(set(row.tolist())) for row in cells)
+        return count
+
+    assert shared_cells(ReplayMobility(tracks)) > 0
+    assert shared_cells(ReplayMobility(tracks, distinct_slots=True)) == 0
+
+
+def test_paris_v2_is_the_stale_free_build_replayed_with_distinct_slots() -> None:
+    from uanet_swarm.mobility import resolve_mobility
+    from uanet_swarm.mobility.replay import SHIPPED_V2
+
+    v2 = resolve_mobility("paris-v2")
+    assert isinstance(v2, ReplayMobility) and v2.distinct_slots
+    assert v2.tracks.config.stale_s == 20.0 and SHIPPED_V2.name == "paris_tracks_v2.npz"
+    assert not resolve_mobility("paris").distinct_slots
+    episode = v2.episode(np.random.default_rng(0), 49, 20, 32, "test")
+    assert episode.positions.shape == (21, 49, 2)
+
+
 def test_resolve_mobility_accepts_names_paths_and_objects(tmp_path: Path, paris) -> None:
     assert isinstance(resolve_mobility("paris"), ReplayMobility)
     assert resolve_mobility(paris) is paris

@@ -22,7 +22,7 @@ LOOKAHEAD_SOURCES = ("forecast", "replay")
 MAX_SIZES = {"n_nodes": 2000, "grid_size": 1024, "max_steps": 10_000, "history": 64,
              "max_reset_tries": 100_000}
 #: Built-in mobility sources (``mobility.resolve_mobility``); anything else is a file.
-MOBILITY_NAMES = ("paris", "synthetic")
+MOBILITY_NAMES = ("paris", "paris-v2", "synthetic")
 
 
 def parse_key_values(items: list[str], what: str) -> dict[str, Any]:

@@ -33,6 +33,8 @@ def resolve_mobility(spec: str | Path | Mobility) -> Mobility:
     """Turn the env's ``mobility`` setting into a source.
 
     ``"paris"``: the shipped replay of real flight tracks around Paris-CDG;
+    ``"paris-v2"``: the same reports without the stale ones after touchdown, and no two
+    slots on one track at one point (docs/mobility.md, Known limits);
     ``"synthetic"``: the seeded generator of the paper's four patterns; a path: a replay
     dataset (``.npz`` from ``uanet-swarm data build``) or a file of ADS-B reports (JSON,
     CSV, Parquet) processed with the default settings (a file without a suffix is read
@@ -42,15 +44,22 @@ def resolve_mobility(spec: str | Path | Mobility) -> Mobility:
         return spec
     if spec == "paris":
         return _paris()
+    if spec == "paris-v2":
+        return _paris_v2()
     if spec == "synthetic":
         return SyntheticMobility()
     if isinstance(spec, Path) or (isinstance(spec, str)
                                   and (Path(spec).suffix or Path(spec).is_file())):
         return ReplayMobility.from_file(spec)
-    raise ValueError(f"unknown mobility {spec!r}: expected 'paris', 'synthetic', a file path "
-                     "or a Mobility object")
+    raise ValueError(f"unknown mobility {spec!r}: expected 'paris', 'paris-v2', 'synthetic', "
+                     "a file path or a Mobility object")
 
 
 @functools.lru_cache(maxsize=1)
 def _paris() -> ReplayMobility:
     return ReplayMobility.paris()
+
+
+@functools.lru_cache(maxsize=1)
+def _paris_v2() -> ReplayMobility:
+    return ReplayMobility.paris_v2()

@@ -45,6 +45,8 @@ KT_TO_KMS = 1.852 / 3600.0
 #: Airports drawn on the map (name, latitude, longitude).
 AIRPORTS = (("LFPG", 49.0097, 2.5479), ("LFPO", 48.7233, 2.3794), ("LFPB", 48.9694, 2.4414))
 SHIPPED = Path(__file__).resolve().parent.parent / "data" / "paris_tracks.npz"
+#: The same reports built with ``ReplayConfig(stale_s=20)`` (``paris-v2``, docs/mobility.md).
+SHIPPED_V2 = SHIPPED.with_name("paris_tracks_v2.npz")
 #: Reports spanning more than this are refused: the time line has a frame per step of
 #: the span, so one wrong timestamp (0, or 1e30) would make it decades long.
 MAX_SPAN_S = 31 * 86400.0
@@ -418,6 +420,19 @@ def to_cells(uv: np.ndarray, grid_size: int, max_speed: int) -> np.ndarray:
     return out
 
 
+def _distinct_fill(rng: np.random.Generator, pool: _Pool, fill: list[int], offsets: list[int],
+                   taken: set[tuple[int, int]]) -> tuple[np.ndarray, np.ndarray]:
+    """The filler slots' (track, point) draws with each repeat of a pair already taken
+    (by a real flight or an earlier slot) drawn again, as the first draw was."""
+    for i, pair in enumerate(zip(fill, offsets)):
+        while pair in taken:
+            k = int(rng.choice(len(pool.lengths), p=pool.by_length))
+            pair = (k, int(rng.integers(pool.lengths[k])))
+        fill[i], offsets[i] = pair
+        taken.add(pair)
+    return np.array(fill, np.int64), np.array(offsets, np.int64)
+
+
 @dataclass(frozen=True)
 class _Pool:
     start: np.ndarray
@@ -452,16 +467,28 @@ class ReplayMobility:
     Attributes:
         tracks: the processed dataset (``ReplayTracks``).
         max_speed: most cells a node moves per step.
+        distinct_slots: no two slots ever fly one track at one point (``paris-v2``): the
+            filler slots are drawn without repeating a (track, point) pair, and a
+            handover takes only a track no slot flies. False (``paris``, the results of
+            the docs): as first shipped, where two slots can coincide (docs/mobility.md,
+            Known limits).
     """
 
     tracks: ReplayTracks
     max_speed: int = 1
+    distinct_slots: bool = False
     _pools: dict = field(default_factory=dict, repr=False, compare=False)
 
     @classmethod
     def paris(cls) -> ReplayMobility:
         """The shipped Paris replay (``uanet_swarm/data/paris_tracks.npz``)."""
         return cls(ReplayTracks.load(SHIPPED))
+
+    @classmethod
+    def paris_v2(cls) -> ReplayMobility:
+        """``paris-v2``: the Paris reports without stale reports after touchdown
+        (``paris_tracks_v2.npz``), replayed with ``distinct_slots``."""
+        return cls(ReplayTracks.load(SHIPPED_V2), distinct_slots=True)
 
     @classmethod
     def from_file(cls, path: str | Path, config: ReplayConfig | None = None) -> ReplayMobility:
@@ -513,7 +540,7 @@ class ReplayMobility:
         lengths, starts, first_cell = pool.lengths, pool.starts, pool.first_cell
         steps = n_steps + 1
         handover = np.zeros((steps, n_nodes), bool)
-        in_use = [False] * n_tracks
+        in_use = [0] * n_tracks  # slots flying each track (distinct_slots counts them)
         current = [0] * n_nodes
         pieces: list[tuple[int, int, int, int]] = []  # (slot, row, first cell, rows)
         events: list[tuple[int, int]] = []
@@ -522,7 +549,7 @@ class ReplayMobility:
         def assign(slot: int, t: int, k: int, offset: int) -> None:
             take = min(lengths[k] - offset, steps - t)
             pieces.append((slot, t, first_cell[k] + offset, take))
-            in_use[k] = True
+            in_use[k] = in_use[k] + 1 if self.distinct_slots else 1
             current[slot] = k
             if t + take < steps:
                 heapq.heappush(events, (t + take, slot))
@@ -537,17 +564,23 @@ class ReplayMobility:
             assign(slot, 0, k, tau - starts[k])
         fill = rng.choice(n_tracks, n_nodes - len(real), p=pool.by_length)  # uniform over frames
         offsets = rng.integers(pool.length[fill])
+        if self.distinct_slots:
+            fill, offsets = _distinct_fill(rng, pool, fill.tolist(), offsets.tolist(),
+                                           {(k, tau - starts[k]) for k in real})
         for slot, k, offset in zip(range(len(real), n_nodes), fill.tolist(), offsets.tolist()):
             assign(slot, 0, k, offset)
         patterns = pool.pattern[current].astype(np.int8)
         while events:
             t, slot = heapq.heappop(events)
-            in_use[current[slot]] = False
+            in_use[current[slot]] = in_use[current[slot]] - 1 if self.distinct_slots else 0
             frame = (tau + t) % pool.frames
             real = flying(frame)
             if real:
                 k = real[rng.integers(len(real))]
                 assign(slot, t, k, frame - starts[k])
+            elif self.distinct_slots:  # a track no slot flies, from its start
+                free = [k for k in range(n_tracks) if not in_use[k]] or list(range(n_tracks))
+                assign(slot, t, free[int(rng.integers(len(free)))], 0)
             else:
                 assign(slot, t, int(rng.integers(n_tracks)), 0)
             handover[t, slot] = True
