@@ -153,6 +153,29 @@ def test_target_is_the_nearest_best_relay_cell():
     assert np.abs(target - here).max() == np.abs(ties - here).max(axis=1).min()
 
 
+def test_target_at_the_end_of_a_continuous_episode_is_a_best_cell_unless_connected():
+    """Continuous mode: success means "at the threshold once", so at the end the target is
+    the agent's cell only if the swarm is at the threshold then; else the best relay
+    cell, as while running (record --policy fnc-bfs --seed 2, threshold 0.8, ends at FNC
+    0.660 with outcome success)."""
+    from policies.registry import make_policy
+    from uanet_swarm.core import reaches_threshold
+
+    env = uanet_swarm.parallel_env(split="test", continuous=True, threshold=0.8)
+    observations, infos = env.reset(seed=2)
+    policy = make_policy("fnc-bfs")
+    policy.reset(env)
+    while env.agents:
+        observations, _, _, _, infos = env.step(policy.act(observations, infos))
+    world = env.world
+    assert world.outcome(0) == "success"
+    assert not reaches_threshold(float(world.fnc[0]), 0.8)
+    target = render.agent_target(world, 0, 0)
+    field = np.where(world.obstacles[0], -np.inf, world.relay_field(0)[0])
+    assert field[tuple(target)] == pytest.approx(field.max())
+    assert target.tolist() != world.agent_pos[0, 0].tolist()
+
+
 def test_crashed_agent_is_drawn_with_a_cross():
     env = uanet_swarm.parallel_env(render_mode="rgb_array", max_steps=40, continuous=True)
     env.reset(seed=0)

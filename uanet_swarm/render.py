@@ -19,8 +19,9 @@ window. What a frame shows (bottom layer first):
 The target (red) of a live agent is the cell where it would give the highest FNC now
 (``World.relay_field``), the one nearest to the agent (fewest moves, then straight-line
 distance) among ties; once the episode has ended in success it is the cell where the
-agent ended. A crashed agent has no target. The replayed nodes keep moving, so a running
-agent's target moves with them.
+agent ended (in continuous mode, where success means "at the threshold once", only if the
+swarm is at the threshold at the end). A crashed agent has no target. The replayed nodes
+keep moving, so a running agent's target moves with them.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ import numpy as np
 
 from uanet_swarm.config import EnvConfig
 from uanet_swarm.connectivity import adjacency
-from uanet_swarm.core import FNC_EPS, as_bool, as_int, is_int
+from uanet_swarm.core import FNC_EPS, as_bool, as_int, is_int, reaches_threshold
 
 if TYPE_CHECKING:
     from uanet_swarm.connectivity import LinkModel
@@ -449,7 +450,8 @@ def agent_target(world: World, b: int, agent: int) -> np.ndarray | None:
     if not world.alive[b, agent]:
         return None
     here = world.agent_pos[b, agent].astype(np.int64)
-    if world.done[b] and world.success[b]:
+    connected = reaches_threshold(float(world.fnc[b]), world.config.threshold)
+    if world.done[b] and world.success[b] and (connected or not world.config.continuous):
         return here
     field = np.where(world.obstacles[b], -np.inf, world.relay_field(agent)[b])
     best = np.argwhere(field >= field.max() - FNC_EPS)
