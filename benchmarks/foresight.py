@@ -53,6 +53,23 @@ def current_flights(world: World, t: int) -> np.ndarray:
     return seen[1:]
 
 
+def merged_flights(world: World, t: int) -> np.ndarray:
+    """:func:`current_flights` with each handed-over slot put, from its handover on, on
+    the cell of the nearest slot still on its known flight (as if no new flight came:
+    another guess with the same knowledge)."""
+    held = current_flights(world, t)
+    handed = np.cumsum(world.episodes[0].mobility.handover[t + 1:], axis=0) > 0
+    out = held.copy()
+    for h in range(len(out)):
+        known = np.flatnonzero(~handed[h])
+        if known.size == 0:
+            continue
+        for slot in np.flatnonzero(handed[h]):
+            gap = np.abs(held[h, known].astype(int) - held[h, slot]).max(axis=1)
+            out[h, slot] = held[h, known[np.argmin(gap)]]
+    return out
+
+
 def sampled_flights(world: World, t: int, held: np.ndarray, tracks: list[np.ndarray],
                     samples: int, rng: np.random.Generator) -> np.ndarray:
     """``(K, H, m, 2)``: ``held`` (:func:`current_flights`), with each slot from its next
@@ -123,8 +140,9 @@ def two_agent_success(cfg: EnvConfig, seeds: range, lookahead: int, joint: bool)
 def success_rate(cfg: EnvConfig, seeds: range, lookahead: int | str | None,
                  samples: int = 0) -> np.ndarray:
     """``lookahead=None``: the constant-velocity forecast of ``fnc-predict`` (window 4);
-    ``"flights"``: :func:`current_flights`; ``"sampled"``: :func:`sampled_flights`, ``samples``
-    futures, :func:`vote_move`. Bool per episode: did it succeed."""
+    ``"flights"``: :func:`current_flights`; ``"merged"``: :func:`merged_flights`;
+    ``"sampled"``: :func:`sampled_flights`, ``samples`` futures, :func:`vote_move`. Bool
+    per episode: did it succeed."""
     wins = []
     rng = np.random.default_rng(0)
     tracks = (ReplayMobility.paris()._pool("train", cfg.grid_size).cells  # training tracks
@@ -140,6 +158,8 @@ def success_rate(cfg: EnvConfig, seeds: range, lookahead: int | str | None,
                                   cfg.grid_size, world.max_speed)
             elif lookahead in ("flights", "sampled"):
                 future = current_flights(world, t)
+            elif lookahead == "merged":
+                future = merged_flights(world, t)
             else:
                 assert isinstance(lookahead, int)
                 future = known_future(world, lookahead)
@@ -162,6 +182,9 @@ def main() -> None:
     parser.add_argument("--lookahead", type=int, nargs="+", default=[0, 1, 2, 4, 8, 20])
     parser.add_argument("--current-flights", action="store_true",
                         help="add the row: true future of the current flights, no handovers")
+    parser.add_argument("--merged-handovers", action="store_true",
+                        help="add the row: current flights, a handed-over slot put on the "
+                             "nearest node still on its known flight")
     parser.add_argument("--sampled-handovers", type=int, default=0, metavar="K",
                         help="add the row: current flights, new flights sampled K times from "
                              "the training tracks (paris mobility only)")
@@ -178,7 +201,7 @@ def main() -> None:
     print(f"{args.episodes} test episodes (seeds {seeds.start}..{seeds.stop - 1}), "
           f"mobility {args.mobility}" + (", two agents" if args.agents == 2 else ""))
     if args.agents == 2:
-        if args.current_flights or args.sampled_handovers:
+        if args.current_flights or args.merged_handovers or args.sampled_handovers:
             parser.error("--agents 2 takes --lookahead rows only")
         cfg = EnvConfig(split="test", mobility=args.mobility, n_agents=2)
         for lookahead in args.lookahead:
@@ -194,6 +217,7 @@ def main() -> None:
                   f"p = {p:.3g}")
         return
     rows = [None, *args.lookahead] + (["flights"] if args.current_flights else []) + \
+        (["merged"] if args.merged_handovers else []) + \
         (["sampled"] if args.sampled_handovers else [])
     wins: dict[int | str | None, np.ndarray] = {}
     for lookahead in rows:
@@ -202,13 +226,15 @@ def main() -> None:
         rate = wins[lookahead].mean()
         name = {None: "cv forecast (fnc-predict)",
                 "flights": "current flights, no handover",
+                "merged": "current flights, merged",
                 "sampled": f"current flights, {args.sampled_handovers} sampled"
                 }.get(lookahead, f"true future, L={lookahead}")
         print(f"{name:28s} success {100 * rate:5.1f} %   ({time.perf_counter() - start:.0f} s)")
-    if "sampled" in wins and "flights" in wins:
-        won, lost, p = mcnemar(wins["sampled"], wins["flights"])
-        print(f"sampled against held new flights: {won} episodes won, {lost} lost, "
-              f"exact McNemar p = {p:.3g}")
+    for other in ("merged", "sampled"):
+        if other in wins and "flights" in wins:
+            won, lost, p = mcnemar(wins[other], wins["flights"])
+            print(f"{other} against held new flights: {won} episodes won, {lost} lost, "
+                  f"exact McNemar p = {p:.3g}")
 
 
 if __name__ == "__main__":

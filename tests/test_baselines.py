@@ -693,6 +693,14 @@ def test_foresight_rows_whole_future_is_the_oracle_and_current_flights_are_held(
         expected = traj[t + 1:, slot].copy()
         expected[end - t - 1:] = traj[end - 1, slot]
         np.testing.assert_array_equal(held[:, slot], expected)
+    # merged: a handed-over slot sits on the cell of a slot still on its known flight
+    merged = foresight.merged_flights(world, t)
+    handed = np.cumsum(handover[t + 1:], axis=0) > 0
+    for h in range(len(held)):
+        np.testing.assert_array_equal(merged[h, ~handed[h]], held[h, ~handed[h]])
+        known = {tuple(c) for c in held[h, ~handed[h]].tolist()}
+        assert all(tuple(c) in known for c in merged[h, handed[h]].tolist())
+    assert handed.any()
     # sampled futures change a slot only from its next handover on, to a training track
     tracks = [np.array([[0, 0], [0, 1]], np.int16), np.array([[5, 5]], np.int16)]
     futures = foresight.sampled_flights(world, t, held, tracks, 3, np.random.default_rng(0))
