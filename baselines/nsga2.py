@@ -105,6 +105,7 @@ class ConnectivityProblem(Problem):
         timing = -result.above if self.config.continuous else result.steps
         out["F"] = np.column_stack([-result.peak, timing.astype(np.float64)])
         out["G"] = result.crashes[:, None].astype(np.float64)
+        out["final"] = result.final  # kept on the population for the tie-break
 
 
 def _check_search(what: str, pop_size: Any, n_gen: Any, seed: Any,
@@ -119,9 +120,10 @@ def _check_search(what: str, pop_size: Any, n_gen: Any, seed: Any,
 
 def nsga2_population(config: EnvConfig, episode: Episode, pop_size: int = 48,
                      n_gen: int = 30, seed: int = 0, discount: float = 1.0
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """NSGA-II's final population for ``episode`` from its start: plans int
-    ``(P, H, k)``, their objectives ``F`` ``(P, 2)`` and crash counts ``(P,)``.
+    ``(P, H, k)``, their objectives ``F`` ``(P, 2)``, crash counts ``(P,)`` and final
+    FNC ``(P,)`` (:attr:`Rollouts.final`, from the same evaluation).
 
     ``pop_size`` >= 2, ``n_gen`` >= 1, ``seed`` >= 0 (ints) and ``discount`` in [0, 1]
     are checked first, as by :class:`NSGA2Policy`."""
@@ -139,9 +141,9 @@ def nsga2_population(config: EnvConfig, episode: Episode, pop_size: int = 48,
         eliminate_duplicates=True,
     )
     result = minimize(problem, algorithm, ("n_gen", n_gen), seed=int(seed), verbose=False)
-    x, f, g = (result.pop.get(key) for key in ("X", "F", "G"))
+    x, f, g, final = (result.pop.get(key) for key in ("X", "F", "G", "final"))
     plans = np.rint(x).astype(np.int64).reshape(-1, problem.horizon, problem.k)
-    return plans, f, g[:, 0]
+    return plans, f, g[:, 0], np.asarray(final, np.float64)
 
 
 def best_member(objectives: np.ndarray, crashes: np.ndarray, final: np.ndarray) -> int:
@@ -155,10 +157,10 @@ def nsga2_plan(config: EnvConfig, episode: Episode, pop_size: int = 48, n_gen: i
                seed: int = 0, discount: float = 1.0) -> np.ndarray:
     """The best action sequence ``(H, k)`` NSGA-II finds for ``episode`` from its start
     (:func:`nsga2_population`, then :func:`best_member`)."""
-    plans, f, crashes = nsga2_population(config, episode, pop_size, n_gen, seed, discount)
+    plans, f, crashes, final = nsga2_population(config, episode, pop_size, n_gen, seed,
+                                                discount)
     if not (crashes <= 0).any():  # pragma: no cover - "stay" is feasible, elitism keeps it
         return np.zeros(plans.shape[1:], np.int64)
-    final = rollout(config, episode, plans, discount).final
     return plans[best_member(f, crashes, final)]
 
 

@@ -354,7 +354,7 @@ def test_nsga2_breaks_ties_of_its_objectives_by_the_final_fnc(seed):
     NSGA-II returns ends, played in the env, at the highest FNC; in these episodes some
     tied member ends lower (so the tie-break decides)."""
     episode = generate_episode(TIE_CFG, seed)
-    plans, f, crashes = nsga2_population(TIE_CFG, episode, pop_size=24, n_gen=8, seed=3)
+    plans, f, crashes, _ = nsga2_population(TIE_CFG, episode, pop_size=24, n_gen=8, seed=3)
     played = [_play(TIE_CFG, episode, p) for p in plans]
     best = min(tuple(f[i][::-1]) for i in range(len(plans)) if crashes[i] == 0)
     tied = [i for i in range(len(plans)) if crashes[i] == 0 and tuple(f[i][::-1]) == best]
@@ -593,7 +593,8 @@ def test_nsga2_picks_the_earliest_feasible_success_and_seeds_a_stay_member(monke
         result.pop = Population({
             "X": np.stack([np.full(problem.n_var, v) for v in (1.0, 2.0, 3.0)]),
             "F": np.array([[-0.95, 5.0], [-0.90, 3.0], [-0.99, 2.0]]),
-            "G": np.array([[0.0], [0.0], [1.0]])})  # the third member crashes
+            "G": np.array([[0.0], [0.0], [1.0]]),  # the third member crashes
+            "final": np.zeros(3)})  # the tie-break's final FNC, no tie here
         return result
 
     monkeypatch.setattr(nsga2_module, "minimize", final_population)
