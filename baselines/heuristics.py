@@ -150,7 +150,7 @@ class FncBfsPolicy(WorldPolicy):
                 d = np.where(top, dist, np.iinfo(np.int64).max)
                 score = np.where(top & (d == d.min()), 1.0, -np.inf)
             target = divmod(int(np.argmax(score)), field.shape[1])
-            out[agent] = _first_move(free, pos, target)
+            out[agent] = step_towards(free, pos, target)
         return out
 
 
@@ -178,8 +178,9 @@ if numba is not None:
     _queue_bfs = compile_kernel(_queue_bfs)
 
 
-def _first_move(free: np.ndarray, pos: tuple[int, int], target: tuple[int, int]) -> int:
-    """First action of a shortest king-move path from ``pos`` to ``target``."""
+def step_towards(free: np.ndarray, pos: tuple[int, int], target: tuple[int, int]) -> int:
+    """First action of a shortest king-move path over ``free`` cells from ``pos`` to a
+    reachable ``target`` (the lowest such action; stay once there)."""
     if pos == target:
         return STAY
     back = grid_distances(free, target)

@@ -22,11 +22,10 @@ from typing import Any
 
 import numpy as np
 
-from baselines.heuristics import grid_distances
+from baselines.heuristics import grid_distances, step_towards
 from policies.base import Actions, Infos, Observations, Policy, WorldPolicy, checked_actions
 from policies.dvin import ForecastDVINPolicy
-from uanet_swarm import ACTION_DELTAS, parallel_env
-from uanet_swarm.core import STAY
+from uanet_swarm import parallel_env
 from uanet_swarm.env import UanetParallelEnv
 
 
@@ -47,31 +46,19 @@ class Mission(WorldPolicy):
         self._free = ~world.obstacles[0]
         rng = np.random.default_rng(self.episode.seed)
         self.goals: dict[str, tuple[int, int]] = {}
-        self._to_goal: dict[str, np.ndarray] = {}
         for agent, i in self._index.items():
             dist = grid_distances(self._free, _cell(world.agent_pos[0, i]))
             ring = np.argwhere(dist == self.distance)
             if len(ring) == 0:  # an obstacle pocket: the farthest reachable cells instead
                 ring = np.argwhere(dist == dist.max())
-            goal = _cell(ring[rng.integers(len(ring))])
-            self.goals[agent] = goal
-            self._to_goal[agent] = grid_distances(self._free, goal)
+            self.goals[agent] = _cell(ring[rng.integers(len(ring))])
 
     def at_goal(self, agent: str) -> bool:
         return _cell(self.world.agent_pos[0, self._index[agent]]) == self.goals[agent]
 
     def act(self, observations: Observations, infos: Infos) -> Actions:
-        g = self.world.config.grid_size
-        out = {}
-        for agent, obs in observations.items():
-            to_goal = self._to_goal[agent]
-            cells = self.world.agent_pos[0, self._index[agent]] + ACTION_DELTAS
-            inside = np.all((cells >= 0) & (cells < g), axis=1) & (obs["action_mask"] > 0)
-            dist = np.full(len(cells), np.iinfo(np.int64).max)
-            dist[inside] = to_goal[cells[inside, 0], cells[inside, 1]]
-            dist[dist < 0] = np.iinfo(np.int64).max  # cells cut off from the goal
-            out[agent] = STAY if dist[STAY] == dist.min() else int(np.argmin(dist))
-        return out
+        return {agent: step_towards(self._free, _cell(self.world.agent_pos[0, self._index[agent]]),
+                                    self.goals[agent]) for agent in observations}
 
 
 def _cell(row: np.ndarray) -> tuple[int, int]:
