@@ -621,9 +621,7 @@ def load_training_checkpoint(path: Path, model: DVIN,
     except (KeyError, TypeError, ValueError) as err:
         raise CheckpointError(f"{path} is a DVIN weights file, not a training checkpoint "
                               f"(missing {err})") from err
-    if isinstance(epoch, bool) or not isinstance(epoch, int) or epoch < 0:
-        raise CheckpointError(f"{path}: bad training checkpoint epoch {epoch!r} (expected "
-                              "an int >= 0)")
+    epoch = _valid_epoch(path, epoch)
     model_state = {k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")}
     state: dict[int, dict[str, torch.Tensor]] = {}
     for key, value in tensors.items():
@@ -759,6 +757,11 @@ def _checkpoint_epoch(ckpt: Path, metadata: dict[str, str]) -> int:
         epoch = json.loads(metadata["epoch"])
     except (KeyError, TypeError, ValueError) as err:
         raise CheckpointError(f"{ckpt} is not a training checkpoint (missing {err})") from err
+    return _valid_epoch(ckpt, epoch)
+
+
+def _valid_epoch(ckpt: Path, epoch: Any) -> int:
+    """A training checkpoint's stored ``epoch``: an int >= 0, or :class:`CheckpointError`."""
     if isinstance(epoch, bool) or not isinstance(epoch, int) or epoch < 0:
         raise CheckpointError(f"{ckpt}: bad training checkpoint epoch {epoch!r} (expected "
                               "an int >= 0)")
