@@ -313,8 +313,7 @@ class Renderer:
         fnc = float(world.fnc[b])
         outcome = str(world.outcome()[b])
         x = 10
-        step = min(world.t, int(world.end_step[b]))  # an ended world stays at its last step
-        for text, colour in ((f"step {step}/{cfg.max_steps}", HEADER_TEXT),
+        for text, colour in ((f"step {world.own_step[b]}/{cfg.max_steps}", HEADER_TEXT),
                              (f"FNC {fnc:.3f}", HEADER_TEXT)):
             label = self.font.render(text, True, colour)
             s.blit(label, (x, 6))

@@ -107,13 +107,19 @@ class World:
         if not self._ended_early.any():
             t = max(self.t - ago, 0)
             return np.concatenate([self.agent_path[:, t], self.trajectories[:, t]], axis=1)
-        rows = np.maximum(np.minimum(self.t, self.end_step) - ago, 0)
+        rows = np.maximum(self.own_step - ago, 0)
         w = np.arange(self.batch_size)
         return np.concatenate([self.agent_path[w, rows], self.trajectories[w, rows]], axis=1)
 
     @property
     def _ended_early(self) -> np.ndarray:
         return self.end_step < self.t
+
+    @property
+    def own_step(self) -> np.ndarray:
+        """int ``(B,)``: each world's step, ``t``, or its last step once it has ended (an
+        ended world stays as it was then)."""
+        return np.minimum(self.t, self.end_step)
 
     @property
     def active(self) -> np.ndarray:
@@ -173,7 +179,7 @@ class World:
 
         ahead = np.asarray(steps, np.int64)
         t_max = self.trajectories.shape[1] - 1
-        now = np.minimum(self.t, self.end_step)  # an ended world stays at its last step
+        now = self.own_step
         if self.config.lookahead_source == "replay":
             rows = np.minimum(now[None] + ahead[:, None], t_max)  # (S, B)
             return self.trajectories[np.arange(self.batch_size)[None], rows]
