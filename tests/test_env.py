@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import pickle
@@ -105,6 +106,59 @@ def test_pickle_copy_keeps_config_and_behaviour():
     clone = pickle.loads(pickle.dumps(env))
     assert clone.config == env.config
     assert_same(rollout(env, seed=4, steps=30), rollout(clone, seed=4, steps=30))
+
+
+@pytest.mark.parametrize("render_mode", [None, "rgb_array"])
+def test_deepcopy_mid_episode_is_an_independent_copy(render_mode):
+    """copy.deepcopy of a running env is the same episode at the same step, with its own
+    world and seed stream: the copy played to the end and on through seedless resets
+    gives what the original gives afterwards (so stepping it moved nothing of the
+    original), and a copy of a drawing env draws its own frames."""
+    env = uanet_swarm.parallel_env(n_agents=2, grid_size=20, render_mode=render_mode)
+    rollout(env, seed=4, steps=5)
+    if render_mode:
+        env.render()
+    twin = copy.deepcopy(env)
+    assert twin.world is not env.world and twin.agents == env.agents
+    if render_mode:
+        assert twin._renderer is None
+        np.testing.assert_array_equal(twin.render(), env.render())
+    obs = {a: {"action_mask": env.world.action_mask()[0, env._index[a]]} for a in env.agents}
+
+    def play(e):
+        rng, trace, o = np.random.default_rng(1), [], obs
+        for _ in range(40):
+            if not e.agents:
+                o, infos = e.reset()
+                trace.append(("reset", o, infos))
+                continue
+            step = e.step({a: int(rng.choice(np.flatnonzero(o[a]["action_mask"])))
+                           for a in e.agents})
+            o = step[0]
+            trace.append(step)
+        return trace
+
+    assert_same(play(twin), play(env))
+    env.close(), twin.close()
+
+
+def test_aec_deepcopy_mid_episode_steps_as_the_original():
+    """The AEC env's copy (wrappers and all) carries on the same turn order and episode."""
+    aec = uanet_swarm.env(n_agents=2, grid_size=20)
+    aec.reset(seed=7)
+    for _ in range(3):
+        aec.step(0)
+    twin = copy.deepcopy(aec)
+
+    def play(e):
+        trace = []
+        for agent in e.agent_iter(max_iter=60):
+            obs, reward, term, trunc, info = e.last()
+            trace.append((agent, obs, reward, term, trunc, info))
+            e.step(None if term or trunc else int(np.flatnonzero(obs["action_mask"])[0]))
+        return trace
+
+    assert_same(play(twin), play(aec))
 
 
 def test_scenarios_are_well_formed():

@@ -98,9 +98,9 @@ def test_gymnasium_view_plays_the_parallel_envs_episodes():
 
 
 def test_gymnasium_view_says_to_reset_first_and_after_the_end():
-    """Stepping a view never reset (or a copy, which is rebuilt, not yet reset) asks for
-    reset() first; stepping after the end says the episode has ended."""
-    import copy
+    """Stepping a view never reset (or a pickled copy, which is rebuilt, not yet reset)
+    asks for reset() first; stepping after the end says the episode has ended."""
+    import pickle
 
     env = UanetGymEnv(**SMALL)
     with pytest.raises(RuntimeError, match=r"call reset\(\) before step\(\)"):
@@ -108,13 +108,35 @@ def test_gymnasium_view_says_to_reset_first_and_after_the_end():
     env.reset(seed=0)
     env.step(0)
     with pytest.raises(RuntimeError, match=r"call reset\(\) before step\(\)"):
-        copy.deepcopy(env).step(0)
+        pickle.loads(pickle.dumps(env)).step(0)
     done = False
     while not done:
         _, _, terminated, truncated, _ = env.step(0)
         done = terminated or truncated
     with pytest.raises(RuntimeError, match="the episode has ended"):
         env.step(0)
+
+
+def test_gymnasium_view_deepcopy_mid_episode_steps_as_the_original():
+    """copy.deepcopy of a running view is the same episode at the same step, with its own
+    state: both step alike, and stepping the copy leaves the original where it was."""
+    import copy
+
+    env = UanetGymEnv(**SMALL)
+    env.reset(seed=0)  # stays to a timeout: running after three steps
+    for _ in range(3):
+        env.step(0)
+    twin = copy.deepcopy(env)
+    np.testing.assert_array_equal(twin.action_masks(), env.action_masks())
+    done = False
+    while not done:  # the copy first: the original must not move with it
+        action = int(np.flatnonzero(twin.action_masks())[-1])
+        got = twin.step(action)
+        want = env.step(action)
+        np.testing.assert_array_equal(got[0]["observation"], want[0]["observation"])
+        assert got[1:4] == want[1:4] and got[4]["fnc"] == want[4]["fnc"]
+        done = got[2] or got[3]
+    assert twin.reset()[1]["seed"] == env.reset()[1]["seed"]  # the same seed stream
 
 
 def test_gymnasium_view_is_single_agent():

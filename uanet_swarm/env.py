@@ -8,6 +8,7 @@ of :class:`EnvConfig`.
 
 from __future__ import annotations
 
+import copy
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -71,6 +72,19 @@ class UanetParallelEnv(ParallelEnv, EzPickle):
         self.episode: Episode | None = None
         self._seed_stream: np.random.Generator | None = None
         self._renderer: Renderer | None = None
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> UanetParallelEnv:
+        """A copy of the env as it is, mid-episode included: its world (cloned), episode,
+        live agents, seed stream and spaces, so stepping either leaves the other alone
+        (``pickle`` instead rebuilds the env from its settings, not yet reset). The copy
+        shares the immutable mobility source and has no window: it opens its own."""
+        other = object.__new__(type(self))
+        memo[id(self)] = other
+        shared = {"mobility": self.mobility, "_renderer": None,
+                  "world": None if self.world is None else self.world.clone()}
+        for key, value in self.__dict__.items():
+            other.__dict__[key] = shared[key] if key in shared else copy.deepcopy(value, memo)
+        return other
 
     def state(self) -> np.ndarray:
         """The global state for centralised critics (MAPPO, QMIX): float32 ``(2 + k, G, G)``,
