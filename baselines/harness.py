@@ -279,10 +279,12 @@ def compare(planners: Sequence[Any] | str, episodes: int, seed: int = 0,
         env_overrides: EnvConfig fields to change (``{"max_steps": 4}``).
         progress: called with 1 after each (planner, episode) run (a tqdm ``update``).
         json_path: if given, checked writable before any work and written at the end.
-        threads: torch's intra-op threads for every planner, set once the planners are
-            made (if torch is loaded by then: a planner without torch never loads it), and
-            given back as they were when ``compare`` was called (if torch was loaded
-            then); None leaves torch as the planners set it. One by default: a decision is small,
+        threads: torch's intra-op threads for every planner: set once the planners are
+            made if torch is loaded by then, else as soon as a planner loads it (in its
+            ``prepare``, ``reset`` or after its first ``act``; a planner without torch
+            never loads it), and given back at the end as torch had them before (when
+            ``compare`` was called, or when it was loaded); None leaves torch as the
+            planners set it. One by default: a decision is small,
             and two threads contending with the simulator on a 2-core machine made a torch
             planner's decisions several times slower (docs/performance.md).
 
@@ -309,23 +311,49 @@ def compare(planners: Sequence[Any] | str, episodes: int, seed: int = 0,
         raise ValueError(f"split given twice: {split!r} and env split={overrides['split']!r}")
     overrides["split"] = split
     env = UanetParallelEnv(**overrides)  # validates every setting
-    loaded = sys.modules.get("torch")  # a process with torch gets its thread count back
-    saved = loaded.get_num_threads() if loaded is not None else None
-    policies = make_planners(planners)
-    torch = sys.modules.get("torch")
+    torch_threads = _TorchThreads(None if threads is None else int(threads))
+    torch_threads.take()  # a process with torch gets its thread count back
     try:
-        if threads is not None and torch is not None:  # the same for every planner
-            torch.set_num_threads(int(threads))
+        policies = make_planners(planners)
+        torch_threads.take(again=True)  # planners made: the same count for every one
         return _compare(env, policies, int(episodes), int(seed), split, overrides, progress,
-                        json_path, None if torch is None else torch.get_num_threads())
+                        json_path, torch_threads)
     finally:
-        if loaded is not None and saved is not None:
-            loaded.set_num_threads(saved)
+        torch_threads.give_back()
+
+
+class _TorchThreads:
+    """Torch's intra-op threads during :func:`compare`: ``wanted`` (None: left as they
+    are) as soon as torch is loaded, before the comparison or by a planner that imports it
+    in ``prepare``, ``reset`` or ``act``, and the count torch had then given back at the
+    end."""
+
+    def __init__(self, wanted: int | None):
+        self.wanted, self.torch, self.saved = wanted, None, 0
+
+    def take(self, again: bool = False) -> None:
+        """Set ``wanted`` if torch is loaded and this is its first sight (or ``again``)."""
+        if self.torch is None:
+            torch = sys.modules.get("torch")
+            if torch is None:
+                return
+            self.torch, self.saved, again = torch, torch.get_num_threads(), True
+        if again and self.wanted is not None:
+            self.torch.set_num_threads(self.wanted)
+
+    @property
+    def count(self) -> int | None:
+        """Torch's threads now (None: torch not loaded)."""
+        return None if self.torch is None else int(self.torch.get_num_threads())
+
+    def give_back(self) -> None:
+        if self.torch is not None:
+            self.torch.set_num_threads(self.saved)
 
 
 def _compare(env: UanetParallelEnv, policies: list[Policy], episodes: int, seed: int,
              split: str, overrides: dict[str, Any], progress: Callable[[int], None] | None,
-             json_path: str | Path | None, threads: int | None) -> ComparisonResults:
+             json_path: str | Path | None, threads: _TorchThreads) -> ComparisonResults:
     """:func:`compare`'s episodes, its arguments checked."""
     with folders_removed_on_error():  # stopped or failed: no empty JSON folder is left
         if json_path is not None:
@@ -334,21 +362,22 @@ def _compare(env: UanetParallelEnv, policies: list[Policy], episodes: int, seed:
                                     {k: v for k, v in overrides.items() if k != "split"},
                                     env.config, [p.name for p in policies],
                                     {p.name: bool(getattr(p, "privileged", False))
-                                     for p in policies}, threads=threads)
+                                     for p in policies}, threads=threads.count)
         for index in range(episodes):
             episode = generate_episode(env.config, seed + index, env.mobility)
             for policy in policies:
-                results.episodes.append(_play(env, policy, episode, index,
+                results.episodes.append(_play(env, policy, episode, index, threads,
                                               prepare=index == 0))
                 if progress is not None:
                     progress(1)
+        results.threads = threads.count
         if json_path is not None:
             write_json(results, json_path)
     return results
 
 
-def _play(env: UanetParallelEnv, policy: Policy, episode: Episode,
-          index: int, prepare: bool = False) -> EpisodeResult:
+def _play(env: UanetParallelEnv, policy: Policy, episode: Episode, index: int,
+          threads: _TorchThreads, prepare: bool = False) -> EpisodeResult:
     start = time.perf_counter()
     observations, infos = env.reset(options={"episode": episode})
     world = env.world
@@ -359,14 +388,17 @@ def _play(env: UanetParallelEnv, policy: Policy, episode: Episode,
         if prepare:  # one-time set-up (compiling kernels): neither planner_s nor wall_s
             tic = time.perf_counter()
             _call_hook(policy, "prepare", policy.prepare, env)
+            threads.take()  # a planner that loads torch lazily runs with the same count
             start += time.perf_counter() - tic
         tic = time.perf_counter()
         _call_hook(policy, "reset", policy.reset, env)
         planner_s += time.perf_counter() - tic
+        threads.take()
         while env.agents:
             tic = time.perf_counter()
             actions = decide(policy, env, observations, infos)
             planner_s += time.perf_counter() - tic
+            threads.take()
             decisions += 1
             observations, _, _, _, infos = env.step(actions)
             if world.alive[0].any():

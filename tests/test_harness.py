@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -258,6 +260,52 @@ def test_every_planner_runs_with_the_same_torch_threads(threads):
             compare(["stay"], episodes=1, env_overrides=SMALL, threads=0)
     finally:
         torch.set_num_threads(before)
+
+
+LAZY_TORCH = """
+import json
+import sys
+from baselines.harness import compare
+from policies.base import Policy
+
+class LazyTorch(Policy):
+    name = "lazy-torch"
+    def __init__(self, where):
+        self.where, self.seen = where, set()
+    def _load(self, hook):
+        if hook == self.where and "torch" not in sys.modules:
+            import torch
+            torch.set_num_threads(2)  # as a planner of its own might
+    def prepare(self, env):
+        self._load("prepare")
+    def reset(self, env):
+        self._load("reset")
+    def act(self, observations, infos):
+        self._load("act")
+        torch = sys.modules.get("torch")
+        if torch is not None:
+            self.seen.add(torch.get_num_threads())
+        return {a: 0 for a in observations}
+
+assert "torch" not in sys.modules, "the harness loaded torch"
+lazy = LazyTorch(sys.argv[1])
+res = compare([lazy], episodes=2, threads=1,
+              env_overrides=dict(n_nodes=16, grid_size=16, comm_range=4.0, max_steps=8))
+import torch
+print(json.dumps([sorted(lazy.seen), res.threads, res.to_json()["threads"],
+                  torch.get_num_threads()]))
+"""
+
+
+@pytest.mark.parametrize(("where", "seen"), [("prepare", [1]), ("reset", [1]),
+                                             ("act", [1, 2])])
+def test_a_planner_that_loads_torch_lazily_runs_with_the_same_threads(where, seen):
+    """A planner importing torch in prepare, reset or its first act runs its decisions
+    under ``threads`` (after that first one, for act), the count is recorded, and the
+    count torch had when it came is given back (a fresh process: torch not loaded)."""
+    out = subprocess.run([sys.executable, "-c", LAZY_TORCH, where], capture_output=True,
+                         text=True, check=True, cwd=ROOT).stdout
+    assert json.loads(out) == [seen, 1, 1, 2]
 
 
 def test_prepare_runs_once_before_the_first_episode_and_is_not_timed(monkeypatch):
