@@ -329,7 +329,8 @@ class _TorchThreads:
     end."""
 
     def __init__(self, wanted: int | None):
-        self.wanted, self.torch, self.saved = wanted, None, 0
+        self.wanted, self.saved = wanted, 0
+        self.torch: Any = None  # the torch module, once loaded
 
     def take(self, again: bool = False) -> None:
         """Set ``wanted`` if torch is loaded and this is its first sight (or ``again``)."""
