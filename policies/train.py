@@ -20,6 +20,7 @@ draw of epoch ``e`` comes from ``numpy.random.default_rng([seed, e])``.
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import math
 import time
@@ -542,7 +543,9 @@ def relay_forecast_loss(model: DVIN, x: torch.Tensor, target: torch.Tensor,
 def train_relay_forecast(model: DVIN, seeds: Sequence[int] | np.ndarray, *, steps: int = 5,
                          epochs: int = 12, batch: int = 64, lr: float = 1e-3, seed: int = 0,
                          env: dict[str, Any] | None = None, agent_moves: str = "stay",
-                         progress: bool = True, echo: bool | None = None) -> list[float]:
+                         progress: bool = True, echo: bool | None = None,
+                         checkpoint: str | Path | None = None, resume: bool = False
+                         ) -> list[float]:
     """Fit ``model``'s relay forecast (only its weights) by Adam on
     :func:`relay_forecast_data` of training episodes ``seeds`` (``env``: other
     :class:`EnvConfig` settings; default scenario); the training loss of every epoch.
@@ -550,7 +553,13 @@ def train_relay_forecast(model: DVIN, seeds: Sequence[int] | np.ndarray, *, step
     run-time decisions as it is before training. Every random draw comes from ``seed``.
     The samples stay in memory: 53 kB per sample at the default grid (4.5 GiB for the
     CLI's 18000 episodes x 5 steps), written in place (no second copy at the end).
-    ``progress``: a progress bar; ``echo``: a line per epoch (default: as ``progress``)."""
+    ``progress``: a progress bar; ``echo``: a line per epoch (default: as ``progress``).
+
+    ``checkpoint``: a file written atomically after every epoch (the model, Adam's state,
+    torch's generator, the losses so far and these settings), which a fresh run refuses to
+    overwrite; ``resume=True`` goes on from it bit for bit (same ``model`` as built for the
+    first run, same settings and torch threads; ``epochs`` may grow). A bad or foreign
+    checkpoint is refused before the samples are drawn, and changes nothing."""
     from tqdm import tqdm
 
     if model.forecaster is None:
@@ -565,13 +574,37 @@ def train_relay_forecast(model: DVIN, seeds: Sequence[int] | np.ndarray, *, step
     if check_seed(seed, "train_relay_forecast seed") > MAX_TORCH_SEED:
         raise ValueError(f"train_relay_forecast seed must be <= {MAX_TORCH_SEED} "
                          f"(torch.manual_seed), got {seed!r}")
+    if not isinstance(resume, bool):
+        raise ValueError(f"train_relay_forecast resume must be True or False, got {resume!r}")
+    settings = json.loads(strict_json({
+        "seeds": {"count": len(seeds), "sha256": hashlib.sha256(
+            json.dumps(seeds).encode()).hexdigest()},
+        "steps": steps, "batch": batch, "lr": lr, "seed": seed, "env": env or {},
+        "agent_moves": agent_moves, "torch_threads": torch.get_num_threads()}))
+    optimizer = torch.optim.Adam(model.forecaster.parameters(), lr=lr)
+    saved = None
+    if checkpoint is not None:
+        checkpoint = Path(checkpoint)
+        if resume:
+            saved = _read_forecast_checkpoint(checkpoint, model, optimizer, settings, epochs)
+        elif checkpoint.exists():
+            raise ValueError(f"{checkpoint} holds an unfinished relay-forecast run: resume it "
+                             "(--resume), or delete it to start again")
+        writable_path(checkpoint)
+    elif resume:
+        raise ValueError("train_relay_forecast resume=True needs the checkpoint to resume")
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     mover = DVINPolicy(model=model, threads=None) if agent_moves == "policy" else None
     x, target, valid = relay_forecast_data(model.config, seeds, steps, rng, env, mover)
-    optimizer = torch.optim.Adam(model.forecaster.parameters(), lr=lr)
-    losses = []
-    for epoch in tqdm(range(epochs), desc="relay forecast", disable=not progress):
+    losses: list[float] = []
+    if saved is not None:  # after the samples: they are drawn with the initial model
+        model.load_state_dict(saved["model"])
+        optimizer.load_state_dict(saved["optimizer"])
+        torch.set_rng_state(saved["rng"])
+        losses = saved["losses"]
+    for epoch in tqdm(range(len(losses), epochs), desc="relay forecast",
+                      disable=not progress, initial=len(losses), total=epochs):
         order = torch.randperm(len(x))
         total = 0.0
         for i in range(0, len(x), batch):
@@ -582,10 +615,68 @@ def train_relay_forecast(model: DVIN, seeds: Sequence[int] | np.ndarray, *, step
             optimizer.step()
             total += loss.item() * len(rows)
         losses.append(total / len(x))
+        if checkpoint is not None:  # refuses a diverged state, keeping the last good file
+            tensors, groups = optimizer_tensors(optimizer)
+            save_checkpoint(checkpoint, model, {**tensors, "rng.torch": torch.get_rng_state()},
+                            {"forecast_run": settings, "losses": losses,
+                             "param_groups": groups})
         if progress if echo is None else echo:
             tqdm.write(f"epoch {epoch + 1}: loss {losses[-1]:.5f}")
     model.eval()
     return losses
+
+
+def forecast_checkpoint_path(weights: str | Path) -> Path:
+    """The checkpoint ``uanet-swarm train-forecast --out WEIGHTS`` writes after every epoch
+    and deletes once ``WEIGHTS`` is written: ``NAME.checkpoint.safetensors`` beside it."""
+    weights = Path(weights)
+    return weights.with_name(f"{weights.stem}.checkpoint.safetensors")
+
+
+def _read_forecast_checkpoint(path: Path, model: DVIN, optimizer: torch.optim.Optimizer,
+                              settings: dict[str, Any], epochs: int) -> dict[str, Any]:
+    """The state a relay-forecast run left in ``path`` (model and Adam state, torch's
+    generator, losses), checked against this run: the same model config and ``settings``,
+    no more epochs done than ``epochs``. Nothing is loaded; a bad file raises
+    :class:`CheckpointError` (a mismatch ``ValueError``) naming it."""
+    if not path.exists():
+        raise FileNotFoundError(f"nothing to resume: no {path} (a finished run deletes it "
+                                "once its weights are written)")
+    tensors, metadata = read_checkpoint(path)
+    try:
+        run = json.loads(metadata["forecast_run"])
+        losses = json.loads(metadata["losses"])
+        groups = json.loads(metadata["param_groups"])
+        stored_model = json.loads(metadata["dvin_config"])
+    except (KeyError, TypeError, ValueError) as err:
+        raise CheckpointError(f"{path} is not a relay-forecast checkpoint (missing "
+                              f"{err})") from err
+    if not (isinstance(losses, list) and losses and all(is_finite_real(v) for v in losses)):
+        raise CheckpointError(f"{path}: bad losses {short_repr(losses)} (expected a list of "
+                              "finite numbers, one per epoch done)")
+    if stored_model != json.loads(json.dumps(asdict(model.config))):
+        raise ValueError(f"{path} trained another model: resume with the same model settings "
+                         f"({short_repr(stored_model)})")
+    if not isinstance(run, dict):
+        raise CheckpointError(f"{path}: bad forecast_run {short_repr(run)}")
+    differ = [f"{k}={run.get(k)!r} (now {v!r})" for k, v in settings.items()
+              if run.get(k) != v]
+    if differ:
+        raise ValueError(f"{path} was written with other settings; resume with the same ones "
+                         f"(only the epochs may change): {', '.join(differ)}")
+    if len(losses) > epochs:
+        raise ValueError(f"{path} has done {len(losses)} epochs; resume with --epochs >= "
+                         f"{len(losses)}, got {epochs}")
+    found, state, extra = _split_tensors(path, tensors, extra=("rng.torch",))
+    check_model_tensors(path, model, found)
+    _check_optimizer_state(path, optimizer, groups, state)
+    rng = extra.get("rng.torch")
+    want = torch.get_rng_state()
+    if rng is None or rng.dtype != want.dtype or rng.shape != want.shape:
+        raise CheckpointError(f"{path}: no torch generator state of torch's own shape "
+                              f"{tuple(want.shape)} and dtype {want.dtype} (rng.torch)")
+    return {"model": found, "optimizer": {"state": state, "param_groups": groups},
+            "rng": rng, "losses": [float(v) for v in losses]}
 
 
 # --- checkpoints -----------------------------------------------------------------------
@@ -622,17 +713,7 @@ def load_training_checkpoint(path: Path, model: DVIN,
         raise CheckpointError(f"{path} is a DVIN weights file, not a training checkpoint "
                               f"(missing {err})") from err
     epoch = _valid_epoch(path, epoch)
-    model_state = {k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")}
-    state: dict[int, dict[str, torch.Tensor]] = {}
-    for key, value in tensors.items():
-        if key.startswith("optim."):
-            idx, _, name = key[len("optim."):].partition(".")
-            if not (idx.isdigit() and idx.isascii() and name):
-                raise CheckpointError(f"{path}: bad optimizer tensor name {key!r} (expected "
-                                      "optim.<parameter index>.<state name>)")
-            state.setdefault(int(idx), {})[name] = value
-        elif not key.startswith("model."):
-            raise CheckpointError(f"{path}: unexpected tensor {key!r} in a training checkpoint")
+    model_state, state, _ = _split_tensors(path, tensors)
     check_model_tensors(path, model, model_state)
     _check_optimizer_state(path, optimizer, groups, state)
     try:  # the optimizer checks its groups before it changes anything
@@ -651,6 +732,29 @@ def load_training_checkpoint(path: Path, model: DVIN,
             "platform": hosts["platform"] if isinstance(hosts["platform"], dict) else None,
             "earlier_platforms": [h for h in earlier if isinstance(h, dict)]
             if isinstance(earlier, list) else []}
+
+
+def _split_tensors(path: Path, tensors: dict[str, torch.Tensor], extra: Sequence[str] = ()
+                   ) -> tuple[dict[str, torch.Tensor], dict[int, dict[str, torch.Tensor]],
+                              dict[str, torch.Tensor]]:
+    """A training checkpoint's tensors as the model's state, the optimizer's per-parameter
+    state (``optim.<index>.<name>``) and the ``extra`` ones; any other name raises
+    :class:`CheckpointError` naming it."""
+    model_state = {k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")}
+    state: dict[int, dict[str, torch.Tensor]] = {}
+    others = {}
+    for key, value in tensors.items():
+        if key.startswith("optim."):
+            idx, _, name = key[len("optim."):].partition(".")
+            if not (idx.isdigit() and idx.isascii() and name):
+                raise CheckpointError(f"{path}: bad optimizer tensor name {key!r} (expected "
+                                      "optim.<parameter index>.<state name>)")
+            state.setdefault(int(idx), {})[name] = value
+        elif key in extra:
+            others[key] = value
+        elif not key.startswith("model."):
+            raise CheckpointError(f"{path}: unexpected tensor {key!r} in a training checkpoint")
+    return model_state, state, others
 
 
 def _check_optimizer_state(path: Path, optimizer: torch.optim.Optimizer, groups: Any,

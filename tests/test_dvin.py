@@ -932,6 +932,103 @@ def test_relay_forecast_training_fits_only_the_forecast_and_lowers_its_loss():
         assert key.startswith("forecaster.") or torch.equal(value, before[key]), key
 
 
+@pytest.mark.parametrize("agent_moves", ["stay", "policy"])
+def test_relay_forecast_training_resumes_bit_for_bit(tmp_path, agent_moves):
+    """A run stopped after its first epoch and resumed (a fresh model built as the first
+    was) ends with the tensors and losses of one run straight through: the samples are
+    drawn with the initial model, Adam's state and torch's generator come back."""
+    from policies.train import train_relay_forecast
+
+    run = {"steps": 3, "lr": 3e-3, "env": TINY_ENV, "progress": False,
+           "agent_moves": agent_moves}
+    straight = _forecast_model()
+    losses = train_relay_forecast(straight, range(12), epochs=3, **run)
+    ckpt = tmp_path / "f.checkpoint.safetensors"
+    first = train_relay_forecast(_forecast_model(), range(12), epochs=1, checkpoint=ckpt,
+                                 **run)
+    assert first == losses[:1] and ckpt.exists()
+    resumed = _forecast_model()
+    assert train_relay_forecast(resumed, range(12), epochs=3, checkpoint=ckpt, resume=True,
+                                **run) == losses
+    for key, value in straight.state_dict().items():
+        assert torch.equal(value, resumed.state_dict()[key]), key
+
+
+def test_relay_forecast_checkpoint_refusals_change_nothing(tmp_path):
+    """A fresh run does not overwrite an unfinished one; a resume with other settings or
+    model, fewer epochs than done, a missing, foreign or damaged file is refused by name
+    before any sample is drawn, and the checkpoint and model stay as they were."""
+    from policies.dvin import save_checkpoint
+    from policies.train import train_relay_forecast
+
+    run = {"steps": 2, "env": TINY_ENV, "progress": False}
+    ckpt = tmp_path / "f.checkpoint.safetensors"
+    train_relay_forecast(_forecast_model(), range(4), epochs=2, checkpoint=ckpt, **run)
+    kept = ckpt.read_bytes()
+    model = _forecast_model()
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    foreign = tmp_path / "weights.safetensors"
+    save_checkpoint(foreign, model)
+    cut = tmp_path / "cut.safetensors"
+    cut.write_bytes(kept[:len(kept) // 2])
+    cases = [
+        ({"checkpoint": ckpt}, ValueError, "holds an unfinished relay-forecast run"),
+        ({"checkpoint": ckpt, "resume": True, "lr": 0.5}, ValueError,
+         r"other settings.*lr=0\.001 \(now 0\.5\)"),
+        ({"checkpoint": ckpt, "resume": True, "seed": 1}, ValueError, r"seed=0 \(now 1\)"),
+        ({"checkpoint": ckpt, "resume": True, "epochs": 1}, ValueError,
+         "has done 2 epochs; resume with --epochs >= 2, got 1"),
+        ({"checkpoint": tmp_path / "none.safetensors", "resume": True},
+         FileNotFoundError, "nothing to resume"),
+        ({"checkpoint": foreign, "resume": True}, CheckpointError,
+         "not a relay-forecast checkpoint"),
+        ({"checkpoint": cut, "resume": True}, CheckpointError, "not a readable safetensors"),
+        ({"resume": True}, ValueError, "needs the checkpoint"),
+    ]
+    for kwargs, error, message in cases:
+        with pytest.raises(error, match=message):
+            train_relay_forecast(model, range(4), **{"epochs": 2, **run, **kwargs})
+    with pytest.raises(ValueError, match="trained another model"):
+        train_relay_forecast(_forecast_model(weight=0.25), range(4), epochs=2,
+                             checkpoint=ckpt, resume=True, **run)
+    assert ckpt.read_bytes() == kept
+    for key, value in model.state_dict().items():
+        assert torch.equal(value, before[key]), key
+    # the same settings and as many epochs as done: the stored state, nothing trained
+    assert train_relay_forecast(model, range(4), epochs=2, checkpoint=ckpt, resume=True,
+                                **run) == json.loads(read_checkpoint(ckpt)[1]["losses"])
+
+
+def test_cli_train_forecast_resumes_an_interrupted_run(tmp_path, monkeypatch, capsys):
+    """The CLI keeps OUT.checkpoint.safetensors while it trains; a run that died before
+    writing its weights is finished by --resume with the weights of a run straight
+    through, and the checkpoint is removed once the weights are written."""
+    import policies.train as train_module
+    from uanet_swarm.cli import main
+
+    flags = ["--episodes", "2", "--steps", "1", "--epochs", "2", "--hidden", "2",
+             "--lookahead", "1", "--no-progress"]
+    straight = tmp_path / "straight.safetensors"
+    assert main(["train-forecast", "--out", str(straight), *flags]) == 0
+    assert not (tmp_path / "straight.checkpoint.safetensors").exists()
+    out = tmp_path / "f.safetensors"
+
+    def crash(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as m:
+        m.setattr(train_module, "save_weights", crash)
+        assert main(["train-forecast", "--out", str(out), *flags]) == 130  # Ctrl-C
+    ckpt = tmp_path / "f.checkpoint.safetensors"
+    assert ckpt.exists() and not out.exists()
+    assert main(["train-forecast", "--out", str(out), *flags]) == 2  # not over it
+    assert "unfinished relay-forecast run" in capsys.readouterr().err
+    assert main(["train-forecast", "--out", str(out), "--resume", *flags]) == 0
+    assert not ckpt.exists()
+    want, got = read_checkpoint(straight)[0], read_checkpoint(out)[0]
+    assert want.keys() == got.keys() and all(torch.equal(want[k], got[k]) for k in want)
+
+
 def test_dvin_tf_ships_trained_weights_and_acts_in_the_env():
     from policies.dvin import DEFAULT_WEIGHTS, FORECAST_WEIGHTS, ForecastDVINPolicy
     from policies.registry import make_policy

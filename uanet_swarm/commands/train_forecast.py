@@ -35,6 +35,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "own run-time decisions (its trail in the history channels)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--resume", action="store_true",
+                   help="go on from the checkpoint an interrupted run left beside --out "
+                        "(OUT.checkpoint.safetensors, written after every epoch), with the "
+                        "same settings; --epochs may grow")
     p.add_argument("--no-progress", action="store_true",
                    help="no progress bar (each epoch's line is still printed)")
     p.set_defaults(func=run)
@@ -44,7 +48,12 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from policies.dvin import time_expanded_prior
-    from policies.train import check_weights_path, save_weights, train_relay_forecast
+    from policies.train import (
+        check_weights_path,
+        forecast_checkpoint_path,
+        save_weights,
+        train_relay_forecast,
+    )
     from uanet_swarm.core import MAX_TORCH_SEED
 
     for name in ("episodes", "epochs", "batch", "hidden", "threads"):
@@ -62,6 +71,7 @@ def run(args: argparse.Namespace) -> int:
     if not 0 < args.weight <= 1:
         raise ValueError(f"--weight must be in (0, 1], got {args.weight}")
     out = check_weights_path(args.out)  # a .safetensors path, not its own sidecar
+    checkpoint = forecast_checkpoint_path(out)
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)  # the forecast's initial weights
     model = time_expanded_prior(args.lookahead, fnc_weight=args.fnc_weight,
@@ -71,8 +81,10 @@ def run(args: argparse.Namespace) -> int:
     losses = train_relay_forecast(model, range(args.episodes), steps=args.steps,
                                   epochs=args.epochs, batch=args.batch, lr=args.lr,
                                   seed=args.seed, agent_moves=args.agent_moves,
-                                  progress=not args.no_progress, echo=True)
+                                  progress=not args.no_progress, echo=True,
+                                  checkpoint=checkpoint, resume=args.resume)
     save_weights(out, model, {"command": command_line(), "losses": losses})
+    checkpoint.unlink()  # the run is in the weights now
     print(f"relay forecast trained (loss {losses[0]:.5f} -> {losses[-1]:.5f}); "
           f"weights written to {out} and {out.with_suffix('.json')}")
     return 0
