@@ -319,6 +319,7 @@ def compare(planners: Sequence[Any] | str, episodes: int, seed: int = 0,
         return _compare(env, policies, int(episodes), int(seed), split, overrides, progress,
                         json_path, torch_threads)
     finally:
+        torch_threads.take()  # torch loaded by a planner that stopped the comparison
         torch_threads.give_back()
 
 
@@ -408,6 +409,7 @@ def _play(env: UanetParallelEnv, policy: Policy, episode: Episode, index: int,
                 first = world.t
     except PolicyError as err:
         error = str(err)
+        threads.take()  # a planner that loaded torch, then failed
     outcome = "error" if error else str(world.outcome()[0])
     return EpisodeResult(
         planner=policy.name, index=index, seed=int(episode.seed), outcome=outcome,

@@ -586,20 +586,25 @@ def train_relay_forecast(model: DVIN, seeds: Sequence[int] | np.ndarray, *, step
     if checkpoint is not None:
         checkpoint = Path(checkpoint)
         if resume:
-            saved = _read_forecast_checkpoint(checkpoint, model, optimizer, settings, epochs)
+            saved = _read_forecast_checkpoint(checkpoint, model, optimizer, settings, epochs,
+                                              updates=math.ceil(len(seeds) * steps / batch))
         elif checkpoint.exists():
             raise ValueError(f"{checkpoint} holds an unfinished relay-forecast run: resume it "
                              "(--resume), or delete it to start again")
         writable_path(checkpoint)
     elif resume:
         raise ValueError("train_relay_forecast resume=True needs the checkpoint to resume")
+    losses: list[float] = []
+    if saved is not None and len(saved["losses"]) == epochs:  # all done: no samples needed
+        model.load_state_dict(saved["model"])
+        model.eval()
+        return saved["losses"]
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     mover = DVINPolicy(model=model, threads=None) if agent_moves == "policy" else None
     x, target, valid = relay_forecast_data(model.config, seeds, steps, rng, env, mover)
-    losses: list[float] = []
     if saved is not None:  # after the samples: they are drawn with the initial model
-        model.load_state_dict(saved["model"])
+        model.load_state_dict(saved["model"])  # each of the three tried on a copy before
         optimizer.load_state_dict(saved["optimizer"])
         torch.set_rng_state(saved["rng"])
         losses = saved["losses"]
@@ -634,14 +639,19 @@ def forecast_checkpoint_path(weights: str | Path) -> Path:
 
 
 def _read_forecast_checkpoint(path: Path, model: DVIN, optimizer: torch.optim.Optimizer,
-                              settings: dict[str, Any], epochs: int) -> dict[str, Any]:
+                              settings: dict[str, Any], epochs: int, updates: int
+                              ) -> dict[str, Any]:
     """The state a relay-forecast run left in ``path`` (model and Adam state, torch's
     generator, losses), checked against this run: the same model config and ``settings``,
-    no more epochs done than ``epochs``. Nothing is loaded; a bad file raises
-    :class:`CheckpointError` (a mismatch ``ValueError``) naming it."""
+    no more epochs done than ``epochs``, ``optimizer``'s own settings and every
+    parameter's Adam state after ``updates`` steps per epoch done; the state is loaded
+    into copies of the model, the optimizer and torch's generator, so loading it later
+    cannot fail. Nothing here changes; a bad file raises :class:`CheckpointError` (a
+    mismatch ``ValueError``) naming it."""
     if not path.exists():
-        raise FileNotFoundError(f"nothing to resume: no {path} (a finished run deletes it "
-                                "once its weights are written)")
+        raise FileNotFoundError(f"nothing to resume: no {path} (it is kept beside --out "
+                                "while a run trains, and deleted once its weights are "
+                                "written: resume with the interrupted run's --out)")
     tensors, metadata = read_checkpoint(path)
     try:
         run = json.loads(metadata["forecast_run"])
@@ -669,12 +679,37 @@ def _read_forecast_checkpoint(path: Path, model: DVIN, optimizer: torch.optim.Op
                          f"{len(losses)}, got {epochs}")
     found, state, extra = _split_tensors(path, tensors, extra=("rng.torch",))
     check_model_tensors(path, model, found)
+    own = json.loads(json.dumps(optimizer.state_dict()["param_groups"]))
+    if groups != own:
+        if isinstance(groups, list) and len(groups) == len(own) and all(
+                isinstance(g, dict) for g in groups):
+            differ = [f"{k}={g.get(k)!r} (now {o.get(k)!r})" for g, o in zip(groups, own)
+                      for k in sorted(set(g) | set(o)) if g.get(k) != o.get(k)]
+        else:
+            differ = [f"param_groups={short_repr(groups)}"]
+        raise CheckpointError(f"{path}: Adam's settings are not this run's: "
+                              f"{', '.join(differ)}")
     _check_optimizer_state(path, optimizer, groups, state)
+    steps = updates * len(losses)
+    for index in range(len(own[0]["params"])):  # every parameter, all of Adam's slots
+        slots = state.get(index, {})
+        if set(slots) != {"step", "exp_avg", "exp_avg_sq"} or float(slots["step"]) != steps:
+            raise CheckpointError(f"{path}: parameter {index} has Adam state "
+                                  f"{sorted(slots)} at step "
+                                  f"{float(slots['step']) if 'step' in slots else None}, "
+                                  f"expected step, exp_avg and exp_avg_sq after {steps} "
+                                  f"updates ({len(losses)} epochs of {updates})")
     rng = extra.get("rng.torch")
-    want = torch.get_rng_state()
-    if rng is None or rng.dtype != want.dtype or rng.shape != want.shape:
+    now = torch.get_rng_state()
+    if rng is None or rng.dtype != now.dtype or rng.shape != now.shape:
         raise CheckpointError(f"{path}: no torch generator state of torch's own shape "
-                              f"{tuple(want.shape)} and dtype {want.dtype} (rng.torch)")
+                              f"{tuple(now.shape)} and dtype {now.dtype} (rng.torch)")
+    try:  # each tried on a copy: the real ones are loaded only after the samples
+        torch.Generator().set_state(rng)
+        scratch = [p.detach().clone() for g in optimizer.param_groups for p in g["params"]]
+        torch.optim.Adam(scratch).load_state_dict({"state": state, "param_groups": groups})
+    except (RuntimeError, ValueError, KeyError, TypeError) as err:
+        raise CheckpointError(f"{path}: its state does not load: {err}") from err
     return {"model": found, "optimizer": {"state": state, "param_groups": groups},
             "rng": rng, "losses": [float(v) for v in losses]}
 

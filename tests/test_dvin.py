@@ -954,7 +954,7 @@ def test_relay_forecast_training_resumes_bit_for_bit(tmp_path, agent_moves):
         assert torch.equal(value, resumed.state_dict()[key]), key
 
 
-def test_relay_forecast_checkpoint_refusals_change_nothing(tmp_path):
+def test_relay_forecast_checkpoint_refusals_change_nothing(tmp_path, monkeypatch):
     """A fresh run does not overwrite an unfinished one; a resume with other settings or
     model, fewer epochs than done, a missing, foreign or damaged file is refused by name
     before any sample is drawn, and the checkpoint and model stay as they were."""
@@ -994,15 +994,57 @@ def test_relay_forecast_checkpoint_refusals_change_nothing(tmp_path):
     assert ckpt.read_bytes() == kept
     for key, value in model.state_dict().items():
         assert torch.equal(value, before[key]), key
-    # the same settings and as many epochs as done: the stored state, nothing trained
+    # edited and signed again (the digest is no secret): the state itself is checked
+    from safetensors.torch import save_file
+
+    from policies.dvin import checkpoint_digest
+
+    tensors, metadata = read_checkpoint(ckpt)
+
+    def signed(name, edit_tensors=None, **edit_metadata):
+        t = {**tensors, **(edit_tensors or {})}
+        t = {k: v for k, v in t.items() if v is not None}
+        meta = {**metadata, **edit_metadata}
+        meta["sha256"] = checkpoint_digest(t, meta)
+        save_file(t, str(tmp_path / name), metadata=meta)
+        return tmp_path / name
+
+    groups = json.loads(metadata["param_groups"])
+    edits = [
+        (signed("rng.safetensors", {"rng.torch": torch.zeros_like(tensors["rng.torch"])}),
+         "its state does not load"),
+        (signed("lr.safetensors", param_groups=json.dumps([{**groups[0], "lr": 0.5}])),
+         r"Adam's settings are not this run's: lr=0\.5 \(now 0\.001\)"),
+        (signed("cut.safetensors", losses=json.dumps(json.loads(metadata["losses"])[:1])),
+         r"at step 2\.0, expected .* after 1 updates \(1 epochs of 1\)"),
+        (signed("noadam.safetensors", {k: None for k in tensors if k.startswith("optim.")}),
+         r"Adam state \[\] at step None"),
+    ]
+    for path, message in edits:
+        with pytest.raises(CheckpointError, match=message):
+            train_relay_forecast(model, range(4), epochs=3, checkpoint=path, resume=True,
+                                 **run)
+    assert ckpt.read_bytes() == kept
+    for key, value in model.state_dict().items():
+        assert torch.equal(value, before[key]), key
+    # as many epochs as done (a run that died before its weights were written): the
+    # stored state, no samples drawn, nothing trained
+    import policies.train as train_module
+
+    def no_samples(*args, **kwargs):
+        raise AssertionError("samples drawn")
+
+    monkeypatch.setattr(train_module, "relay_forecast_data", no_samples)
     assert train_relay_forecast(model, range(4), epochs=2, checkpoint=ckpt, resume=True,
-                                **run) == json.loads(read_checkpoint(ckpt)[1]["losses"])
+                                **run) == json.loads(metadata["losses"])
+    assert torch.equal(model.state_dict()["forecaster.0.weight"],
+                       tensors["model.forecaster.0.weight"])
 
 
 def test_cli_train_forecast_resumes_an_interrupted_run(tmp_path, monkeypatch, capsys):
-    """The CLI keeps OUT.checkpoint.safetensors while it trains; a run that died before
-    writing its weights is finished by --resume with the weights of a run straight
-    through, and the checkpoint is removed once the weights are written."""
+    """The CLI keeps OUT.checkpoint.safetensors while it trains; a run stopped in its
+    second epoch is finished by --resume with the weights of a run straight through,
+    and the checkpoint is removed once the weights are written."""
     import policies.train as train_module
     from uanet_swarm.cli import main
 
@@ -1013,11 +1055,16 @@ def test_cli_train_forecast_resumes_an_interrupted_run(tmp_path, monkeypatch, ca
     assert not (tmp_path / "straight.checkpoint.safetensors").exists()
     out = tmp_path / "f.safetensors"
 
-    def crash(*args, **kwargs):
-        raise KeyboardInterrupt
+    real_save, calls = train_module.save_checkpoint, []
+
+    def crash_in_epoch_2(*args, **kwargs):  # Ctrl-C once the first epoch is checkpointed
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        real_save(*args, **kwargs)
 
     with monkeypatch.context() as m:
-        m.setattr(train_module, "save_weights", crash)
+        m.setattr(train_module, "save_checkpoint", crash_in_epoch_2)
         assert main(["train-forecast", "--out", str(out), *flags]) == 130  # Ctrl-C
     ckpt = tmp_path / "f.checkpoint.safetensors"
     assert ckpt.exists() and not out.exists()

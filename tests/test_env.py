@@ -108,17 +108,40 @@ def test_pickle_copy_keeps_config_and_behaviour():
     assert_same(rollout(env, seed=4, steps=30), rollout(clone, seed=4, steps=30))
 
 
-@pytest.mark.parametrize("render_mode", [None, "rgb_array"])
-def test_deepcopy_mid_episode_is_an_independent_copy(render_mode):
-    """copy.deepcopy of a running env is the same episode at the same step, with its own
-    world and seed stream: the copy played to the end and on through seedless resets
-    gives what the original gives afterwards (so stepping it moved nothing of the
-    original), and a copy of a drawing env draws its own frames."""
+def test_copies_keep_a_mobility_object_of_their_own_config():
+    """An env built on a Mobility object: a deepcopy shares it (config included), a
+    pickled copy carries its own, and both play the same episodes."""
+    from uanet_swarm.mobility import SyntheticMobility
+
+    source = SyntheticMobility()
+    env = uanet_swarm.parallel_env(mobility=source, grid_size=20)
+    twin = copy.deepcopy(env)
+    assert twin.mobility is source and twin.config.mobility is source
+    clone = pickle.loads(pickle.dumps(env))
+    assert clone.mobility is clone.config.mobility and clone.mobility is not source
+    assert_same(rollout(env, seed=2, steps=25), rollout(clone, seed=2, steps=25))
+    assert_same(rollout(twin, seed=2, steps=25), rollout(clone, seed=2, steps=25))
+
+
+@pytest.mark.parametrize(("how", "render_mode"), [("deepcopy", None),
+                                                  ("deepcopy", "rgb_array"),
+                                                  ("pickle", "rgb_array")])
+def test_a_copy_mid_episode_is_an_independent_copy(how, render_mode):
+    """A copy (copy.deepcopy or pickle) of a running env is the same episode at the same
+    step, with its own world and seed stream: the copy played to the end and on through
+    seedless resets gives what the original gives afterwards (so stepping it moved
+    nothing of the original), and a copy of a drawing env draws its own frames."""
     env = uanet_swarm.parallel_env(n_agents=2, grid_size=20, render_mode=render_mode)
     rollout(env, seed=4, steps=5)
     if render_mode:
         env.render()
-    twin = copy.deepcopy(env)
+    if how == "deepcopy":
+        twin, world = copy.deepcopy((env, env.world))
+        assert world is twin.world and twin.episode is twin.world.episodes[0]
+        assert twin.mobility is env.mobility  # read-only: shared
+    else:
+        twin = pickle.loads(pickle.dumps(env))
+        assert twin.mobility is env.mobility  # "paris" resolved again: the cached source
     assert twin.world is not env.world and twin.agents == env.agents
     if render_mode:
         assert twin._renderer is None
@@ -142,13 +165,14 @@ def test_deepcopy_mid_episode_is_an_independent_copy(render_mode):
     env.close(), twin.close()
 
 
-def test_aec_deepcopy_mid_episode_steps_as_the_original():
+@pytest.mark.parametrize("how", ["deepcopy", "pickle"])
+def test_aec_copy_mid_episode_steps_as_the_original(how):
     """The AEC env's copy (wrappers and all) carries on the same turn order and episode."""
     aec = uanet_swarm.env(n_agents=2, grid_size=20)
     aec.reset(seed=7)
     for _ in range(3):
         aec.step(0)
-    twin = copy.deepcopy(aec)
+    twin = copy.deepcopy(aec) if how == "deepcopy" else pickle.loads(pickle.dumps(aec))
 
     def play(e):
         trace = []

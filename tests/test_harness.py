@@ -273,9 +273,11 @@ class LazyTorch(Policy):
     def __init__(self, where):
         self.where, self.seen = where, set()
     def _load(self, hook):
-        if hook == self.where and "torch" not in sys.modules:
+        if hook == self.where.rstrip("!") and "torch" not in sys.modules:
             import torch
             torch.set_num_threads(2)  # as a planner of its own might
+            if self.where.endswith("!"):
+                raise RuntimeError("a planner that fails once torch is in")
     def prepare(self, env):
         self._load("prepare")
     def reset(self, env):
@@ -289,7 +291,7 @@ class LazyTorch(Policy):
 
 assert "torch" not in sys.modules, "the harness loaded torch"
 lazy = LazyTorch(sys.argv[1])
-res = compare([lazy], episodes=2, threads=1,
+res = compare([lazy], episodes=int(sys.argv[2]), threads=1,
               env_overrides=dict(n_nodes=16, grid_size=16, comm_range=4.0, max_steps=8))
 import torch
 print(json.dumps([sorted(lazy.seen), res.threads, res.to_json()["threads"],
@@ -297,13 +299,16 @@ print(json.dumps([sorted(lazy.seen), res.threads, res.to_json()["threads"],
 """
 
 
-@pytest.mark.parametrize(("where", "seen"), [("prepare", [1]), ("reset", [1]),
-                                             ("act", [1, 2])])
-def test_a_planner_that_loads_torch_lazily_runs_with_the_same_threads(where, seen):
+@pytest.mark.parametrize(("where", "episodes", "seen"), [
+    ("prepare", 2, [1]), ("reset", 2, [1]), ("act", 2, [1, 2]), ("prepare!", 1, [])])
+def test_a_planner_that_loads_torch_lazily_runs_with_the_same_threads(where, episodes,
+                                                                      seen):
     """A planner importing torch in prepare, reset or its first act runs its decisions
     under ``threads`` (after that first one, for act), the count is recorded, and the
-    count torch had when it came is given back (a fresh process: torch not loaded)."""
-    out = subprocess.run([sys.executable, "-c", LAZY_TORCH, where], capture_output=True,
+    count torch had when it came is given back (a fresh process: torch not loaded); so
+    for one whose prepare fails once torch is in (its only episode an error)."""
+    out = subprocess.run([sys.executable, "-c", LAZY_TORCH, where, str(episodes)],
+                         capture_output=True,
                          text=True, check=True, cwd=ROOT).stdout
     assert json.loads(out) == [seen, 1, 1, 2]
 

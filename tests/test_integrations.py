@@ -98,17 +98,17 @@ def test_gymnasium_view_plays_the_parallel_envs_episodes():
 
 
 def test_gymnasium_view_says_to_reset_first_and_after_the_end():
-    """Stepping a view never reset (or a pickled copy, which is rebuilt, not yet reset)
-    asks for reset() first; stepping after the end says the episode has ended."""
-    import pickle
+    """Stepping a view never reset (or a copy of one) asks for reset() first; stepping
+    after the end says the episode has ended."""
+    import copy
 
     env = UanetGymEnv(**SMALL)
     with pytest.raises(RuntimeError, match=r"call reset\(\) before step\(\)"):
         env.step(0)
+    with pytest.raises(RuntimeError, match=r"call reset\(\) before step\(\)"):
+        copy.deepcopy(env).step(0)
     env.reset(seed=0)
     env.step(0)
-    with pytest.raises(RuntimeError, match=r"call reset\(\) before step\(\)"):
-        pickle.loads(pickle.dumps(env)).step(0)
     done = False
     while not done:
         _, _, terminated, truncated, _ = env.step(0)
@@ -117,16 +117,19 @@ def test_gymnasium_view_says_to_reset_first_and_after_the_end():
         env.step(0)
 
 
-def test_gymnasium_view_deepcopy_mid_episode_steps_as_the_original():
-    """copy.deepcopy of a running view is the same episode at the same step, with its own
-    state: both step alike, and stepping the copy leaves the original where it was."""
+@pytest.mark.parametrize("how", ["deepcopy", "pickle"])
+def test_gymnasium_view_copied_mid_episode_steps_as_the_original(how):
+    """A copy (copy.deepcopy or pickle) of a running view is the same episode at the same
+    step, with its own state: both step alike, and stepping the copy leaves the original
+    where it was."""
     import copy
+    import pickle
 
     env = UanetGymEnv(**SMALL)
     env.reset(seed=0)  # stays to a timeout: running after three steps
     for _ in range(3):
         env.step(0)
-    twin = copy.deepcopy(env)
+    twin = copy.deepcopy(env) if how == "deepcopy" else pickle.loads(pickle.dumps(env))
     np.testing.assert_array_equal(twin.action_masks(), env.action_masks())
     done = False
     while not done:  # the copy first: the original must not move with it

@@ -14,14 +14,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from gymnasium import spaces
 from gymnasium.logger import warn
-from gymnasium.utils import EzPickle
 from pettingzoo import AECEnv, ParallelEnv
 from pettingzoo.utils import wrappers
 from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 
 from uanet_swarm.config import EnvConfig
 from uanet_swarm.core import N_ACTIONS, as_action
-from uanet_swarm.mobility import resolve_mobility, speed_of
+from uanet_swarm.mobility import Mobility, resolve_mobility, speed_of
 from uanet_swarm.observation import channel_names, global_state, observe, state_channel_names
 from uanet_swarm.scenario import Episode, check_episode_fits, check_seed, generate_episode
 from uanet_swarm.world import World
@@ -30,7 +29,7 @@ if TYPE_CHECKING:
     from uanet_swarm.render import Renderer
 
 
-class UanetParallelEnv(ParallelEnv, EzPickle):
+class UanetParallelEnv(ParallelEnv):
     """A UANET of ``n_nodes`` UAVs; ``n_agents`` of them learn to restore connectivity.
 
     Observations: ``{"observation": float32 (C, G, G), "action_mask": int8 (9,)}`` (channels
@@ -50,7 +49,6 @@ class UanetParallelEnv(ParallelEnv, EzPickle):
     }
 
     def __init__(self, **kwargs: Any):
-        EzPickle.__init__(self, **kwargs)
         self.config = EnvConfig.from_kwargs(**kwargs)
         self.render_mode = self.config.render_mode
         self.mobility = resolve_mobility(self.config.mobility)
@@ -74,17 +72,33 @@ class UanetParallelEnv(ParallelEnv, EzPickle):
         self._renderer: Renderer | None = None
 
     def __deepcopy__(self, memo: dict[int, Any]) -> UanetParallelEnv:
-        """A copy of the env as it is, mid-episode included: its world (cloned), episode,
-        live agents, seed stream and spaces, so stepping either leaves the other alone
-        (``pickle`` instead rebuilds the env from its settings, not yet reset). The copy
-        shares the immutable mobility source and has no window: it opens its own."""
+        """A copy of the env as it is, mid-episode included: its world (cloned), live
+        agents, seed stream and spaces, so stepping either leaves the other alone. The
+        copy shares the read-only mobility source and episode, and has no window: it
+        opens its own."""
         other = object.__new__(type(self))
         memo[id(self)] = other
-        shared = {"mobility": self.mobility, "_renderer": None,
-                  "world": None if self.world is None else self.world.clone()}
+        memo[id(self.mobility)] = self.mobility  # also where the config holds it
+        if self.episode is not None:  # as World.clone shares its episodes
+            memo[id(self.episode)] = self.episode
+        if self.world is not None:  # so a copy of (env, env.world) holds one world
+            memo[id(self.world)] = self.world.clone()
         for key, value in self.__dict__.items():
-            other.__dict__[key] = shared[key] if key in shared else copy.deepcopy(value, memo)
+            other.__dict__[key] = None if key == "_renderer" else copy.deepcopy(value, memo)
         return other
+
+    def __getstate__(self) -> dict[str, Any]:
+        """``pickle`` keeps the running episode as :meth:`__deepcopy__` does; a named
+        mobility (``"paris"``, a file) is resolved again on loading, not pickled."""
+        state = {**self.__dict__, "_renderer": None}
+        if not isinstance(self.config.mobility, Mobility):
+            del state["mobility"]
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        if "mobility" not in state:
+            state = {**state, "mobility": resolve_mobility(state["config"].mobility)}
+        self.__dict__.update(state)
 
     def state(self) -> np.ndarray:
         """The global state for centralised critics (MAPPO, QMIX): float32 ``(2 + k, G, G)``,

@@ -63,7 +63,7 @@ class UanetGymEnv(gymnasium.Env):
         return observations[_AGENT], infos[_AGENT]
 
     def step(self, action: Any) -> tuple[dict[str, np.ndarray], float, bool, bool, dict]:
-        if self.swarm.world is None:  # never reset (a pickled copy is rebuilt, not reset)
+        if self.swarm.world is None:  # never reset
             raise RuntimeError("call reset() before step()")
         if not self.swarm.agents:
             raise RuntimeError("the episode has ended; call reset()")
