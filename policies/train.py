@@ -1128,6 +1128,17 @@ def check_weights_path(weights: str | Path, run_dir: str | Path | None = None) -
     return path
 
 
+def check_not_replacing(weights: str | Path, force: bool) -> None:
+    """Refuse, before any work, to write weights over an existing file (or its sidecar)
+    unless ``force``: a finished training run, or the shipped weights, are not replaced
+    by a typo in a path."""
+    path = Path(weights)
+    for existing in (path, path.with_suffix(".json")):
+        if existing.exists() and not force:
+            raise FileExistsError(f"{existing} exists: choose another path, or --force to "
+                                  "replace it")
+
+
 def save_weights(weights: str | Path, model: DVIN, info: dict[str, Any]) -> Path:
     """``weights`` (safetensors, ``info`` in its metadata) and the JSON sidecar
     ``weights.with_suffix(".json")``: the model's config and ``info`` (with ``platform``,

@@ -1305,11 +1305,20 @@ def test_an_export_path_that_is_its_own_sidecar_or_the_runs_own_file_is_refused(
              "run/checkpoint.safetensors' is the run's resumable checkpoint"),
             (["train", "--export", str(run / "best.safetensors")],  # refused before training
              "run/best.safetensors' is the run's best weights (the file exported)"),
+            (["train", "--export", str(tmp_path / "w.safetensors")],  # finished weights
+             "w.safetensors exists: choose another path, or --force to replace it"),
             (["train-forecast", "--episodes", "1"], "run' must end in .safetensors")):
         # refused up front: the run would take seconds and write run/
         assert main([*argv, "--out", str(run), "--epochs", "1", "--no-progress"]) == 2
         assert match in capsys.readouterr().err
         assert _tree(tmp_path) == before and not run.exists()
+    forecast = ["train-forecast", "--out", str(tmp_path / "w.safetensors"), "--episodes", "2",
+                "--steps", "1", "--epochs", "1", "--hidden", "2", "--lookahead", "1",
+                "--no-progress"]
+    assert main(forecast) == 2 and _tree(tmp_path) == before  # not over finished weights
+    assert "w.safetensors exists: choose another path, or --force" in capsys.readouterr().err
+    assert main([*forecast, "--force"]) == 0  # replaced on purpose
+    assert load_checkpoint(tmp_path / "w.safetensors")[0].config.relay_forecast > 0
     (tmp_path / "link.safetensors").symlink_to(run / "checkpoint.safetensors")
     with pytest.raises(ValueError, match="resumable checkpoint"):  # a link to it too
         check_weights_path(tmp_path / "link.safetensors", run)

@@ -89,6 +89,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--export", metavar="WEIGHTS",
                    help="after training, write OUT/best.safetensors to WEIGHTS "
                         "(.safetensors, + a .json sidecar)")
+    p.add_argument("--force", action="store_true",
+                   help="let --export replace an existing weights file (the shipped ones "
+                        "included); without it an existing file is refused before training")
     p.add_argument("--no-progress", action="store_true",
                    help="no progress bar (each epoch's line is still printed)")
     p.set_defaults(func=run)
@@ -136,6 +139,7 @@ def _config(args: argparse.Namespace) -> Any:
 
 def run(args: argparse.Namespace) -> int:
     from policies.train import (
+        check_not_replacing,
         check_run_folder,
         check_weights_path,
         completed_epochs,
@@ -146,6 +150,7 @@ def run(args: argparse.Namespace) -> int:
     config = _config(args)
     if args.export:  # .safetensors (not its own .json sidecar), not the run's checkpoint
         check_weights_path(args.export, args.out)
+        check_not_replacing(args.export, args.force)
     check_run_folder(args.out, config, args.resume)  # before the export's folder is made
     if args.export:
         writable_path(args.export), writable_path(Path(args.export).with_suffix(".json"))

@@ -39,6 +39,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="go on from the checkpoint an interrupted run left beside --out "
                         "(OUT.checkpoint.safetensors, written after every epoch), with the "
                         "same settings; --epochs may grow")
+    p.add_argument("--force", action="store_true",
+                   help="replace an existing weights file at --out (the shipped ones "
+                        "included); without it an existing file is refused before training")
     p.add_argument("--no-progress", action="store_true",
                    help="no progress bar (each epoch's line is still printed)")
     p.set_defaults(func=run)
@@ -49,6 +52,7 @@ def run(args: argparse.Namespace) -> int:
 
     from policies.dvin import time_expanded_prior
     from policies.train import (
+        check_not_replacing,
         check_weights_path,
         forecast_checkpoint_path,
         save_weights,
@@ -72,6 +76,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--weight must be in (0, 1], got {args.weight}")
     out = check_weights_path(args.out)  # a .safetensors path, not its own sidecar
     checkpoint = forecast_checkpoint_path(out)
+    if not (args.resume and checkpoint.exists()):  # a resume may finish its own weights
+        check_not_replacing(out, args.force)
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)  # the forecast's initial weights
     model = time_expanded_prior(args.lookahead, fnc_weight=args.fnc_weight,
