@@ -64,8 +64,9 @@ from uanet_swarm.env import UanetParallelEnv
 from uanet_swarm.scenario import Episode
 from uanet_swarm.world import World
 
-__all__ = ["ExhaustivePolicy", "Plan", "brute_force_plan", "fnc_fields", "optimal_action_values",
-           "optimal_plan", "optimal_plans", "single_agent_plans", "steps_above_plans"]
+__all__ = ["ExhaustivePolicy", "Plan", "brute_force_plan", "fnc_fields", "is_exact",
+           "optimal_action_values", "optimal_plan", "optimal_plans", "single_agent_plans",
+           "steps_above_plans"]
 
 _CHUNK = 1  # worlds per fnc_field call: its cost per world grows with the batch (cache)
 #: Most (step, cell pair) entries of the exact two-agent continuous-mode table (one byte
@@ -485,6 +486,19 @@ def _evaluate(world: World, w: int, actions: np.ndarray, exact: bool) -> tuple[P
 
 
 # --- public entry points ----------------------------------------------------------------
+def is_exact(config: EnvConfig) -> bool:
+    """Whether :func:`optimal_plans` finds the joint optimum in ``config``'s scenario: one
+    agent, or two that may share a cell (in continuous mode among the plans where neither
+    crashes, while its pair table fits); otherwise it plans by best-response rounds."""
+    k = config.n_agents
+    if k == 1:
+        return True
+    if k == 2 and config.agent_collision == "allow":
+        return (not config.continuous
+                or config.grid_size ** 4 * config.max_steps <= _PAIR_TABLE_CELLS)
+    return False
+
+
 def optimal_plans(world: World) -> list[Plan]:
     """The EM plan of every world of ``world`` from its current step (worlds batched).
 

@@ -515,6 +515,14 @@ def format_table(results: ComparisonResults) -> str:
                  + ("; continuous mode: success = at the threshold at least once"
                     if continuous else "")
                  + ("; * = privileged (knows the replay's future)" if starred else ""))
+    if any(name.split("[")[0] == "exhaustive" for name in results.planners):
+        from baselines.exhaustive import is_exact
+
+        if not is_exact(results.config):
+            cfg = results.config
+            lines.append(f"exhaustive with n_agents={cfg.n_agents} (agent_collision="
+                         f"{cfg.agent_collision!r}) plans by best-response rounds, not the "
+                         "joint optimum: '% of EM' is relative to it (docs/baselines.md)")
     for name in results.planners:  # why a planner failed, not only how often
         failed = [e for e in results.by_planner(name) if e.outcome == "error"]
         if failed:

@@ -936,6 +936,24 @@ def test_the_table_footer_counts_in_words_and_stars_only_a_privileged_row():
     assert any(line.startswith("exhaustive *") for line in two)
 
 
+@pytest.mark.parametrize(("overrides", "exact"), [
+    ({}, True), ({"n_agents": 2}, True), ({"n_agents": 3}, False),
+    ({"n_agents": 2, "agent_collision": "block"}, False)])
+def test_the_table_says_when_exhaustive_is_no_joint_optimum(overrides, exact):
+    """With 3+ agents or under "block" the exhaustive row is best-response rounds, and
+    the table says '% of EM' is relative to it; its plans then say exact=False."""
+    from baselines.exhaustive import is_exact, optimal_plans
+    from uanet_swarm import EnvConfig, World
+
+    env = {**SMALL, "max_steps": 4, **overrides}
+    table = format_table(compare(["stay", "exhaustive"], episodes=1, env_overrides=env))
+    assert ("plans by best-response rounds, not the joint optimum" in table) is not exact
+    config = EnvConfig(**env, split="test")
+    assert is_exact(config) is exact
+    assert all(p.exact is exact for p in optimal_plans(World.from_seeds(config, range(3)))
+               if len(p.actions))
+
+
 class CrashAtOnce(Policy):
     """Takes a move the action mask forbids (off the map or onto an obstacle) at once."""
 
