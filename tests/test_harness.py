@@ -926,6 +926,19 @@ def test_a_spec_that_gives_no_planner_names_its_type(tmp_path, monkeypatch):
         make_planners("not_a_planner:Thing")
 
 
+@pytest.mark.parametrize(("flag", "value", "message"), [
+    ("--thresholds", "0.8,,1", "an empty item in '0.8,,1'"),
+    ("--thresholds", "0.9,", "an empty item in '0.9,'"),
+    ("--comm-ranges", "6,6", "6.0 given twice in '6,6'"),
+    ("--comm-ranges", "", "expected at least one number"),
+    ("--thresholds", "0.8,x", "expected comma-separated numbers, got '0.8,x'")])
+def test_sweep_refuses_a_typo_in_its_lists(flag, value, message, capsys):
+    """A stray comma or a repeated value in sweep's grid is a typo, refused by name."""
+    with pytest.raises(SystemExit) as stop:
+        main(["sweep", flag, value, "--episodes", "1"])
+    assert stop.value.code == 2 and message in capsys.readouterr().err
+
+
 def test_the_table_footer_counts_in_words_and_stars_only_a_privileged_row():
     one = format_table(compare(["greedy"], episodes=1, seed=5, env_overrides=SMALL))
     assert one.splitlines()[-1] == "1 episode, seed 5 (test split)"

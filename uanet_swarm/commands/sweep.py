@@ -9,13 +9,22 @@ from uanet_swarm.commands._common import solved_note, solved_starts
 
 
 def _floats(text: str) -> list[float]:
+    """Comma-separated numbers, each once (``0.8,,1`` or ``6,6`` is a typo, not a grid)."""
+    items = [x.strip() for x in text.split(",")]
+    if items == [""]:
+        raise argparse.ArgumentTypeError("expected at least one number")
+    if "" in items:
+        raise argparse.ArgumentTypeError(f"an empty item in {text!r}: expected "
+                                         "comma-separated numbers, e.g. 0.8,0.9,1")
     try:
-        values = [float(x) for x in text.split(",") if x.strip()]
+        values = [float(x) for x in items]
     except ValueError:
         raise argparse.ArgumentTypeError(
             f"expected comma-separated numbers, got {text!r}") from None
-    if not values:
-        raise argparse.ArgumentTypeError("expected at least one number")
+    twice = sorted({v for v in values if values.count(v) > 1})
+    if twice:
+        raise argparse.ArgumentTypeError(f"{', '.join(map(str, twice))} given twice in "
+                                         f"{text!r}")
     return values
 
 
