@@ -1038,6 +1038,13 @@ def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str
                                 f"file{hint}")
     if not path.is_file():
         raise FileNotFoundError(f"no DVIN checkpoint at {path}")
+    with open(path, "rb") as f:
+        head = f.read(9)  # safetensors: an 8-byte header length, then the header's "{"
+    if head[8:9] != b"{" and (head[:4] == b"PK\x03\x04" or head[:1] == b"\x80"):
+        # torch.save's zip, or a bare pickle (protocol 2+)
+        raise CheckpointError(f"{path} is a torch/pickle file (torch.save), not a "
+                              "safetensors DVIN checkpoint; pickles can run code, so it is "
+                              "not read (uanet-swarm train --export writes safetensors)")
     try:
         from safetensors import safe_open
 

@@ -401,7 +401,13 @@ def test_corrupted_or_foreign_checkpoints_are_refused(tmp_path):
     for name, edit in signed.items():
         (tmp_path / f"{name}.safetensors").write_bytes(data)
         _rewrite(tmp_path / f"{name}.safetensors", edit)
+    pickled = tmp_path / "model.pt"  # torch.save's zip: named as such, never unpickled
+    torch.save(model.state_dict(), pickled)
+    bare = tmp_path / "model.pkl"
+    bare.write_bytes(b"\x80\x04" + b"\x00" * 20)
     for bad, match in ((truncated, "corrupted"), (garbage, "corrupted"),
+                       (pickled, r"torch/pickle file \(torch.save\)"),
+                       (bare, r"torch/pickle file"),
                        (foreign, "not a DVIN checkpoint"), (wrong_shape, "shape"),
                        (flipped, "SHA-256"), (edited, "SHA-256"), (unsigned, "SHA-256"),
                        (tmp_path / "future.safetensors", "unsupported DVIN checkpoint version "
