@@ -23,7 +23,7 @@ baselines through a two-line module (see docs/byop.md)::
 
     # my_ppo.py
     from policies.adapters import SB3Policy
-    policy = SB3Policy.load("ppo_uanet.zip", name="ppo")
+    policy = SB3Policy.load("runs/ppo_uanet.zip", name="ppo")
 
     uanet-swarm compare --planners my_ppo:policy,greedy ...
 """
@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 from dataclasses import dataclass, fields
+from pathlib import Path
 from typing import Any
 
 import uanet_swarm
@@ -53,7 +54,7 @@ class Args:
     n_steps: int = 256
     """PPO rollout length per slot."""
     seed: int = 0
-    out: str = "ppo_uanet.zip"
+    out: str = "runs/ppo_uanet.zip"
     """Where the trained model is saved (``SB3Policy.load`` reads it)."""
 
     def env_config(self) -> dict[str, Any]:
@@ -84,6 +85,7 @@ def train(args: Args) -> Any:
     model = PPO("MlpPolicy", venv, n_steps=args.n_steps, batch_size=128, n_epochs=4,
                 learning_rate=3e-4, gamma=0.95, verbose=0, device="cpu")
     model.learn(total_timesteps=args.steps)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     model.save(args.out)
     venv.close()
     return model
