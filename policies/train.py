@@ -631,6 +631,21 @@ def train_relay_forecast(model: DVIN, seeds: Sequence[int] | np.ndarray, *, step
     return losses
 
 
+def forecast_env(env: dict[str, Any], config: DVINConfig) -> dict[str, Any]:
+    """``env`` as the scenario of :func:`train_relay_forecast`'s episodes, checked: not the
+    settings the samples fix themselves (training split, continuous, one agent, the
+    model's channels), and a valid :class:`EnvConfig` with them; a ``ValueError`` names
+    the first bad one."""
+    owned = sorted(set(env) & ({"split", "continuous", "n_agents"} | set(config.env_settings())))
+    if owned:
+        raise ValueError(f"--env {owned[0]}: set by the forecast's samples (training split, "
+                         "continuous episodes, one agent) and the model's channels "
+                         "(--history, --lookahead), not by --env")
+    EnvConfig.from_kwargs(**{**env, "split": "train", "continuous": True, "n_agents": 1,
+                             **config.env_settings()})
+    return env
+
+
 def forecast_checkpoint_path(weights: str | Path) -> Path:
     """The checkpoint ``uanet-swarm train-forecast --out WEIGHTS`` writes after every epoch
     and deletes once ``WEIGHTS`` is written: ``NAME.checkpoint.safetensors`` beside it."""

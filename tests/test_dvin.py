@@ -1738,6 +1738,50 @@ def test_training_entry_points_refuse_bad_arguments_before_any_work(tmp_path):
     assert ckpt.read_bytes() == before
 
 
+def test_cli_training_commands_take_the_scenario_from_env(tmp_path, monkeypatch, capsys):
+    """train, train-forecast and sweep take --env: train keeps it in its config (a resume
+    with another --env is refused by name), train-forecast hands it to its samples;
+    settings each command fixes itself are refused by name, before any work."""
+    import policies.train as train_module
+    from uanet_swarm.cli import main
+
+    run = tmp_path / "run"
+    small = ["--out", str(run), "--epochs", "1", "--episodes-per-epoch", "2",
+             "--eval-episodes", "0", "--vi-iterations", "2", "--hidden-channels", "4",
+             "--env", "grid_size=12", "--env", "n_nodes=10", "--env", "comm_range=4",
+             "--no-progress"]
+    assert main(["train", *small]) == 0
+    saved = json.loads(read_checkpoint(run / "checkpoint.safetensors")[1]["train_config"])
+    assert saved["env"] == {"grid_size": 12, "n_nodes": 10, "comm_range": 4}
+    capsys.readouterr()
+    other = [a if a != "comm_range=4" else "comm_range=5" for a in small]
+    assert main(["train", *other, "--resume"]) == 2
+    assert "'comm_range': 4" in capsys.readouterr().err
+
+    seen = {}
+
+    def train_relay_forecast(*args, **kwargs):
+        seen.update(kwargs)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(train_module, "train_relay_forecast", train_relay_forecast)
+    assert main(["train-forecast", "--out", str(tmp_path / "f.safetensors"), "--env",
+                 "mobility=synthetic", "--no-progress"]) == 130
+    assert seen["env"] == {"mobility": "synthetic"}
+    for argv, message in (
+            (["train", "--env", "history=2", "--out", str(tmp_path / "h")],
+             "['history'] are set by TrainConfig.n_agents"),
+            (["train-forecast", "--env", "continuous=false", "--out",
+              str(tmp_path / "c.safetensors")], "--env continuous: set by the forecast's"),
+            (["train-forecast", "--env", "grid_size=2", "--out",
+              str(tmp_path / "g.safetensors")], "grid_size=2"),
+            (["sweep", "--env", "threshold=0.9", "--episodes", "1"],
+             "--env threshold: sweep sets it")):
+        assert main(argv) == 2
+        assert message in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]  # nothing else written
+
+
 def test_cli_train_names_the_files_it_wrote_and_a_finished_resume(tmp_path, capsys):
     """Each epoch's row is printed without the progress bar too; without held-out
     episodes no best.safetensors is written, so none is named; a

@@ -5,7 +5,12 @@ from __future__ import annotations
 
 import argparse
 
-from uanet_swarm.commands._common import solved_note, solved_starts
+from uanet_swarm.commands._common import (
+    add_env_option,
+    parse_env_overrides,
+    solved_note,
+    solved_starts,
+)
 
 
 def _floats(text: str) -> list[float]:
@@ -44,6 +49,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--first-seed", type=int, default=0,
                    help="seed of the first test episode; every setting plays the same ones")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
+    add_env_option(p)  # the scenario's other settings (not the swept ones, not the split)
     p.add_argument("--csv", default="figures/fig8_sweep.csv",
                    help="CSV of every setting's success rate")
     p.add_argument("--out", default="figures/fig8_sweep.png", help="PNG path")
@@ -67,9 +73,14 @@ def run(args: argparse.Namespace) -> int:
     if args.threads < 1:
         raise ValueError(f"--threads must be >= 1, got {args.threads}")
     check_seed(args.first_seed, "--first-seed")
+    env = parse_env_overrides(args.env)
+    swept = sorted(set(env) & {"comm_range", "threshold", "split"})
+    if swept:
+        raise ValueError(f"--env {swept[0]}: sweep sets it (--comm-ranges, --thresholds; "
+                         "the test split), not --env")
     for comm in args.comm_ranges:  # every setting and output checked before any work
         for threshold in args.thresholds:
-            EnvConfig(split="test", comm_range=comm, threshold=threshold)
+            EnvConfig.from_kwargs(**env, split="test", comm_range=comm, threshold=threshold)
     torch.set_num_threads(args.threads)
     policy = DVINPolicy(args.weights, threads=None)  # refused weights leave no folder
     figure_path(args.out)  # its suffix before any folder is made
@@ -78,7 +89,8 @@ def run(args: argparse.Namespace) -> int:
     results = []
     for comm in args.comm_ranges:
         for threshold in args.thresholds:
-            config = EnvConfig(split="test", comm_range=comm, threshold=threshold)
+            config = EnvConfig.from_kwargs(**env, split="test", comm_range=comm,
+                                           threshold=threshold)
             with solved_starts() as solved:
                 ev = evaluate(policy, config, seeds)
             results.append({"comm_range": comm, "threshold": threshold,

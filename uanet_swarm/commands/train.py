@@ -7,7 +7,7 @@ import re
 from pathlib import Path
 from typing import Any
 
-from uanet_swarm.commands._common import command_line
+from uanet_swarm.commands._common import add_env_option, command_line, parse_env_overrides
 from uanet_swarm.config import LOOKAHEAD_SOURCES
 from uanet_swarm.paths import writable_path
 
@@ -58,6 +58,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="held-out test episodes evaluated after each epoch")
     p.add_argument("--n-agents", type=int, default=1,
                    help="learning agents per episode, one shared policy")
+    add_env_option(p)  # TrainConfig.env: the scenario trained and evaluated on
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--vi-iterations", type=int, default=40, help="K (paper: 40)")
     p.add_argument("--hidden-channels", type=int, default=64)
@@ -130,7 +131,8 @@ def _config(args: argparse.Namespace) -> Any:
             lr=args.lr, max_grad_norm=args.max_grad_norm, fnc_shaping=args.fnc_shaping,
             seed=args.seed, targets=args.targets, imitation_tau=args.imitation_tau,
             train_episodes=args.train_episodes, eval_episodes=args.eval_episodes,
-            n_agents=args.n_agents, threads=args.threads)
+            n_agents=args.n_agents, threads=args.threads,
+            env=parse_env_overrides(args.env))
     except ValueError as err:
         raise ValueError(re.sub(r"(?:TrainConfig|DVINConfig)\.(\w+)=", lambda m: (
             f"{m[0][:-1]} (--{m[1].replace('_', '-')})=" if hasattr(args, m[1]) else m[0]),

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 
-from uanet_swarm.commands._common import command_line
+from uanet_swarm.commands._common import add_env_option, command_line, parse_env_overrides
 from uanet_swarm.paths import writable_path
 
 
@@ -34,6 +34,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="the agent while samples are drawn: stays, or moves by the model's "
                         "own run-time decisions (its trail in the history channels)")
     p.add_argument("--seed", type=int, default=0)
+    add_env_option(p)  # the scenario of the training episodes (default: the default one)
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--resume", action="store_true",
                    help="go on from the checkpoint an interrupted run left beside --out "
@@ -55,6 +56,7 @@ def run(args: argparse.Namespace) -> int:
         check_not_replacing,
         check_weights_path,
         forecast_checkpoint_path,
+        forecast_env,
         save_weights,
         train_relay_forecast,
     )
@@ -83,10 +85,11 @@ def run(args: argparse.Namespace) -> int:
     model = time_expanded_prior(args.lookahead, fnc_weight=args.fnc_weight,
                                 history=args.history, relay_forecast=args.weight,
                                 forecast_hidden=args.hidden)  # checks the model's settings
+    env = forecast_env(parse_env_overrides(args.env), model.config)
     writable_path(out), writable_path(out.with_suffix(".json"))  # before the long run
     losses = train_relay_forecast(model, range(args.episodes), steps=args.steps,
                                   epochs=args.epochs, batch=args.batch, lr=args.lr,
-                                  seed=args.seed, agent_moves=args.agent_moves,
+                                  seed=args.seed, agent_moves=args.agent_moves, env=env,
                                   progress=not args.no_progress, echo=True,
                                   checkpoint=checkpoint, resume=args.resume)
     save_weights(out, model, {"command": command_line(), "losses": losses})
