@@ -623,7 +623,7 @@ def train_relay_forecast(model: DVIN, seeds: Sequence[int] | np.ndarray, *, step
         if checkpoint is not None:  # refuses a diverged state, keeping the last good file
             tensors, groups = optimizer_tensors(optimizer)
             save_checkpoint(checkpoint, model, {**tensors, "rng.torch": torch.get_rng_state()},
-                            {"forecast_run": settings, "losses": losses,
+                            {"forecast_run": settings, "losses": losses, "epochs": epochs,
                              "param_groups": groups})
         if progress if echo is None else echo:
             tqdm.write(f"epoch {epoch + 1}: loss {losses[-1]:.5f}")

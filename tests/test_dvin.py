@@ -1076,10 +1076,16 @@ def test_cli_train_forecast_resumes_an_interrupted_run(tmp_path, monkeypatch, ca
     assert ckpt.exists() and not out.exists()
     assert main(["train-forecast", "--out", str(out), *flags]) == 2  # not over it
     assert "unfinished relay-forecast run" in capsys.readouterr().err
-    assert main(["train-forecast", "--out", str(out), "--resume", *flags]) == 0
+    assert main(["train-forecast", "--out", str(out), "--resume", "--lr", "0.01"]) == 2
+    assert "lr=0.001 (now 0.01)" in capsys.readouterr().err  # a typed setting is checked
+    # the others come from the checkpoint: --out and --resume are enough
+    assert main(["train-forecast", "--out", str(out), "--resume", "--no-progress"]) == 0
     assert not ckpt.exists()
     want, got = read_checkpoint(straight)[0], read_checkpoint(out)[0]
     assert want.keys() == got.keys() and all(torch.equal(want[k], got[k]) for k in want)
+    sidecar = json.loads(out.with_suffix(".json").read_text())  # the settings, not only
+    assert sidecar["settings"] == {**json.loads(straight.with_suffix(".json").read_text())[
+        "settings"]} and sidecar["settings"]["episodes"] == 2  # the short command
 
 
 def test_dvin_tf_ships_trained_weights_and_acts_in_the_env():
@@ -1782,6 +1788,32 @@ def test_cli_training_commands_take_the_scenario_from_env(tmp_path, monkeypatch,
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]  # nothing else written
 
 
+def test_cli_train_resume_takes_the_untyped_settings_from_the_checkpoint(tmp_path, capsys):
+    """`train --out RUN --resume` needs no other flag: the run's settings (its --epochs
+    too) come from its checkpoint, and the result is the run straight through; a typed
+    setting that differs is still refused by name."""
+    from uanet_swarm.cli import main
+
+    flags = ["--epochs", "2", "--episodes-per-epoch", "2", "--eval-episodes", "0",
+             "--vi-iterations", "2", "--hidden-channels", "4", "--lr", "0.003",
+             "--fnc-field", "--env", "grid_size=12", "--env", "n_nodes=10", "--no-progress"]
+    assert main(["train", "--out", str(tmp_path / "straight"), *flags]) == 0
+    run = tmp_path / "run"
+    first = ["--epochs", "1", *flags[2:]]  # the same run, stopped after epoch 1
+    assert main(["train", "--out", str(run), *first]) == 0
+    saved = json.loads(read_checkpoint(run / "checkpoint.safetensors")[1]["train_config"])
+    assert saved["epochs"] == 1
+    capsys.readouterr()
+    assert main(["train", "--out", str(run), "--resume", "--lr", "0.01"]) == 2
+    assert "lr=0.003 (now 0.01)" in capsys.readouterr().err
+    assert main(["train", "--out", str(run), "--resume"]) == 0  # its own --epochs 1: done
+    assert "has done 1 epochs (--epochs 1): nothing to train" in capsys.readouterr().out
+    assert main(["train", "--out", str(run), "--resume", "--epochs", "2", "--no-progress"]) == 0
+    want = read_checkpoint(tmp_path / "straight" / "checkpoint.safetensors")[0]
+    got = read_checkpoint(run / "checkpoint.safetensors")[0]
+    assert want.keys() == got.keys() and all(torch.equal(want[k], got[k]) for k in want)
+
+
 def test_cli_train_names_the_files_it_wrote_and_a_finished_resume(tmp_path, capsys):
     """Each epoch's row is printed without the progress bar too; without held-out
     episodes no best.safetensors is written, so none is named; a
@@ -1801,7 +1833,7 @@ def test_cli_train_names_the_files_it_wrote_and_a_finished_resume(tmp_path, caps
     written = {f.name: (f.read_bytes(), f.stat().st_mtime_ns) for f in run.iterdir()}
     assert main(["train", *small, "--resume"]) == 0
     out = capsys.readouterr().out
-    assert "has run its --epochs 1 already: nothing to train, no file changed" in out
+    assert "has done 1 epochs (--epochs 1): nothing to train, no file changed" in out
     assert "run written" not in out
     assert {f.name: (f.read_bytes(), f.stat().st_mtime_ns) for f in run.iterdir()} == written
     # epoch 2's log row written, its checkpoint lost: the run is not finished, it trains

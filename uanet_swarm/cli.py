@@ -61,6 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     from uanet_swarm.paths import folders_removed_on_error
 
     args = build_parser().parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)  # what was typed (given_options)
     name = f"plot {args.plot}" if args.command == "plot" else args.command  # as typed
     try:
         with folders_removed_on_error():

@@ -74,3 +74,20 @@ def solved_note(found: list[warnings.WarningMessage], episodes: int) -> str:
 def command_line() -> str:
     """This process's ``uanet-swarm ...`` invocation, shell-quoted (recorded in sidecars)."""
     return "uanet-swarm " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+
+
+def given_options(args: argparse.Namespace) -> set[str]:
+    """The ``dest`` of every option typed on ``args``' command line (not left at its
+    default): a resume takes the others from its checkpoint."""
+    from uanet_swarm.cli import build_parser
+
+    argv = list(getattr(args, "argv", []))
+    subparsers = next(a for a in build_parser()._actions
+                      if isinstance(a, argparse._SubParsersAction))
+    command = subparsers.choices[args.command]
+    unset = object()
+    dests = {a.dest: None if isinstance(a, argparse._AppendAction) else unset
+             for a in command._actions if a.dest is not argparse.SUPPRESS}
+    namespace = argparse.Namespace(**dests)
+    command.parse_args(argv[argv.index(args.command) + 1:], namespace=namespace)
+    return {k for k in dests if getattr(namespace, k) not in (unset, None)}

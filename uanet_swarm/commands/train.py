@@ -7,7 +7,12 @@ import re
 from pathlib import Path
 from typing import Any
 
-from uanet_swarm.commands._common import add_env_option, command_line, parse_env_overrides
+from uanet_swarm.commands._common import (
+    add_env_option,
+    command_line,
+    given_options,
+    parse_env_overrides,
+)
 from uanet_swarm.config import LOOKAHEAD_SOURCES
 from uanet_swarm.paths import writable_path
 
@@ -25,7 +30,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "OUT/best.safetensors (best held-out success).")
     p.add_argument("--out", default=_DEFAULT_OUT, help=f"run folder (default {_DEFAULT_OUT})")
     p.add_argument("--resume", action="store_true",
-                   help="continue the run in --out from its last checkpoint (same settings)")
+                   help="continue the run in --out from its last checkpoint; options not "
+                        "typed take the run's own values (its --epochs too), typed ones "
+                        "must match them, --epochs may grow")
     p.add_argument("--epochs", type=int, default=32,
                    help="epochs in all, also when resuming (paper: 32)")
     p.add_argument("--episodes-per-epoch", type=int, default=4440,
@@ -139,6 +146,35 @@ def _config(args: argparse.Namespace) -> Any:
             str(err), count=1)) from None
 
 
+def _resumed_config(args: argparse.Namespace, config: Any) -> Any:
+    """``--resume``: every setting not typed on this command line comes from the run's
+    checkpoint (``--epochs`` too: a run stopped early goes on to its own target); a typed
+    one that differs is left for ``check_run_folder`` to refuse by name. No checkpoint:
+    ``config`` as it is (the resume check says there is nothing to resume)."""
+    import json
+
+    from policies.dvin import read_checkpoint
+    from policies.train import TrainConfig
+
+    ckpt = Path(args.out) / "checkpoint.safetensors"
+    if not ckpt.is_file():
+        return config
+    try:
+        saved = TrainConfig.from_dict(json.loads(read_checkpoint(ckpt)[1]["train_config"])
+                                      ).to_dict()
+    except (KeyError, TypeError, ValueError):
+        return config  # not a training checkpoint: the resume check names it
+    given = given_options(args)
+    merged = config.to_dict()
+    for key, value in saved.items():
+        if key == "dvin":
+            merged["dvin"] = {k: v if k in given else saved["dvin"][k]
+                              for k, v in merged["dvin"].items()}
+        elif key not in given:
+            merged[key] = value
+    return TrainConfig.from_dict(merged)
+
+
 def run(args: argparse.Namespace) -> int:
     from policies.train import (
         check_not_replacing,
@@ -150,6 +186,8 @@ def run(args: argparse.Namespace) -> int:
     )
 
     config = _config(args)
+    if args.resume:
+        config = _resumed_config(args, config)
     if args.export:  # .safetensors (not its own .json sidecar), not the run's checkpoint
         check_weights_path(args.export, args.out)
         check_not_replacing(args.export, args.force)
@@ -157,8 +195,9 @@ def run(args: argparse.Namespace) -> int:
     if args.export:
         writable_path(args.export), writable_path(Path(args.export).with_suffix(".json"))
     out = Path(args.out)
-    if args.resume and completed_epochs(out) >= config.epochs:  # as its checkpoint says
-        print(f"the run in {args.out}/ has run its --epochs {config.epochs} already: "
+    done = completed_epochs(out) if args.resume else 0  # as its checkpoint says
+    if args.resume and done >= config.epochs:
+        print(f"the run in {args.out}/ has done {done} epochs (--epochs {config.epochs}): "
               "nothing to train, no file changed (a larger --epochs continues it)")
     else:
         train(config, args.out, resume=args.resume, progress=not args.no_progress, echo=True)

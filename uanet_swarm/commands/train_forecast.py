@@ -4,8 +4,15 @@ from __future__ import annotations
 
 import argparse
 import math
+from pathlib import Path
+from typing import Any
 
-from uanet_swarm.commands._common import add_env_option, command_line, parse_env_overrides
+from uanet_swarm.commands._common import (
+    add_env_option,
+    command_line,
+    given_options,
+    parse_env_overrides,
+)
 from uanet_swarm.paths import writable_path
 
 
@@ -38,14 +45,60 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--resume", action="store_true",
                    help="go on from the checkpoint an interrupted run left beside --out "
-                        "(OUT.checkpoint.safetensors, written after every epoch), with the "
-                        "same settings; --epochs may grow")
+                        "(OUT.checkpoint.safetensors, written after every epoch); options "
+                        "not typed take the run's own values, typed ones must match them, "
+                        "--epochs may grow")
     p.add_argument("--force", action="store_true",
                    help="replace an existing weights file at --out (the shipped ones "
                         "included); without it an existing file is refused before training")
     p.add_argument("--no-progress", action="store_true",
                    help="no progress bar (each epoch's line is still printed)")
     p.set_defaults(func=run)
+
+
+#: ``train-forecast`` options and where a checkpoint keeps them: its ``forecast_run``
+#: settings, or its model's ``dvin_config``.
+_SAVED_AS = {"steps": ("forecast_run", "steps"), "batch": ("forecast_run", "batch"),
+             "lr": ("forecast_run", "lr"), "seed": ("forecast_run", "seed"),
+             "agent_moves": ("forecast_run", "agent_moves"),
+             "threads": ("forecast_run", "torch_threads"),
+             "history": ("dvin_config", "history"), "weight": ("dvin_config", "relay_forecast"),
+             "hidden": ("dvin_config", "forecast_hidden"),
+             "fnc_weight": ("dvin_config", "prior_fnc_weight")}
+
+
+def _resumed_settings(args: argparse.Namespace, checkpoint: Path,
+                      env: dict[str, Any]) -> dict[str, Any]:
+    """``--resume``: the options not typed on this command line take the interrupted
+    run's values from its checkpoint (set on ``args``); returns the ``--env`` settings
+    likewise. A typed value that differs is left for the resume's check to refuse by
+    name; a checkpoint that cannot be read is left for it to name."""
+    import json
+
+    from policies.dvin import read_checkpoint
+
+    try:
+        metadata = read_checkpoint(checkpoint)[1]
+        saved = {"forecast_run": json.loads(metadata["forecast_run"]),
+                 "dvin_config": json.loads(metadata["dvin_config"])}
+        epochs = json.loads(metadata.get("epochs", "null"))
+        if not (isinstance(saved["forecast_run"], dict)
+                and isinstance(saved["dvin_config"], dict)):
+            return env
+    except (KeyError, TypeError, ValueError):
+        return env
+    given = given_options(args)
+    for option, (where, key) in _SAVED_AS.items():
+        if option not in given and key in saved[where]:
+            setattr(args, option, saved[where][key])
+    run = saved["forecast_run"]
+    if "episodes" not in given and isinstance(run.get("seeds"), dict):
+        args.episodes = run["seeds"].get("count", args.episodes)
+    if "lookahead" not in given and isinstance(saved["dvin_config"].get("lookahead"), list):
+        args.lookahead = len(saved["dvin_config"]["lookahead"])
+    if "epochs" not in given and isinstance(epochs, int) and not isinstance(epochs, bool):
+        args.epochs = epochs
+    return env if "env" in given or not isinstance(run.get("env"), dict) else run["env"]
 
 
 def run(args: argparse.Namespace) -> int:
@@ -62,6 +115,11 @@ def run(args: argparse.Namespace) -> int:
     )
     from uanet_swarm.core import MAX_TORCH_SEED
 
+    out = check_weights_path(args.out)  # a .safetensors path, not its own sidecar
+    checkpoint = forecast_checkpoint_path(out)
+    env_settings = parse_env_overrides(args.env)
+    if args.resume and checkpoint.is_file():
+        env_settings = _resumed_settings(args, checkpoint, env_settings)
     for name in ("episodes", "epochs", "batch", "hidden", "threads"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name} must be >= 1, got {getattr(args, name)}")
@@ -76,8 +134,6 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--lr must be a finite number > 0, got {args.lr}")
     if not 0 < args.weight <= 1:
         raise ValueError(f"--weight must be in (0, 1], got {args.weight}")
-    out = check_weights_path(args.out)  # a .safetensors path, not its own sidecar
-    checkpoint = forecast_checkpoint_path(out)
     if not (args.resume and checkpoint.exists()):  # a resume may finish its own weights
         check_not_replacing(out, args.force)
     torch.set_num_threads(args.threads)
@@ -85,14 +141,18 @@ def run(args: argparse.Namespace) -> int:
     model = time_expanded_prior(args.lookahead, fnc_weight=args.fnc_weight,
                                 history=args.history, relay_forecast=args.weight,
                                 forecast_hidden=args.hidden)  # checks the model's settings
-    env = forecast_env(parse_env_overrides(args.env), model.config)
+    env = forecast_env(env_settings, model.config)
     writable_path(out), writable_path(out.with_suffix(".json"))  # before the long run
     losses = train_relay_forecast(model, range(args.episodes), steps=args.steps,
                                   epochs=args.epochs, batch=args.batch, lr=args.lr,
                                   seed=args.seed, agent_moves=args.agent_moves, env=env,
                                   progress=not args.no_progress, echo=True,
                                   checkpoint=checkpoint, resume=args.resume)
-    save_weights(out, model, {"command": command_line(), "losses": losses})
+    settings = {name: getattr(args, name) for name in (
+        "episodes", "steps", "epochs", "batch", "lr", "weight", "hidden", "lookahead",
+        "history", "fnc_weight", "agent_moves", "seed", "threads")}
+    save_weights(out, model, {"command": command_line(), "losses": losses,
+                              "settings": {**settings, "env": env}})
     checkpoint.unlink()  # the run is in the weights now
     print(f"relay forecast trained (loss {losses[0]:.5f} -> {losses[-1]:.5f}); "
           f"weights written to {out} and {out.with_suffix('.json')}")
