@@ -348,6 +348,24 @@ def test_data_stats_reports_track_lengths_and_handovers(capsys, no_raw: Path) ->
         assert 0.5 < mean / (49 * 20 / pieces.mean()) < 2.0
 
 
+def test_data_stats_of_a_built_dataset_times_no_shipped_source(capsys, tmp_path: Path,
+                                                               monkeypatch) -> None:
+    """``--tracks`` of one's own dataset: the shipped replay's source is neither timed nor
+    named (its import has nothing to do with that file)."""
+    import uanet_swarm.commands.data
+    from uanet_swarm.cli import main
+    from uanet_swarm.mobility.replay import SHIPPED
+
+    def timed(path):
+        raise AssertionError(f"timed {path}")
+
+    monkeypatch.setattr(uanet_swarm.commands.data, "_import_cost", timed)
+    own = tmp_path / "own.npz"
+    own.write_bytes(SHIPPED.read_bytes())
+    assert main(["data", "stats", "--tracks", str(own)]) == 0
+    assert "import" not in capsys.readouterr().out
+
+
 def test_data_stats_names_the_real_time_flights_and_explains_long_episodes(
         capsys, no_raw: Path) -> None:
     """An episode longer than the test time line has no disjoint window: the line says it

@@ -103,12 +103,13 @@ def _stats(args: argparse.Namespace) -> int:
             raise ValueError(f"{flag} must be >= {least}, got {value}")
         if most is not None and value > most:
             raise ValueError(f"{flag} must be <= {most}, got {value}")
-    raw = args.raw or RAW_PARIS
+    # the shipped replay's source is timed only with the shipped replay (or --raw)
+    raw = args.raw or (RAW_PARIS if args.tracks is None else None)
     if args.raw is not None:
         _check_input(args.raw, "--raw")
     tracks = ReplayTracks.load(args.tracks or SHIPPED)
     # timed first, printed last: a bad file fails before any line is printed
-    cost = _import_cost(raw) if raw.exists() else None
+    cost = _import_cost(raw) if raw is not None and raw.exists() else None
     mob = ReplayMobility(tracks)
     cfg = tracks.config
     print(f"region: {cfg.side_km:g} km square around ({cfg.centre_lat}, {cfg.centre_lon}), "
@@ -147,7 +148,7 @@ def _stats(args: argparse.Namespace) -> int:
     if cost is not None:
         print(f"import {raw.name}: {cost[0]:.2f} s, peak {cost[1] / 2**20:.0f} MiB "
               "(Python allocations, tracemalloc)")
-    else:
+    elif raw is not None:
         print(f"import not timed: the shipped replay's source is not at {raw} (give an ADS-B "
               "file with --raw; where to get it: uanet_swarm/data/CREDITS.md)")
     return 0
