@@ -119,6 +119,15 @@ def test_iso_timestamps_and_unknown_suffix(tmp_path: Path) -> None:
     assert load_reports(write_csv(tmp_path / "reports.txt", rows)).timestamp[0] == 1633608010.0
 
 
+def test_a_json_object_without_suffix_is_named_as_json(tmp_path: Path) -> None:
+    """A suffix-less file holding a JSON object (not a list) is refused as JSON, not read
+    as a CSV without its columns."""
+    path = tmp_path / "reports"
+    path.write_text('{"states": []}')
+    with pytest.raises(ReportFormatError, match="not a JSON list of reports"):
+        load_reports(path)
+
+
 def test_empty_list_loads_nothing(tmp_path: Path) -> None:
     assert len(load_reports(write_json(tmp_path / "e.json", []))) == 0
 

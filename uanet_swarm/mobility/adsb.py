@@ -89,7 +89,8 @@ def load_reports(path: str | Path) -> Reports:
     """Load a JSON list (``.json``, ``.json.gz``), CSV (``.csv``, ``.csv.gz``) or Parquet file.
 
     The format comes from the suffix (``.gz`` is also recognised by its magic bytes);
-    a file with no known suffix is read as JSON if its first character is ``[``, else CSV.
+    a file with no known suffix is read as JSON if its first character is ``[`` (or ``{``,
+    refused as not a list), else CSV.
     """
     path = Path(path)
     if path.is_dir():
@@ -126,7 +127,7 @@ def _sniff(path: Path, suffixes: list[str], text: io.TextIOBase) -> str:
     except (UnicodeDecodeError, OSError, EOFError, zlib.error) as err:
         raise ReportFormatError(f"{path}: unreadable: {err}") from None
     text.seek(0)
-    return "json" if head == "[" else "csv"
+    return "json" if head in ("[", "{") else "csv"  # an object: the JSON reader names it
 
 
 # -- chunk readers: each yields (first row number, list of dict records) ----------------------
