@@ -520,8 +520,10 @@ def format_table(results: ComparisonResults) -> str:
 
         if not is_exact(results.config):
             cfg = results.config
-            lines.append(f"exhaustive with n_agents={cfg.n_agents} (agent_collision="
-                         f"{cfg.agent_collision!r}) plans by best-response rounds, not the "
+            why = (f"n_agents={cfg.n_agents}" if cfg.n_agents > 2 else
+                   "agent_collision='block'" if cfg.agent_collision == "block" else
+                   f"a {cfg.grid_size}-grid x {cfg.max_steps}-step pair table too large")
+            lines.append(f"exhaustive plans by best-response rounds here ({why}), not the "
                          "joint optimum: '% of EM' is relative to it (docs/baselines.md)")
     for name in results.planners:  # why a planner failed, not only how often
         failed = [e for e in results.by_planner(name) if e.outcome == "error"]

@@ -401,6 +401,16 @@ def test_corrupted_or_foreign_checkpoints_are_refused(tmp_path):
     for name, edit in signed.items():
         (tmp_path / f"{name}.safetensors").write_bytes(data)
         _rewrite(tmp_path / f"{name}.safetensors", edit)
+    # a valid file whose header length starts with the pickle byte 0x80 (safetensors
+    # reads a header led by spaces) is no pickle
+    size = int.from_bytes(data[:8], "little")
+    header = data[8:8 + size].strip()
+    pad = (128 - (len(header) % 256)) % 256
+    spaced = tmp_path / "spaced.safetensors"
+    spaced.write_bytes((len(header) + pad).to_bytes(8, "little") + b" " * pad + header
+                       + data[8 + size:])
+    assert spaced.read_bytes()[0] == 0x80
+    assert read_checkpoint(spaced)[1]["sha256"] == read_checkpoint(good)[1]["sha256"]
     pickled = tmp_path / "model.pt"  # torch.save's zip: named as such, never unpickled
     torch.save(model.state_dict(), pickled)
     bare = tmp_path / "model.pkl"
@@ -1076,6 +1086,21 @@ def test_cli_train_forecast_resumes_an_interrupted_run(tmp_path, monkeypatch, ca
     assert ckpt.exists() and not out.exists()
     assert main(["train-forecast", "--out", str(out), *flags]) == 2  # not over it
     assert "unfinished relay-forecast run" in capsys.readouterr().err
+    # a checkpoint that does not record --epochs (written before it did): asked for
+    tensors, metadata = read_checkpoint(ckpt)
+    from safetensors.torch import save_file
+
+    from policies.dvin import checkpoint_digest
+
+    kept = ckpt.read_bytes()
+    old = {k: v for k, v in metadata.items() if k != "epochs"}
+    old["sha256"] = checkpoint_digest(tensors, old)
+    save_file(tensors, str(ckpt), metadata=old)
+    assert main(["train-forecast", "--out", str(out), "--resume"]) == 2
+    assert "does not record the run's --epochs" in capsys.readouterr().err
+    ckpt.write_bytes(kept)
+    assert main(["train-forecast", "--out", str(straight), "--resume"]) == 2  # finished
+    assert "nothing to resume: no" in capsys.readouterr().err  # (not "exists: --force")
     assert main(["train-forecast", "--out", str(out), "--resume", "--lr", "0.01"]) == 2
     assert "lr=0.001 (now 0.01)" in capsys.readouterr().err  # a typed setting is checked
     # the others come from the checkpoint: --out and --resume are enough
@@ -1796,7 +1821,8 @@ def test_cli_train_resume_takes_the_untyped_settings_from_the_checkpoint(tmp_pat
 
     flags = ["--epochs", "2", "--episodes-per-epoch", "2", "--eval-episodes", "0",
              "--vi-iterations", "2", "--hidden-channels", "4", "--lr", "0.003",
-             "--fnc-field", "--env", "grid_size=12", "--env", "n_nodes=10", "--no-progress"]
+             "--fnc-field", "--init", "relay", "--env", "grid_size=12", "--env", "n_nodes=10",
+             "--no-progress"]
     assert main(["train", "--out", str(tmp_path / "straight"), *flags]) == 0
     run = tmp_path / "run"
     first = ["--epochs", "1", *flags[2:]]  # the same run, stopped after epoch 1
@@ -1806,9 +1832,18 @@ def test_cli_train_resume_takes_the_untyped_settings_from_the_checkpoint(tmp_pat
     capsys.readouterr()
     assert main(["train", "--out", str(run), "--resume", "--lr", "0.01"]) == 2
     assert "lr=0.003 (now 0.01)" in capsys.readouterr().err
+    # parsed outside cli.main (no command line kept): every option counts as typed
+    from uanet_swarm.cli import build_parser
+
+    args = build_parser().parse_args(["train", "--out", str(run), "--resume"])
+    with pytest.raises(ValueError, match="written with other settings"):
+        args.func(args)
     assert main(["train", "--out", str(run), "--resume"]) == 0  # its own --epochs 1: done
     assert "has done 1 epochs (--epochs 1): nothing to train" in capsys.readouterr().out
-    assert main(["train", "--out", str(run), "--resume", "--epochs", "2", "--no-progress"]) == 0
+    # a typed setting that matches the run, though it needs another one (--init relay
+    # reads the FNC field) that is not typed: taken with the run's own
+    assert main(["train", "--out", str(run), "--resume", "--epochs", "2", "--init", "relay",
+                 "--no-progress"]) == 0
     want = read_checkpoint(tmp_path / "straight" / "checkpoint.safetensors")[0]
     got = read_checkpoint(run / "checkpoint.safetensors")[0]
     assert want.keys() == got.keys() and all(torch.equal(want[k], got[k]) for k in want)

@@ -960,7 +960,7 @@ def test_the_table_says_when_exhaustive_is_no_joint_optimum(overrides, exact):
 
     env = {**SMALL, "max_steps": 4, **overrides}
     table = format_table(compare(["stay", "exhaustive"], episodes=1, env_overrides=env))
-    assert ("plans by best-response rounds, not the joint optimum" in table) is not exact
+    assert ("plans by best-response rounds here" in table) is not exact
     config = EnvConfig(**env, split="test")
     assert is_exact(config) is exact
     assert all(p.exact is exact for p in optimal_plans(World.from_seeds(config, range(3)))

@@ -78,7 +78,9 @@ def command_line() -> str:
 
 def given_options(args: argparse.Namespace) -> set[str]:
     """The ``dest`` of every option typed on ``args``' command line (not left at its
-    default): a resume takes the others from its checkpoint."""
+    default): a resume takes the others from its checkpoint. ``args`` parsed elsewhere
+    than by ``uanet_swarm.cli.main`` (no command line kept): every option counts as
+    typed, so a resume checks them all."""
     from uanet_swarm.cli import build_parser
 
     argv = list(getattr(args, "argv", []))
@@ -88,6 +90,8 @@ def given_options(args: argparse.Namespace) -> set[str]:
     unset = object()
     dests = {a.dest: None if isinstance(a, argparse._AppendAction) else unset
              for a in command._actions if a.dest is not argparse.SUPPRESS}
+    if args.command not in argv:
+        return set(dests)
     namespace = argparse.Namespace(**dests)
     command.parse_args(argv[argv.index(args.command) + 1:], namespace=namespace)
     return {k for k in dests if getattr(namespace, k) not in (unset, None)}

@@ -145,7 +145,7 @@ def _stats(args: argparse.Namespace) -> int:
         share = _solvable_share(mob, name, args.solvable)
         print(f"{name}: solvable by a single relay at the env defaults: {100 * share:.1f} % "
               f"of {args.solvable} episodes")
-    if cost is not None:
+    if cost is not None and raw is not None:
         print(f"import {raw.name}: {cost[0]:.2f} s, peak {cost[1] / 2**20:.0f} MiB "
               "(Python allocations, tracemalloc)")
     elif raw is not None:

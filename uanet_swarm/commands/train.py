@@ -119,38 +119,46 @@ def _steps(text: str) -> list[int]:
 
 def _config(args: argparse.Namespace) -> Any:
     """The run's ``TrainConfig``; a bad setting is a ``ValueError`` naming the field and
-    its flag (``invalid TrainConfig.epochs (--epochs)=0: ...``)."""
+    its flag (``invalid TrainConfig.epochs (--epochs)=0: ...``). With ``--resume``, every
+    setting not typed on this command line comes from the run's checkpoint (``--epochs``
+    too: a run stopped early goes on to its own target) before anything is checked; a
+    typed one that differs is left for ``check_run_folder`` to refuse by name."""
     from policies.dvin import DVINConfig
     from policies.train import TrainConfig
 
     discount = (args.prior_discount if args.prior_discount is not None
                 else 0.99 if args.time_expanded else 0.7)
+    dvin = dict(
+        vi_iterations=args.vi_iterations, hidden_channels=args.hidden_channels,
+        history=args.history, fnc_field=args.fnc_field, init=args.init,
+        coords=args.coords, lookahead=tuple(h for steps in args.lookahead for h in steps),
+        lookahead_source=args.lookahead_source, time_expanded=args.time_expanded,
+        prior_discount=discount, prior_fnc_weight=args.prior_fnc_weight)
+    run = dict(
+        epochs=args.epochs, episodes_per_epoch=args.episodes_per_epoch,
+        batch_worlds=args.batch_worlds, gamma=args.gamma, epsilon=args.epsilon,
+        lr=args.lr, max_grad_norm=args.max_grad_norm, fnc_shaping=args.fnc_shaping,
+        seed=args.seed, targets=args.targets, imitation_tau=args.imitation_tau,
+        train_episodes=args.train_episodes, eval_episodes=args.eval_episodes,
+        n_agents=args.n_agents, threads=args.threads, env=parse_env_overrides(args.env))
+    saved = _saved_config(args) if args.resume else None
     try:
-        dvin = DVINConfig(
-            vi_iterations=args.vi_iterations, hidden_channels=args.hidden_channels,
-            history=args.history, fnc_field=args.fnc_field, init=args.init,
-            coords=args.coords, lookahead=tuple(h for steps in args.lookahead for h in steps),
-            lookahead_source=args.lookahead_source, time_expanded=args.time_expanded,
-            prior_discount=discount, prior_fnc_weight=args.prior_fnc_weight)
-        return TrainConfig(
-            dvin=dvin, epochs=args.epochs, episodes_per_epoch=args.episodes_per_epoch,
-            batch_worlds=args.batch_worlds, gamma=args.gamma, epsilon=args.epsilon,
-            lr=args.lr, max_grad_norm=args.max_grad_norm, fnc_shaping=args.fnc_shaping,
-            seed=args.seed, targets=args.targets, imitation_tau=args.imitation_tau,
-            train_episodes=args.train_episodes, eval_episodes=args.eval_episodes,
-            n_agents=args.n_agents, threads=args.threads,
-            env=parse_env_overrides(args.env))
+        if saved is None:
+            return TrainConfig(dvin=DVINConfig(**dvin), **run)
+        given = given_options(args)
+        typed_dvin = {k: v for k, v in dvin.items() if k in given}
+        typed_run = {k: v for k, v in run.items() if k in given}
+        return TrainConfig.from_dict({**saved, **typed_run,
+                                      "dvin": {**saved["dvin"], **typed_dvin}})
     except ValueError as err:
         raise ValueError(re.sub(r"(?:TrainConfig|DVINConfig)\.(\w+)=", lambda m: (
             f"{m[0][:-1]} (--{m[1].replace('_', '-')})=" if hasattr(args, m[1]) else m[0]),
             str(err), count=1)) from None
 
 
-def _resumed_config(args: argparse.Namespace, config: Any) -> Any:
-    """``--resume``: every setting not typed on this command line comes from the run's
-    checkpoint (``--epochs`` too: a run stopped early goes on to its own target); a typed
-    one that differs is left for ``check_run_folder`` to refuse by name. No checkpoint:
-    ``config`` as it is (the resume check says there is nothing to resume)."""
+def _saved_config(args: argparse.Namespace) -> dict[str, Any] | None:
+    """The ``train_config`` of the checkpoint in ``--out`` as a dict, or None where there
+    is none to read (the resume check then says what is wrong with the folder)."""
     import json
 
     from policies.dvin import read_checkpoint
@@ -158,21 +166,12 @@ def _resumed_config(args: argparse.Namespace, config: Any) -> Any:
 
     ckpt = Path(args.out) / "checkpoint.safetensors"
     if not ckpt.is_file():
-        return config
+        return None
     try:
-        saved = TrainConfig.from_dict(json.loads(read_checkpoint(ckpt)[1]["train_config"])
-                                      ).to_dict()
+        saved = TrainConfig.from_dict(json.loads(read_checkpoint(ckpt)[1]["train_config"]))
     except (KeyError, TypeError, ValueError):
-        return config  # not a training checkpoint: the resume check names it
-    given = given_options(args)
-    merged = config.to_dict()
-    for key, value in saved.items():
-        if key == "dvin":
-            merged["dvin"] = {k: v if k in given else saved["dvin"][k]
-                              for k, v in merged["dvin"].items()}
-        elif key not in given:
-            merged[key] = value
-    return TrainConfig.from_dict(merged)
+        return None  # not a training checkpoint: the resume check names it
+    return saved.to_dict()
 
 
 def run(args: argparse.Namespace) -> int:
@@ -186,8 +185,6 @@ def run(args: argparse.Namespace) -> int:
     )
 
     config = _config(args)
-    if args.resume:
-        config = _resumed_config(args, config)
     if args.export:  # .safetensors (not its own .json sidecar), not the run's checkpoint
         check_weights_path(args.export, args.out)
         check_not_replacing(args.export, args.force)

@@ -96,7 +96,10 @@ def _resumed_settings(args: argparse.Namespace, checkpoint: Path,
         args.episodes = run["seeds"].get("count", args.episodes)
     if "lookahead" not in given and isinstance(saved["dvin_config"].get("lookahead"), list):
         args.lookahead = len(saved["dvin_config"]["lookahead"])
-    if "epochs" not in given and isinstance(epochs, int) and not isinstance(epochs, bool):
+    if "epochs" not in given:
+        if not isinstance(epochs, int) or isinstance(epochs, bool):
+            raise ValueError(f"{checkpoint} does not record the run's --epochs (written "
+                             "before it did): give --epochs")
         args.epochs = epochs
     return env if "env" in given or not isinstance(run.get("env"), dict) else run["env"]
 
@@ -118,7 +121,11 @@ def run(args: argparse.Namespace) -> int:
     out = check_weights_path(args.out)  # a .safetensors path, not its own sidecar
     checkpoint = forecast_checkpoint_path(out)
     env_settings = parse_env_overrides(args.env)
-    if args.resume and checkpoint.is_file():
+    if args.resume and not checkpoint.exists():
+        raise FileNotFoundError(f"nothing to resume: no {checkpoint} (it is kept beside "
+                                "--out while a run trains, and deleted once its weights are "
+                                "written: resume with the interrupted run's --out)")
+    if args.resume:
         env_settings = _resumed_settings(args, checkpoint, env_settings)
     for name in ("episodes", "epochs", "batch", "hidden", "threads"):
         if getattr(args, name) < 1:
