@@ -544,8 +544,8 @@ def train_relay_forecast(model: DVIN, seeds: Sequence[int] | np.ndarray, *, step
                          epochs: int = 12, batch: int = 64, lr: float = 1e-3, seed: int = 0,
                          env: dict[str, Any] | None = None, agent_moves: str = "stay",
                          progress: bool = True, echo: bool | None = None,
-                         checkpoint: str | Path | None = None, resume: bool = False
-                         ) -> list[float]:
+                         checkpoint: str | Path | None = None, resume: bool = False,
+                         note: dict[str, Any] | None = None) -> list[float]:
     """Fit ``model``'s relay forecast (only its weights) by Adam on
     :func:`relay_forecast_data` of training episodes ``seeds`` (``env``: other
     :class:`EnvConfig` settings; default scenario); the training loss of every epoch.
@@ -559,7 +559,8 @@ def train_relay_forecast(model: DVIN, seeds: Sequence[int] | np.ndarray, *, step
     torch's generator, the losses so far and these settings), which a fresh run refuses to
     overwrite; ``resume=True`` goes on from it bit for bit (same ``model`` as built for the
     first run, same settings and torch threads; ``epochs`` may grow). A bad or foreign
-    checkpoint is refused before the samples are drawn, and changes nothing."""
+    checkpoint is refused before the samples are drawn, and changes nothing. ``note``:
+    JSON-able values kept in every checkpoint as ``note`` (the CLI's command line)."""
     from tqdm import tqdm
 
     if model.forecaster is None:
@@ -624,7 +625,7 @@ def train_relay_forecast(model: DVIN, seeds: Sequence[int] | np.ndarray, *, step
             tensors, groups = optimizer_tensors(optimizer)
             save_checkpoint(checkpoint, model, {**tensors, "rng.torch": torch.get_rng_state()},
                             {"forecast_run": settings, "losses": losses, "epochs": epochs,
-                             "param_groups": groups})
+                             "param_groups": groups, "note": note or {}})
         if progress if echo is None else echo:
             tqdm.write(f"epoch {epoch + 1}: loss {losses[-1]:.5f}")
     model.eval()

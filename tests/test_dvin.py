@@ -1111,6 +1111,8 @@ def test_cli_train_forecast_resumes_an_interrupted_run(tmp_path, monkeypatch, ca
     sidecar = json.loads(out.with_suffix(".json").read_text())  # the settings, not only
     assert sidecar["settings"] == {**json.loads(straight.with_suffix(".json").read_text())[
         "settings"]} and sidecar["settings"]["episodes"] == 2  # the short command
+    assert sidecar["command"].endswith(" ".join(flags))  # the first run's command line
+    assert len(sidecar["resumed"]) == 1 and "--resume" in sidecar["resumed"][0]
 
 
 def test_dvin_tf_ships_trained_weights_and_acts_in_the_env():

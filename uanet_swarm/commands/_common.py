@@ -71,9 +71,12 @@ def solved_note(found: list[warnings.WarningMessage], episodes: int) -> str:
             "below the threshold")
 
 
-def command_line() -> str:
-    """This process's ``uanet-swarm ...`` invocation, shell-quoted (recorded in sidecars)."""
-    return "uanet-swarm " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+def command_line(argv: list[str] | None = None) -> str:
+    """The ``uanet-swarm ...`` invocation, shell-quoted (recorded in sidecars): ``argv``
+    (the arguments ``uanet_swarm.cli.main`` was given, kept as ``args.argv``), else this
+    process's."""
+    return "uanet-swarm " + " ".join(shlex.quote(a) for a in (
+        sys.argv[1:] if argv is None else argv))
 
 
 def given_options(args: argparse.Namespace) -> set[str]:

@@ -205,5 +205,6 @@ def run(args: argparse.Namespace) -> int:
         source = out / "best.safetensors"
         if not source.exists():
             source = out / "checkpoint.safetensors"
-        print(f"weights exported to {export_weights(source, args.export, command_line())}")
+        command = command_line(getattr(args, "argv", None))
+        print(f"weights exported to {export_weights(source, args.export, command)}")
     return 0

@@ -67,11 +67,12 @@ _SAVED_AS = {"steps": ("forecast_run", "steps"), "batch": ("forecast_run", "batc
              "fnc_weight": ("dvin_config", "prior_fnc_weight")}
 
 
-def _resumed_settings(args: argparse.Namespace, checkpoint: Path,
-                      env: dict[str, Any]) -> dict[str, Any]:
+def _resumed_settings(args: argparse.Namespace, checkpoint: Path, env: dict[str, Any],
+                      note: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
     """``--resume``: the options not typed on this command line take the interrupted
     run's values from its checkpoint (set on ``args``); returns the ``--env`` settings
-    likewise. A typed value that differs is left for the resume's check to refuse by
+    likewise, and the run's note (its first command line, and this one added under
+    ``resumed``). A typed value that differs is left for the resume's check to refuse by
     name; a checkpoint that cannot be read is left for it to name."""
     import json
 
@@ -84,9 +85,14 @@ def _resumed_settings(args: argparse.Namespace, checkpoint: Path,
         epochs = json.loads(metadata.get("epochs", "null"))
         if not (isinstance(saved["forecast_run"], dict)
                 and isinstance(saved["dvin_config"], dict)):
-            return env
+            return env, note
+        first = json.loads(metadata.get("note", "{}"))
     except (KeyError, TypeError, ValueError):
-        return env
+        return env, note
+    if isinstance(first, dict) and isinstance(first.get("command"), str):
+        resumed = first.get("resumed")
+        earlier: list[Any] = resumed if isinstance(resumed, list) else []
+        note = {"command": first["command"], "resumed": [*earlier, note["command"]]}
     given = given_options(args)
     for option, (where, key) in _SAVED_AS.items():
         if option not in given and key in saved[where]:
@@ -101,7 +107,8 @@ def _resumed_settings(args: argparse.Namespace, checkpoint: Path,
             raise ValueError(f"{checkpoint} does not record the run's --epochs (written "
                              "before it did): give --epochs")
         args.epochs = epochs
-    return env if "env" in given or not isinstance(run.get("env"), dict) else run["env"]
+    return (env if "env" in given or not isinstance(run.get("env"), dict) else run["env"],
+            note)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -125,8 +132,9 @@ def run(args: argparse.Namespace) -> int:
         raise FileNotFoundError(f"nothing to resume: no {checkpoint} (it is kept beside "
                                 "--out while a run trains, and deleted once its weights are "
                                 "written: resume with the interrupted run's --out)")
+    note = {"command": command_line(getattr(args, "argv", None))}  # kept through resumes
     if args.resume:
-        env_settings = _resumed_settings(args, checkpoint, env_settings)
+        env_settings, note = _resumed_settings(args, checkpoint, env_settings, note)
     for name in ("episodes", "epochs", "batch", "hidden", "threads"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name} must be >= 1, got {getattr(args, name)}")
@@ -154,11 +162,11 @@ def run(args: argparse.Namespace) -> int:
                                   epochs=args.epochs, batch=args.batch, lr=args.lr,
                                   seed=args.seed, agent_moves=args.agent_moves, env=env,
                                   progress=not args.no_progress, echo=True,
-                                  checkpoint=checkpoint, resume=args.resume)
+                                  checkpoint=checkpoint, resume=args.resume, note=note)
     settings = {name: getattr(args, name) for name in (
         "episodes", "steps", "epochs", "batch", "lr", "weight", "hidden", "lookahead",
         "history", "fnc_weight", "agent_moves", "seed", "threads")}
-    save_weights(out, model, {"command": command_line(), "losses": losses,
+    save_weights(out, model, {**note, "losses": losses,  # command (+ resumed)
                               "settings": {**settings, "env": env}})
     checkpoint.unlink()  # the run is in the weights now
     print(f"relay forecast trained (loss {losses[0]:.5f} -> {losses[-1]:.5f}); "
