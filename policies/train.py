@@ -669,14 +669,9 @@ def _read_forecast_checkpoint(path: Path, model: DVIN, optimizer: torch.optim.Op
                                 "while a run trains, and deleted once its weights are "
                                 "written: resume with the interrupted run's --out)")
     tensors, metadata = read_checkpoint(path)
-    try:
-        run = json.loads(metadata["forecast_run"])
-        losses = json.loads(metadata["losses"])
-        groups = json.loads(metadata["param_groups"])
-        stored_model = json.loads(metadata["dvin_config"])
-    except (KeyError, TypeError, ValueError) as err:
-        raise CheckpointError(f"{path} is not a relay-forecast checkpoint (missing "
-                              f"{err})") from err
+    run, losses, groups, stored_model = _json_fields(
+        path, metadata, ("forecast_run", "losses", "param_groups", "dvin_config"),
+        "not a relay-forecast checkpoint")
     if not (isinstance(losses, list) and losses and all(is_finite_real(v) for v in losses)):
         raise CheckpointError(f"{path}: bad losses {short_repr(losses)} (expected a list of "
                               "finite numbers, one per epoch done)")
@@ -756,13 +751,9 @@ def load_training_checkpoint(path: Path, model: DVIN,
     the optimizer's groups and each state tensor's name, shape, dtype and finiteness);
     a bad file raises :class:`CheckpointError` naming it and changes nothing."""
     tensors, metadata = read_checkpoint(path)
-    try:
-        groups = json.loads(metadata["param_groups"])
-        epoch = json.loads(metadata["epoch"])
-        train_config = json.loads(metadata["train_config"])
-    except (KeyError, TypeError, ValueError) as err:
-        raise CheckpointError(f"{path} is a DVIN weights file, not a training checkpoint "
-                              f"(missing {err})") from err
+    groups, epoch, train_config = _json_fields(
+        path, metadata, ("param_groups", "epoch", "train_config"),
+        "a DVIN weights file, not a training checkpoint")
     epoch = _valid_epoch(path, epoch)
     model_state, state, _ = _split_tensors(path, tensors)
     check_model_tensors(path, model, model_state)
@@ -783,6 +774,17 @@ def load_training_checkpoint(path: Path, model: DVIN,
             "platform": hosts["platform"] if isinstance(hosts["platform"], dict) else None,
             "earlier_platforms": [h for h in earlier if isinstance(h, dict)]
             if isinstance(earlier, list) else []}
+
+
+def _json_fields(path: Path, metadata: dict[str, str], keys: Sequence[str],
+                 what: str) -> list[Any]:
+    """The JSON values of ``keys`` in a checkpoint's metadata, or :class:`CheckpointError`
+    saying ``path`` is ``what`` (``"not a relay-forecast checkpoint"``) and which is
+    missing."""
+    try:
+        return [json.loads(metadata[key]) for key in keys]
+    except (KeyError, TypeError, ValueError) as err:
+        raise CheckpointError(f"{path} is {what} (missing {err})") from err
 
 
 def _split_tensors(path: Path, tensors: dict[str, torch.Tensor], extra: Sequence[str] = ()
