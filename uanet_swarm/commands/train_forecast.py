@@ -149,7 +149,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--lr must be a finite number > 0, got {args.lr}")
     if not 0 < args.weight <= 1:
         raise ValueError(f"--weight must be in (0, 1], got {args.weight}")
-    if not (args.resume and checkpoint.exists()):  # a resume may finish its own weights
+    if not args.resume:  # a resume may finish (rewrite) its own weights
         check_not_replacing(out, args.force)
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)  # the forecast's initial weights
