@@ -1039,9 +1039,10 @@ def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str
     if not path.is_file():
         raise FileNotFoundError(f"no DVIN checkpoint at {path}")
     with open(path, "rb") as f:
-        head = f.read(8)  # safetensors: the header's length, which fits in the file
-    fits = len(head) == 8 and int.from_bytes(head, "little") + 8 <= path.stat().st_size
-    if not fits and (head[:4] == b"PK\x03\x04" or head[:1] == b"\x80"):
+        head = f.read(9)  # safetensors: the header's length (it fits), then its "{"
+    like = head[8:9] == b"{" or (
+        len(head) >= 8 and int.from_bytes(head[:8], "little") + 8 <= path.stat().st_size)
+    if not like and (head[:4] == b"PK\x03\x04" or head[:1] == b"\x80"):
         # torch.save's zip, or a bare pickle (protocol 2+)
         raise CheckpointError(f"{path} is a torch/pickle file (torch.save), not a "
                               "safetensors DVIN checkpoint; pickles can run code, so it is "

@@ -411,6 +411,12 @@ def test_corrupted_or_foreign_checkpoints_are_refused(tmp_path):
                        + data[8 + size:])
     assert spaced.read_bytes()[0] == 0x80
     assert read_checkpoint(spaced)[1]["sha256"] == read_checkpoint(good)[1]["sha256"]
+    padded = (len(header) + pad).to_bytes(8, "little") + header + b" " * pad  # as writers
+    cut = tmp_path / "cut_padded.safetensors"  # pad; cut short: damaged, no pickle
+    cut.write_bytes((padded + data[8 + size:])[:len(header) // 2])
+    assert cut.read_bytes()[0] == 0x80
+    with pytest.raises(CheckpointError, match="corrupted or truncated"):
+        read_checkpoint(cut)
     pickled = tmp_path / "model.pt"  # torch.save's zip: named as such, never unpickled
     torch.save(model.state_dict(), pickled)
     bare = tmp_path / "model.pkl"
@@ -1093,7 +1099,7 @@ def test_cli_train_forecast_resumes_an_interrupted_run(tmp_path, monkeypatch, ca
     from policies.dvin import checkpoint_digest
 
     kept = ckpt.read_bytes()
-    old = {k: v for k, v in metadata.items() if k != "epochs"}
+    old = {k: v for k, v in metadata.items() if k not in ("epochs", "note")}
     old["sha256"] = checkpoint_digest(tensors, old)
     save_file(tensors, str(ckpt), metadata=old)
     assert main(["train-forecast", "--out", str(out), "--resume"]) == 2
@@ -1870,7 +1876,7 @@ def test_cli_train_names_the_files_it_wrote_and_a_finished_resume(tmp_path, caps
     written = {f.name: (f.read_bytes(), f.stat().st_mtime_ns) for f in run.iterdir()}
     assert main(["train", *small, "--resume"]) == 0
     out = capsys.readouterr().out
-    assert "has done 1 epochs (--epochs 1): nothing to train, no file changed" in out
+    assert "has done 1 epochs (--epochs 1): nothing to train, no file of the run changed" in out
     assert "run written" not in out
     assert {f.name: (f.read_bytes(), f.stat().st_mtime_ns) for f in run.iterdir()} == written
     # epoch 2's log row written, its checkpoint lost: the run is not finished, it trains

@@ -195,7 +195,8 @@ def run(args: argparse.Namespace) -> int:
     done = completed_epochs(out) if args.resume else 0  # as its checkpoint says
     if args.resume and done >= config.epochs:
         print(f"the run in {args.out}/ has done {done} epochs (--epochs {config.epochs}): "
-              "nothing to train, no file changed (a larger --epochs continues it)")
+              "nothing to train, no file of the run changed (a larger --epochs "
+              "continues it)")
     else:
         train(config, args.out, resume=args.resume, progress=not args.no_progress, echo=True)
         files = [f for f in ("log.csv", "checkpoint.safetensors", "best.safetensors")

@@ -86,13 +86,17 @@ def _resumed_settings(args: argparse.Namespace, checkpoint: Path, env: dict[str,
         if not (isinstance(saved["forecast_run"], dict)
                 and isinstance(saved["dvin_config"], dict)):
             return env, note
-        first = json.loads(metadata.get("note", "{}"))
     except (KeyError, TypeError, ValueError):
         return env, note
-    if isinstance(first, dict) and isinstance(first.get("command"), str):
-        resumed = first.get("resumed")
-        earlier: list[Any] = resumed if isinstance(resumed, list) else []
-        note = {"command": first["command"], "resumed": [*earlier, note["command"]]}
+    try:
+        first = json.loads(metadata.get("note", "{}"))
+    except ValueError:
+        first = {}
+    if not (isinstance(first, dict) and isinstance(first.get("command"), str)):
+        first = {"command": "unknown: the checkpoint does not record it"}
+    resumed = first.get("resumed")
+    earlier: list[Any] = resumed if isinstance(resumed, list) else []
+    note = {"command": first["command"], "resumed": [*earlier, note["command"]]}
     given = given_options(args)
     for option, (where, key) in _SAVED_AS.items():
         if option not in given and key in saved[where]:
