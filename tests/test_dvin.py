@@ -1049,6 +1049,18 @@ def test_relay_forecast_checkpoint_refusals_change_nothing(tmp_path, monkeypatch
     assert ckpt.read_bytes() == kept
     for key, value in model.state_dict().items():
         assert torch.equal(value, before[key]), key
+    # the CLI's view of a checkpoint without a command line (written by the library):
+    # the resume says so in the note, and still takes the run's settings
+    from uanet_swarm.cli import build_parser
+    from uanet_swarm.commands.train_forecast import _resumed_settings
+
+    argv = ["train-forecast", "--out", str(tmp_path / "f.safetensors"), "--resume"]
+    args = build_parser().parse_args(argv)
+    args.argv = argv
+    env, note = _resumed_settings(args, ckpt, {}, {"command": "this resume"})
+    assert note == {"command": "unknown: the checkpoint does not record it",
+                    "resumed": ["this resume"]}
+    assert (env, args.steps, args.epochs, args.episodes) == (TINY_ENV, 2, 2, 4)
     # as many epochs as done (a run that died before its weights were written): the
     # stored state, no samples drawn, nothing trained
     import policies.train as train_module
