@@ -675,9 +675,12 @@ def _read_forecast_checkpoint(path: Path, model: DVIN, optimizer: torch.optim.Op
     if not (isinstance(losses, list) and losses and all(is_finite_real(v) for v in losses)):
         raise CheckpointError(f"{path}: bad losses {short_repr(losses)} (expected a list of "
                               "finite numbers, one per epoch done)")
-    if stored_model != json.loads(json.dumps(asdict(model.config))):
-        raise ValueError(f"{path} trained another model: resume with the same model settings "
-                         f"({short_repr(stored_model)})")
+    own = json.loads(json.dumps(asdict(model.config)))
+    if stored_model != own:
+        differ = ([f"{k}={stored_model.get(k)!r} (now {v!r})" for k, v in own.items()
+                   if stored_model.get(k) != v] if isinstance(stored_model, dict) else [])
+        raise ValueError(f"{path} trained another model: resume with the same model settings"
+                         f" ({', '.join(differ) or short_repr(stored_model)})")
     if not isinstance(run, dict):
         raise CheckpointError(f"{path}: bad forecast_run {short_repr(run)}")
     differ = [f"{k}={run.get(k)!r} (now {v!r})" for k, v in settings.items()

@@ -1010,7 +1010,8 @@ def test_relay_forecast_checkpoint_refusals_change_nothing(tmp_path, monkeypatch
     for kwargs, error, message in cases:
         with pytest.raises(error, match=message):
             train_relay_forecast(model, range(4), **{"epochs": 2, **run, **kwargs})
-    with pytest.raises(ValueError, match="trained another model"):
+    with pytest.raises(ValueError, match=r"trained another model.*\(relay_forecast=0\.5 "
+                                         r"\(now 0\.25\)\)"):
         train_relay_forecast(_forecast_model(weight=0.25), range(4), epochs=2,
                              checkpoint=ckpt, resume=True, **run)
     assert ckpt.read_bytes() == kept
