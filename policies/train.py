@@ -25,7 +25,7 @@ import json
 import math
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -654,6 +654,13 @@ def forecast_checkpoint_path(weights: str | Path) -> Path:
     return weights.with_name(f"{weights.stem}.checkpoint.safetensors")
 
 
+def nothing_to_resume(checkpoint: Path) -> FileNotFoundError:
+    """The error of a relay-forecast resume whose ``checkpoint`` is not there."""
+    return FileNotFoundError(f"nothing to resume: no {checkpoint} (it is kept beside --out "
+                             "while a run trains, and deleted once its weights are "
+                             "written: resume with the interrupted run's --out)")
+
+
 def _read_forecast_checkpoint(path: Path, model: DVIN, optimizer: torch.optim.Optimizer,
                               settings: dict[str, Any], epochs: int, updates: int
                               ) -> dict[str, Any]:
@@ -665,9 +672,7 @@ def _read_forecast_checkpoint(path: Path, model: DVIN, optimizer: torch.optim.Op
     cannot fail. Nothing here changes; a bad file raises :class:`CheckpointError` (a
     mismatch ``ValueError``) naming it."""
     if not path.exists():
-        raise FileNotFoundError(f"nothing to resume: no {path} (it is kept beside --out "
-                                "while a run trains, and deleted once its weights are "
-                                "written: resume with the interrupted run's --out)")
+        raise nothing_to_resume(path)
     tensors, metadata = read_checkpoint(path)
     run, losses, groups, stored_model = _json_fields(
         path, metadata, ("forecast_run", "losses", "param_groups", "dvin_config"),
@@ -677,14 +682,12 @@ def _read_forecast_checkpoint(path: Path, model: DVIN, optimizer: torch.optim.Op
                               "finite numbers, one per epoch done)")
     own = json.loads(json.dumps(asdict(model.config)))
     if stored_model != own:
-        differ = ([f"{k}={stored_model.get(k)!r} (now {v!r})" for k, v in own.items()
-                   if stored_model.get(k) != v] if isinstance(stored_model, dict) else [])
+        differ = _differences(stored_model, own, own) if isinstance(stored_model, dict) else []
         raise ValueError(f"{path} trained another model: resume with the same model settings"
                          f" ({', '.join(differ) or short_repr(stored_model)})")
     if not isinstance(run, dict):
         raise CheckpointError(f"{path}: bad forecast_run {short_repr(run)}")
-    differ = [f"{k}={run.get(k)!r} (now {v!r})" for k, v in settings.items()
-              if run.get(k) != v]
+    differ = _differences(run, settings, settings)
     if differ:
         raise ValueError(f"{path} was written with other settings; resume with the same ones "
                          f"(only the epochs may change): {', '.join(differ)}")
@@ -697,8 +700,8 @@ def _read_forecast_checkpoint(path: Path, model: DVIN, optimizer: torch.optim.Op
     if groups != own:
         if isinstance(groups, list) and len(groups) == len(own) and all(
                 isinstance(g, dict) for g in groups):
-            differ = [f"{k}={g.get(k)!r} (now {o.get(k)!r})" for g, o in zip(groups, own)
-                      for k in sorted(set(g) | set(o)) if g.get(k) != o.get(k)]
+            differ = [d for g, o in zip(groups, own)
+                      for d in _differences(g, o, sorted(set(g) | set(o)))]
         else:
             differ = [f"param_groups={short_repr(groups)}"]
         raise CheckpointError(f"{path}: Adam's settings are not this run's: "
@@ -777,6 +780,14 @@ def load_training_checkpoint(path: Path, model: DVIN,
             "platform": hosts["platform"] if isinstance(hosts["platform"], dict) else None,
             "earlier_platforms": [h for h in earlier if isinstance(h, dict)]
             if isinstance(earlier, list) else []}
+
+
+def _differences(saved: dict[str, Any], now: dict[str, Any], keys: Iterable[str]
+                 ) -> list[str]:
+    """``key=saved (now value)`` for each of ``keys`` whose value in ``saved`` (what a
+    checkpoint recorded) is not the one in ``now``: the words of a mismatch error."""
+    return [f"{k}={saved.get(k)!r} (now {now.get(k)!r})" for k in keys
+            if saved.get(k) != now.get(k)]
 
 
 def _json_fields(path: Path, metadata: dict[str, str], keys: Sequence[str],
@@ -913,10 +924,7 @@ def completed_epochs(out_dir: str | Path) -> int:
 
 
 def _checkpoint_epoch(ckpt: Path, metadata: dict[str, str]) -> int:
-    try:
-        epoch = json.loads(metadata["epoch"])
-    except (KeyError, TypeError, ValueError) as err:
-        raise CheckpointError(f"{ckpt} is not a training checkpoint (missing {err})") from err
+    epoch, = _json_fields(ckpt, metadata, ("epoch",), "not a training checkpoint")
     return _valid_epoch(ckpt, epoch)
 
 
@@ -977,7 +985,7 @@ def _check_resumable(ckpt: Path, config: TrainConfig) -> dict[str, str]:
                 **{f"dvin.{k}": v for k, v in d["dvin"].items()}}
 
     old, new = flat(saved), flat(config)
-    differ = [f"{k}={old[k]!r} (now {new[k]!r})" for k in old if old[k] != new[k]]
+    differ = _differences(old, new, old)
     if differ:
         raise ValueError(f"{ckpt} was written with other settings; resume with the same ones "
                          f"(only the epochs may change): {', '.join(differ)}")
@@ -1096,8 +1104,8 @@ def _hosts_before(ckpt: Path, saved: dict[str, Any] | None,
     if saved is None:
         return earlier
     here = platform_info()
-    differ = [f"{k}={saved[k]!r} (now {here.get(k)!r})" for k in sorted(saved)
-              if k != "torch_threads" and saved[k] != here.get(k)]  # threads: TrainConfig's
+    differ = _differences(saved, here, [k for k in sorted(saved)
+                                        if k != "torch_threads"])  # threads: TrainConfig's
     if not differ:
         return earlier
     warnings.warn(f"resuming {ckpt} on another host: {', '.join(differ)}; the run goes on, "

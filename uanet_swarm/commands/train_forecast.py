@@ -124,6 +124,7 @@ def run(args: argparse.Namespace) -> int:
         check_weights_path,
         forecast_checkpoint_path,
         forecast_env,
+        nothing_to_resume,
         save_weights,
         train_relay_forecast,
     )
@@ -133,9 +134,7 @@ def run(args: argparse.Namespace) -> int:
     checkpoint = forecast_checkpoint_path(out)
     env_settings = parse_env_overrides(args.env)
     if args.resume and not checkpoint.exists():
-        raise FileNotFoundError(f"nothing to resume: no {checkpoint} (it is kept beside "
-                                "--out while a run trains, and deleted once its weights are "
-                                "written: resume with the interrupted run's --out)")
+        raise nothing_to_resume(checkpoint)  # before the settings it would take from it
     note = {"command": command_line(getattr(args, "argv", None))}  # kept through resumes
     if args.resume:
         env_settings, note = _resumed_settings(args, checkpoint, env_settings, note)
