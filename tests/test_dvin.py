@@ -1018,29 +1018,25 @@ def test_relay_forecast_checkpoint_refusals_change_nothing(tmp_path, monkeypatch
     for key, value in model.state_dict().items():
         assert torch.equal(value, before[key]), key
     # edited and signed again (the digest is no secret): the state itself is checked
-    from safetensors.torch import save_file
-
-    from policies.dvin import checkpoint_digest
-
     tensors, metadata = read_checkpoint(ckpt)
 
-    def signed(name, edit_tensors=None, **edit_metadata):
-        t = {**tensors, **(edit_tensors or {})}
-        t = {k: v for k, v in t.items() if v is not None}
-        meta = {**metadata, **edit_metadata}
-        meta["sha256"] = checkpoint_digest(t, meta)
-        save_file(t, str(tmp_path / name), metadata=meta)
+    def signed(name, edit):
+        (tmp_path / name).write_bytes(kept)
+        _rewrite(tmp_path / name, edit)
         return tmp_path / name
 
     groups = json.loads(metadata["param_groups"])
     edits = [
-        (signed("rng.safetensors", {"rng.torch": torch.zeros_like(tensors["rng.torch"])}),
-         "its state does not load"),
-        (signed("lr.safetensors", param_groups=json.dumps([{**groups[0], "lr": 0.5}])),
+        (signed("rng.safetensors", lambda t, m: t.update(
+            {"rng.torch": torch.zeros_like(t["rng.torch"])})), "its state does not load"),
+        (signed("lr.safetensors", lambda t, m: m.update(
+            param_groups=json.dumps([{**groups[0], "lr": 0.5}]))),
          r"Adam's settings are not this run's: lr=0\.5 \(now 0\.001\)"),
-        (signed("cut.safetensors", losses=json.dumps(json.loads(metadata["losses"])[:1])),
+        (signed("cut.safetensors", lambda t, m: m.update(
+            losses=json.dumps(json.loads(m["losses"])[:1]))),
          r"at step 2\.0, expected .* after 1 updates \(1 epochs of 1\)"),
-        (signed("noadam.safetensors", {k: None for k in tensors if k.startswith("optim.")}),
+        (signed("noadam.safetensors", lambda t, m: [
+            t.pop(k) for k in list(t) if k.startswith("optim.")]),
          r"Adam state \[\] at step None"),
     ]
     for path, message in edits:
@@ -1106,15 +1102,8 @@ def test_cli_train_forecast_resumes_an_interrupted_run(tmp_path, monkeypatch, ca
     assert main(["train-forecast", "--out", str(out), *flags]) == 2  # not over it
     assert "unfinished relay-forecast run" in capsys.readouterr().err
     # a checkpoint that does not record --epochs (written before it did): asked for
-    tensors, metadata = read_checkpoint(ckpt)
-    from safetensors.torch import save_file
-
-    from policies.dvin import checkpoint_digest
-
     kept = ckpt.read_bytes()
-    old = {k: v for k, v in metadata.items() if k not in ("epochs", "note")}
-    old["sha256"] = checkpoint_digest(tensors, old)
-    save_file(tensors, str(ckpt), metadata=old)
+    _rewrite(ckpt, lambda t, m: [m.pop(k) for k in ("epochs", "note")])
     assert main(["train-forecast", "--out", str(out), "--resume"]) == 2
     assert "does not record the run's --epochs" in capsys.readouterr().err
     ckpt.write_bytes(kept)
