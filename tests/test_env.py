@@ -48,11 +48,13 @@ def test_metadata_and_spaces():
     assert env.action_space("uav_0").n == 9
 
 
-def rollout(env, seed, steps, action_seed=0):
-    """(obs, rewards, infos) over several episodes with seeded random legal actions."""
+def rollout(env, seed, steps, action_seed=0, start=None):
+    """(obs, rewards, infos) over several episodes with seeded random legal actions; from
+    ``reset(seed=seed)``, or (``start``: the running agents' observations) from where the
+    env is."""
     rng = np.random.default_rng(action_seed)
     trace = []
-    obs, infos = env.reset(seed=seed)
+    obs, infos = env.reset(seed=seed) if start is None else (start, None)
     for _ in range(steps):
         if not env.agents:
             obs, infos = env.reset()
@@ -147,21 +149,8 @@ def test_a_copy_mid_episode_is_an_independent_copy(how, render_mode):
         assert twin._renderer is None
         np.testing.assert_array_equal(twin.render(), env.render())
     obs = {a: {"action_mask": env.world.action_mask()[0, env._index[a]]} for a in env.agents}
-
-    def play(e):
-        rng, trace, o = np.random.default_rng(1), [], obs
-        for _ in range(40):
-            if not e.agents:
-                o, infos = e.reset()
-                trace.append(("reset", o, infos))
-                continue
-            step = e.step({a: int(rng.choice(np.flatnonzero(o[a]["action_mask"])))
-                           for a in e.agents})
-            o = step[0]
-            trace.append(step)
-        return trace
-
-    assert_same(play(twin), play(env))
+    assert_same(rollout(twin, None, 40, action_seed=1, start=obs),
+                rollout(env, None, 40, action_seed=1, start=obs))
     env.close(), twin.close()
 
 
