@@ -180,6 +180,31 @@ def test_connected_line_and_split_pair():
     assert fnc == pytest.approx(1 / 3)
 
 
+def test_a_link_exactly_at_the_range_holds_for_lattice_ranges():
+    """Linked when the distance is at most the range, also where ``range ** 2`` rounds
+    below the lattice distance (``math.sqrt(13) ** 2`` is 12.999999999999998)."""
+    import math
+
+    checked = 0
+    for k in range(1, 200):
+        for a in range(math.isqrt(k) + 1):
+            b = math.isqrt(k - a * a)
+            if b * b != k - a * a:
+                continue
+            for comm_range in {math.sqrt(k), math.hypot(a, b)}:
+                pair = np.array([[0, 0], [a, b]])
+                far = np.array([[0, 0], [a, b + 1]])  # farther than the range
+                for dtype in (np.int16, np.int64, np.float64):
+                    assert network_connectivity(pair.astype(dtype), comm_range)[1] == 1.0, (
+                        k, a, comm_range, dtype)
+                    assert network_connectivity(far.astype(dtype), comm_range)[1] == 0.0
+                field = fnc_field(pair[:1], comm_range, 16)
+                assert field[a, b] == 1.0 and field[a, b + 1] == 0.0, (k, a, comm_range)
+                checked += 1
+            break
+    assert checked > 50
+
+
 def test_bad_positions_rejected():
     with pytest.raises(ValueError, match="shape"):
         network_connectivity(np.zeros((3, 3)), 6.0)

@@ -78,12 +78,24 @@ _INT_MAX: dict[np.dtype, int] = {np.dtype(t): int(np.iinfo(t).max)
 
 
 def _limit(radius: float, dtype: DTypeLike) -> float | int:
-    """``radius²`` as the bound for ``d2 <= bound`` with ``d2`` of ``dtype``; an int for
-    integer ``d2`` (same result, and comparing int16 with an int skips a float conversion
-    of the whole array)."""
+    """The largest squared distance of ``dtype`` within ``radius``: ``d2 <= bound``
+    exactly when ``sqrt(d2) <= radius``, the documented rule (a distance equal to the
+    range links). ``radius * radius`` alone can round below a lattice distance:
+    ``math.sqrt(13) ** 2`` is 12.999999999999998, which would drop a link 13 ** 0.5
+    cells long at ``comm_range=math.sqrt(13)``. An int for integer ``d2`` (comparing
+    int16 with an int skips a float conversion of the whole array)."""
     bound = radius * radius
     if np.dtype(dtype).kind in "iu":
-        return min(math.floor(bound), _INT_MAX.get(np.dtype(dtype), _INT16_MAX))
+        k = math.floor(bound)
+        while math.sqrt(k + 1) <= radius:  # at most a step or two: the rounding of bound
+            k += 1
+        while k > 0 and math.sqrt(k) > radius:
+            k -= 1
+        return min(k, _INT_MAX.get(np.dtype(dtype), _INT16_MAX))
+    while math.sqrt(math.nextafter(bound, math.inf)) <= radius:
+        bound = math.nextafter(bound, math.inf)
+    while bound > 0 and math.sqrt(bound) > radius:
+        bound = math.nextafter(bound, 0.0)
     return bound
 
 
@@ -273,7 +285,7 @@ def component_labels(positions: np.ndarray, links: LinkModel,
     if positions.dtype.kind == "f":
         x = positions[..., 0].astype(np.float64)
         y = positions[..., 1].astype(np.float64)
-        bound: float | int = radius * radius
+        bound: float | int = _limit(radius, np.float64)
     else:
         if span is None:
             span = int(positions.max(initial=0)) - int(positions.min(initial=0))
