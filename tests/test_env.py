@@ -296,6 +296,19 @@ def test_rewards_success_step_and_crash():
     assert rew["uav_0"] == -1.0 and info["uav_0"]["outcome"] == "crash"
 
 
+def test_each_reward_is_paid_as_configured():
+    """The success, step and crash rewards come out exactly as set (0.3 was once
+    0.30000000000000004: reward_step + (reward_success - reward_step))."""
+    nodes = np.tile(np.array([[[5, 1], [5, 5]]]), (5, 1, 1))
+    rewards = dict(reward_success=0.3, reward_step=-0.1, reward_crash=-0.7)
+    env = small_env(**rewards)
+    env.reset(options={"episode": hand_episode(nodes, (7, 3))})
+    assert env.step({"uav_0": 1})[1]["uav_0"] == -0.1  # to (6, 3): not yet
+    assert env.step({"uav_0": 1})[1]["uav_0"] == 0.3  # to (5, 3): success
+    env.reset(options={"episode": hand_episode(nodes, (9, 3))})
+    assert env.step({"uav_0": 5})[1]["uav_0"] == -0.7  # off the map
+
+
 def test_truncation_at_max_steps():
     nodes = np.tile(np.array([[[0, 0], [9, 9]]]), (5, 1, 1))
     env = small_env()

@@ -259,8 +259,12 @@ class World:
         self.success |= reached
         live = moving & ~crash
         won = live & reached[:, None]
-        rewards = cfg.reward_step * live + (cfg.reward_success - cfg.reward_step) * won
-        rewards += cfg.reward_crash * crash
+        # each reward as given (not reward_step + (reward_success - reward_step): 0.3
+        # would come out 0.30000000000000004)
+        rewards = cfg.reward_step * live
+        rewards[won] = cfg.reward_success
+        if crash.any():
+            rewards[crash] = cfg.reward_crash
         terminated = crash if cfg.continuous else crash | won
         last = self.t >= cfg.max_steps
         truncated = live & ~terminated if last else np.zeros_like(live)
