@@ -5,8 +5,11 @@
 replayed to every planner). A planner is anything :func:`policies.registry.as_planner`
 reads (a registry name, ``"module:Class"``, a :class:`policies.base.Policy`, a callable,
 an SB3 model or a TorchRL module). When a
-planner raises or answers badly (:class:`PolicyError`), that episode is recorded as its
-``"error"``, with the message, and the comparison goes on.
+planner raises or answers badly, or steps or resets the env it plays in
+(:class:`PolicyError`), that episode is recorded as its ``"error"``, with the message,
+and the comparison goes on. Each (planner, episode) starts with Python's, numpy's and
+torch's global RNGs seeded from the episode's seed (:func:`policies.base.seed_global_rngs`),
+so sampling planners are reproducible and paired; the caller's states are given back.
 
 Timing: ``planner_s`` is the planner's own time in an episode (``reset`` plus every
 ``act``), ``wall_s`` the whole episode including the simulator. Neither counts the
@@ -61,7 +64,14 @@ from typing import Any
 
 import numpy as np
 
-from policies.base import Policy, PolicyError, decide
+from policies.base import (
+    Policy,
+    PolicyError,
+    check_env_untouched,
+    decide,
+    global_rngs_kept,
+    seed_global_rngs,
+)
 from policies.registry import as_planner, split_specs
 from uanet_swarm.config import EnvConfig
 from uanet_swarm.core import is_int
@@ -316,8 +326,9 @@ def compare(planners: Sequence[Any] | str, episodes: int, seed: int = 0,
     try:
         policies = make_planners(planners)
         torch_threads.take(again=True)  # planners made: the same count for every one
-        return _compare(env, policies, int(episodes), int(seed), split, overrides, progress,
-                        json_path, torch_threads)
+        with global_rngs_kept():  # each episode seeds them (seed_global_rngs)
+            return _compare(env, policies, int(episodes), int(seed), split, overrides,
+                            progress, json_path, torch_threads)
     finally:
         torch_threads.take()  # torch loaded by a planner that stopped the comparison
         torch_threads.give_back()
@@ -392,6 +403,7 @@ def _play(env: UanetParallelEnv, policy: Policy, episode: Episode, index: int,
             _call_hook(policy, "prepare", policy.prepare, env)
             threads.take()  # a planner that loads torch lazily runs with the same count
             start += time.perf_counter() - tic
+        seed_global_rngs(episode.seed)  # after prepare: its draws do not shift the episode's
         tic = time.perf_counter()
         _call_hook(policy, "reset", policy.reset, env)
         planner_s += time.perf_counter() - tic
@@ -424,11 +436,14 @@ def _call_hook(policy: Policy, hook: str, call: Callable[[UanetParallelEnv], Non
                env: UanetParallelEnv) -> None:
     """``call(env)``; what it raises becomes a :class:`PolicyError` naming the policy and
     the hook (a user's planner may raise anything)."""
+    world = env.world
+    t = None if world is None else world.t
     try:
         call(env)
-    except Exception as err:
+    except (Exception, SystemExit) as err:
         raise PolicyError(f"policy {policy.name!r} raised {type(err).__name__} in "
                           f"{hook}: {err}") from err
+    check_env_untouched(policy, env, world, t, hook)
 
 
 def mcnemar(a: Sequence[bool] | np.ndarray, b: Sequence[bool] | np.ndarray

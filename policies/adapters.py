@@ -27,6 +27,7 @@ from policies.base import (
     Infos,
     Observations,
     Policy,
+    check_callable,
     n_positional_args,
 )
 from uanet_swarm.core import as_bool
@@ -46,6 +47,7 @@ class AgentwisePolicy(Policy):
     """Apply ``fn(observation, info) -> action`` (or ``fn(observation)``) to each live agent."""
 
     def __init__(self, fn: Callable[..., Any], name: str | None = None):
+        check_callable(fn, "AgentwisePolicy")
         if name is not None:
             _check_name(name)
         self.fn = fn
@@ -72,7 +74,11 @@ class SB3Policy(Policy):
             (C, G, G) map, as in ``examples/train_sb3_ppo.py``); ``None`` if it was trained on
             the whole Dict (``MultiInputPolicy``). By default (``"auto"``) ``None`` when
             ``model.observation_space`` is a Dict, else ``"observation"``.
-        deterministic: the most probable action (True) or a sample.
+        deterministic: the most probable action (True) or a sample: from the policy's
+            distribution (PPO, A2C), or a value-based model's (DQN's) epsilon-greedy at
+            its ``exploration_rate``, as SB3's ``predict`` does; over the allowed moves when
+            ``use_mask``. Draws come from torch's global generator, which ``compare``,
+            ``record`` and ``demo`` seed per episode (``policies.base.seed_global_rngs``).
         use_mask: drop moves that ``action_mask`` forbids (off the map, onto an obstacle)
             before choosing. A model trained without masks then never crashes by a blunder.
 
@@ -150,8 +156,15 @@ class SB3Policy(Policy):
                 scores = policy.q_net(obs_t)
             scores = scores.masked_fill(~torch.as_tensor(mask, device=scores.device),
                                         -torch.inf)
-            if self.deterministic or not hasattr(policy, "get_distribution"):
+            if self.deterministic:
                 return scores.argmax(dim=-1).cpu().numpy()
+            if not hasattr(policy, "get_distribution"):  # DQN: its epsilon-greedy, as
+                allowed = torch.isfinite(scores)  # SB3's predict, over the allowed moves
+                allowed[~allowed.any(dim=-1), 0] = True  # boxed in: stay
+                explore = torch.rand(len(scores)) < float(model.exploration_rate)
+                anywhere = torch.multinomial(allowed.to(torch.float32), 1)[:, 0]
+                return torch.where(explore, anywhere.to(scores.device),
+                                   scores.argmax(dim=-1)).cpu().numpy()
             return torch.distributions.Categorical(logits=scores).sample().cpu().numpy()
 
 
@@ -204,6 +217,11 @@ class TorchRLPolicy(Policy):
 
         _check_name(name)
         _check_name(group, "group")
+        groups = _key_groups(getattr(module, "in_keys", None))
+        if groups and group not in groups:
+            raise ValueError(f"group {group!r} is not what the module reads: its in_keys "
+                             f"are under {sorted(groups)} (PettingZooWrapper calls the "
+                             f"env's agents 'uav')")
         if agents is not None:
             if (isinstance(agents, str) or not isinstance(agents, Sequence) or not agents
                     or not all(isinstance(a, str) for a in agents)
@@ -264,6 +282,18 @@ class TorchRLPolicy(Policy):
         if action.ndim == 2:  # one-hot
             action = action.argmax(dim=-1)
         return {a: int(action[self.agents.index(a)]) for a in live}
+
+
+def _key_groups(in_keys: Any) -> set[str]:
+    """The first parts of a module's nested ``in_keys`` (``("uav", "observation", ...)``),
+    or an empty set where any key is not nested (then nothing is checked)."""
+    try:
+        keys = list(in_keys or ())
+    except TypeError:
+        return set()
+    if not keys or not all(isinstance(k, tuple) and len(k) > 1 for k in keys):
+        return set()
+    return {str(k[0]) for k in keys}
 
 
 def as_policy(obj: Any, name: str | None = None) -> Policy:

@@ -11,7 +11,10 @@ before its clock starts.
 from __future__ import annotations
 
 import inspect
-from collections.abc import Callable
+import random
+import sys
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -93,12 +96,23 @@ class FunctionPolicy(Policy):
     """Wrap any callable ``f(observations, infos) -> actions`` (or ``f(observations)``)."""
 
     def __init__(self, fn: Callable[..., Actions], name: str | None = None):
+        check_callable(fn, "FunctionPolicy")
+        if name is not None and (not isinstance(name, str) or not name):
+            raise ValueError(f"FunctionPolicy name must be a non-empty str, got {name!r}")
         self.fn = fn
         self.name = name or str(getattr(fn, "__name__", "function"))
         self._with_infos = n_positional_args(fn) >= 2
 
     def act(self, observations: Observations, infos: Infos) -> Actions:
         return self.fn(observations, infos) if self._with_infos else self.fn(observations)
+
+
+def check_callable(fn: Any, who: str) -> None:
+    """A ``ValueError`` naming ``fn`` unless it is callable (checked when a wrapper is
+    built, not at the first episode)."""
+    if not callable(fn):
+        raise ValueError(f"{who} needs a callable f(observations, infos) -> actions, got "
+                         f"{fn!r} ({type(fn).__name__})")
 
 
 def n_positional_args(fn: Callable[..., Any]) -> int:
@@ -119,7 +133,7 @@ def checked_actions(policy: Policy, observations: Observations, infos: Infos) ->
     name = getattr(policy, "name", type(policy).__name__)
     try:
         actions = policy.act(observations, infos)
-    except Exception as err:  # a user's policy may raise anything
+    except (Exception, SystemExit) as err:  # a user's policy may raise anything
         raise PolicyError(f"policy {name!r} raised {type(err).__name__}: {err}") from err
     if not isinstance(actions, dict):
         raise PolicyError(f"policy {name!r} returned {type(actions).__name__}, expected a dict "
@@ -149,5 +163,55 @@ def decide(policy: Policy, env: UanetParallelEnv, observations: Observations,
     terminated; a policy is asked only about the agents that act next.
     """
     live = env.agents
-    return checked_actions(policy, {a: observations[a] for a in live},
-                           {a: infos[a] for a in live})
+    world = env.world
+    t = None if world is None else world.t
+    actions = checked_actions(policy, {a: observations[a] for a in live},
+                              {a: infos[a] for a in live})
+    check_env_untouched(policy, env, world, t, "act")
+    return actions
+
+
+def check_env_untouched(policy: Policy, env: UanetParallelEnv, world: World | None,
+                        t: int | None, hook: str) -> None:
+    """Raise :class:`PolicyError` if ``policy`` stepped or reset ``env`` in ``hook``
+    (``env.world`` was ``world`` at step ``t`` before the call): the episode being played
+    is then no longer the one asked for. A planner that looks ahead must do it on a copy."""
+    if env.world is world and (world is None or world.t == t):
+        return
+    name = getattr(policy, "name", type(policy).__name__)
+    raise PolicyError(f"policy {name!r} stepped or reset the env it plays in {hook}: look "
+                      "ahead on a copy (env.world.clone() or copy.deepcopy(env)), never "
+                      "on the env itself")
+
+
+def seed_global_rngs(seed: int) -> None:
+    """Seed Python's ``random``, numpy's global RNG and torch's (when torch is loaded)
+    from an episode's seed. ``compare``, ``record`` and ``demo`` call it before each
+    (planner, episode), after ``prepare``: a planner that samples from those global
+    generators (``SB3Policy(deterministic=False)``, a TorchRL actor that explores, a
+    ``np.random`` call of your own) plays each episode the same way in every run,
+    whatever other planners share the table and whichever ``--seed`` the episode is
+    reached from, and every planner of a table draws the same numbers on the same
+    episode (paired, as the McNemar test assumes)."""
+    words = np.random.SeedSequence(int(seed)).generate_state(4, np.uint32)
+    random.seed(int(words[0]) | int(words[1]) << 32)
+    np.random.seed(words)  # noqa: NPY002 - the global RNG user code draws from
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.manual_seed(int(words[2]) | int(words[3]) << 32)
+
+
+@contextmanager
+def global_rngs_kept() -> Iterator[None]:
+    """Give Python's, numpy's and torch's global RNG states back as they were on entry
+    (torch's only if it was loaded then) once the block ends, however it ends."""
+    python_state, numpy_state = random.getstate(), np.random.get_state()  # noqa: NPY002
+    torch = sys.modules.get("torch")
+    torch_state = None if torch is None else torch.get_rng_state()
+    try:
+        yield
+    finally:
+        random.setstate(python_state)
+        np.random.set_state(numpy_state)  # noqa: NPY002
+        if torch is not None:
+            torch.set_rng_state(torch_state)

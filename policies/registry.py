@@ -1,10 +1,11 @@
 """Names -> planners, so ``--planners exhaustive,dvin,my_module:MyPolicy`` works.
 
 Built-ins are imported lazily from ``module:attribute`` strings; a user's planner is given
-as ``module:Class`` (anything importable; a class or factory called with keyword options,
-or a ``Policy`` instance), and a trained DVIN as ``dvin@WEIGHTS``. Keyword options follow
+as ``module:Class`` (anything importable: a class, or a factory, i.e. a callable that
+needs no positional argument, called with the bracketed keyword options if any; or a
+``Policy`` instance), and a trained DVIN as ``dvin@WEIGHTS``. Keyword options follow
 in brackets: ``nsga2[pop_size=40,n_gen=60]``, ``dvin-te[lookahead=8]``.
-Plain callables are wrapped in :class:`FunctionPolicy`.
+Callables that take the observations are wrapped in :class:`FunctionPolicy`.
 """
 
 from __future__ import annotations
@@ -166,7 +167,7 @@ def make_policy(spec: str, **options: Any) -> Policy:
         if brackets or options:  # a shared object: neither configured nor renamed here
             raise ValueError(f"planner {spec!r} is a ready Policy object; it takes no options")
         policy = obj
-    elif isinstance(obj, type) or callable(obj) and options:
+    elif isinstance(obj, type) or callable(obj) and (options or _is_factory(obj)):
         policy = _call(spec, obj, options)
     else:
         policy = obj
@@ -181,6 +182,17 @@ def make_policy(spec: str, **options: Any) -> Policy:
             getattr(policy, "name", "policy") == "policy":
         policy.name = spec  # a name you registered is the table's name for your planner
     return policy
+
+
+def _is_factory(obj: Any) -> bool:
+    """A callable that needs no positional argument is a factory, called to make the
+    planner (with or without options): a policy function needs the observations."""
+    try:
+        params = inspect.signature(obj).parameters.values()
+    except (TypeError, ValueError):
+        return False
+    return not any(p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD, p.VAR_POSITIONAL)
+                   and p.default is p.empty for p in params)
 
 
 def _call(spec: str, factory: Any, options: dict[str, Any], **fixed: Any) -> Any:

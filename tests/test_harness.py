@@ -198,6 +198,93 @@ def test_failing_planners_are_recorded_and_comparison_continues():
     assert "planner exploded" in table and "greedy: " not in table
 
 
+class Exits(Policy):
+    name = "exits"
+
+    def act(self, observations, infos):
+        raise SystemExit(3)
+
+
+class StepsTheEnv(Policy):
+    """A look-ahead done wrong: it steps the env it plays in instead of a copy."""
+
+    name = "steps-the-env"
+
+    def reset(self, env):
+        self.env = env
+
+    def act(self, observations, infos):
+        self.env.step({a: 0 for a in observations})
+        return {a: 0 for a in self.env.agents}
+
+
+class ResetsTheEnv(Policy):
+    name = "resets-the-env"
+
+    def reset(self, env):
+        env.reset(seed=12345)
+
+    def act(self, observations, infos):  # pragma: no cover - never reached
+        return {a: 0 for a in observations}
+
+
+def test_a_planner_that_exits_or_drives_the_env_is_an_error_and_the_run_goes_on():
+    res = compare([Exits(), StepsTheEnv(), ResetsTheEnv(), "greedy"], episodes=2, seed=0,
+                  env_overrides=SMALL)
+    for name, needle in [("exits", "raised SystemExit: 3"),
+                         ("steps-the-env", "stepped or reset the env it plays in act"),
+                         ("resets-the-env", "stepped or reset the env it plays in reset")]:
+        runs = res.by_planner(name)
+        assert [e.outcome for e in runs] == ["error", "error"], name
+        assert all(needle in e.error for e in runs), runs[0].error
+        assert name == "exits" or "look ahead on a copy" in runs[0].error
+    assert [e.outcome for e in res.by_planner("greedy")] == [
+        e.outcome for e in compare(["greedy"], episodes=2, seed=0,
+                                   env_overrides=SMALL).by_planner("greedy")]
+
+
+class Samples(Policy):
+    """Draws its moves from the global generators user code reaches for."""
+
+    def __init__(self, source, name):
+        self.source, self.name = source, name
+
+    def act(self, observations, infos):
+        if self.source == "torch":
+            import torch
+
+            return {a: int(torch.randint(0, 9, ())) for a in observations}
+        if self.source == "random":
+            import random
+
+            return {a: random.randrange(9) for a in observations}
+        return {a: int(np.random.randint(9)) for a in observations}  # noqa: NPY002
+
+
+def test_sampling_planners_replay_each_episode_whatever_shares_the_table():
+    """compare seeds Python's, numpy's and torch's global RNGs from each episode's seed."""
+    import random
+
+    import torch
+
+    def outcomes(planners, seed=0, episodes=6):
+        res = compare(planners, episodes=episodes, seed=seed, env_overrides=SMALL)
+        return {p: [(e.outcome, e.steps) for e in res.by_planner(p)] for p in res.planners}
+
+    names = ("torch", "random", "numpy")
+    state = (random.getstate(), np.random.get_state()[1].copy(),  # noqa: NPY002
+             torch.get_rng_state())
+    alone = {n: outcomes([Samples(n, n)])[n] for n in names}
+    together = outcomes([Samples("numpy", "other"), *(Samples(n, n) for n in names)])
+    assert all(together[n] == alone[n] for n in names)
+    assert outcomes([Samples("torch", "torch")], seed=3, episodes=3)["torch"] == alone["torch"][3:]
+    assert len(set(map(tuple, alone.values()))) > 1 or len(set(alone["torch"])) > 1
+    # the caller's generators are as they were
+    assert random.getstate() == state[0]
+    assert np.array_equal(np.random.get_state()[1], state[1])  # noqa: NPY002
+    assert torch.equal(torch.get_rng_state(), state[2])
+
+
 class Preparing(Policy):
     """Stays put; its one-time ``prepare`` costs 100 s of a fake clock, each ``act`` 1 s."""
 

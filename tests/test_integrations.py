@@ -282,10 +282,40 @@ def test_callables_plug_in():
 @pytest.mark.parametrize("bad", [5, ""])
 def test_adapters_refuse_a_bad_name(bad):
     for make in (lambda: as_policy(lambda obs: {}, name=bad),
-                 lambda: AgentwisePolicy(lambda obs: 0, name=bad)):
+                 lambda: AgentwisePolicy(lambda obs: 0, name=bad),
+                 lambda: FunctionPolicy(lambda obs: {}, name=bad)):
         with pytest.raises(ValueError, match=re.escape(f"name must be a non-empty str, got "
                                                        f"{bad!r}")):
             make()
+
+
+def test_function_wrappers_refuse_what_they_cannot_call():
+    for wrap in (FunctionPolicy, AgentwisePolicy):
+        with pytest.raises(ValueError, match=rf"{wrap.__name__} needs a callable .* got 3 "
+                                             r"\(int\)"):
+            wrap(3)
+
+
+def test_a_factory_is_called_with_or_without_options(tmp_path, monkeypatch):
+    """``module:f`` where ``f`` needs no positional argument is a factory, as
+    ``module:f[opt=...]`` is; one that takes the observations is the policy itself."""
+    (tmp_path / "factories.py").write_text(
+        "from policies.base import Policy\n"
+        "class North(Policy):\n"
+        "    def __init__(self, move=1):\n"
+        "        self.move = move\n"
+        "    def act(self, observations, infos):\n"
+        "        return {a: self.move for a in observations}\n"
+        "def make(move=1):\n"
+        "    return North(move)\n"
+        "def plain(observations):\n"
+        "    return {a: 3 for a in observations}\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    made, configured = registry.make_policy("factories:make"), registry.make_policy(
+        "factories:make[move=5]")
+    assert (type(made).__name__, made.move) == ("North", 1)
+    assert (type(configured).__name__, configured.move) == ("North", 5)
+    assert isinstance(registry.make_policy("factories:plain"), FunctionPolicy)
 
 
 @pytest.mark.parametrize("bad", [5, None, ["dvin"]])
@@ -556,6 +586,14 @@ def test_torchrl_policy_refuses_bad_arguments():
     for bad in (5, ""):
         with pytest.raises(ValueError, match=f"group must be a non-empty str, got {bad!r}"):
             TorchRLPolicy(module, group=bad)
+    from tensordict.nn import TensorDictModule
+
+    reads_uav = TensorDictModule(lambda x: x, in_keys=[("uav", "observation", "observation")],
+                                 out_keys=[("uav", "action")])
+    with pytest.raises(ValueError, match=r"group 'nope' is not what the module reads: its "
+                                         r"in_keys are under \['uav'\]"):
+        TorchRLPolicy(reads_uav, group="nope")
+    assert TorchRLPolicy(reads_uav).group == "uav"
     assert TorchRLPolicy(module, exploration="RANDOM").exploration == "random"
     assert TorchRLPolicy(module, exploration=ExplorationType.MODE).exploration == "mode"
 
@@ -718,6 +756,17 @@ def test_sb3_adapter_samples_when_not_deterministic_and_keeps_to_the_mask():
         fake = Fake()
         SB3Policy(fake, use_mask=False, deterministic=flag).act(obs, infos)
         assert fake.calls == [flag]
+
+    # a value-based model: its epsilon-greedy over the allowed moves, as SB3's predict
+    from stable_baselines3 import DQN
+
+    dqn = DQN("MlpPolicy", Box(), device="cpu", seed=0, learning_starts=0)
+    dqn.exploration_rate = 0.5
+    greedy = {SB3Policy(dqn).act(obs, infos)["uav_0"] for _ in range(10)}
+    explored = {SB3Policy(dqn, deterministic=False).act(obs, infos)["uav_0"]
+                for _ in range(60)}
+    assert len(greedy) == 1 and greedy < explored
+    assert all(obs["uav_0"]["action_mask"][a] for a in explored)
 
 
 def test_callables_get_the_infos_however_they_take_them():

@@ -320,6 +320,49 @@ def test_a_failed_recording_keeps_the_old_video_and_leaves_no_folder(tmp_path, s
 def test_video_rejects_an_unknown_format(tmp_path):
     with pytest.raises(ValueError, match="episode.avi"):
         record_episode(None, FunctionPolicy(stay_policy), tmp_path / "episode.avi")
+    for path, needle in ((3, "path=3"), ("", "path=''"), (tmp_path / ".mp4", "no file name")):
+        with pytest.raises(ValueError, match=needle):
+            record_episode(None, FunctionPolicy(stay_policy), path)
+    assert not any(tmp_path.iterdir())
+
+
+def test_record_refuses_a_planner_that_resets_the_env_and_keeps_the_callers_state(tmp_path):
+    """A planner that resets the env it plays would record another episode under the
+    asked seed's name: refused. A sampling planner records its episode the same way every
+    time (the episode seeds the global RNGs), and the caller's torch threads and RNG state
+    are given back."""
+    import torch
+
+    from policies.base import PolicyError
+
+    class ResetsTheEnv(Policy):
+        name = "resets"
+
+        def reset(self, env):
+            env.reset(seed=99)
+
+        def act(self, observations, infos):  # pragma: no cover - never reached
+            return {a: 0 for a in observations}
+
+    with pytest.raises(PolicyError, match="stepped or reset the env it plays in reset"):
+        record_episode(SMALL, ResetsTheEnv(), tmp_path / "x.gif", seed=1)
+    sampling = FunctionPolicy(lambda o: {a: int(torch.randint(0, 9, ())) for a in o})
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        paths = []
+        for i in range(2):
+            torch.rand(i + 1)  # the caller's generator is elsewhere each time
+            env = uanet_swarm.parallel_env(**{**SMALL, "max_steps": 8})
+            record_episode(env, sampling, tmp_path / f"{i}.gif", seed=4)
+            paths.append(env.world.agent_path[0, :env.world.t + 1].tolist())
+        assert paths[0] == paths[1] and len(paths[0]) > 2
+        state = torch.get_rng_state()
+        record_episode(SMALL, "dvin", tmp_path / "dvin.gif")  # DVINPolicy sets 1 thread
+        assert torch.get_num_threads() == 2
+        assert torch.equal(torch.get_rng_state(), state)
+    finally:
+        torch.set_num_threads(threads)
 
 
 def test_parse_env_overrides():

@@ -10,6 +10,7 @@ merges identical frames) the last frame is shown ``1 + hold_last`` frame times i
 
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Iterator
 from dataclasses import fields
@@ -18,7 +19,13 @@ from typing import Any
 
 import numpy as np
 
-from policies.base import Policy, decide
+from policies.base import (
+    Policy,
+    check_env_untouched,
+    decide,
+    global_rngs_kept,
+    seed_global_rngs,
+)
 from uanet_swarm.config import EnvConfig
 from uanet_swarm.core import as_bool, is_int
 from uanet_swarm.env import UanetParallelEnv
@@ -73,10 +80,16 @@ def record_episode(
         the median of the later steps' (the first's if there is no other; 0.0 with no
         step).
     """
-    path = Path(path)
+    if not isinstance(path, (str, Path)) or not str(path):
+        raise ValueError(f"invalid video path={path!r}: must be a path (str or Path) ending "
+                         f"in one of {VIDEO_SUFFIXES}")
+    given, path = path, Path(path)
     suffix = path.suffix.lower()
     if suffix not in VIDEO_SUFFIXES:
-        raise ValueError(f"video path {str(path)!r} must end in one of {VIDEO_SUFFIXES}")
+        if path.name.lower() in VIDEO_SUFFIXES:  # Path(".mp4") has no suffix
+            raise ValueError(f"video path {str(given)!r} has no file name before "
+                             f"{path.name!r}")
+        raise ValueError(f"video path {str(given)!r} must end in one of {VIDEO_SUFFIXES}")
     if not is_int(fps) or fps < 1:
         raise ValueError(f"fps must be a positive int, got {fps!r}")
     if not is_int(hold_last) or hold_last < 0:
@@ -95,7 +108,21 @@ def record_episode(
     check_seed(seed)
     from policies.registry import as_planner  # as compare reads its planners
 
-    policy = as_planner(policy)
+    torch = sys.modules.get("torch")
+    threads = None if torch is None else torch.get_num_threads()
+    with global_rngs_kept():  # the episode seeds them (seed_global_rngs)
+        try:
+            return _record(env_or_config, as_planner(policy), path, seed, fps, hold_last,
+                           show_field, suffix)
+        finally:
+            if torch is not None and threads is not None:  # as compare: a DVIN planner
+                torch.set_num_threads(threads)  # sets torch's threads
+
+
+def _record(env_or_config: UanetParallelEnv | EnvConfig | dict[str, Any] | None,
+            policy: Policy, path: Path, seed: int, fps: int, hold_last: int,
+            show_field: bool, suffix: str) -> dict[str, Any]:
+    """:func:`record_episode` with its arguments checked and its planner made."""
     env, own_env = _as_env(env_or_config)
     try:
         renderer = Renderer(env.config, fps=fps, show_field=show_field)
@@ -163,8 +190,12 @@ def play_episode(env: UanetParallelEnv, policy: Policy, seed: int) -> Iterator[f
     before a planner's first episode, and is not timed.
     """
     observations, infos = env.reset(seed=seed)
-    policy.prepare(env)
-    policy.reset(env)
+    world = env.world
+    for hook in ("prepare", "reset"):
+        getattr(policy, hook)(env)
+        check_env_untouched(policy, env, world, 0, hook)
+        if hook == "prepare":
+            seed_global_rngs(seed)  # as compare does: a sampling planner replays its episode
     decision_time = 0.0
     yield decision_time
     while env.agents:
