@@ -1367,4 +1367,5 @@ class ForecastDVINPolicy(DVINPolicy):
         if not (config.time_expanded and config.relay_forecast > 0):
             raise CheckpointError(f"{weights}: not a time-expanded DVIN with a relay forecast "
                                   "(dvin-tf needs time_expanded and relay_forecast > 0); "
-                                  "load other DVIN weights with DVINPolicy")
+                                  "play other DVIN weights as dvin@FILE (DVINPolicy(FILE) "
+                                  "in Python)")
