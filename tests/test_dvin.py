@@ -1683,7 +1683,8 @@ def test_dvin_policy_refuses_bad_weights_and_models_before_any_setting(tmp_path)
     path = tmp_path / "plain.safetensors"
     save_checkpoint(path, DVIN(DVINConfig(vi_iterations=2)))
     threads = torch.get_num_threads()
-    with pytest.raises(CheckpointError, match=r"not a time-expanded DVIN with a relay.*as dvin@FILE"):
+    with pytest.raises(CheckpointError,
+                       match=r"not a time-expanded DVIN with a relay.*as dvin@FILE"):
         ForecastDVINPolicy(path, threads=threads + 1)
     assert torch.get_num_threads() == threads
     with pytest.raises(ValueError, match=r"DVINConfig fields must be a dict, got None"):

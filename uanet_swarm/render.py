@@ -312,14 +312,16 @@ class Renderer:
         pygame.draw.rect(s, HEADER_BG, (0, 0, self.width, HEADER_PX))
         fnc = float(world.fnc[b])
         outcome = str(world.outcome()[b])
-        x = 10
-        for text, colour in ((f"step {world.own_step[b]}/{cfg.max_steps}", HEADER_TEXT),
-                             (f"FNC {fnc:.3f}", HEADER_TEXT)):
-            label = self.font.render(text, True, colour)
-            s.blit(label, (x, 6))
-            x += label.get_width() + 14
+        labels = [self.font.render(text, True, HEADER_TEXT) for text in
+                  (f"step {world.own_step[b]}/{cfg.max_steps}", f"FNC {fnc:.3f}")]
         outcome_label = self.font.render(outcome, True, OUTCOME_COLOURS.get(outcome, HEADER_TEXT))
-        room = self.width - outcome_label.get_width() - 24 - x
+        places, outcome_x, x, room = header_layout(
+            self.width, [label.get_width() for label in labels], outcome_label.get_width())
+        for label, place in zip(labels, places, strict=True):
+            if place is not None:
+                s.blit(label, (place, 6))
+        if outcome_x is not None:
+            s.blit(outcome_label, (outcome_x, 6))
         if room >= 20:  # a narrow frame (small cells) leaves the bar out, not the text
             bar = pygame.Rect(x, 9, min(120, room), 10)
             pygame.draw.rect(s, BAR_BG, bar, border_radius=3)
@@ -327,7 +329,6 @@ class Renderer:
                              border_radius=3)
             tx = bar.x + round(bar.w * cfg.threshold)
             pygame.draw.line(s, BAR_THRESHOLD, (tx, bar.y - 3), (tx, bar.bottom + 2), 2)
-        s.blit(outcome_label, (self.width - outcome_label.get_width() - 10, 6))
         details = [f"seed {episode.seed} ({cfg.split})", f"{cfg.n_nodes} nodes",
                    f"range {world.links.max_range:g}", f"threshold {cfg.threshold:g}"]
         if caption:
@@ -457,3 +458,27 @@ def agent_target(world: World, b: int, agent: int) -> np.ndarray | None:
     steps = np.abs(best - here).max(axis=1)
     dist2 = ((best - here) ** 2).sum(axis=1)
     return best[np.lexsort((dist2, steps))[0]]
+
+
+def header_layout(width: int, left: list[int], outcome: int
+                  ) -> tuple[list[int | None], int | None, int, int]:
+    """Where the header's first line goes in a frame ``width`` px wide: the left labels
+    (step, FNC) of widths ``left``, the outcome (``outcome`` px) on the right. Returns
+    each left label's x (None: left out), the outcome's x (None: left out), the x after
+    the left labels and the room for the FNC bar there. What does not fit is left out
+    whole, never drawn over another label: first the step label, then the outcome, then
+    the FNC label; the 10 px margins and 14 px gaps are kept."""
+    step, fnc = left
+    for show_step, show_outcome in ((True, True), (False, True), (False, False)):
+        used = 10 + (step + 14 if show_step else 0) + fnc + (14 + outcome if show_outcome
+                                                             else 0)
+        if used <= width - 10:
+            break
+    else:
+        return [None, None], None, 10, width - 20
+    fnc_x = 10 + (step + 14 if show_step else 0)
+    places: list[int | None] = [10 if show_step else None, fnc_x]
+    x = fnc_x + fnc + 14
+    outcome_x = width - 10 - outcome if show_outcome else None
+    right = (outcome_x - 14) if outcome_x is not None else width - 10
+    return places, outcome_x, x, right - x
