@@ -82,6 +82,14 @@ def main(argv: list[str] | None = None) -> Any:
     parser.add_argument("--n-nodes", type=int, default=16)
     parser.add_argument("--grid-size", type=int, default=16)
     args = parser.parse_args(argv)
+    if args.steps < 1 or args.seed < 0:
+        parser.error(f"--steps must be >= 1 and --seed >= 0, got --steps {args.steps} "
+                     f"--seed {args.seed}")
+    try:  # the env's own checks, as a usage error
+        uanet_swarm.EnvConfig.from_kwargs(n_agents=args.n_agents, n_nodes=args.n_nodes,
+                                          grid_size=args.grid_size)
+    except ValueError as err:
+        parser.error(str(err))
     data, _ = rollout(args.steps, args.seed, n_agents=args.n_agents, n_nodes=args.n_nodes,
                       grid_size=args.grid_size)
     print(data)

@@ -485,6 +485,20 @@ def test_sb3_policy_refuses_bad_arguments(torch_threads):
 
 # --- TorchRL -------------------------------------------------------------------------------
 @pytest.mark.filterwarnings("ignore:PettingZoo in TorchRL is tested:UserWarning")
+@pytest.mark.parametrize("name, argv, needle", [
+    ("torchrl_rollout", ["--steps", "0"], "--steps must be >= 1"),
+    ("torchrl_rollout", ["--n-agents", "0"], "invalid n_agents=0"),
+    ("train_sb3_ppo", ["--copies", "0"], "got --copies 0"),
+    ("train_sb3_ppo", ["--steps", "0"], "got --steps 0"),
+    ("train_sb3_ppo", ["--n-nodes", "1"], "invalid n_nodes=1"),
+])
+def test_the_examples_refuse_bad_arguments_by_name(user_path, capsys, name, argv, needle):
+    with pytest.raises(SystemExit) as stop:
+        example(name).main(argv)
+    assert stop.value.code == 2 and needle in capsys.readouterr().err
+    assert not (user_path / "runs").exists()
+
+
 def test_torchrl_rollout_through_pettingzoo_wrapper(user_path):
     pytest.importorskip("torchrl")
     torchrl_example = example("torchrl_rollout")
