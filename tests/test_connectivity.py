@@ -205,6 +205,23 @@ def test_a_link_exactly_at_the_range_holds_for_lattice_ranges():
     assert checked > 50
 
 
+def test_the_squared_bound_is_exact_for_float32_and_huge_ranges():
+    """``DiskLinks.linked`` on float32 squared distances links exactly where
+    ``sqrt(d2) <= range``; a range beyond every int64 distance links all, and one below
+    a far pair's distance does not (no endless stepping at huge ranges)."""
+    rng = np.random.default_rng(0)
+    for _ in range(500):
+        r = float(rng.uniform(0.5, 50))
+        d2 = rng.uniform(0, 2600, 50).astype(np.float32)
+        np.testing.assert_array_equal(DiskLinks(r).linked(d2),
+                                      np.sqrt(d2.astype(np.float64)) <= r)
+    far = np.array([[0, 0], [2**30, 0]], np.int64)
+    assert network_connectivity(far, 2.0**28)[1] == 0.0
+    assert network_connectivity(far, 2.0**31)[1] == 1.0
+    for r in (1e9, 1e13, 1e30):
+        assert network_connectivity(np.array([[0, 0], [3, 4]]), r)[1] == 1.0
+
+
 def test_bad_positions_rejected():
     with pytest.raises(ValueError, match="shape"):
         network_connectivity(np.zeros((3, 3)), 6.0)

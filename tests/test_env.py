@@ -307,6 +307,12 @@ def test_each_reward_is_paid_as_configured():
     assert env.step({"uav_0": 1})[1]["uav_0"] == 0.3  # to (5, 3): success
     env.reset(options={"episode": hand_episode(nodes, (9, 3))})
     assert env.step({"uav_0": 5})[1]["uav_0"] == -0.7  # off the map
+    env = small_env(reward_step=0, reward_success=0.5, reward_crash=-0.5)  # an int step
+    env.reset(options={"episode": hand_episode(nodes, (7, 3))})
+    assert env.step({"uav_0": 1})[1]["uav_0"] == 0
+    assert env.step({"uav_0": 1})[1]["uav_0"] == 0.5
+    env.reset(options={"episode": hand_episode(nodes, (9, 3))})
+    assert env.step({"uav_0": 5})[1]["uav_0"] == -0.5
 
 
 def test_truncation_at_max_steps():

@@ -77,25 +77,35 @@ _INT_MAX: dict[np.dtype, int] = {np.dtype(t): int(np.iinfo(t).max)
                                  for t in (np.int16, np.int32, np.int64)}
 
 
-def _limit(radius: float, dtype: DTypeLike) -> float | int:
+def _limit(radius: float, dtype: DTypeLike) -> float | int | np.floating:
     """The largest squared distance of ``dtype`` within ``radius``: ``d2 <= bound``
     exactly when ``sqrt(d2) <= radius``, the documented rule (a distance equal to the
     range links). ``radius * radius`` alone can round below a lattice distance:
     ``math.sqrt(13) ** 2`` is 12.999999999999998, which would drop a link 13 ** 0.5
     cells long at ``comm_range=math.sqrt(13)``. An int for integer ``d2`` (comparing
-    int16 with an int skips a float conversion of the whole array)."""
+    int16 with an int skips a float conversion of the whole array), a float32 for float32
+    ``d2`` (a Python float would be rounded to float32, maybe up)."""
     bound = radius * radius
-    if np.dtype(dtype).kind in "iu":
+    kind = np.dtype(dtype)
+    if kind.kind in "iu":
+        cap = _INT_MAX.get(kind, _INT16_MAX)
+        if bound >= cap:
+            return cap
         k = math.floor(bound)
+        if k > 2**52:  # floats are whole numbers here: nothing to round, and k + 1 == k
+            return k
         while math.sqrt(k + 1) <= radius:  # at most a step or two: the rounding of bound
             k += 1
         while k > 0 and math.sqrt(k) > radius:
             k -= 1
-        return min(k, _INT_MAX.get(np.dtype(dtype), _INT16_MAX))
+        return k
     while math.sqrt(math.nextafter(bound, math.inf)) <= radius:
         bound = math.nextafter(bound, math.inf)
     while bound > 0 and math.sqrt(bound) > radius:
         bound = math.nextafter(bound, 0.0)
+    if kind == np.float32:  # the largest float32 not above the float64 bound
+        narrow = np.float32(bound)
+        return narrow if float(narrow) <= bound else np.nextafter(narrow, np.float32(0))
     return bound
 
 
@@ -285,13 +295,13 @@ def component_labels(positions: np.ndarray, links: LinkModel,
     if positions.dtype.kind == "f":
         x = positions[..., 0].astype(np.float64)
         y = positions[..., 1].astype(np.float64)
-        bound: float | int = _limit(radius, np.float64)
+        bound: float | int = float(_limit(radius, np.float64))
     else:
         if span is None:
             span = int(positions.max(initial=0)) - int(positions.min(initial=0))
         dtype = np.int32 if 2 * span * span < 2**31 else np.int64
         x, y = positions[..., 0].astype(dtype), positions[..., 1].astype(dtype)
-        bound = _limit(radius, dtype)
+        bound = int(_limit(radius, dtype))
     act = np.ones((b, n), np.int32) if active is None else active.astype(np.int32)
     indices = np.empty(b * n * n, np.int32)
     indptr = np.empty(b * n + 1, np.int32)

@@ -261,7 +261,7 @@ class World:
         won = live & reached[:, None]
         # each reward as given (not reward_step + (reward_success - reward_step): 0.3
         # would come out 0.30000000000000004)
-        rewards = cfg.reward_step * live
+        rewards = np.where(live, float(cfg.reward_step), 0.0)  # float for int settings too
         rewards[won] = cfg.reward_success
         if crash.any():
             rewards[crash] = cfg.reward_crash
