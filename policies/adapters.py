@@ -75,10 +75,13 @@ class SB3Policy(Policy):
             the whole Dict (``MultiInputPolicy``). By default (``"auto"``) ``None`` when
             ``model.observation_space`` is a Dict, else ``"observation"``.
         deterministic: the most probable action (True) or a sample: from the policy's
-            distribution (PPO, A2C), or a value-based model's (DQN's) epsilon-greedy at
-            its ``exploration_rate``, as SB3's ``predict`` does; over the allowed moves when
-            ``use_mask``. Draws come from torch's global generator, which ``compare``,
-            ``record`` and ``demo`` seed per episode (``policies.base.seed_global_rngs``).
+            distribution (PPO, A2C), or for a value-based model (DQN) epsilon-greedy at
+            its ``exploration_rate``; with ``use_mask`` over the allowed moves and with
+            one coin per agent (SB3's own ``predict``, used when ``use_mask=False``,
+            flips one coin for the whole batch and samples every move). Draws come from
+            torch's and numpy's global generators and the model's action space, which
+            ``compare``, ``record`` and ``demo`` seed per episode
+            (``policies.base.seed_global_rngs``, then :meth:`reset`).
         use_mask: drop moves that ``action_mask`` forbids (off the map, onto an obstacle)
             before choosing. A model trained without masks then never crashes by a blunder.
 
@@ -125,6 +128,14 @@ class SB3Policy(Policy):
             raise FileNotFoundError(f"no SB3 model at {str(path)!r}")
         return cls(known[algorithm].load(str(path), device="cpu"), **options)
 
+    def reset(self, env: Any) -> None:
+        """Seeds the model's action space from numpy's global RNG (which ``compare``,
+        ``record`` and ``demo`` seed per episode): SB3's ``predict`` explores with
+        ``action_space.sample()`` (DQN unmasked), which has its own generator."""
+        space: Any = getattr(self.model, "action_space", None)
+        if not self.deterministic and hasattr(space, "seed"):
+            space.seed(int(np.random.randint(2**31)))  # noqa: NPY002 - the seeded global
+
     def act(self, observations: Observations, infos: Infos) -> Actions:
         agents = list(observations)
         if not agents:
@@ -158,13 +169,13 @@ class SB3Policy(Policy):
                                         -torch.inf)
             if self.deterministic:
                 return scores.argmax(dim=-1).cpu().numpy()
-            if not hasattr(policy, "get_distribution"):  # DQN: its epsilon-greedy, as
-                allowed = torch.isfinite(scores)  # SB3's predict, over the allowed moves
+            if not hasattr(policy, "get_distribution"):  # DQN: epsilon-greedy at its
+                allowed = torch.isfinite(scores)  # exploration_rate, over the allowed moves
                 allowed[~allowed.any(dim=-1), 0] = True  # boxed in: stay
-                explore = torch.rand(len(scores)) < float(model.exploration_rate)
+                explore = torch.rand(len(scores), device=scores.device) < float(
+                    model.exploration_rate)
                 anywhere = torch.multinomial(allowed.to(torch.float32), 1)[:, 0]
-                return torch.where(explore, anywhere.to(scores.device),
-                                   scores.argmax(dim=-1)).cpu().numpy()
+                return torch.where(explore, anywhere, scores.argmax(dim=-1)).cpu().numpy()
             return torch.distributions.Categorical(logits=scores).sample().cpu().numpy()
 
 

@@ -192,7 +192,9 @@ def seed_global_rngs(seed: int) -> None:
     ``np.random`` call of your own) plays each episode the same way in every run,
     whatever other planners share the table and whichever ``--seed`` the episode is
     reached from, and every planner of a table draws the same numbers on the same
-    episode (paired, as the McNemar test assumes)."""
+    episode (paired, as the McNemar test assumes). Torch is seeded only if it is loaded
+    by then: a planner that first imports it inside ``act`` draws its first episode from
+    torch's import-time seed (import torch at module level or in ``prepare``)."""
     words = np.random.SeedSequence(int(seed)).generate_state(4, np.uint32)
     random.seed(int(words[0]) | int(words[1]) << 32)
     np.random.seed(words)  # noqa: NPY002 - the global RNG user code draws from
@@ -206,8 +208,10 @@ def global_rngs_kept() -> Iterator[None]:
     """Give Python's, numpy's and torch's global RNG states back as they were on entry
     (torch's only if it was loaded then) once the block ends, however it ends."""
     python_state, numpy_state = random.getstate(), np.random.get_state()  # noqa: NPY002
-    torch = sys.modules.get("torch")
+    torch: Any = sys.modules.get("torch")
     torch_state = None if torch is None else torch.get_rng_state()
+    cuda = torch is not None and torch.cuda.is_available() and torch.cuda.is_initialized()
+    cuda_states = torch.cuda.get_rng_state_all() if cuda else None  # manual_seed sets them
     try:
         yield
     finally:
@@ -215,3 +219,5 @@ def global_rngs_kept() -> Iterator[None]:
         np.random.set_state(numpy_state)  # noqa: NPY002
         if torch is not None:
             torch.set_rng_state(torch_state)
+        if cuda_states is not None:
+            torch.cuda.set_rng_state_all(cuda_states)

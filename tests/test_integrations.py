@@ -483,8 +483,6 @@ def test_sb3_policy_refuses_bad_arguments(torch_threads):
     assert SB3Policy(on_dict).obs_key is None and SB3Policy(on_box).obs_key == "observation"
     assert SB3Policy(on_dict, obs_key="action_mask").obs_key == "action_mask"
 
-# --- TorchRL -------------------------------------------------------------------------------
-@pytest.mark.filterwarnings("ignore:PettingZoo in TorchRL is tested:UserWarning")
 @pytest.mark.parametrize("name, argv, needle", [
     ("torchrl_rollout", ["--steps", "0"], "--steps must be >= 1"),
     ("torchrl_rollout", ["--n-agents", "0"], "invalid n_agents=0"),
@@ -499,6 +497,8 @@ def test_the_examples_refuse_bad_arguments_by_name(user_path, capsys, name, argv
     assert not (user_path / "runs").exists()
 
 
+# --- TorchRL -------------------------------------------------------------------------------
+@pytest.mark.filterwarnings("ignore:PettingZoo in TorchRL is tested:UserWarning")
 def test_torchrl_rollout_through_pettingzoo_wrapper(user_path):
     pytest.importorskip("torchrl")
     torchrl_example = example("torchrl_rollout")
@@ -781,6 +781,11 @@ def test_sb3_adapter_samples_when_not_deterministic_and_keeps_to_the_mask():
                 for _ in range(60)}
     assert len(greedy) == 1 and greedy < explored
     assert all(obs["uav_0"]["action_mask"][a] for a in explored)
+    for use_mask in (True, False):  # SB3's predict samples the (seeded) action space
+        runs = [[(e.outcome, e.steps, e.final_fnc) for e in compare(
+            [SB3Policy(dqn, deterministic=False, use_mask=use_mask)], episodes=4,
+            env_overrides=SMALL).episodes] for _ in range(2)]
+        assert runs[0] == runs[1], use_mask
 
 
 def test_callables_get_the_infos_however_they_take_them():

@@ -767,24 +767,29 @@ def test_plot_commands_cap_the_step_and_count_flights(tmp_path, monkeypatch):
 
 @pytest.mark.parametrize("cell_px", range(2, 13))
 def test_a_narrow_header_leaves_labels_out_whole_and_never_overlaps_them(cell_px):
-    """The first header line (step, FNC, outcome) at every small cell size: what is shown
-    stays inside the frame's margins, and no two labels share a pixel column."""
+    """The first header line (step, FNC, outcome) at every small cell size: the labels a
+    renderer shows are the same in every frame, stay inside the frame's margins and never
+    overlap, whatever the step, FNC and outcome; the step label goes first, FNC last."""
     env = uanet_swarm.parallel_env()
     env.reset(seed=0)
     renderer = render.Renderer(env.config, cell_px=cell_px)
     width = renderer.draw(env.world, 0, env.episode).shape[1]
-    widths = [renderer.font.size(t)[0] for t in ("step 20/20", "FNC 0.773")]
-    for outcome in ("running", "success", "timeout", "crash"):
-        ow = renderer.font.size(outcome)[0]
-        places, outcome_x, _, _ = render.header_layout(width, widths, ow)
-        spans = [(x, x + w) for x, w in zip(places, widths, strict=True) if x is not None]
-        if outcome_x is not None:
-            spans.append((outcome_x, outcome_x + ow))
-        spans.sort()
-        assert all(a[1] + 14 <= b[0] for a, b in zip(spans, spans[1:])), spans
-        assert all(10 <= lo and hi <= width - 10 for lo, hi in spans), (spans, width)
-        shown = [x is not None for x in places] + [outcome_x is not None]
-        assert shown in ([True, True, True], [False, True, True], [False, True, False],
-                         [False, False, False])  # the step label goes first, FNC last
-    if cell_px >= 9:  # room for everything
-        assert None not in render.header_layout(width, widths, renderer.font.size("timeout")[0])[0]
+    show_step, show_fnc, show_outcome = renderer._header_shows()
+    assert [show_step, show_fnc, show_outcome] in (
+        [True, True, True], [False, True, True], [False, True, False], [False, False, False])
+    size = renderer.font.size
+    for step in (0, 9, 20):
+        for fnc in (0.0, 0.773, 1.0):
+            for outcome in ("running", "success", "timeout", "crash"):
+                spans, x = [], 10
+                for text, shown in ((f"step {step}/20", show_step), (f"FNC {fnc:.3f}", show_fnc)):
+                    if shown:
+                        spans.append((x, x + size(text)[0]))
+                        x = spans[-1][1] + 14
+                if show_outcome:
+                    spans.append((width - 10 - size(outcome)[0], width - 10))
+                assert all(a[1] + 6 <= b[0] for a, b in zip(spans, spans[1:])), spans
+                assert all(10 <= lo and hi <= width - 10 for lo, hi in spans), (spans, width)
+    assert (show_step, show_outcome) == ((True, True) if cell_px >= 8 else
+                                          (False, cell_px >= 6))
+    assert show_fnc == (cell_px >= 3)

@@ -35,7 +35,7 @@ import numpy as np
 
 from uanet_swarm.config import EnvConfig
 from uanet_swarm.connectivity import adjacency
-from uanet_swarm.core import FNC_EPS, as_bool, as_int, is_int, reaches_threshold
+from uanet_swarm.core import FNC_EPS, OUTCOMES, as_bool, as_int, is_int, reaches_threshold
 
 if TYPE_CHECKING:
     from uanet_swarm.connectivity import LinkModel
@@ -160,6 +160,7 @@ class Renderer:
         pygame.font.init()
         self.font = pygame.font.Font(None, 22)
         self.small = pygame.font.Font(None, 17)
+        self._shows: tuple[bool, bool, bool] | None = None  # the header's labels that fit
         self.tiny = pygame.font.Font(None, max(10, self.cell * 2 // 3))
         self.surface = pygame.Surface((self.width, self.height))
         self.window: pygame.Surface | None = None
@@ -312,16 +313,18 @@ class Renderer:
         pygame.draw.rect(s, HEADER_BG, (0, 0, self.width, HEADER_PX))
         fnc = float(world.fnc[b])
         outcome = str(world.outcome()[b])
-        labels = [self.font.render(text, True, HEADER_TEXT) for text in
-                  (f"step {world.own_step[b]}/{cfg.max_steps}", f"FNC {fnc:.3f}")]
+        show_step, show_fnc, show_outcome = self._header_shows()
+        x = 10
+        for text, shown in ((f"step {world.own_step[b]}/{cfg.max_steps}", show_step),
+                            (f"FNC {fnc:.3f}", show_fnc)):
+            if shown:
+                label = self.font.render(text, True, HEADER_TEXT)
+                s.blit(label, (x, 6))
+                x += label.get_width() + 14
         outcome_label = self.font.render(outcome, True, OUTCOME_COLOURS.get(outcome, HEADER_TEXT))
-        places, outcome_x, x, room = header_layout(
-            self.width, [label.get_width() for label in labels], outcome_label.get_width())
-        for label, place in zip(labels, places, strict=True):
-            if place is not None:
-                s.blit(label, (place, 6))
-        if outcome_x is not None:
-            s.blit(outcome_label, (outcome_x, 6))
+        if show_outcome:
+            s.blit(outcome_label, (self.width - outcome_label.get_width() - 10, 6))
+        room = self.width - 10 - x - (outcome_label.get_width() + 14 if show_outcome else 0)
         if room >= 20:  # a narrow frame (small cells) leaves the bar out, not the text
             bar = pygame.Rect(x, 9, min(120, room), 10)
             pygame.draw.rect(s, BAR_BG, bar, border_radius=3)
@@ -338,6 +341,17 @@ class Renderer:
             details.pop()  # whole items only
             line = self.small.render("  \u00b7  ".join(details), True, HEADER_DIM)
         s.blit(line, (10, 27))
+
+    def _header_shows(self) -> tuple[bool, bool, bool]:
+        """Which of step, FNC and outcome the header's first line shows: decided once per
+        renderer from their widest texts (:func:`header_layout`), so no label comes and
+        goes between the frames of a video."""
+        if self._shows is None:
+            widest = [max(self.font.size(t)[0] for t in texts) for texts in (
+                [f"step {self.config.max_steps}/{self.config.max_steps}"],
+                [f"FNC {d}.{d}{d}{d}" for d in "0123456789"], OUTCOMES)]
+            self._shows = header_layout(self.width, *widest)
+        return self._shows
 
     def _draw_legend(self) -> None:
         s = self.surface
@@ -460,25 +474,14 @@ def agent_target(world: World, b: int, agent: int) -> np.ndarray | None:
     return best[np.lexsort((dist2, steps))[0]]
 
 
-def header_layout(width: int, left: list[int], outcome: int
-                  ) -> tuple[list[int | None], int | None, int, int]:
-    """Where the header's first line goes in a frame ``width`` px wide: the left labels
-    (step, FNC) of widths ``left``, the outcome (``outcome`` px) on the right. Returns
-    each left label's x (None: left out), the outcome's x (None: left out), the x after
-    the left labels and the room for the FNC bar there. What does not fit is left out
-    whole, never drawn over another label: first the step label, then the outcome, then
-    the FNC label; the 10 px margins and 14 px gaps are kept."""
-    step, fnc = left
+def header_layout(width: int, step: int, fnc: int, outcome: int) -> tuple[bool, bool, bool]:
+    """Which labels of the header's first line fit a frame ``width`` px wide, given their
+    widest texts' widths: step and FNC from the left (10 px margin, 14 px apart), the
+    outcome right-aligned (10 px margin, at least 6 px after FNC). What does not fit is
+    left out whole: first the step label, then the outcome, then FNC."""
     for show_step, show_outcome in ((True, True), (False, True), (False, False)):
-        used = 10 + (step + 14 if show_step else 0) + fnc + (14 + outcome if show_outcome
-                                                             else 0)
-        if used <= width - 10:
-            break
-    else:
-        return [None, None], None, 10, width - 20
-    fnc_x = 10 + (step + 14 if show_step else 0)
-    places: list[int | None] = [10 if show_step else None, fnc_x]
-    x = fnc_x + fnc + 14
-    outcome_x = width - 10 - outcome if show_outcome else None
-    right = (outcome_x - 14) if outcome_x is not None else width - 10
-    return places, outcome_x, x, right - x
+        used = 10 + (step + 14 if show_step else 0) + fnc + (6 + outcome if show_outcome
+                                                             else 0) + 10
+        if used <= width:
+            return show_step, True, show_outcome
+    return False, False, False
