@@ -116,11 +116,12 @@ def main(argv: list[str] | None = None) -> Args:
         parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default),
                             default=f.default)
     args = Args(**vars(parser.parse_args(argv)))
-    small = [f"--{name.replace('_', '-')} {getattr(args, name)}"
-             for name in ("steps", "copies", "n_steps") if getattr(args, name) < 1]
-    if small or args.seed < 0:
+    bad = [f"--{name.replace('_', '-')} {getattr(args, name)}"
+           for name in ("steps", "copies", "n_steps") if getattr(args, name) < 1]
+    bad += [f"--seed {args.seed}"] if args.seed < 0 else []
+    if bad:
         parser.error(f"--steps, --copies and --n-steps must be >= 1 and --seed >= 0, got "
-                     f"{', '.join(small) or f'--seed {args.seed}'}")
+                     f"{', '.join(bad)}")
     try:  # the env's own checks, as a usage error
         uanet_swarm.EnvConfig.from_kwargs(**args.env_config())
     except ValueError as err:

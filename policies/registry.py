@@ -1,11 +1,11 @@
 """Names -> planners, so ``--planners exhaustive,dvin,my_module:MyPolicy`` works.
 
 Built-ins are imported lazily from ``module:attribute`` strings; a user's planner is given
-as ``module:Class`` (anything importable: a class, or a factory, i.e. a callable that
-needs no positional argument, called with the bracketed keyword options if any; or a
-``Policy`` instance), and a trained DVIN as ``dvin@WEIGHTS``. Keyword options follow
-in brackets: ``nsga2[pop_size=40,n_gen=60]``, ``dvin-te[lookahead=8]``.
-Callables that take the observations are wrapped in :class:`FunctionPolicy`.
+as ``module:Class`` (anything importable: a class; a factory, called with the keyword
+options in brackets, ``module:make[]`` for none, or without brackets when it takes no
+parameters at all; or a ``Policy`` instance), and a trained DVIN as ``dvin@WEIGHTS``.
+Keyword options follow in brackets: ``nsga2[pop_size=40,n_gen=60]``,
+``dvin-te[lookahead=8]``. Other callables are wrapped in :class:`FunctionPolicy`.
 """
 
 from __future__ import annotations
@@ -167,7 +167,8 @@ def make_policy(spec: str, **options: Any) -> Policy:
         if brackets or options:  # a shared object: neither configured nor renamed here
             raise ValueError(f"planner {spec!r} is a ready Policy object; it takes no options")
         policy = obj
-    elif isinstance(obj, type) or callable(obj) and (options or _is_factory(obj)):
+    elif isinstance(obj, type) or callable(obj) and (brackets or options
+                                                     or _takes_nothing(obj)):
         policy = _call(spec, obj, options)
     else:
         policy = obj
@@ -184,15 +185,14 @@ def make_policy(spec: str, **options: Any) -> Policy:
     return policy
 
 
-def _is_factory(obj: Any) -> bool:
-    """A callable that needs no positional argument is a factory, called to make the
-    planner (with or without options): a policy function needs the observations."""
+def _takes_nothing(obj: Any) -> bool:
+    """A callable of no parameters at all is a factory (a policy function needs the
+    observations); one with parameters is a factory when brackets follow its name
+    (``module:make[]``), else the policy itself."""
     try:
-        params = inspect.signature(obj).parameters.values()
+        return not inspect.signature(obj).parameters
     except (TypeError, ValueError):
         return False
-    return not any(p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD, p.VAR_POSITIONAL)
-                   and p.default is p.empty for p in params)
 
 
 def _call(spec: str, factory: Any, options: dict[str, Any], **fixed: Any) -> Any:

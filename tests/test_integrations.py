@@ -297,8 +297,9 @@ def test_function_wrappers_refuse_what_they_cannot_call():
 
 
 def test_a_factory_is_called_with_or_without_options(tmp_path, monkeypatch):
-    """``module:f`` where ``f`` needs no positional argument is a factory, as
-    ``module:f[opt=...]`` is; one that takes the observations is the policy itself."""
+    """``module:f[...]`` (``[]`` for no options) calls the factory ``f``, and so does
+    ``module:f`` when ``f`` takes no parameters at all; any other function given without
+    brackets is the policy itself (a function of the observations)."""
     (tmp_path / "factories.py").write_text(
         "from policies.base import Policy\n"
         "class North(Policy):\n"
@@ -308,14 +309,19 @@ def test_a_factory_is_called_with_or_without_options(tmp_path, monkeypatch):
         "        return {a: self.move for a in observations}\n"
         "def make(move=1):\n"
         "    return North(move)\n"
+        "def make_north():\n"
+        "    return North(2)\n"
         "def plain(observations):\n"
-        "    return {a: 3 for a in observations}\n")
+        "    return {a: 3 for a in observations}\n"
+        "def defaults(observations=None, infos=None):\n"
+        "    return {a: 4 for a in observations}\n")
     monkeypatch.syspath_prepend(str(tmp_path))
-    made, configured = registry.make_policy("factories:make"), registry.make_policy(
-        "factories:make[move=5]")
-    assert (type(made).__name__, made.move) == ("North", 1)
-    assert (type(configured).__name__, configured.move) == ("North", 5)
-    assert isinstance(registry.make_policy("factories:plain"), FunctionPolicy)
+    for spec, move in (("factories:make[]", 1), ("factories:make[move=5]", 5),
+                       ("factories:make_north", 2)):
+        made = registry.make_policy(spec)
+        assert (type(made).__name__, made.move) == ("North", move), spec
+    for spec in ("factories:plain", "factories:defaults", "factories:make"):
+        assert isinstance(registry.make_policy(spec), FunctionPolicy), spec
 
 
 @pytest.mark.parametrize("bad", [5, None, ["dvin"]])

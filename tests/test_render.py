@@ -320,7 +320,8 @@ def test_a_failed_recording_keeps_the_old_video_and_leaves_no_folder(tmp_path, s
 def test_video_rejects_an_unknown_format(tmp_path):
     with pytest.raises(ValueError, match="episode.avi"):
         record_episode(None, FunctionPolicy(stay_policy), tmp_path / "episode.avi")
-    for path, needle in ((3, "path=3"), ("", "path=''"), (tmp_path / ".mp4", "no file name")):
+    for path, needle in ((3, "path=3"), ("", "path=''"), (tmp_path / ".mp4", "no file name"),
+                         (b"x.mp4", "path=b'x.mp4'")):
         with pytest.raises(ValueError, match=needle):
             record_episode(None, FunctionPolicy(stay_policy), path)
     assert not any(tmp_path.iterdir())

@@ -10,6 +10,7 @@ merges identical frames) the last frame is shown ``1 + hold_last`` frame times i
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from collections.abc import Iterator
@@ -80,9 +81,9 @@ def record_episode(
         the median of the later steps' (the first's if there is no other; 0.0 with no
         step).
     """
-    if not isinstance(path, (str, Path)) or not str(path):
-        raise ValueError(f"invalid video path={path!r}: must be a path (str or Path) ending "
-                         f"in one of {VIDEO_SUFFIXES}")
+    if not isinstance(path, (str, os.PathLike)) or not os.fspath(path):
+        raise ValueError(f"invalid video path={path!r}: must be a path (str or os.PathLike) "
+                         f"ending in one of {VIDEO_SUFFIXES}")
     given, path = path, Path(path)
     suffix = path.suffix.lower()
     if suffix not in VIDEO_SUFFIXES:
