@@ -335,15 +335,7 @@ def test_record_refuses_a_planner_that_resets_the_env_and_keeps_the_callers_stat
     import torch
 
     from policies.base import PolicyError
-
-    class ResetsTheEnv(Policy):
-        name = "resets"
-
-        def reset(self, env):
-            env.reset(seed=99)
-
-        def act(self, observations, infos):  # pragma: no cover - never reached
-            return {a: 0 for a in observations}
+    from tests.test_harness import ResetsTheEnv
 
     with pytest.raises(PolicyError, match="stepped or reset the env it plays in reset"):
         record_episode(SMALL, ResetsTheEnv(), tmp_path / "x.gif", seed=1)
