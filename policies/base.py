@@ -135,6 +135,10 @@ def checked_actions(policy: Policy, observations: Observations, infos: Infos) ->
         actions = policy.act(observations, infos)
     except (Exception, SystemExit) as err:  # a user's policy may raise anything
         raise PolicyError(f"policy {name!r} raised {type(err).__name__}: {err}") from err
+    if isinstance(actions, Policy):  # module:make given for a factory make(move=1)
+        raise PolicyError(f"policy {name!r} returned a planner ({type(actions).__name__}) "
+                          f"instead of actions: to call a factory, give it with brackets "
+                          f"(module:f[] or module:f[option=value])")
     if not isinstance(actions, dict):
         raise PolicyError(f"policy {name!r} returned {type(actions).__name__}, expected a dict "
                           f"agent -> action")
@@ -199,8 +203,11 @@ def seed_global_rngs(seed: int) -> None:
     random.seed(int(words[0]) | int(words[1]) << 32)
     np.random.seed(words)  # noqa: NPY002 - the global RNG user code draws from
     torch = sys.modules.get("torch")
-    if torch is not None:
-        torch.manual_seed(int(words[2]) | int(words[3]) << 32)
+    if torch is not None:  # the CPU generator, and CUDA's only once CUDA is running (not
+        seed = int(words[2]) | int(words[3]) << 32  # torch.manual_seed: it would queue a
+        torch.default_generator.manual_seed(seed)  # seed that replaces the caller's)
+        if torch.cuda.is_available() and torch.cuda.is_initialized():
+            torch.cuda.manual_seed_all(seed)
 
 
 @contextmanager

@@ -2,8 +2,8 @@
 
 Built-ins are imported lazily from ``module:attribute`` strings; a user's planner is given
 as ``module:Class`` (anything importable: a class; a factory, called with the keyword
-options in brackets, ``module:make[]`` for none, or without brackets when it takes no
-parameters at all; or a ``Policy`` instance), and a trained DVIN as ``dvin@WEIGHTS``.
+options in brackets, ``module:make[]`` for none, or without brackets when it cannot take
+a positional argument; or a ``Policy`` instance), and a trained DVIN as ``dvin@WEIGHTS``.
 Keyword options follow in brackets: ``nsga2[pop_size=40,n_gen=60]``,
 ``dvin-te[lookahead=8]``. Other callables are wrapped in :class:`FunctionPolicy`.
 """
@@ -168,7 +168,7 @@ def make_policy(spec: str, **options: Any) -> Policy:
             raise ValueError(f"planner {spec!r} is a ready Policy object; it takes no options")
         policy = obj
     elif isinstance(obj, type) or callable(obj) and (brackets or options
-                                                     or _takes_nothing(obj)):
+                                                     or _takes_no_observations(obj)):
         policy = _call(spec, obj, options)
     else:
         policy = obj
@@ -185,14 +185,17 @@ def make_policy(spec: str, **options: Any) -> Policy:
     return policy
 
 
-def _takes_nothing(obj: Any) -> bool:
-    """A callable of no parameters at all is a factory (a policy function needs the
-    observations); one with parameters is a factory when brackets follow its name
-    (``module:make[]``), else the policy itself."""
+def _takes_no_observations(obj: Any) -> bool:
+    """A callable that cannot take a positional argument (none, or keyword-only ones,
+    ``**kwargs``, a ``functools.partial`` of a class's options) is a factory: a policy
+    function needs the observations. One whose parameters could take them is the policy
+    itself unless brackets follow its name (``module:make[]``)."""
     try:
-        return not inspect.signature(obj).parameters
+        params = inspect.signature(obj).parameters.values()
     except (TypeError, ValueError):
         return False
+    return not any(p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD, p.VAR_POSITIONAL)
+                   for p in params)
 
 
 def _call(spec: str, factory: Any, options: dict[str, Any], **fixed: Any) -> Any:

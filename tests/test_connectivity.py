@@ -210,11 +210,14 @@ def test_the_squared_bound_is_exact_for_float32_and_huge_ranges():
     ``sqrt(d2) <= range``; a range beyond every int64 distance links all, and one below
     a far pair's distance does not (no endless stepping at huge ranges)."""
     rng = np.random.default_rng(0)
-    for _ in range(500):
+    for _ in range(2000):  # float32 squared distances at the rounding boundary of r ** 2
         r = float(rng.uniform(0.5, 50))
-        d2 = rng.uniform(0, 2600, 50).astype(np.float32)
+        near = np.float32(r * r)
+        d2 = np.array([np.nextafter(near, np.float32(0)), near,
+                       np.nextafter(near, np.float32(np.inf))], np.float32)
         np.testing.assert_array_equal(DiskLinks(r).linked(d2),
                                       np.sqrt(d2.astype(np.float64)) <= r)
+    assert DiskLinks(1000).linked(np.array([100, 40000], np.uint32)).all()  # unsigned too
     far = np.array([[0, 0], [2**30, 0]], np.int64)
     assert network_connectivity(far, 2.0**28)[1] == 0.0
     assert network_connectivity(far, 2.0**31)[1] == 1.0

@@ -279,6 +279,14 @@ def test_sampling_planners_replay_each_episode_whatever_shares_the_table():
     assert all(together[n] == alone[n] for n in names)
     assert outcomes([Samples("torch", "torch")], seed=3, episodes=3)["torch"] == alone["torch"][3:]
     assert len(set(map(tuple, alone.values()))) > 1 or len(set(alone["torch"])) > 1
+    # CUDA not running: its generators are left alone (torch.manual_seed would queue a
+    # seed for CUDA's start that replaces the caller's)
+    queued = getattr(getattr(torch.cuda, "_lazy_seed_tracker", None), "manual_seed_all_cb",
+                     "absent")
+    compare([Samples("torch", "t")], episodes=1, env_overrides=SMALL)
+    if not torch.cuda.is_initialized():
+        assert getattr(getattr(torch.cuda, "_lazy_seed_tracker", None), "manual_seed_all_cb",
+                       "absent") is queued
     # the caller's generators are as they were
     assert random.getstate() == state[0]
     assert np.array_equal(np.random.get_state()[1], state[1])  # noqa: NPY002

@@ -298,8 +298,10 @@ def test_function_wrappers_refuse_what_they_cannot_call():
 
 def test_a_factory_is_called_with_or_without_options(tmp_path, monkeypatch):
     """``module:f[...]`` (``[]`` for no options) calls the factory ``f``, and so does
-    ``module:f`` when ``f`` takes no parameters at all; any other function given without
-    brackets is the policy itself (a function of the observations)."""
+    ``module:f`` when ``f`` cannot take a positional argument (no parameters, keyword-only
+    ones, ``**options``, a partial of a class); any other function given without
+    brackets is the policy itself, and one that answers with a planner is told to use
+    brackets."""
     (tmp_path / "factories.py").write_text(
         "from policies.base import Policy\n"
         "class North(Policy):\n"
@@ -314,14 +316,31 @@ def test_a_factory_is_called_with_or_without_options(tmp_path, monkeypatch):
         "def plain(observations):\n"
         "    return {a: 3 for a in observations}\n"
         "def defaults(observations=None, infos=None):\n"
-        "    return {a: 4 for a in observations}\n")
+        "    return {a: 4 for a in observations}\n"
+        "def keywords(*, move=6):\n"
+        "    return North(move)\n"
+        "def anything(**options):\n"
+        "    return North(**options)\n"
+        "import functools\n"
+        "bound = functools.partial(North, move=7)\n"
+        "class Maker:\n"
+        "    def __call__(self, **options):\n"
+        "        return North(**options)\n"
+        "maker = Maker()\n")
     monkeypatch.syspath_prepend(str(tmp_path))
     for spec, move in (("factories:make[]", 1), ("factories:make[move=5]", 5),
-                       ("factories:make_north", 2)):
+                       ("factories:make_north", 2), ("factories:keywords", 6),
+                       ("factories:anything", 1), ("factories:bound", 7),
+                       ("factories:maker", 1), ("factories:maker[move=8]", 8)):
         made = registry.make_policy(spec)
         assert (type(made).__name__, made.move) == ("North", move), spec
     for spec in ("factories:plain", "factories:defaults", "factories:make"):
         assert isinstance(registry.make_policy(spec), FunctionPolicy), spec
+    env = uanet_swarm.parallel_env(**SMALL)  # make(move=1) given without brackets
+    obs, infos = env.reset(seed=0)
+    with pytest.raises(PolicyError, match=r"returned a planner \(North\) instead of actions"
+                                          r".*module:f\[\]"):
+        checked_actions(registry.make_policy("factories:make"), obs, infos)
 
 
 @pytest.mark.parametrize("bad", [5, None, ["dvin"]])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -17,6 +18,7 @@ from uanet_swarm import render
 from uanet_swarm.cli import main
 from uanet_swarm.commands._common import parse_env_overrides
 from uanet_swarm.commands.demo import demo_policy
+from uanet_swarm.core import OUTCOMES
 from uanet_swarm.video import record_episode
 
 NORTH = 1
@@ -320,11 +322,22 @@ def test_a_failed_recording_keeps_the_old_video_and_leaves_no_folder(tmp_path, s
 def test_video_rejects_an_unknown_format(tmp_path):
     with pytest.raises(ValueError, match="episode.avi"):
         record_episode(None, FunctionPolicy(stay_policy), tmp_path / "episode.avi")
+    class BytesPath:
+        def __fspath__(self):
+            return b"x.mp4"
+
     for path, needle in ((3, "path=3"), ("", "path=''"), (tmp_path / ".mp4", "no file name"),
-                         (b"x.mp4", "path=b'x.mp4'")):
+                         (b"x.mp4", "path=b'x.mp4'"), (BytesPath(), "BytesPath")):
         with pytest.raises(ValueError, match=needle):
             record_episode(None, FunctionPolicy(stay_policy), path)
     assert not any(tmp_path.iterdir())
+
+    class OwnPath:  # any os.PathLike of a str is a path
+        def __fspath__(self):
+            return str(tmp_path / "own.gif")
+
+    record_episode(SMALL, FunctionPolicy(stay_policy), OwnPath())
+    assert (tmp_path / "own.gif").is_file()
 
 
 def test_record_refuses_a_planner_that_resets_the_env_and_keeps_the_callers_state(tmp_path):
@@ -758,31 +771,61 @@ def test_plot_commands_cap_the_step_and_count_flights(tmp_path, monkeypatch):
     assert counts == [int((flights == i).sum()) for i in range(4)]
 
 
-@pytest.mark.parametrize("cell_px", range(2, 13))
-def test_a_narrow_header_leaves_labels_out_whole_and_never_overlaps_them(cell_px):
-    """The first header line (step, FNC, outcome) at every small cell size: the labels a
-    renderer shows are the same in every frame, stay inside the frame's margins and never
-    overlap, whatever the step, FNC and outcome; the step label goes first, FNC last."""
-    env = uanet_swarm.parallel_env()
-    env.reset(seed=0)
-    renderer = render.Renderer(env.config, cell_px=cell_px)
-    width = renderer.draw(env.world, 0, env.episode).shape[1]
-    show_step, show_fnc, show_outcome = renderer._header_shows()
-    assert [show_step, show_fnc, show_outcome] in (
-        [True, True, True], [False, True, True], [False, True, False], [False, False, False])
-    size = renderer.font.size
-    for step in (0, 9, 20):
-        for fnc in (0.0, 0.773, 1.0):
-            for outcome in ("running", "success", "timeout", "crash"):
-                spans, x = [], 10
-                for text, shown in ((f"step {step}/20", show_step), (f"FNC {fnc:.3f}", show_fnc)):
-                    if shown:
-                        spans.append((x, x + size(text)[0]))
-                        x = spans[-1][1] + 14
-                if show_outcome:
-                    spans.append((width - 10 - size(outcome)[0], width - 10))
-                assert all(a[1] + 6 <= b[0] for a, b in zip(spans, spans[1:])), spans
-                assert all(10 <= lo and hi <= width - 10 for lo, hi in spans), (spans, width)
-    assert (show_step, show_outcome) == ((True, True) if cell_px >= 8 else
-                                          (False, cell_px >= 6))
-    assert show_fnc == (cell_px >= 3)
+class _RecordingFont:
+    """A font that records the width of every text it renders (the header's labels)."""
+
+    def __init__(self, font):
+        self.font, self.texts = font, []
+
+    def render(self, text, *args):
+        label = self.font.render(text, *args)
+        self.texts.append((text, label.get_width()))
+        return label
+
+    def __getattr__(self, name):
+        return getattr(self.font, name)
+
+
+@pytest.mark.parametrize("cell_px, max_steps", [(px, 20) for px in range(2, 14)] +
+                         [(px, m) for px in (2, 3, 6, 9, 12) for m in (5, 100, 1111, 7111)])
+def test_a_narrow_header_leaves_labels_out_whole_and_never_overlaps_them(cell_px, max_steps):
+    """The first header line (step, FNC, outcome) of every frame of real episodes: the
+    same labels in every frame, inside the frame's margins, at least 6 px apart; the step
+    label goes first, FNC last. Positions as drawn: step and FNC from x = 10, 14 px apart,
+    the outcome right-aligned 10 px from the edge."""
+    shown_sets = set()
+    for seed, moves in ((0, 1), (3, 5)):  # a timeout, and an agent that flies off (crash)
+        env = uanet_swarm.parallel_env(max_steps=min(max_steps, 40), grid_size=32)
+        env.reset(seed=seed)
+        renderer = render.Renderer(env.config, cell_px=cell_px)
+        renderer.config = dataclasses.replace(env.config, max_steps=max_steps)  # its labels
+        font = renderer.font = _RecordingFont(renderer.font)
+        while True:
+            font.texts.clear()
+            width = renderer.draw(env.world, 0, env.episode).shape[1]
+            kinds = [("step" if t.startswith("step ") else "fnc" if t.startswith("FNC ")
+                      else "outcome", w) for t, w in font.texts
+                     if t.startswith(("step ", "FNC ")) or t in OUTCOMES]
+            shown_sets.add(tuple(k for k, _ in kinds))
+            spans, x = [], 10
+            for kind, w in kinds:
+                if kind == "outcome":
+                    spans.append((width - 10 - w, width - 10))
+                else:
+                    spans.append((x, x + w))
+                    x += w + 14
+            spans.sort()
+            assert all(a[1] + 6 <= b[0] for a, b in zip(spans, spans[1:])), (spans, width)
+            assert all(10 <= lo and hi <= width - 10 for lo, hi in spans), (spans, width)
+            if not env.agents:
+                break
+            env.step({a: moves for a in env.agents})
+    assert len(shown_sets) == 1, shown_sets  # nothing comes and goes between frames
+    shown = shown_sets.pop()
+    assert shown in (("step", "fnc", "outcome"), ("fnc", "outcome"), ("fnc",), ())
+    if shown == ("step", "fnc", "outcome"):  # also for steps these episodes do not reach
+        size = font.font.size
+        widest = [max(size(t)[0] for t in texts) for texts in (
+            [f"step {t}/{max_steps}" for t in range(max_steps + 1)],
+            [f"FNC {v / 1000:.3f}" for v in range(1001)], OUTCOMES)]
+        assert 10 + widest[0] + 14 + widest[1] + 6 + widest[2] + 10 <= width

@@ -73,8 +73,8 @@ class LinkModel(Protocol):
 
 
 _INT16_MAX = int(np.iinfo(np.int16).max)
-_INT_MAX: dict[np.dtype, int] = {np.dtype(t): int(np.iinfo(t).max)
-                                 for t in (np.int16, np.int32, np.int64)}
+_INT_MAX: dict[np.dtype, int] = {np.dtype(t): int(np.iinfo(t).max) for t in (
+    np.int8, np.int16, np.int32, np.int64, np.uint8, np.uint16, np.uint32, np.uint64)}
 
 
 def _limit(radius: float, dtype: DTypeLike) -> float | int | np.floating:
@@ -88,7 +88,7 @@ def _limit(radius: float, dtype: DTypeLike) -> float | int | np.floating:
     bound = radius * radius
     kind = np.dtype(dtype)
     if kind.kind in "iu":
-        cap = _INT_MAX.get(kind, _INT16_MAX)
+        cap = _INT_MAX[kind] if kind in _INT_MAX else int(np.iinfo(kind).max)
         if bound >= cap:
             return cap
         k = math.floor(bound)

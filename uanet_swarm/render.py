@@ -160,7 +160,7 @@ class Renderer:
         pygame.font.init()
         self.font = pygame.font.Font(None, 22)
         self.small = pygame.font.Font(None, 17)
-        self._shows: tuple[bool, bool, bool] | None = None  # the header's labels that fit
+        self._shows: tuple[bool, bool, bool, int] | None = None  # the header's layout
         self.tiny = pygame.font.Font(None, max(10, self.cell * 2 // 3))
         self.surface = pygame.Surface((self.width, self.height))
         self.window: pygame.Surface | None = None
@@ -313,7 +313,7 @@ class Renderer:
         pygame.draw.rect(s, HEADER_BG, (0, 0, self.width, HEADER_PX))
         fnc = float(world.fnc[b])
         outcome = str(world.outcome()[b])
-        show_step, show_fnc, show_outcome = self._header_shows()
+        show_step, show_fnc, show_outcome, bar_w = self._header_shows()
         x = 10
         for text, shown in ((f"step {world.own_step[b]}/{cfg.max_steps}", show_step),
                             (f"FNC {fnc:.3f}", show_fnc)):
@@ -321,12 +321,11 @@ class Renderer:
                 label = self.font.render(text, True, HEADER_TEXT)
                 s.blit(label, (x, 6))
                 x += label.get_width() + 14
-        outcome_label = self.font.render(outcome, True, OUTCOME_COLOURS.get(outcome, HEADER_TEXT))
         if show_outcome:
-            s.blit(outcome_label, (self.width - outcome_label.get_width() - 10, 6))
-        room = self.width - 10 - x - (outcome_label.get_width() + 14 if show_outcome else 0)
-        if room >= 20:  # a narrow frame (small cells) leaves the bar out, not the text
-            bar = pygame.Rect(x, 9, min(120, room), 10)
+            label = self.font.render(outcome, True, OUTCOME_COLOURS.get(outcome, HEADER_TEXT))
+            s.blit(label, (self.width - label.get_width() - 10, 6))
+        if bar_w:  # a narrow frame (small cells) leaves the bar out, not the text
+            bar = pygame.Rect(x, 9, bar_w, 10)
             pygame.draw.rect(s, BAR_BG, bar, border_radius=3)
             pygame.draw.rect(s, BAR_FILL, (bar.x, bar.y, round(bar.w * fnc), bar.h),
                              border_radius=3)
@@ -342,15 +341,20 @@ class Renderer:
             line = self.small.render("  \u00b7  ".join(details), True, HEADER_DIM)
         s.blit(line, (10, 27))
 
-    def _header_shows(self) -> tuple[bool, bool, bool]:
-        """Which of step, FNC and outcome the header's first line shows: decided once per
-        renderer from their widest texts (:func:`header_layout`), so no label comes and
-        goes between the frames of a video."""
+    def _header_shows(self) -> tuple[bool, bool, bool, int]:
+        """Which of step, FNC and outcome the header's first line shows, and the FNC bar's
+        width (0: none): decided once per renderer from the labels' widest texts
+        (:func:`header_layout`), so nothing comes, goes or changes size between the
+        frames of a video."""
         if self._shows is None:
+            m = self.config.max_steps
             widest = [max(self.font.size(t)[0] for t in texts) for texts in (
-                [f"step {self.config.max_steps}/{self.config.max_steps}"],
+                [f"step {m}/{m}"] + [f"step {d * len(str(m))}/{m}" for d in "0123456789"],
                 [f"FNC {d}.{d}{d}{d}" for d in "0123456789"], OUTCOMES)]
-            self._shows = header_layout(self.width, *widest)
+            shows = header_layout(self.width, *widest)
+            room = self.width - 20 - (widest[0] + 14 if shows[0] else 0) - \
+                (widest[1] + 14 if shows[1] else 0) - (widest[2] + 14 if shows[2] else 0)
+            self._shows = (*shows, min(120, room) if room >= 20 else 0)
         return self._shows
 
     def _draw_legend(self) -> None:
@@ -477,10 +481,11 @@ def agent_target(world: World, b: int, agent: int) -> np.ndarray | None:
 def header_layout(width: int, step: int, fnc: int, outcome: int) -> tuple[bool, bool, bool]:
     """Which labels of the header's first line fit a frame ``width`` px wide, given their
     widest texts' widths: step and FNC from the left (10 px margin, 14 px apart), the
-    outcome right-aligned (10 px margin, at least 6 px after FNC). What does not fit is
-    left out whole: first the step label, then the outcome, then FNC."""
+    outcome right-aligned (10 px margin, at least 8 px after FNC: 6 and a margin for
+    kerning). What does not fit is left out whole: first the step label, then the
+    outcome, then FNC."""
     for show_step, show_outcome in ((True, True), (False, True), (False, False)):
-        used = 10 + (step + 14 if show_step else 0) + fnc + (6 + outcome if show_outcome
+        used = 10 + (step + 14 if show_step else 0) + fnc + (8 + outcome if show_outcome
                                                              else 0) + 10
         if used <= width:
             return show_step, True, show_outcome

@@ -81,7 +81,8 @@ def record_episode(
         the median of the later steps' (the first's if there is no other; 0.0 with no
         step).
     """
-    if not isinstance(path, (str, os.PathLike)) or not os.fspath(path):
+    if not isinstance(path, (str, os.PathLike)) or not isinstance(os.fspath(path), str) \
+            or not os.fspath(path):
         raise ValueError(f"invalid video path={path!r}: must be a path (str or os.PathLike) "
                          f"ending in one of {VIDEO_SUFFIXES}")
     given, path = path, Path(path)
