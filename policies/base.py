@@ -135,10 +135,11 @@ def checked_actions(policy: Policy, observations: Observations, infos: Infos) ->
         actions = policy.act(observations, infos)
     except (Exception, SystemExit) as err:  # a user's policy may raise anything
         raise PolicyError(f"policy {name!r} raised {type(err).__name__}: {err}") from err
-    if isinstance(actions, Policy):  # module:make given for a factory make(move=1)
+    if isinstance(actions, Policy):
+        hint = (": to call a factory, give it with brackets (module:f[] or "
+                "module:f[option=value])" if isinstance(policy, FunctionPolicy) else "")
         raise PolicyError(f"policy {name!r} returned a planner ({type(actions).__name__}) "
-                          f"instead of actions: to call a factory, give it with brackets "
-                          f"(module:f[] or module:f[option=value])")
+                          f"instead of actions{hint}")
     if not isinstance(actions, dict):
         raise PolicyError(f"policy {name!r} returned {type(actions).__name__}, expected a dict "
                           f"agent -> action")
@@ -197,8 +198,9 @@ def seed_global_rngs(seed: int) -> None:
     whatever other planners share the table and whichever ``--seed`` the episode is
     reached from, and every planner of a table draws the same numbers on the same
     episode (paired, as the McNemar test assumes). Torch is seeded only if it is loaded
-    by then: a planner that first imports it inside ``act`` draws its first episode from
-    torch's import-time seed (import torch at module level or in ``prepare``)."""
+    by then, CUDA's generators only once CUDA runs: a planner that first imports torch,
+    or first uses CUDA, inside ``act`` draws its first episode unseeded (do it at module
+    level or in ``prepare``)."""
     words = np.random.SeedSequence(int(seed)).generate_state(4, np.uint32)
     random.seed(int(words[0]) | int(words[1]) << 32)
     np.random.seed(words)  # noqa: NPY002 - the global RNG user code draws from
@@ -208,6 +210,8 @@ def seed_global_rngs(seed: int) -> None:
         torch.default_generator.manual_seed(seed)  # seed that replaces the caller's)
         if torch.cuda.is_available() and torch.cuda.is_initialized():
             torch.cuda.manual_seed_all(seed)
+        if torch.backends.mps.is_available():
+            torch.mps.manual_seed(seed)
 
 
 @contextmanager
@@ -219,6 +223,8 @@ def global_rngs_kept() -> Iterator[None]:
     torch_state = None if torch is None else torch.get_rng_state()
     cuda = torch is not None and torch.cuda.is_available() and torch.cuda.is_initialized()
     cuda_states = torch.cuda.get_rng_state_all() if cuda else None  # manual_seed sets them
+    mps_state = (torch.mps.get_rng_state() if torch is not None
+                 and torch.backends.mps.is_available() else None)
     try:
         yield
     finally:
@@ -228,3 +234,5 @@ def global_rngs_kept() -> Iterator[None]:
             torch.set_rng_state(torch_state)
         if cuda_states is not None:
             torch.cuda.set_rng_state_all(cuda_states)
+        if mps_state is not None:
+            torch.mps.set_rng_state(mps_state)

@@ -786,23 +786,30 @@ class _RecordingFont:
         return getattr(self.font, name)
 
 
-@pytest.mark.parametrize("cell_px, max_steps", [(px, 20) for px in range(2, 14)] +
-                         [(px, m) for px in (2, 3, 6, 9, 12) for m in (5, 100, 1111, 7111)])
-def test_a_narrow_header_leaves_labels_out_whole_and_never_overlaps_them(cell_px, max_steps):
+@pytest.mark.parametrize("cell_px, max_steps, grid", [(px, 20, 32) for px in range(2, 14)] +
+                         [(px, m, 32) for px in (2, 3, 6, 9, 12) for m in (5, 100, 1111, 7111)]
+                         + [(2, 7111, 139), (12, 1111, 23)])  # widths where the step fits
+def test_a_narrow_header_leaves_labels_out_whole_and_never_overlaps_them(cell_px, max_steps,
+                                                                          grid):
     """The first header line (step, FNC, outcome) of every frame of real episodes: the
-    same labels in every frame, inside the frame's margins, at least 6 px apart; the step
-    label goes first, FNC last. Positions as drawn: step and FNC from x = 10, 14 px apart,
-    the outcome right-aligned 10 px from the edge."""
-    shown_sets = set()
+    same labels and the same FNC bar in every frame, inside the frame's margins, at least
+    6 px apart; the step label goes first, FNC last (and the bar with it). Positions as
+    drawn: step and FNC from x = 10, 14 px apart, the outcome right-aligned 10 px from
+    the edge."""
+    shown_sets, bars = set(), set()
+    bar_colours = np.array([render.BAR_BG, render.BAR_FILL, render.BAR_THRESHOLD])
     for seed, moves in ((0, 1), (3, 5)):  # a timeout, and an agent that flies off (crash)
-        env = uanet_swarm.parallel_env(max_steps=min(max_steps, 40), grid_size=32)
+        env = uanet_swarm.parallel_env(max_steps=min(max_steps, 40), grid_size=grid,
+                                       n_nodes=min(50, grid * grid // 4))
         env.reset(seed=seed)
         renderer = render.Renderer(env.config, cell_px=cell_px)
         renderer.config = dataclasses.replace(env.config, max_steps=max_steps)  # its labels
         font = renderer.font = _RecordingFont(renderer.font)
         while True:
             font.texts.clear()
-            width = renderer.draw(env.world, 0, env.episode).shape[1]
+            frame = renderer.draw(env.world, 0, env.episode)
+            width = frame.shape[1]
+            bars.add(int((frame[14, :, None, :] == bar_colours).all(axis=-1).any(-1).sum()))
             kinds = [("step" if t.startswith("step ") else "fnc" if t.startswith("FNC ")
                       else "outcome", w) for t, w in font.texts
                      if t.startswith(("step ", "FNC ")) or t in OUTCOMES]
@@ -821,8 +828,10 @@ def test_a_narrow_header_leaves_labels_out_whole_and_never_overlaps_them(cell_px
                 break
             env.step({a: moves for a in env.agents})
     assert len(shown_sets) == 1, shown_sets  # nothing comes and goes between frames
+    assert len(bars) == 1, bars  # nor does the FNC bar change its width
     shown = shown_sets.pop()
     assert shown in (("step", "fnc", "outcome"), ("fnc", "outcome"), ("fnc",), ())
+    assert "fnc" in shown or bars == {0}
     if shown == ("step", "fnc", "outcome"):  # also for steps these episodes do not reach
         size = font.font.size
         widest = [max(size(t)[0] for t in texts) for texts in (

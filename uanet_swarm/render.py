@@ -354,7 +354,7 @@ class Renderer:
             shows = header_layout(self.width, *widest)
             room = self.width - 20 - (widest[0] + 14 if shows[0] else 0) - \
                 (widest[1] + 14 if shows[1] else 0) - (widest[2] + 14 if shows[2] else 0)
-            self._shows = (*shows, min(120, room) if room >= 20 else 0)
+            self._shows = (*shows, min(120, room) if room >= 20 and shows[1] else 0)
         return self._shows
 
     def _draw_legend(self) -> None:

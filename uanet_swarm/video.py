@@ -81,8 +81,11 @@ def record_episode(
         the median of the later steps' (the first's if there is no other; 0.0 with no
         step).
     """
-    if not isinstance(path, (str, os.PathLike)) or not isinstance(os.fspath(path), str) \
-            or not os.fspath(path):
+    try:
+        text = os.fspath(path) if isinstance(path, (str, os.PathLike)) else None
+    except TypeError:  # a __fspath__ that gives neither str nor bytes
+        text = None
+    if not isinstance(text, str) or not text:
         raise ValueError(f"invalid video path={path!r}: must be a path (str or os.PathLike) "
                          f"ending in one of {VIDEO_SUFFIXES}")
     given, path = path, Path(path)
