@@ -28,6 +28,7 @@ from policies.base import (
     Observations,
     Policy,
     check_callable,
+    check_name,
     n_positional_args,
 )
 from uanet_swarm.core import as_bool
@@ -36,20 +37,13 @@ from uanet_swarm.core import as_bool
 OBS_KEYS = ("observation", "action_mask")
 
 
-def _check_name(name: Any, what: str = "name") -> str:
-    """``name`` if it is a non-empty str; else a ``ValueError`` naming it."""
-    if not isinstance(name, str) or not name:
-        raise ValueError(f"{what} must be a non-empty str, got {name!r}")
-    return name
-
-
 class AgentwisePolicy(Policy):
     """Apply ``fn(observation, info) -> action`` (or ``fn(observation)``) to each live agent."""
 
     def __init__(self, fn: Callable[..., Any], name: str | None = None):
         check_callable(fn, "AgentwisePolicy")
         if name is not None:
-            _check_name(name)
+            check_name(name)
         self.fn = fn
         self.name = name or str(getattr(fn, "__name__", "agentwise"))
         self._with_info = n_positional_args(fn) >= 2
@@ -91,7 +85,7 @@ class SB3Policy(Policy):
 
     def __init__(self, model: Any, name: str = "sb3", obs_key: str | None = "auto",
                  deterministic: bool = True, use_mask: bool = True):
-        _check_name(name)
+        check_name(name)
         deterministic = as_bool("deterministic", deterministic)
         use_mask = as_bool("use_mask", use_mask)
         obs_key = _check_obs_key(getattr(model, "observation_space", None), obs_key)
@@ -226,8 +220,8 @@ class TorchRLPolicy(Policy):
                  agents: Sequence[str] | None = None, exploration: str = "deterministic"):
         from torchrl.envs.utils import ExplorationType
 
-        _check_name(name)
-        _check_name(group, "group")
+        check_name(name)
+        check_name(group, "group")
         groups = _key_groups(getattr(module, "in_keys", None))
         if groups and group not in groups:
             raise ValueError(f"group {group!r} is not what the module reads: its in_keys "
@@ -313,7 +307,7 @@ def as_policy(obj: Any, name: str | None = None) -> Policy:
     ``name`` (a non-empty str) names the new policy; a Policy keeps its own.
     """
     if name is not None:
-        _check_name(name)
+        check_name(name)
     if isinstance(obj, Policy):
         return obj
     kind = {c.__module__.split(".")[0] for c in type(obj).__mro__}

@@ -97,14 +97,21 @@ class FunctionPolicy(Policy):
 
     def __init__(self, fn: Callable[..., Actions], name: str | None = None):
         check_callable(fn, "FunctionPolicy")
-        if name is not None and (not isinstance(name, str) or not name):
-            raise ValueError(f"FunctionPolicy name must be a non-empty str, got {name!r}")
+        if name is not None:
+            check_name(name, "FunctionPolicy name")
         self.fn = fn
         self.name = name or str(getattr(fn, "__name__", "function"))
         self._with_infos = n_positional_args(fn) >= 2
 
     def act(self, observations: Observations, infos: Infos) -> Actions:
         return self.fn(observations, infos) if self._with_infos else self.fn(observations)
+
+
+def check_name(name: Any, what: str = "name") -> str:
+    """``name`` if it is a non-empty str; else a ``ValueError`` naming it."""
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"{what} must be a non-empty str, got {name!r}")
+    return name
 
 
 def check_callable(fn: Any, who: str) -> None:

@@ -16,7 +16,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from policies.base import FunctionPolicy, Policy
+from policies.base import FunctionPolicy, Policy, n_positional_args
 from uanet_swarm.config import parse_key_values
 
 _BUILTINS: dict[str, str] = {
@@ -168,7 +168,10 @@ def make_policy(spec: str, **options: Any) -> Policy:
             raise ValueError(f"planner {spec!r} is a ready Policy object; it takes no options")
         policy = obj
     elif isinstance(obj, type) or callable(obj) and (brackets or options
-                                                     or _takes_no_observations(obj)):
+                                                     or n_positional_args(obj) == 0):
+        # a callable that cannot take the observations positionally (no parameters,
+        # keyword-only ones, **options, a partial of a class) is a factory: a policy
+        # function needs them; one that could take them needs brackets (module:make[])
         policy = _call(spec, obj, options)
     else:
         policy = obj
@@ -183,19 +186,6 @@ def make_policy(spec: str, **options: Any) -> Policy:
             getattr(policy, "name", "policy") == "policy":
         policy.name = spec  # a name you registered is the table's name for your planner
     return policy
-
-
-def _takes_no_observations(obj: Any) -> bool:
-    """A callable that cannot take a positional argument (none, or keyword-only ones,
-    ``**kwargs``, a ``functools.partial`` of a class's options) is a factory: a policy
-    function needs the observations. One whose parameters could take them is the policy
-    itself unless brackets follow its name (``module:make[]``)."""
-    try:
-        params = inspect.signature(obj).parameters.values()
-    except (TypeError, ValueError):
-        return False
-    return not any(p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD, p.VAR_POSITIONAL)
-                   for p in params)
 
 
 def _call(spec: str, factory: Any, options: dict[str, Any], **fixed: Any) -> Any:
