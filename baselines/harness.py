@@ -54,7 +54,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, fields
@@ -67,6 +66,7 @@ import numpy as np
 from policies.base import (
     Policy,
     PolicyError,
+    TorchThreads,
     check_env_untouched,
     decide,
     global_rngs_kept,
@@ -321,7 +321,7 @@ def compare(planners: Sequence[Any] | str, episodes: int, seed: int = 0,
         raise ValueError(f"split given twice: {split!r} and env split={overrides['split']!r}")
     overrides["split"] = split
     env = UanetParallelEnv(**overrides)  # validates every setting
-    torch_threads = _TorchThreads(None if threads is None else int(threads))
+    torch_threads = TorchThreads(None if threads is None else int(threads))
     torch_threads.take()  # a process with torch gets its thread count back
     try:
         policies = make_planners(planners)
@@ -334,39 +334,9 @@ def compare(planners: Sequence[Any] | str, episodes: int, seed: int = 0,
         torch_threads.give_back()
 
 
-class _TorchThreads:
-    """Torch's intra-op threads during :func:`compare`: ``wanted`` (None: left as they
-    are) as soon as torch is loaded, before the comparison or by a planner that imports it
-    in ``prepare``, ``reset`` or ``act``, and the count torch had then given back at the
-    end."""
-
-    def __init__(self, wanted: int | None):
-        self.wanted, self.saved = wanted, 0
-        self.torch: Any = None  # the torch module, once loaded
-
-    def take(self, again: bool = False) -> None:
-        """Set ``wanted`` if torch is loaded and this is its first sight (or ``again``)."""
-        if self.torch is None:
-            torch = sys.modules.get("torch")
-            if torch is None:
-                return
-            self.torch, self.saved, again = torch, torch.get_num_threads(), True
-        if again and self.wanted is not None:
-            self.torch.set_num_threads(self.wanted)
-
-    @property
-    def count(self) -> int | None:
-        """Torch's threads now (None: torch not loaded)."""
-        return None if self.torch is None else int(self.torch.get_num_threads())
-
-    def give_back(self) -> None:
-        if self.torch is not None:
-            self.torch.set_num_threads(self.saved)
-
-
 def _compare(env: UanetParallelEnv, policies: list[Policy], episodes: int, seed: int,
              split: str, overrides: dict[str, Any], progress: Callable[[int], None] | None,
-             json_path: str | Path | None, threads: _TorchThreads) -> ComparisonResults:
+             json_path: str | Path | None, threads: TorchThreads) -> ComparisonResults:
     """:func:`compare`'s episodes, its arguments checked."""
     with folders_removed_on_error():  # stopped or failed: no empty JSON folder is left
         if json_path is not None:
@@ -390,7 +360,7 @@ def _compare(env: UanetParallelEnv, policies: list[Policy], episodes: int, seed:
 
 
 def _play(env: UanetParallelEnv, policy: Policy, episode: Episode, index: int,
-          threads: _TorchThreads, prepare: bool = False) -> EpisodeResult:
+          threads: TorchThreads, prepare: bool = False) -> EpisodeResult:
     start = time.perf_counter()
     observations, infos = env.reset(options={"episode": episode})
     world = env.world

@@ -196,6 +196,36 @@ def check_env_untouched(policy: Policy, env: UanetParallelEnv, world: World | No
                       "on the env itself")
 
 
+class TorchThreads:
+    """Torch's intra-op threads while planners run (``compare``, ``record_episode``):
+    ``wanted`` (None: left as they are) as soon as torch is loaded, before the run or by a
+    planner that imports it in ``prepare``, ``reset`` or ``act`` (call :meth:`take` after
+    each), and the count torch had then given back by :meth:`give_back`."""
+
+    def __init__(self, wanted: int | None):
+        self.wanted, self.saved = wanted, 0
+        self.torch: Any = None  # the torch module, once loaded
+
+    def take(self, again: bool = False) -> None:
+        """Set ``wanted`` if torch is loaded and this is its first sight (or ``again``)."""
+        if self.torch is None:
+            torch = sys.modules.get("torch")
+            if torch is None:
+                return
+            self.torch, self.saved, again = torch, torch.get_num_threads(), True
+        if again and self.wanted is not None:
+            self.torch.set_num_threads(self.wanted)
+
+    @property
+    def count(self) -> int | None:
+        """Torch's threads now (None: torch not loaded)."""
+        return None if self.torch is None else int(self.torch.get_num_threads())
+
+    def give_back(self) -> None:
+        if self.torch is not None:
+            self.torch.set_num_threads(self.saved)
+
+
 def seed_global_rngs(seed: int) -> None:
     """Seed Python's ``random``, numpy's global RNG and torch's (when torch is loaded)
     from an episode's seed. ``compare``, ``record`` and ``demo`` call it before each

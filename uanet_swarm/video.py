@@ -11,7 +11,6 @@ merges identical frames) the last frame is shown ``1 + hold_last`` frame times i
 from __future__ import annotations
 
 import os
-import sys
 import time
 from collections.abc import Iterator
 from dataclasses import fields
@@ -22,6 +21,7 @@ import numpy as np
 
 from policies.base import (
     Policy,
+    TorchThreads,
     check_env_untouched,
     decide,
     global_rngs_kept,
@@ -113,15 +113,14 @@ def record_episode(
     check_seed(seed)
     from policies.registry import as_planner  # as compare reads its planners
 
-    torch = sys.modules.get("torch")
-    threads = None if torch is None else torch.get_num_threads()
+    threads = TorchThreads(None)  # as compare: a DVIN planner sets torch's threads
+    threads.take()
     with global_rngs_kept():  # the episode seeds them (seed_global_rngs)
         try:
             return _record(env_or_config, as_planner(policy), path, seed, fps, hold_last,
                            show_field, suffix)
         finally:
-            if torch is not None and threads is not None:  # as compare: a DVIN planner
-                torch.set_num_threads(threads)  # sets torch's threads
+            threads.give_back()
 
 
 def _record(env_or_config: UanetParallelEnv | EnvConfig | dict[str, Any] | None,
@@ -196,11 +195,11 @@ def play_episode(env: UanetParallelEnv, policy: Policy, seed: int) -> Iterator[f
     """
     observations, infos = env.reset(seed=seed)
     world = env.world
-    for hook in ("prepare", "reset"):
-        getattr(policy, hook)(env)
-        check_env_untouched(policy, env, world, 0, hook)
-        if hook == "prepare":
-            seed_global_rngs(seed)  # as compare does: a sampling planner replays its episode
+    policy.prepare(env)
+    check_env_untouched(policy, env, world, 0, "prepare")
+    seed_global_rngs(seed)  # as compare does: a sampling planner replays its episode
+    policy.reset(env)
+    check_env_untouched(policy, env, world, 0, "reset")
     decision_time = 0.0
     yield decision_time
     while env.agents:
