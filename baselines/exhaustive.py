@@ -66,7 +66,7 @@ from uanet_swarm.world import World
 
 __all__ = ["ExhaustivePolicy", "Plan", "brute_force_plan", "fnc_fields", "is_exact",
            "optimal_action_values", "optimal_plan", "optimal_plans", "single_agent_plans",
-           "steps_above_plans"]
+           "steps_above_plans", "why_not_exact"]
 
 _CHUNK = 1  # worlds per fnc_field call: its cost per world grows with the batch (cache)
 #: Most (step, cell pair) entries of the exact two-agent continuous-mode table (one byte
@@ -489,14 +489,25 @@ def _evaluate(world: World, w: int, actions: np.ndarray, exact: bool) -> tuple[P
 def is_exact(config: EnvConfig) -> bool:
     """Whether :func:`optimal_plans` finds the joint optimum in ``config``'s scenario: one
     agent, or two that may share a cell (in continuous mode among the plans where neither
-    crashes, while its pair table fits); otherwise it plans by best-response rounds."""
+    crashes, while its pair table fits); otherwise it plans by best-response rounds
+    (:func:`why_not_exact` says why)."""
+    return why_not_exact(config) is None
+
+
+def why_not_exact(config: EnvConfig) -> str | None:
+    """None where :func:`optimal_plans` finds the joint optimum in ``config``'s scenario,
+    else why it plans by best-response rounds there: ``"n_agents=3"``,
+    ``"agent_collision='block'"`` or the two-agent continuous-mode pair table's size."""
     k = config.n_agents
     if k == 1:
-        return True
-    if k == 2 and config.agent_collision == "allow":
-        return (not config.continuous
-                or config.grid_size ** 4 * config.max_steps <= _PAIR_TABLE_CELLS)
-    return False
+        return None
+    if k > 2:
+        return f"n_agents={k}"
+    if config.agent_collision != "allow":
+        return f"agent_collision={config.agent_collision!r}"
+    if config.continuous and config.grid_size ** 4 * config.max_steps > _PAIR_TABLE_CELLS:
+        return f"a {config.grid_size}-grid x {config.max_steps}-step pair table too large"
+    return None
 
 
 def optimal_plans(world: World) -> list[Plan]:

@@ -501,13 +501,10 @@ def format_table(results: ComparisonResults) -> str:
                     if continuous else "")
                  + ("; * = privileged (knows the replay's future)" if starred else ""))
     if any(name.split("[")[0] == "exhaustive" for name in results.planners):
-        from baselines.exhaustive import is_exact
+        from baselines.exhaustive import why_not_exact
 
-        if not is_exact(results.config):
-            cfg = results.config
-            why = (f"n_agents={cfg.n_agents}" if cfg.n_agents > 2 else
-                   "agent_collision='block'" if cfg.agent_collision == "block" else
-                   f"a {cfg.grid_size}-grid x {cfg.max_steps}-step pair table too large")
+        why = why_not_exact(results.config)
+        if why is not None:
             lines.append(f"exhaustive plans by best-response rounds here ({why}), not the "
                          "joint optimum: '% of EM' is relative to it (docs/baselines.md)")
     for name in results.planners:  # why a planner failed, not only how often
