@@ -351,10 +351,7 @@ class Renderer:
             widest = [max(self.font.size(t)[0] for t in texts) for texts in (
                 [f"step {m}/{m}"] + [f"step {d * len(str(m))}/{m}" for d in "0123456789"],
                 [f"FNC {d}.{d}{d}{d}" for d in "0123456789"], OUTCOMES)]
-            shows = header_layout(self.width, *widest)
-            room = self.width - 20 - (widest[0] + 14 if shows[0] else 0) - \
-                (widest[1] + 14 if shows[1] else 0) - (widest[2] + 14 if shows[2] else 0)
-            self._shows = (*shows, min(120, room) if room >= 20 and shows[1] else 0)
+            self._shows = header_layout(self.width, *widest)
         return self._shows
 
     def _draw_legend(self) -> None:
@@ -478,15 +475,19 @@ def agent_target(world: World, b: int, agent: int) -> np.ndarray | None:
     return best[np.lexsort((dist2, steps))[0]]
 
 
-def header_layout(width: int, step: int, fnc: int, outcome: int) -> tuple[bool, bool, bool]:
-    """Which labels of the header's first line fit a frame ``width`` px wide, given their
-    widest texts' widths: step and FNC from the left (10 px margin, 14 px apart), the
+def header_layout(width: int, step: int, fnc: int, outcome: int
+                  ) -> tuple[bool, bool, bool, int]:
+    """The header's first line in a frame ``width`` px wide, from its labels' widest
+    texts' widths: whether it shows the step, FNC and outcome labels, and the FNC bar's
+    width (0: none). Step and FNC go from the left (10 px margin, 14 px apart), the
     outcome right-aligned (10 px margin, at least 8 px after FNC: 6 and a margin for
     kerning). What does not fit is left out whole: first the step label, then the
-    outcome, then FNC."""
+    outcome, then FNC, and the bar with it. The bar follows the left labels, 14 px before
+    the outcome, at most 120 px and only where 20 fit."""
     for show_step, show_outcome in ((True, True), (False, True), (False, False)):
-        used = 10 + (step + 14 if show_step else 0) + fnc + (8 + outcome if show_outcome
-                                                             else 0) + 10
-        if used <= width:
-            return show_step, True, show_outcome
-    return False, False, False
+        left = 10 + (step + 14 if show_step else 0) + fnc
+        right = width - 10 - (outcome if show_outcome else 0)
+        if left + (8 if show_outcome else 0) <= right:
+            room = right - (14 if show_outcome else 0) - (left + 14)
+            return show_step, True, show_outcome, min(120, room) if room >= 20 else 0
+    return False, False, False, 0
