@@ -86,9 +86,9 @@ def _limit(radius: float, dtype: DTypeLike) -> float | int | np.floating:
     int16 with an int skips a float conversion of the whole array), a float32 for float32
     ``d2`` (a Python float would be rounded to float32, maybe up)."""
     bound = radius * radius
-    kind = np.dtype(dtype)
-    if kind.kind in "iu":
-        cap = _INT_MAX[kind] if kind in _INT_MAX else int(np.iinfo(kind).max)
+    dt = np.dtype(dtype)
+    if dt.kind in "iu":
+        cap = _INT_MAX[dt] if dt in _INT_MAX else int(np.iinfo(dt).max)
         if bound >= cap:
             return cap
         k = math.floor(bound)
@@ -103,7 +103,7 @@ def _limit(radius: float, dtype: DTypeLike) -> float | int | np.floating:
         bound = math.nextafter(bound, math.inf)
     while bound > 0 and math.sqrt(bound) > radius:
         bound = math.nextafter(bound, 0.0)
-    if kind == np.float32:  # the largest float32 not above the float64 bound
+    if dt == np.float32:  # the largest float32 not above the float64 bound
         narrow = np.float32(bound)
         return narrow if float(narrow) <= bound else np.nextafter(narrow, np.float32(0))
     return bound
