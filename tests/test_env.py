@@ -16,6 +16,7 @@ from pettingzoo.test import api_test, parallel_api_test
 
 import uanet_swarm
 from uanet_swarm import EnvConfig, Episode, World, network_connectivity
+from uanet_swarm.core import ACTION_DELTAS
 from uanet_swarm.mobility import MobilityEpisode
 
 
@@ -313,6 +314,94 @@ def test_each_reward_is_paid_as_configured():
     assert env.step({"uav_0": 1})[1]["uav_0"] == 0.5
     env.reset(options={"episode": hand_episode(nodes, (9, 3))})
     assert env.step({"uav_0": 5})[1]["uav_0"] == -0.5
+
+
+def _reference_step(world: World, state: dict, actions: np.ndarray) -> dict:
+    """One step of every world by the rules as documented, agent by agent, with
+    networkx for the connectivity: the reference for ``World.step``'s kernels."""
+    import networkx as nx
+
+    cfg, g = world.config, world.config.grid_size
+    b, k = actions.shape
+    t = state["t"] + 1
+    out = {key: np.copy(value) for key, value in state.items() if key != "t"}
+    out["t"] = t
+    out["rewards"] = np.zeros((b, k))
+    out["terminated"] = np.zeros((b, k), bool)
+    out["truncated"] = np.zeros((b, k), bool)
+    for w in range(b):
+        if state["done"][w]:
+            continue
+        live, crash = np.zeros(k, bool), np.zeros(k, bool)
+        for a in range(k):
+            if not state["alive"][w, a]:
+                continue
+            row, col = (int(v) for v in state["pos"][w, a] + ACTION_DELTAS[actions[w, a]])
+            if 0 <= row < g and 0 <= col < g:
+                out["pos"][w, a] = row, col
+                crash[a] = world.obstacles[w, row, col]
+            else:
+                crash[a] = True  # off the map: the agent stays on its cell
+            live[a] = not crash[a]
+        out["alive"][w] &= ~crash
+        nodes = [tuple(p) for p in out["pos"][w, out["alive"][w]]]
+        nodes += [tuple(p) for p in world.trajectories[w, t]]
+        graph = nx.Graph()
+        graph.add_nodes_from(range(len(nodes)))
+        graph.add_edges_from((i, j) for i in range(len(nodes)) for j in range(i)
+                             if math.dist(nodes[i], nodes[j]) <= cfg.comm_range)
+        n = len(nodes)
+        fnc = 1.0 if n <= 1 else sum(len(nx.node_connected_component(graph, i)) - 1
+                                     for i in range(n)) / (n * (n - 1))
+        reached = fnc >= cfg.threshold - 1e-9 and out["alive"][w].any()
+        out["fnc"][w] = fnc
+        out["steps_above"][w] += reached
+        out["success"][w] |= reached
+        for a in range(k):
+            won = live[a] and reached
+            out["rewards"][w, a] = (cfg.reward_crash if crash[a] else cfg.reward_success
+                                    if won else cfg.reward_step if live[a] else 0.0)
+            out["terminated"][w, a] = crash[a] or (won and not cfg.continuous)
+            out["truncated"][w, a] = (t == cfg.max_steps and live[a]
+                                      and not out["terminated"][w, a])
+        if (t == cfg.max_steps or not out["alive"][w].any()
+                or (reached and not cfg.continuous)):
+            out["done"][w], out["end_step"][w] = True, t
+    return out
+
+
+@pytest.mark.parametrize("continuous", [False, True])
+def test_world_step_follows_the_rules_agent_by_agent(continuous):
+    """Random moves (masked half the time, so crashes and edges come often) in 48 small
+    worlds of three agents: every position, crash, reward, end and FNC as the rules
+    say, computed agent by agent with networkx (``_reference_step``)."""
+    cfg = EnvConfig(n_nodes=9, n_agents=3, grid_size=8, comm_range=2.5, max_steps=12,
+                    threshold=0.6, obstacle_density=0.15, mobility="synthetic",
+                    continuous=continuous, reward_step=-0.1, reward_success=0.3,
+                    reward_crash=-0.7)
+    world = World.from_seeds(cfg, range(48))
+    rng = np.random.default_rng(5)
+    state = dict(t=0, pos=world.agent_pos.copy(), alive=world.alive.copy(),
+                 done=world.done.copy(), success=world.success.copy(),
+                 steps_above=world.steps_above.copy(), end_step=world.end_step.copy(),
+                 fnc=world.fnc.copy())
+    seen = set()
+    for step in range(cfg.max_steps):
+        draw = rng.random((48, 3, 9)) * (world.action_mask() if step % 2 else 1)
+        actions = draw.argmax(axis=2)
+        expected = _reference_step(world, state, actions)
+        rewards, terminated, truncated = world.step(actions)
+        np.testing.assert_array_equal(rewards, expected["rewards"])
+        np.testing.assert_array_equal(terminated, expected["terminated"])
+        np.testing.assert_array_equal(truncated, expected["truncated"])
+        for key in ("alive", "done", "success", "steps_above", "end_step"):
+            np.testing.assert_array_equal(getattr(world, key), expected[key], err_msg=key)
+        np.testing.assert_array_equal(world.agent_pos, expected["pos"])
+        np.testing.assert_allclose(world.fnc, expected["fnc"], rtol=0, atol=1e-12)
+        seen |= {float(r) for r in rewards.ravel()}
+        state = expected
+    assert seen == {0.0, -0.1, 0.3, -0.7}  # every kind of reward was paid
+    assert world.done.all() and world.success.any() and not world.alive.all()
 
 
 def test_truncation_at_max_steps():

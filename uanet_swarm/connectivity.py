@@ -314,19 +314,44 @@ def component_labels(positions: np.ndarray, links: LinkModel,
 
 def connectivity_from_labels(labels: np.ndarray,
                              active: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """NC ``(B, n)`` and FNC ``(B,)`` from component labels (Eqs. 6-7, n - 1 convention)."""
+    """NC ``(B, n)`` and FNC ``(B,)`` from component labels (Eqs. 6-7, n - 1 convention).
+
+    ``labels`` as :func:`component_labels` gives them: non-negative, and equal only
+    within a world. A world with at most one active node has FNC 1.
+    """
     b, n = labels.shape
-    sizes = np.bincount(labels.ravel(), minlength=b * n)[labels]
-    if active is None or active.all():
-        nc = (sizes - 1) / max(n - 1, 1)
-        return nc, nc.sum(axis=1) / n if n > 1 else np.ones(b)
-    n_active = active.sum(axis=1)
-    sizes = np.where(active, sizes, 1)
-    denom = np.maximum(n_active - 1, 1)[:, None]
-    nc = (sizes - 1) / denom
-    fnc = nc.sum(axis=1) / np.maximum(n_active, 1)
-    fnc = np.where(n_active <= 1, 1.0, fnc)
-    return nc, fnc
+    act = np.ones((b, n), bool) if active is None else np.asarray(active, bool)
+    nc = np.empty((b, n))
+    n_active = np.empty(b, np.int64)
+    _nc_from_labels(labels, act, nc, n_active)
+    fnc = nc.sum(axis=1) / np.maximum(n_active, 1)  # numpy's (pairwise) sum, as always
+    return nc, np.where(n_active <= 1, 1.0, fnc)
+
+
+def _nc_from_labels(labels: np.ndarray, active: np.ndarray,  # pragma: no cover - compiled
+                    nc: np.ndarray, n_active: np.ndarray) -> None:
+    """Eq. 6 for every node: ``NC_i = (|component(i)| - 1) / (n_active - 1)`` (0 for an
+    inactive node; the denominator at least 1), and each world's active count."""
+    b, n = labels.shape
+    top = -1
+    for w in range(b):
+        for i in range(n):
+            top = max(top, labels[w, i])
+    sizes = np.zeros(top + 1, np.int64)
+    for w in range(b):
+        for i in range(n):
+            sizes[labels[w, i]] += 1
+    for w in range(b):
+        count = 0
+        for i in range(n):
+            count += active[w, i]
+        n_active[w] = count
+        denom = max(count - 1, 1)
+        for i in range(n):
+            nc[w, i] = (sizes[labels[w, i]] - 1) / denom if active[w, i] else 0.0
+
+
+_nc_from_labels = compile_kernel(_nc_from_labels)
 
 
 def network_connectivity(

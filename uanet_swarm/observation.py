@@ -26,6 +26,7 @@ from __future__ import annotations
 import numpy as np
 
 from uanet_swarm.config import EnvConfig
+from uanet_swarm.core import compile_kernel
 from uanet_swarm.world import World
 
 
@@ -45,18 +46,7 @@ def observe(world: World) -> np.ndarray:
     c = len(channel_names(cfg))
     obs = np.zeros((b, k, c, g * g), np.float32)
     active = world.active
-    now = _flat_cells(world.node_positions(), g)  # (B, n)
-    diag = np.arange(k)
-
-    obs[:, :, 0] = world.obstacles.reshape(b, 1, g * g)
-    others = np.repeat(active[:, None, :], k, axis=1)  # (B, k, n): nodes agent a sees
-    others[:, diag, diag] = False
-    wb, wa, wj = np.nonzero(others)
-    obs[wb, wa, 1, now[wb, wj]] = 1.0
-    same = others & (world.labels[:, :k, None] == world.labels[:, None, :])
-    wb, wa, wj = np.nonzero(same)
-    obs[wb, wa, 2, now[wb, wj]] = 1.0
-    obs[np.arange(b)[:, None], diag, 3, now[:, :k]] = 1.0
+    _paint_present(obs, world.node_positions(), active, world.labels, world.obstacles)
 
     for j in range(1, cfg.history + 1):
         past = _flat_cells(world.node_positions(ago=j), g)
@@ -75,6 +65,31 @@ def observe(world: World) -> np.ndarray:
             for a in range(k):
                 obs[:, a, first + i] = world.relay_field(a, ahead).reshape(b, g * g)
     return obs.reshape(b, k, c, g, g)
+
+
+def _paint_present(obs: np.ndarray, pos: np.ndarray,  # pragma: no cover - compiled
+                   active: np.ndarray, labels: np.ndarray, obstacles: np.ndarray) -> None:
+    """Channels 0-3 of every agent's observation, into zeros ``obs`` ``(B, k, C, G * G)``:
+    obstacles, the other nodes in the network, those among them in the agent's
+    component (the goal map), the agent's own cell."""
+    b, k = obs.shape[:2]
+    n = active.shape[1]
+    g = obstacles.shape[1]
+    for w in range(b):
+        for a in range(k):
+            for row in range(g):
+                for col in range(g):
+                    obs[w, a, 0, row * g + col] = obstacles[w, row, col]
+            for j in range(n):
+                if j != a and active[w, j]:
+                    cell = pos[w, j, 0] * g + pos[w, j, 1]
+                    obs[w, a, 1, cell] = 1.0
+                    if labels[w, j] == labels[w, a]:
+                        obs[w, a, 2, cell] = 1.0
+            obs[w, a, 3, pos[w, a, 0] * g + pos[w, a, 1]] = 1.0
+
+
+_paint_present = compile_kernel(_paint_present, boundscheck=False)
 
 
 def state_channel_names(config: EnvConfig) -> list[str]:

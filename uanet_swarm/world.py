@@ -21,7 +21,7 @@ from uanet_swarm.connectivity import (
     connectivity_from_labels,
     fnc_field,
 )
-from uanet_swarm.core import ACTION_DELTAS, N_ACTIONS, reaches_threshold
+from uanet_swarm.core import ACTION_DELTAS, N_ACTIONS, compile_kernel, reaches_threshold
 from uanet_swarm.mobility.base import speed_of
 from uanet_swarm.scenario import Episode, check_seed, generate_episode
 
@@ -227,22 +227,18 @@ class World:
         if self.t >= cfg.max_steps:
             raise RuntimeError("every episode has reached max_steps; reset first")
         moving = self.alive & ~self.done[:, None]
-        bad = moving & ((actions < 0) | (actions >= N_ACTIONS))
-        if bad.any():
-            raise ValueError(f"action {actions[bad][0]} is outside Discrete({N_ACTIONS})")
-
-        g = cfg.grid_size
-        old = self.agent_path[:, self.t]
-        new = old + ACTION_DELTAS[actions * moving]
-        off_map = ((new < 0) | (new >= g)).any(axis=-1)  # only movers can leave the map
-        if off_map.any():
-            new[off_map] = old[off_map]  # a node never leaves the map
-        crash = self.obstacles[self._world_index, new[..., 0], new[..., 1]]
-        crash &= moving
-        crash |= off_map
+        new = np.empty_like(self.agent_path[:, 0])
+        crash = np.empty((b, k), bool)
+        # every action is checked before anything is written (an int64 view of a uint64
+        # above 2**63 is negative: out of range too)
+        bad = _move_agents(self.agent_path[:, self.t], actions.astype(np.int64, copy=False),
+                           moving, self._blocked, new, crash)
+        if bad >= 0:
+            raise ValueError(f"action {actions.flat[bad]} is outside Discrete({N_ACTIONS})")
         if k > 1 and cfg.agent_collision == "block":
             # only agents still in the air block a cell: crashed ones have left
-            new = _cancel_collisions(old, new, moving & ~crash, self.alive & ~crash)
+            new = _cancel_collisions(self.agent_path[:, self.t], new, moving & ~crash,
+                                     self.alive & ~crash)
 
         self.t += 1
         self.agent_path[:, self.t] = new
@@ -252,29 +248,14 @@ class World:
         was_done = self.done.copy()
         self._update_connectivity(frozen=was_done)
 
-        reached = reaches_threshold(self.fnc, cfg.threshold)
-        reached &= ~was_done
-        reached &= self.alive.any(axis=1)
-        self.steps_above += reached
-        self.success |= reached
-        live = moving & ~crash
-        won = live & reached[:, None]
-        # each reward as given (not reward_step + (reward_success - reward_step): 0.3
-        # would come out 0.30000000000000004)
-        rewards = np.where(live, float(cfg.reward_step), 0.0)  # float for int settings too
-        rewards[won] = cfg.reward_success
-        if crash.any():
-            rewards[crash] = cfg.reward_crash
-        terminated = crash if cfg.continuous else crash | won
-        last = self.t >= cfg.max_steps
-        truncated = live & ~terminated if last else np.zeros_like(live)
-        ended = np.logical_not(self.alive.any(axis=1))
-        if last:
-            ended[:] = True
-        if not cfg.continuous:
-            ended |= reached
-        self.end_step[ended & ~was_done] = self.t
-        self.done |= ended
+        rewards = np.empty((b, k))
+        terminated = np.empty((b, k), bool)
+        truncated = np.empty((b, k), bool)
+        _settle(reaches_threshold(self.fnc, cfg.threshold), was_done, moving, crash,
+                self.alive, float(cfg.reward_step), float(cfg.reward_success),
+                float(cfg.reward_crash), cfg.continuous, self.t >= cfg.max_steps, self.t,
+                self.steps_above, self.success, self.done, self.end_step,
+                rewards, terminated, truncated)
         return rewards, terminated, truncated
 
     @overload
@@ -324,3 +305,84 @@ def _cancel_collisions(old: np.ndarray, new: np.ndarray, movable: np.ndarray,
             break
         new[clash] = old[clash]
     return new
+
+
+def _move_agents(old: np.ndarray, actions: np.ndarray, moving: np.ndarray,  # pragma: no cover
+                 blocked: np.ndarray, new: np.ndarray, crash: np.ndarray) -> int:
+    """Where each agent's action takes it: ``new`` ``(B, k, 2)`` and ``crash`` ``(B, k)``.
+
+    An agent that is not ``moving`` (crashed, or its world has ended) stays. One that
+    leaves the map stays on its cell and crashes; one that flies onto an obstacle moves
+    there and crashes (``blocked`` is the obstacle map with a border of "off the map").
+    Returns the flat index of the first moving agent whose action is not in [0, 9), or
+    -1; then nothing has been written.
+    """
+    b, k = actions.shape
+    g = blocked.shape[1] - 2
+    for w in range(b):
+        for a in range(k):
+            if moving[w, a] and not 0 <= actions[w, a] < N_ACTIONS:
+                return w * k + a
+    for w in range(b):
+        for a in range(k):
+            row, col = old[w, a, 0], old[w, a, 1]
+            hit = False
+            if moving[w, a]:
+                to_row = row + _DELTA_ROW[actions[w, a]]
+                to_col = col + _DELTA_COL[actions[w, a]]
+                hit = blocked[w, to_row + 1, to_col + 1]
+                if 0 <= to_row < g and 0 <= to_col < g:  # off the map: stay on the cell
+                    row, col = to_row, to_col
+            new[w, a, 0], new[w, a, 1] = row, col
+            crash[w, a] = hit
+    return -1
+
+
+def _settle(reached: np.ndarray, was_done: np.ndarray,  # pragma: no cover - compiled
+            moving: np.ndarray, crash: np.ndarray, alive: np.ndarray, reward_step: float,
+            reward_success: float, reward_crash: float, continuous: bool, last: bool, t: int,
+            steps_above: np.ndarray, success: np.ndarray, done: np.ndarray,
+            end_step: np.ndarray, rewards: np.ndarray, terminated: np.ndarray,
+            truncated: np.ndarray) -> None:
+    """The paper's rewards (Section 4) and the ends of episodes, after a step's moves.
+
+    A running world whose FNC ``reached`` the threshold succeeds (its first success in
+    continuous mode ends nothing). Agents that were ``moving`` and did not crash get
+    ``reward_success`` if it did, else ``reward_step``; crashed ones ``reward_crash``,
+    and they terminate, as do all live agents of a success outside continuous mode.
+    At the ``last`` step every live agent is truncated. Updates ``steps_above``,
+    ``success``, ``done`` and ``end_step`` in place; writes each reward exactly as
+    configured (0.0 for agents that did not move).
+    """
+    b, k = crash.shape
+    for w in range(b):
+        won_here = reached[w] and not was_done[w]
+        any_alive = False
+        for a in range(k):
+            any_alive |= alive[w, a]
+        won_here &= any_alive
+        steps_above[w] += won_here
+        success[w] |= won_here
+        for a in range(k):
+            live = moving[w, a] and not crash[w, a]
+            won = live and won_here
+            if crash[w, a]:
+                rewards[w, a] = reward_crash
+            elif won:
+                rewards[w, a] = reward_success
+            elif live:
+                rewards[w, a] = reward_step
+            else:
+                rewards[w, a] = 0.0
+            terminated[w, a] = crash[w, a] or (won and not continuous)
+            truncated[w, a] = last and live and not terminated[w, a]
+        ended = last or not any_alive or (won_here and not continuous)
+        if ended and not was_done[w]:
+            end_step[w] = t
+        done[w] |= ended
+
+
+_DELTA_ROW = ACTION_DELTAS[:, 0].astype(np.int64)
+_DELTA_COL = ACTION_DELTAS[:, 1].astype(np.int64)
+_move_agents = compile_kernel(_move_agents, boundscheck=False)
+_settle = compile_kernel(_settle, boundscheck=False)
