@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import networkx as nx
 import numpy as np
 import pytest
@@ -223,6 +225,11 @@ def test_the_squared_bound_is_exact_for_float32_and_huge_ranges():
     assert network_connectivity(far, 2.0**31)[1] == 1.0
     for r in (1e9, 1e13, 1e30):
         assert network_connectivity(np.array([[0, 0], [3, 4]]), r)[1] == 1.0
+    with warnings.catch_warnings():  # beyond float32's range: no overflow in the bound
+        warnings.simplefilter("error")
+        top = np.finfo(np.float32).max
+        d2 = np.array([0, 1e30, top, np.inf], np.float32)
+        assert DiskLinks(1e20).linked(d2).tolist() == [True, True, True, False]
 
 
 def test_bad_positions_rejected():

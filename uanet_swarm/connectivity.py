@@ -104,6 +104,9 @@ def _limit(radius: float, dtype: DTypeLike) -> float | int | np.floating:
     while bound > 0 and math.sqrt(bound) > radius:
         bound = math.nextafter(bound, 0.0)
     if dt == np.float32:  # the largest float32 not above the float64 bound
+        top = np.finfo(np.float32).max
+        if bound >= float(top):  # every finite float32 distance is in range
+            return top
         narrow = np.float32(bound)
         return narrow if float(narrow) <= bound else np.nextafter(narrow, np.float32(0))
     return bound
