@@ -750,8 +750,9 @@ def save_training_checkpoint(path: Path, model: DVIN, optimizer: torch.optim.Opt
 def load_training_checkpoint(path: Path, model: DVIN,
                              optimizer: torch.optim.Optimizer) -> dict[str, Any]:
     """Restore model and Adam state in place from ``path``; returns its ``epoch``,
-    ``train_config``, the ``platform`` that wrote it (None if it has no record) and the
-    ``earlier_platforms`` the run was on before (a list).
+    ``train_config``, the ``platform`` that wrote it (None if it has no record), the
+    ``earlier_platforms`` the run was on before (a list) and the run's ``commands`` (None
+    if it has no readable record: :func:`recorded_commands`).
 
     Everything is checked first (the file, the epoch: an int >= 0, the model's tensors,
     the optimizer's groups and each state tensor's name, shape, dtype and finiteness);
@@ -779,7 +780,32 @@ def load_training_checkpoint(path: Path, model: DVIN,
     return {"epoch": epoch, "train_config": train_config,
             "platform": hosts["platform"] if isinstance(hosts["platform"], dict) else None,
             "earlier_platforms": [h for h in earlier if isinstance(h, dict)]
-            if isinstance(earlier, list) else []}
+            if isinstance(earlier, list) else [], "commands": recorded_commands(metadata)}
+
+
+def recorded_commands(metadata: dict[str, str], key: str = "commands"
+                      ) -> dict[str, Any] | None:
+    """A checkpoint's record of the command lines of its run, ``metadata[key]``:
+    ``{"command": first, "resumed": [each resume's, ...]}`` (no ``resumed`` before a
+    resume), or None where it has none (``train``'s files before 2026-12-22) or it cannot
+    be read."""
+    try:
+        record = json.loads(metadata.get(key, "null"))
+    except ValueError:
+        return None
+    if not (isinstance(record, dict) and isinstance(record.get("command"), str)):
+        return None
+    resumed = record.get("resumed", [])
+    if not (isinstance(resumed, list) and all(isinstance(c, str) for c in resumed)):
+        return None
+    return {"command": record["command"], **({"resumed": resumed} if resumed else {})}
+
+
+def resumed_commands(recorded: dict[str, Any] | None, command: str) -> dict[str, Any]:
+    """The record of a run resumed by ``command``: its first command line (or a word
+    that it is unknown) and ``command`` added to its ``resumed`` list."""
+    first = recorded or {"command": "unknown: the checkpoint does not record it"}
+    return {"command": first["command"], "resumed": [*first.get("resumed", []), command]}
 
 
 def _differences(saved: dict[str, Any], now: dict[str, Any], keys: Iterable[str]
@@ -1002,12 +1028,14 @@ def _episode_seeds(config: TrainConfig, epoch: int, batch: int, n: int,
 
 
 def train(config: TrainConfig, out_dir: str | Path, *, resume: bool = False,
-          progress: bool = True, echo: bool | None = None) -> DVIN:
+          progress: bool = True, echo: bool | None = None, command: str = "") -> DVIN:
     """Train (or resume) a run in ``out_dir``: ``checkpoint.safetensors``, ``best.safetensors``
     (best held-out success so far), ``log.csv``. Returns the final model.
 
     ``progress`` shows a progress bar; ``echo`` prints each epoch's log row (default: as
-    ``progress``; the CLI's ``--no-progress`` keeps the rows for logs of batch jobs)."""
+    ``progress``; the CLI's ``--no-progress`` keeps the rows for logs of batch jobs).
+    ``command``: the command line that started the run, kept in its checkpoints under
+    ``commands`` (a resume's is added to its ``resumed`` list) for :func:`export_weights`."""
     from tqdm import tqdm
 
     check_run_folder(out_dir, config, resume)
@@ -1024,9 +1052,11 @@ def train(config: TrainConfig, out_dir: str | Path, *, resume: bool = False,
     model = DVIN(config.dvin)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
     start_epoch, best, earlier = 0, -1.0, []
+    commands: dict[str, Any] = {"command": command}
     if resume:
         meta = load_training_checkpoint(ckpt, model, optimizer)
         earlier = _hosts_before(ckpt, meta["platform"], meta["earlier_platforms"])
+        commands = resumed_commands(meta["commands"], command)
         start_epoch = meta["epoch"] + 1
         rows = _read_log(log_path)[:start_epoch]
         best = max((float(r["eval_success_rate"]) for r in rows), default=-1.0)
@@ -1083,12 +1113,12 @@ def train(config: TrainConfig, out_dir: str | Path, *, resume: bool = False,
             "seconds": time.perf_counter() - started,
         }
         _write_log(log_path, _read_log(log_path) + [row])
-        hosts = {"earlier_platforms": earlier} if earlier else {}
+        kept = {"commands": commands, **({"earlier_platforms": earlier} if earlier else {})}
         if ev is not None and ev.success_rate > best:
             best = ev.success_rate
             save_checkpoint(best_path, model, metadata={"train_config": config.to_dict(),
-                                                        "epoch": epoch, "log": row, **hosts})
-        save_training_checkpoint(ckpt, model, optimizer, config, epoch, {"log": row, **hosts})
+                                                        "epoch": epoch, "log": row, **kept})
+        save_training_checkpoint(ckpt, model, optimizer, config, epoch, {"log": row, **kept})
         if progress if echo is None else echo:
             tqdm.write(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
                                 for k, v in row.items()))
@@ -1121,6 +1151,9 @@ def export_weights(checkpoint: str | Path, weights: str | Path, command: str = "
     epoch and its log row, the command that trained it and the host it was trained on
     (``platform``, and ``earlier_platforms`` if it was resumed on another host; both
     from the checkpoint, null for one written before 2026-12-17, which had no record).
+    The command is the checkpoint's record (the first command line, with each resume's
+    under ``resumed``: :func:`train`'s ``command``); ``command`` stands in for a
+    checkpoint without one.
     """
     from policies.dvin import load_checkpoint
 
@@ -1128,7 +1161,7 @@ def export_weights(checkpoint: str | Path, weights: str | Path, command: str = "
         raise ValueError(f"weights path {str(weights)!r} is the checkpoint {str(checkpoint)!r} "
                          "being exported: export somewhere else")
     model, metadata = load_checkpoint(checkpoint)
-    info: dict[str, Any] = {"command": command}
+    info: dict[str, Any] = recorded_commands(metadata) or {"command": command}
     for key in ("train_config", "epoch", "log"):
         if key in metadata:
             info[key] = json.loads(metadata[key])

@@ -1827,8 +1827,11 @@ def test_cli_training_commands_take_the_scenario_from_env(tmp_path, monkeypatch,
 def test_cli_train_resume_takes_the_untyped_settings_from_the_checkpoint(tmp_path, capsys):
     """`train --out RUN --resume` needs no other flag: the run's settings (its --epochs
     too) come from its checkpoint, and the result is the run straight through; a typed
-    setting that differs is still refused by name."""
+    setting that differs is still refused by name. Its exported weights name the first
+    command line and the resume's."""
+    from policies.train import export_weights
     from uanet_swarm.cli import main
+    from uanet_swarm.commands._common import command_line
 
     flags = ["--epochs", "2", "--episodes-per-epoch", "2", "--eval-episodes", "0",
              "--vi-iterations", "2", "--hidden-channels", "4", "--lr", "0.003",
@@ -1858,6 +1861,20 @@ def test_cli_train_resume_takes_the_untyped_settings_from_the_checkpoint(tmp_pat
     want = read_checkpoint(tmp_path / "straight" / "checkpoint.safetensors")[0]
     got = read_checkpoint(run / "checkpoint.safetensors")[0]
     assert want.keys() == got.keys() and all(torch.equal(want[k], got[k]) for k in want)
+    # the weights record the first command line and the resume that trained on, not
+    # only the command that exported them
+    weights = tmp_path / "w.safetensors"
+    assert main(["train", "--out", str(run), "--resume", "--export", str(weights)]) == 0
+    sidecar = json.loads(weights.with_suffix(".json").read_text())
+    assert sidecar["command"] == command_line(["train", "--out", str(run), *first])
+    assert sidecar["resumed"] == [command_line(["train", "--out", str(run), "--resume",
+                                                "--epochs", "2", "--init", "relay",
+                                                "--no-progress"])]
+    straight = tmp_path / "straight.safetensors"
+    export_weights(tmp_path / "straight" / "checkpoint.safetensors", straight, "not used")
+    sidecar = json.loads(straight.with_suffix(".json").read_text())
+    assert "resumed" not in sidecar and sidecar["command"] == command_line(
+        ["train", "--out", str(tmp_path / "straight"), *flags])
 
 
 def test_cli_train_names_the_files_it_wrote_and_a_finished_resume(tmp_path, capsys):

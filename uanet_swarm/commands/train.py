@@ -198,7 +198,8 @@ def run(args: argparse.Namespace) -> int:
               "nothing to train, no file of the run changed (a larger --epochs "
               "continues it)")
     else:
-        train(config, args.out, resume=args.resume, progress=not args.no_progress, echo=True)
+        train(config, args.out, resume=args.resume, progress=not args.no_progress, echo=True,
+              command=command_line(getattr(args, "argv", None)))
         files = [f for f in ("log.csv", "checkpoint.safetensors", "best.safetensors")
                  if (out / f).exists()]  # no best.safetensors without held-out episodes
         print(f"run written to {args.out}/ ({', '.join(files)})")

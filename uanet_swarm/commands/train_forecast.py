@@ -77,6 +77,7 @@ def _resumed_settings(args: argparse.Namespace, checkpoint: Path, env: dict[str,
     import json
 
     from policies.dvin import read_checkpoint
+    from policies.train import recorded_commands, resumed_commands
 
     try:
         metadata = read_checkpoint(checkpoint)[1]
@@ -88,15 +89,7 @@ def _resumed_settings(args: argparse.Namespace, checkpoint: Path, env: dict[str,
             return env, note
     except (KeyError, TypeError, ValueError):
         return env, note
-    try:
-        first = json.loads(metadata.get("note", "{}"))
-    except ValueError:
-        first = {}
-    if not (isinstance(first, dict) and isinstance(first.get("command"), str)):
-        first = {"command": "unknown: the checkpoint does not record it"}
-    resumed = first.get("resumed")
-    earlier: list[Any] = resumed if isinstance(resumed, list) else []
-    note = {"command": first["command"], "resumed": [*earlier, note["command"]]}
+    note = resumed_commands(recorded_commands(metadata, "note"), note["command"])
     given = given_options(args)
     for option, (where, key) in _SAVED_AS.items():
         if option not in given and key in saved[where]:
