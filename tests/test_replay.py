@@ -198,10 +198,9 @@ def test_a_handover_takes_the_flight_in_the_air_at_its_real_time() -> None:
     assert len(starts_seen) > 10  # random start frames
 
 
-def test_distinct_slots_never_put_two_slots_on_one_track_at_one_point() -> None:
-    """Eight 10-point tracks, track k on row k, point j in column j, so a cell names its
-    (track, point). Six slots, 20 steps: with ``distinct_slots`` (paris-v2) no two slots
-    ever share a cell; as first shipped, some episodes put two on one (track, point)."""
+def _grid_tracks() -> ReplayTracks:
+    """Eight 10-point tracks, track k on row k, point j in column j of a 16-cell grid, so
+    a cell names its (track, point)."""
     frames, n_tracks, length = 45, 8, 10
     starts = [5 * k for k in range(n_tracks)]
     uv = np.concatenate([np.stack([np.full(length, (k + 0.5) / 16),
@@ -213,6 +212,14 @@ def test_distinct_slots_never_put_two_slots_on_one_track_at_one_point() -> None:
         pattern=np.zeros(n_tracks, np.int8), flight=np.arange(n_tracks, dtype=np.int32),
         epoch=np.zeros(n_tracks), frames=np.array([frames, frames], np.int32),
         airports=np.zeros((0, 2), np.float32), config=CFG)
+    return tracks
+
+
+def test_distinct_slots_never_put_two_slots_on_one_track_at_one_point() -> None:
+    """Six slots, 20 steps on :func:`_grid_tracks`: with ``distinct_slots`` (paris-v2) no
+    two slots ever share a cell; as first shipped, some episodes put two on one (track,
+    point)."""
+    tracks = _grid_tracks()
 
     def shared_cells(mob: ReplayMobility) -> int:
         count = 0
@@ -224,6 +231,24 @@ def test_distinct_slots_never_put_two_slots_on_one_track_at_one_point() -> None:
 
     assert shared_cells(ReplayMobility(tracks)) > 0
     assert shared_cells(ReplayMobility(tracks, distinct_slots=True)) == 0
+
+
+def test_distinct_slots_repeat_pairs_once_every_pair_is_taken() -> None:
+    """More slots than the 80 (track, point) pairs of :func:`_grid_tracks`: the first
+    frame holds all 80 and the other slots repeat some (this once drew forever)."""
+    import threading
+
+    mob = ReplayMobility(_grid_tracks(), distinct_slots=True)
+    episodes: list = []
+    for n_nodes in (80, 85):
+        worker = threading.Thread(target=lambda n=n_nodes: episodes.append(
+            mob.episode(np.random.default_rng(0), n, 5, 16, "train")), daemon=True)
+        worker.start()
+        worker.join(timeout=60)
+        assert not worker.is_alive(), f"no episode of {n_nodes} slots in 60 s"
+    for episode, n_nodes in zip(episodes, (80, 85)):
+        first = episode.positions[0].astype(int)
+        assert len({(r, c) for r, c in first.tolist()}) == 80 and len(first) == n_nodes
 
 
 def test_paris_v2_is_the_stale_free_build_replayed_with_distinct_slots() -> None:

@@ -423,9 +423,12 @@ def to_cells(uv: np.ndarray, grid_size: int, max_speed: int) -> np.ndarray:
 def _distinct_fill(rng: np.random.Generator, pool: _Pool, fill: list[int], offsets: list[int],
                    taken: set[tuple[int, int]]) -> tuple[np.ndarray, np.ndarray]:
     """The filler slots' (track, point) draws with each repeat of a pair already taken
-    (by a real flight or an earlier slot) drawn again, as the first draw was."""
+    (by a real flight or an earlier slot) drawn again, as the first draw was. Once every
+    pair of the split is taken (more slots than points), the rest keep their first draw,
+    repeats included, as ``paris`` does."""
+    capacity = sum(pool.lengths)
     for i, pair in enumerate(zip(fill, offsets)):
-        while pair in taken:
+        while pair in taken and len(taken) < capacity:
             k = int(rng.choice(len(pool.lengths), p=pool.by_length))
             pair = (k, int(rng.integers(pool.lengths[k])))
         fill[i], offsets[i] = pair
@@ -469,7 +472,8 @@ class ReplayMobility:
         max_speed: most cells a node moves per step.
         distinct_slots: no two slots ever fly one track at one point (``paris-v2``): the
             filler slots are drawn without repeating a (track, point) pair, and a
-            handover takes only a track no slot flies. False (``paris``, the results of
+            handover takes only a track no slot flies (while there are more pairs, or
+            tracks, than slots: beyond that they repeat). False (``paris``, the results of
             the docs): as first shipped, where two slots can coincide (docs/mobility.md,
             Known limits).
     """
