@@ -557,3 +557,26 @@ def test_solvable_share_counts_only_cells_off_the_obstacles(monkeypatch) -> None
     monkeypatch.setattr(scenario, "generate_episode", lambda *args: dataclasses.replace(
         draw(*args), obstacles=np.ones_like(draw(*args).obstacles)))
     assert _solvable_share(mobility, "test", 20) == 0.0
+
+
+def test_a_mobility_file_is_read_once_while_it_stays_as_it_is(tmp_path) -> None:
+    """Training resolves ``mobility=FILE`` for every batch: the file is read once, and
+    again only when it changes (its modification time or size)."""
+    import os
+    import shutil
+
+    from uanet_swarm.mobility.replay import SHIPPED
+
+    path = tmp_path / "tracks.npz"
+    shutil.copyfile(SHIPPED, path)
+    first = resolve_mobility(str(path))
+    assert resolve_mobility(path) is first
+    assert resolve_mobility(str(tmp_path / "." / "tracks.npz")) is first
+    stat = path.stat()
+    os.utime(path, ns=(stat.st_atime_ns, stat.st_mtime_ns + 10**9))
+    changed = resolve_mobility(path)
+    assert changed is not first and resolve_mobility(path) is changed
+    np.testing.assert_array_equal(changed.tracks.uv, first.tracks.uv)
+    path.unlink()
+    with pytest.raises((OSError, ValueError), match="tracks.npz"):
+        resolve_mobility(path)  # gone: named, not served from memory

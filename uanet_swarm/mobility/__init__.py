@@ -38,7 +38,8 @@ def resolve_mobility(spec: str | Path | Mobility) -> Mobility:
     ``"synthetic"``: the seeded generator of the paper's four patterns; a path: a replay
     dataset (``.npz`` from ``uanet-swarm data build``) or a file of ADS-B reports (JSON,
     CSV, Parquet) processed with the default settings (a file without a suffix is read
-    by its first bytes); a ``Mobility`` object is used as it is.
+    by its first bytes), read once while the file stays as it is (training resolves the
+    setting for every batch); a ``Mobility`` object is used as it is.
     """
     if isinstance(spec, Mobility):
         return spec
@@ -50,7 +51,7 @@ def resolve_mobility(spec: str | Path | Mobility) -> Mobility:
         return SyntheticMobility()
     if isinstance(spec, Path) or (isinstance(spec, str)
                                   and (Path(spec).suffix or Path(spec).is_file())):
-        return ReplayMobility.from_file(spec)
+        return _file_source(Path(spec))
     raise ValueError(f"unknown mobility {spec!r}: expected 'paris', 'paris-v2', 'synthetic', "
                      "a file path or a Mobility object")
 
@@ -63,3 +64,22 @@ def _paris() -> ReplayMobility:
 @functools.lru_cache(maxsize=1)
 def _paris_v2() -> ReplayMobility:
     return ReplayMobility.paris_v2()
+
+
+_FILES: dict[tuple[str, int, int], ReplayMobility] = {}  # the last few files read
+
+
+def _file_source(path: Path) -> ReplayMobility:
+    """The replay of a file, from :data:`_FILES` while its path, size and modification
+    time are those it was read with (a file of reports takes seconds to process)."""
+    try:
+        stat = path.stat()
+        key = (str(path.resolve()), stat.st_mtime_ns, stat.st_size)
+    except OSError:  # missing or unreadable: from_file names it
+        return ReplayMobility.from_file(path)
+    if key not in _FILES:
+        source = ReplayMobility.from_file(path)
+        if len(_FILES) >= 4:
+            del _FILES[next(iter(_FILES))]  # the oldest
+        _FILES[key] = source
+    return _FILES[key]
