@@ -1209,6 +1209,14 @@ def test_cli_train_forecast_takes_a_whole_episode_of_steps(tmp_path, monkeypatch
               "--no-progress"])
     assert main(["train-forecast", "--out", str(tmp_path / "f.safetensors"), "--steps",
                  "21", "--no-progress"]) == 2
+    # the episode's steps, not a fixed 20: a longer episode takes more
+    with pytest.raises(Reached):
+        main(["train-forecast", "--out", str(tmp_path / "f.safetensors"), "--steps", "30",
+              "--env", "max_steps=40", "--no-progress"])
+    assert main(["train-forecast", "--out", str(tmp_path / "f.safetensors"), "--steps", "6",
+                 "--env", "max_steps=5", "--no-progress"]) == 2
+    assert main(["train-forecast", "--out", str(tmp_path / "f.safetensors"), "--steps", "0",
+                 "--no-progress"]) == 2
 
 
 class _QuitsAfterThreeSteps(Policy):

@@ -121,6 +121,7 @@ def run(args: argparse.Namespace) -> int:
         save_weights,
         train_relay_forecast,
     )
+    from uanet_swarm.config import EnvConfig
     from uanet_swarm.core import MAX_TORCH_SEED
 
     out = check_weights_path(args.out)  # a .safetensors path, not its own sidecar
@@ -139,8 +140,8 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--{name} must be >= 0, got {getattr(args, name)}")
     if not 0 <= args.seed <= MAX_TORCH_SEED:
         raise ValueError(f"--seed must be in 0..{MAX_TORCH_SEED}, got {args.seed}")
-    if not 1 <= args.steps <= 20:
-        raise ValueError(f"--steps must be in 1..20 (the episode's steps), got {args.steps}")
+    if args.steps < 1:  # and at most the episode's steps, checked with --env below
+        raise ValueError(f"--steps must be >= 1, got {args.steps}")
     if not (math.isfinite(args.lr) and args.lr > 0):
         raise ValueError(f"--lr must be a finite number > 0, got {args.lr}")
     if not 0 < args.weight <= 1:
@@ -153,6 +154,10 @@ def run(args: argparse.Namespace) -> int:
                                 history=args.history, relay_forecast=args.weight,
                                 forecast_hidden=args.hidden)  # checks the model's settings
     env = forecast_env(env_settings, model.config)
+    max_steps = EnvConfig.from_kwargs(**env).max_steps
+    if args.steps > max_steps:
+        raise ValueError(f"--steps must be in 1..{max_steps} (the episode's steps), got "
+                         f"{args.steps}")
     writable_path(out), writable_path(out.with_suffix(".json"))  # before the long run
     losses = train_relay_forecast(model, range(args.episodes), steps=args.steps,
                                   epochs=args.epochs, batch=args.batch, lr=args.lr,
