@@ -1116,6 +1116,11 @@ def test_cli_sweep_refuses_no_episodes_before_any_work(tmp_path, capsys):
                  "--csv", str(tmp_path / "s.csv"), "--out", str(tmp_path / "s.png")]) == 2
     assert "--episodes must be >= 1" in capsys.readouterr().err
     assert not list(tmp_path.iterdir())
+    same = str(tmp_path / "out" / "s.png")  # the figure would replace the CSV
+    assert main(["sweep", "--episodes", "1", "--thresholds", "1.0", "--comm-ranges", "6",
+                 "--csv", same, "--out", str(tmp_path / "out" / "." / "s.png")]) == 2
+    assert "is the figure's path" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
 
 
 def test_cli_defaults_are_the_documented_ones():

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from uanet_swarm.commands._common import (
     add_env_option,
@@ -83,6 +84,9 @@ def run(args: argparse.Namespace) -> int:
             EnvConfig.from_kwargs(**env, split="test", comm_range=comm, threshold=threshold)
     torch.set_num_threads(args.threads)
     policy = DVINPolicy(args.weights, threads=None)  # refused weights leave no folder
+    if Path(args.csv).resolve() == Path(args.out).resolve():
+        raise ValueError(f"--csv {args.csv!r} is the figure's path (--out {args.out!r}): the "
+                         "figure would replace the results")
     figure_path(args.out)  # its suffix before any folder is made
     path = writable_path(args.csv)
     seeds = range(args.first_seed, args.first_seed + args.episodes)
