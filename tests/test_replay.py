@@ -468,6 +468,29 @@ def test_data_build_checks_its_output_before_reading_reports(out, needle, capsys
     assert needle in capsys.readouterr().err
 
 
+def test_data_build_replaces_an_existing_file_only_with_force(capsys, tmp_path: Path) -> None:
+    """An existing --out is refused before the reports are read, and left as it was;
+    --force replaces it. A build with no test-split track says so (the env could not
+    draw held-out episodes from it)."""
+    from uanet_swarm.cli import main
+
+    reports = tmp_path / "r.json"
+    t0 = 1_633_600_800  # 2021-10-07 10:00 UTC, at a block's start: 7 minutes of flight
+    reports.write_text(json.dumps([
+        {"timestamp": t0 + 6 * i, "icao24": "abc123", "latitude": 49.0 + 0.001 * i,
+         "longitude": 2.5, "altitude": 3000.0, "onground": False} for i in range(70)]))
+    out = tmp_path / "t.npz"
+    out.write_text("keep me")
+    assert main(["data", "build", "--from", str(reports), "--out", str(out)]) == 2
+    assert f"--out {str(out)!r} exists: choose another path, or --force" in (
+        capsys.readouterr().err)
+    assert out.read_text() == "keep me"
+    assert main(["data", "build", "--from", str(reports), "--out", str(out), "--force"]) == 0
+    assert "warning: no track falls in the test split" in capsys.readouterr().err
+    assert main(["data", "stats", "--tracks", str(out), "--solvable", "2"]) == 0
+    assert "test: 0 frames (0 min), no track pieces" in capsys.readouterr().out
+
+
 def test_data_build_names_the_file_it_cannot_build_from(capsys, tmp_path: Path) -> None:
     """No reports is an error naming the file; a replay dataset given as reports says
     what it is and how to play it; nothing is written."""

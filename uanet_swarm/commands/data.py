@@ -5,8 +5,9 @@ from __future__ import annotations
 import argparse
 import errno
 import os
+import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from uanet_swarm.config import MAX_SIZES
 
@@ -31,9 +32,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     build.add_argument("--from", dest="source", type=Path, required=True,
                        help="ADS-B reports: JSON list (.json/.json.gz), CSV or Parquet")
     build.add_argument("--out", type=Path, required=True,
-                       help="output .npz; to replace the shipped replay (which every "
-                            "number in the docs was measured on), give its path, "
-                            "uanet_swarm/data/paris_tracks.npz")
+                       help="output .npz, not an existing file unless --force; to replace "
+                            "the shipped replay (which every number in the docs was "
+                            "measured on), give its path, uanet_swarm/data/paris_tracks.npz, "
+                            "with --force")
+    build.add_argument("--force", action="store_true",
+                       help="let --out replace an existing file")
     build.add_argument("--stale-s", type=float, default=None, metavar="S",
                        help="treat an aircraft that holds one position for S seconds or "
                             "more as on the ground (stale reports after touchdown; 20 drops "
@@ -73,6 +77,9 @@ def _build(args: argparse.Namespace) -> int:
                          f"reports: play it with --env mobility={args.source}")
     config = ReplayConfig(stale_s=args.stale_s) if args.stale_s is not None else None
     out = writable_path(args.out)  # before the seconds of parsing
+    if out.exists() and not args.force:  # as train --export and train-forecast --out
+        raise FileExistsError(f"--out {str(args.out)!r} exists: choose another path, or "
+                              "--force to replace it")
     reports = load_reports(args.source)
     try:
         tracks = build_tracks(reports, config)
@@ -84,7 +91,20 @@ def _build(args: argparse.Namespace) -> int:
           f"({reports.dropped} dropped) -> {tracks.flight_patterns().size} tracks, cut at "
           f"the split's blocks into {tracks.length.size} pieces of {tracks.uv.shape[0]} "
           f"points: {out} ({out.stat().st_size / 1e3:.0f} kB)")
+    for name in _empty_splits(tracks):
+        cfg = tracks.config
+        print(f"warning: no track falls in the {name} split, so the env cannot draw "
+              f"{name} episodes from {out} (every {cfg.test_every}th block of "
+              f"{cfg.block_s:g} s is the test split's, the others the training split's): "
+              "reports over a longer time give both", file=sys.stderr)
     return 0
+
+
+def _empty_splits(tracks: Any) -> list[str]:
+    """The splits of a ``ReplayTracks`` that hold no track piece."""
+    from uanet_swarm.mobility.base import SPLITS
+
+    return [name for s, name in enumerate(SPLITS) if not (tracks.split == s).any()]
 
 
 def _stats(args: argparse.Namespace) -> int:
@@ -124,6 +144,10 @@ def _stats(args: argparse.Namespace) -> int:
              if n_episodes > 1 else "1 episode (seed 0, a random start frame)")
     for s, name in enumerate(splits):
         frames = int(tracks.frames[s])
+        if name in _empty_splits(tracks):
+            print(f"{name}: {frames} frames ({frames * cfg.step_s / 60:.0f} min), no track "
+                  f"pieces: the env cannot draw {name} episodes from this file")
+            continue
         windows = mob.windows(name, args.n_steps)
         wrap = "" if windows else (f" (an episode spans {args.n_steps + 1} frames, more than "
                                    "the time line's: it wraps around to the start)")
@@ -142,6 +166,8 @@ def _stats(args: argparse.Namespace) -> int:
               f"{np.median(pieces):.0f}); handovers per episode (a slot's flight ends, "
               f"another takes the slot): mean {np.mean(handovers):.1f} over {drawn}")
     for name in splits if args.solvable > 0 else ():
+        if name in _empty_splits(tracks):
+            continue
         share = _solvable_share(mob, name, args.solvable)
         print(f"{name}: solvable by a single relay at the env defaults: {100 * share:.1f} % "
               f"of {args.solvable} episodes")
