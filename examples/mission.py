@@ -25,7 +25,7 @@ import numpy as np
 from baselines.heuristics import grid_distances, step_towards
 from policies.base import Actions, Infos, Observations, Policy, WorldPolicy, checked_actions
 from policies.dvin import ForecastDVINPolicy
-from uanet_swarm import parallel_env
+from uanet_swarm import EnvConfig, parallel_env
 from uanet_swarm.env import UanetParallelEnv
 
 
@@ -91,9 +91,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threshold", type=float, default=0.8,
                         help="FNC that counts as connected (EnvConfig.threshold)")
     args = parser.parse_args(argv)
-    if args.episodes < 1 or args.distance < 1:
-        parser.error(f"--episodes and --distance must be >= 1, got {args.episodes} and "
-                     f"{args.distance}")
+    if args.episodes < 1 or args.distance < 1 or args.seed < 0:
+        parser.error(f"--episodes and --distance must be >= 1 and --seed >= 0, got "
+                     f"{args.episodes}, {args.distance} and {args.seed}")
+    try:  # the env's own check, before any episode
+        config = EnvConfig.from_kwargs(split="test", continuous=True, threshold=args.threshold)
+    except ValueError as err:
+        parser.error(str(err))
+    if args.distance > config.grid_size - 1:  # no cell of the map is farther
+        parser.error(f"--distance must be at most {config.grid_size - 1} king moves (the "
+                     f"{config.grid_size}x{config.grid_size} grid), got {args.distance}")
     rows = {}
     for label in ("mission", "dvin-tf", "dvin-tf + mission"):
         mission = Mission(args.distance)

@@ -206,6 +206,14 @@ def test_an_episode_no_draw_can_start_unsolved_warns():
     env.reset(options={"episode": episode})
     _, rewards, terms, _, infos = env.step({"uav_0": 0})
     assert rewards == {"uav_0": 1.0} and terms["uav_0"] and infos["uav_0"]["outcome"] == "success"
+    # with a link model of its own, the warning names it, not the unused comm_range
+    from uanet_swarm.connectivity import LogDistanceLinks
+
+    links = LogDistanceLinks(exponent=2.5)
+    with pytest.warns(uanet_swarm.StartsSolvedWarning) as caught:
+        uanet_swarm.generate_episode(replace(cfg, links=links), 7)
+    assert f"(links={links!r}, n_nodes=15" in str(caught[0].message)
+    assert "comm_range" not in str(caught[0].message)
 
 
 def test_state_is_the_whole_swarm_for_a_centralised_critic():

@@ -170,9 +170,14 @@ def test_mission_example_flies_the_task_while_connected(user_path, capsys):
     assert m_goal == 100.0 and d_goal < b_goal <= 100.0
     assert m_conn <= b_conn <= d_conn and m_crash == b_crash == 0.0
     assert "6 continuous-mode test episodes from seed 0, threshold 0.8" in out
-    with pytest.raises(SystemExit):
-        mission.main(["--distance", "0"])
-    assert "--episodes and --distance must be >= 1, got 100 and 0" in capsys.readouterr().err
+    for bad, message in ((["--distance", "0"], "must be >= 1 and --seed >= 0, got 100, 0 and 0"),
+                         (["--seed", "-1"], "got 100, 10 and -1"),
+                         (["--threshold", "1.5"], "threshold"),
+                         (["--threshold", "nan"], "threshold"),
+                         (["--distance", "100"], "at most 31 king moves")):
+        with pytest.raises(SystemExit):  # a usage error, before any episode
+            mission.main(bad)
+        assert message in capsys.readouterr().err
 
 
 def test_module_class_planner_runs_in_compare(user_path):
@@ -377,6 +382,9 @@ def test_sb3_view_keeps_crashed_agents_until_the_episode_ends(user_path):
         if not mask.all():
             break
     assert observations["uav_0"].shape == env.observation_space("uav_0").shape
+    # the dict some wrappers read holds the same Box (not the env's Dict spaces)
+    assert env.observation_spaces == {a: env.observation_space(a) for a in env.possible_agents}
+    assert all(env.observation_spaces[a].contains(o) for a, o in observations.items())
     blunder = int(np.flatnonzero(mask == 0)[0])
     obs, rew, term, trunc, info = env.step({"uav_0": blunder, "uav_1": 0, "uav_2": 0})
     assert rew["uav_0"] == -1.0 and "uav_0" not in env.unwrapped.agents

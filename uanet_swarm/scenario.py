@@ -42,11 +42,13 @@ class StartsSolvedWarning(UserWarning):
 
     @classmethod
     def of(cls, seed: int, fnc: float, config: EnvConfig) -> StartsSolvedWarning:
+        links = (f"comm_range={config.comm_range}" if config.links is None
+                 else f"links={config.links!r}")  # the setting that decides the links
         warning = cls(f"an episode starts solved: no draw in max_reset_tries="
                       f"{config.max_reset_tries} gave FNC at t = 0 below threshold="
-                      f"{config.threshold} (comm_range={config.comm_range}, n_nodes="
-                      f"{config.n_nodes}, grid_size={config.grid_size}); the warning's "
-                      "seed and fnc name the episode")
+                      f"{config.threshold} ({links}, n_nodes={config.n_nodes}, "
+                      f"grid_size={config.grid_size}); the warning's seed and fnc name "
+                      "the episode")
         warning.seed, warning.fnc = int(seed), float(fnc)  # kept by pickle (__dict__)
         return warning
 

@@ -38,6 +38,12 @@ class SB3View(BaseParallelWrapper):
     def observation_space(self, agent: str) -> Any:
         return self.env.observation_space(agent)["observation"]
 
+    @property
+    def observation_spaces(self) -> dict[str, Any]:
+        """The Box of every agent, as :meth:`observation_space` gives it (the dict some
+        wrappers read instead; the base wrapper would pass on the env's Dict spaces)."""
+        return {a: self.observation_space(a) for a in self.env.possible_agents}
+
     def reset(self, seed: int | None = None, options: dict | None = None
               ) -> tuple[dict, dict]:
         observations, _ = self.env.reset(seed=seed, options=options)
