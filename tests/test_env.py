@@ -412,6 +412,50 @@ def test_world_step_follows_the_rules_agent_by_agent(continuous):
     assert world.done.all() and world.success.any() and not world.alive.all()
 
 
+_DIGEST_EPISODES = """
+import hashlib, sys
+if sys.argv[1] == "blocked":
+    sys.modules["numba"] = None  # as if numba were not installed
+import numpy as np, uanet_swarm
+digest = hashlib.sha256()
+for config in (dict(n_agents=3, history=1, fnc_field_channel=True),
+               dict(grid_size=200, n_nodes=60, comm_range=30.0, max_steps=4)):
+    env = uanet_swarm.parallel_env(**config)
+    rng = np.random.default_rng(0)
+    obs, _ = env.reset(seed=1)
+    for _ in range(6):
+        if not env.agents:
+            obs, _ = env.reset()
+        obs, rewards, *_ = env.step({a: int(rng.integers(9)) for a in env.agents})
+        for a in sorted(obs):
+            digest.update(obs[a]["observation"].tobytes())
+            digest.update(np.float64(rewards[a]).tobytes())
+        digest.update(env.world.nc.tobytes())
+print(digest.hexdigest())
+"""
+
+
+def test_the_kernels_run_the_same_as_python_and_without_numba():
+    """The step's and the observation's loops give the same observations, rewards and NC
+    compiled, run as Python (``NUMBA_DISABLE_JIT=1``) and with numba missing; on a
+    200-cell grid too, where int16 cell arithmetic in Python would wrap around."""
+    import os
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    digests = []
+    for mode, flag in (("compiled", "0"), ("python", "1"), ("blocked", "0")):
+        env = {**os.environ, "NUMBA_DISABLE_JIT": flag,
+               "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])}
+        out = subprocess.run([sys.executable, "-W", "error::RuntimeWarning", "-c",
+                              _DIGEST_EPISODES, mode], env=env, cwd=root,
+                             capture_output=True, text=True, timeout=600)
+        assert out.returncode == 0, (mode, out.stderr)
+        digests.append(out.stdout.strip())
+    assert len(set(digests)) == 1, digests
+
+
 def test_truncation_at_max_steps():
     nodes = np.tile(np.array([[[0, 0], [9, 9]]]), (5, 1, 1))
     env = small_env()

@@ -117,9 +117,13 @@ def compile_kernel(fn: Any, **options: Any) -> Any:
     """``numba.njit(cache=True, nogil=True, **options)(fn)``: compiled on first use and
     cached on disk. Where numba finds no writable cache location it is compiled afresh
     in each process instead, and with ``NUMBA_DISABLE_JIT=1`` numba gives back ``fn``
-    itself (numba must be importable; callers keep their path without it)."""
-    import numba
-
+    itself. Without numba (a dependency, so only in a broken install) ``fn`` itself as
+    well: the loops run as Python, slowly, with the same results; callers with a numpy
+    path of their own check for numba and take it."""
+    try:
+        import numba
+    except ImportError:
+        return fn
     try:
         return numba.njit(cache=True, nogil=True, **options)(fn)
     except RuntimeError:  # numba: "cannot cache function ...: no locator available"

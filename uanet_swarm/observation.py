@@ -82,11 +82,11 @@ def _paint_present(obs: np.ndarray, pos: np.ndarray,  # pragma: no cover - compi
                     obs[w, a, 0, row * g + col] = obstacles[w, row, col]
             for j in range(n):
                 if j != a and active[w, j]:
-                    cell = pos[w, j, 0] * g + pos[w, j, 1]
+                    cell = int(pos[w, j, 0]) * g + int(pos[w, j, 1])  # int16 would overflow
                     obs[w, a, 1, cell] = 1.0
                     if labels[w, j] == labels[w, a]:
                         obs[w, a, 2, cell] = 1.0
-            obs[w, a, 3, pos[w, a, 0] * g + pos[w, a, 1]] = 1.0
+            obs[w, a, 3, int(pos[w, a, 0]) * g + int(pos[w, a, 1])] = 1.0
 
 
 _paint_present = compile_kernel(_paint_present, boundscheck=False)

@@ -232,7 +232,7 @@ class World:
         # every action is checked before anything is written (an int64 view of a uint64
         # above 2**63 is negative: out of range too)
         bad = _move_agents(self.agent_path[:, self.t], actions.astype(np.int64, copy=False),
-                           moving, self._blocked, new, crash)
+                           moving, self._blocked, _DELTAS, new, crash)
         if bad >= 0:
             raise ValueError(f"action {actions.flat[bad]} is outside Discrete({N_ACTIONS})")
         if k > 1 and cfg.agent_collision == "block":
@@ -308,28 +308,32 @@ def _cancel_collisions(old: np.ndarray, new: np.ndarray, movable: np.ndarray,
 
 
 def _move_agents(old: np.ndarray, actions: np.ndarray, moving: np.ndarray,  # pragma: no cover
-                 blocked: np.ndarray, new: np.ndarray, crash: np.ndarray) -> int:
+                 blocked: np.ndarray, deltas: np.ndarray, new: np.ndarray,
+                 crash: np.ndarray) -> int:
     """Where each agent's action takes it: ``new`` ``(B, k, 2)`` and ``crash`` ``(B, k)``.
 
-    An agent that is not ``moving`` (crashed, or its world has ended) stays. One that
-    leaves the map stays on its cell and crashes; one that flies onto an obstacle moves
-    there and crashes (``blocked`` is the obstacle map with a border of "off the map").
-    Returns the flat index of the first moving agent whose action is not in [0, 9), or
-    -1; then nothing has been written.
+    Action ``a`` moves by ``deltas[a]`` (``ACTION_DELTAS``; an argument, not a global,
+    which numba would freeze into its cached code). An agent that is not ``moving``
+    (crashed, or its world has ended) stays. One that leaves the map stays on its cell and
+    crashes; one that flies onto an obstacle moves there and crashes (``blocked`` is the
+    obstacle map with a border of "off the map"). Returns the flat index of the first
+    moving agent whose action is not in ``[0, len(deltas))``, or -1; then nothing has been
+    written.
     """
     b, k = actions.shape
     g = blocked.shape[1] - 2
+    n_actions = deltas.shape[0]
     for w in range(b):
         for a in range(k):
-            if moving[w, a] and not 0 <= actions[w, a] < N_ACTIONS:
+            if moving[w, a] and not 0 <= actions[w, a] < n_actions:
                 return w * k + a
     for w in range(b):
         for a in range(k):
             row, col = old[w, a, 0], old[w, a, 1]
             hit = False
             if moving[w, a]:
-                to_row = row + _DELTA_ROW[actions[w, a]]
-                to_col = col + _DELTA_COL[actions[w, a]]
+                to_row = row + deltas[actions[w, a], 0]
+                to_col = col + deltas[actions[w, a], 1]
                 hit = blocked[w, to_row + 1, to_col + 1]
                 if 0 <= to_row < g and 0 <= to_col < g:  # off the map: stay on the cell
                     row, col = to_row, to_col
@@ -382,7 +386,6 @@ def _settle(reached: np.ndarray, was_done: np.ndarray,  # pragma: no cover - com
         done[w] |= ended
 
 
-_DELTA_ROW = ACTION_DELTAS[:, 0].astype(np.int64)
-_DELTA_COL = ACTION_DELTAS[:, 1].astype(np.int64)
+_DELTAS = ACTION_DELTAS.astype(np.int64)  # int64 sums: no int16 wrap-around in Python
 _move_agents = compile_kernel(_move_agents, boundscheck=False)
 _settle = compile_kernel(_settle, boundscheck=False)
