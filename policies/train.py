@@ -793,7 +793,8 @@ def recorded_commands(metadata: dict[str, str], key: str = "commands"
         record = json.loads(metadata.get(key, "null"))
     except ValueError:
         return None
-    if not (isinstance(record, dict) and isinstance(record.get("command"), str)):
+    if not (isinstance(record, dict) and isinstance(record.get("command"), str)
+            and record["command"]):
         return None
     resumed = record.get("resumed", [])
     if not (isinstance(resumed, list) and all(isinstance(c, str) for c in resumed)):
@@ -1035,7 +1036,8 @@ def train(config: TrainConfig, out_dir: str | Path, *, resume: bool = False,
     ``progress`` shows a progress bar; ``echo`` prints each epoch's log row (default: as
     ``progress``; the CLI's ``--no-progress`` keeps the rows for logs of batch jobs).
     ``command``: the command line that started the run, kept in its checkpoints under
-    ``commands`` (a resume's is added to its ``resumed`` list) for :func:`export_weights`."""
+    ``commands`` (a resume's is added to its ``resumed`` list) for :func:`export_weights`;
+    an empty one (a run from Python) records nothing."""
     from tqdm import tqdm
 
     check_run_folder(out_dir, config, resume)
@@ -1052,11 +1054,12 @@ def train(config: TrainConfig, out_dir: str | Path, *, resume: bool = False,
     model = DVIN(config.dvin)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
     start_epoch, best, earlier = 0, -1.0, []
-    commands: dict[str, Any] = {"command": command}
+    commands = {"command": command} if command else None  # no record of an empty one
     if resume:
         meta = load_training_checkpoint(ckpt, model, optimizer)
         earlier = _hosts_before(ckpt, meta["platform"], meta["earlier_platforms"])
-        commands = resumed_commands(meta["commands"], command)
+        commands = resumed_commands(meta["commands"], command) if command else \
+            meta["commands"]
         start_epoch = meta["epoch"] + 1
         rows = _read_log(log_path)[:start_epoch]
         best = max((float(r["eval_success_rate"]) for r in rows), default=-1.0)
@@ -1113,7 +1116,8 @@ def train(config: TrainConfig, out_dir: str | Path, *, resume: bool = False,
             "seconds": time.perf_counter() - started,
         }
         _write_log(log_path, _read_log(log_path) + [row])
-        kept = {"commands": commands, **({"earlier_platforms": earlier} if earlier else {})}
+        kept = {**({"commands": commands} if commands else {}),
+                **({"earlier_platforms": earlier} if earlier else {})}
         if ev is not None and ev.success_rate > best:
             best = ev.success_rate
             save_checkpoint(best_path, model, metadata={"train_config": config.to_dict(),

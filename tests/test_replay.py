@@ -600,6 +600,13 @@ def test_a_mobility_file_is_read_once_while_it_stays_as_it_is(tmp_path) -> None:
     changed = resolve_mobility(path)
     assert changed is not first and resolve_mobility(path) is changed
     np.testing.assert_array_equal(changed.tracks.uv, first.tracks.uv)
+    # replaced by another file of the same size and modification time (cp -p, rsync -t)
+    other = tmp_path / "other.npz"
+    shutil.copyfile(SHIPPED, other)
+    stat = path.stat()
+    os.utime(other, ns=(stat.st_atime_ns, stat.st_mtime_ns))
+    os.replace(other, path)
+    assert resolve_mobility(path) is not changed
     path.unlink()
     with pytest.raises((OSError, ValueError), match="tracks.npz"):
         resolve_mobility(path)  # gone: named, not served from memory

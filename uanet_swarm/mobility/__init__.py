@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import threading
 from pathlib import Path
 
 from uanet_swarm.mobility.base import (
@@ -39,7 +40,8 @@ def resolve_mobility(spec: str | Path | Mobility) -> Mobility:
     dataset (``.npz`` from ``uanet-swarm data build``) or a file of ADS-B reports (JSON,
     CSV, Parquet) processed with the default settings (a file without a suffix is read
     by its first bytes), read once while the file stays as it is (training resolves the
-    setting for every batch); a ``Mobility`` object is used as it is.
+    setting for every batch: :func:`_file_source`); a ``Mobility`` object is used as it
+    is.
     """
     if isinstance(spec, Mobility):
         return spec
@@ -66,20 +68,27 @@ def _paris_v2() -> ReplayMobility:
     return ReplayMobility.paris_v2()
 
 
-_FILES: dict[tuple[str, int, int], ReplayMobility] = {}  # the last few files read
+_FILES: dict[tuple[str, int, int, int, int, int], ReplayMobility] = {}  # the last few read
+_FILES_LOCK = threading.Lock()
 
 
 def _file_source(path: Path) -> ReplayMobility:
-    """The replay of a file, from :data:`_FILES` while its path, size and modification
-    time are those it was read with (a file of reports takes seconds to process)."""
+    """The replay of a file, from :data:`_FILES` while the file is the one it was read
+    from: the same path, device and inode, size, modification and change times (a copy
+    that keeps the modification time, or ``os.utime``, changes the change time). A file
+    of reports takes seconds to process."""
     try:
         stat = path.stat()
-        key = (str(path.resolve()), stat.st_mtime_ns, stat.st_size)
+        key = (str(path.resolve()), stat.st_dev, stat.st_ino, stat.st_size,
+               stat.st_mtime_ns, stat.st_ctime_ns)
     except OSError:  # missing or unreadable: from_file names it
         return ReplayMobility.from_file(path)
-    if key not in _FILES:
+    with _FILES_LOCK:
+        source = _FILES.get(key)
+    if source is None:
         source = ReplayMobility.from_file(path)
-        if len(_FILES) >= 4:
-            del _FILES[next(iter(_FILES))]  # the oldest
-        _FILES[key] = source
-    return _FILES[key]
+        with _FILES_LOCK:
+            if len(_FILES) >= 4:
+                _FILES.pop(next(iter(_FILES)), None)  # the oldest
+            _FILES[key] = source
+    return source
