@@ -98,9 +98,11 @@ def main(argv: list[str] | None = None) -> int:
         config = EnvConfig.from_kwargs(split="test", continuous=True, threshold=args.threshold)
     except ValueError as err:
         parser.error(str(err))
-    if args.distance > config.grid_size - 1:  # no cell of the map is farther
-        parser.error(f"--distance must be at most {config.grid_size - 1} king moves (the "
-                     f"{config.grid_size}x{config.grid_size} grid), got {args.distance}")
+    farthest = min(config.grid_size - 1, config.max_steps)  # on the map, within an episode
+    if args.distance > farthest:
+        parser.error(f"--distance must be at most {farthest} king moves (a "
+                     f"{config.grid_size}x{config.grid_size} grid, {config.max_steps} steps "
+                     f"an episode), got {args.distance}")
     rows = {}
     for label in ("mission", "dvin-tf", "dvin-tf + mission"):
         mission = Mission(args.distance)

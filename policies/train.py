@@ -787,14 +787,13 @@ def recorded_commands(metadata: dict[str, str], key: str = "commands"
                       ) -> dict[str, Any] | None:
     """A checkpoint's record of the command lines of its run, ``metadata[key]``:
     ``{"command": first, "resumed": [each resume's, ...]}`` (no ``resumed`` before a
-    resume), or None where it has none (``train``'s files before 2026-12-22) or it cannot
-    be read."""
+    resume; ``first`` empty for a run started from Python), or None where it has none
+    (``train``'s files before 2026-12-22) or it cannot be read."""
     try:
         record = json.loads(metadata.get(key, "null"))
     except ValueError:
         return None
-    if not (isinstance(record, dict) and isinstance(record.get("command"), str)
-            and record["command"]):
+    if not (isinstance(record, dict) and isinstance(record.get("command"), str)):
         return None
     resumed = record.get("resumed", [])
     if not (isinstance(resumed, list) and all(isinstance(c, str) for c in resumed)):
@@ -1037,7 +1036,7 @@ def train(config: TrainConfig, out_dir: str | Path, *, resume: bool = False,
     ``progress``; the CLI's ``--no-progress`` keeps the rows for logs of batch jobs).
     ``command``: the command line that started the run, kept in its checkpoints under
     ``commands`` (a resume's is added to its ``resumed`` list) for :func:`export_weights`;
-    an empty one (a run from Python) records nothing."""
+    empty for a run from Python (whose resumes from Python add nothing)."""
     from tqdm import tqdm
 
     check_run_folder(out_dir, config, resume)
@@ -1054,12 +1053,12 @@ def train(config: TrainConfig, out_dir: str | Path, *, resume: bool = False,
     model = DVIN(config.dvin)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
     start_epoch, best, earlier = 0, -1.0, []
-    commands = {"command": command} if command else None  # no record of an empty one
+    commands: dict[str, Any] | None = {"command": command}  # "": started from Python
     if resume:
         meta = load_training_checkpoint(ckpt, model, optimizer)
         earlier = _hosts_before(ckpt, meta["platform"], meta["earlier_platforms"])
         commands = resumed_commands(meta["commands"], command) if command else \
-            meta["commands"]
+            meta["commands"]  # a resume from Python adds nothing
         start_epoch = meta["epoch"] + 1
         rows = _read_log(log_path)[:start_epoch]
         best = max((float(r["eval_success_rate"]) for r in rows), default=-1.0)
@@ -1156,8 +1155,8 @@ def export_weights(checkpoint: str | Path, weights: str | Path, command: str = "
     (``platform``, and ``earlier_platforms`` if it was resumed on another host; both
     from the checkpoint, null for one written before 2026-12-17, which had no record).
     The command is the checkpoint's record (the first command line, with each resume's
-    under ``resumed``: :func:`train`'s ``command``); ``command`` stands in for a
-    checkpoint without one.
+    under ``resumed``: :func:`train`'s ``command``); ``command`` stands in where it has
+    no first command line (a run started from Python, or a file from before the record).
     """
     from policies.dvin import load_checkpoint
 
@@ -1165,7 +1164,8 @@ def export_weights(checkpoint: str | Path, weights: str | Path, command: str = "
         raise ValueError(f"weights path {str(weights)!r} is the checkpoint {str(checkpoint)!r} "
                          "being exported: export somewhere else")
     model, metadata = load_checkpoint(checkpoint)
-    info: dict[str, Any] = recorded_commands(metadata) or {"command": command}
+    record = recorded_commands(metadata) or {"command": ""}
+    info: dict[str, Any] = {**record, "command": record["command"] or command}
     for key in ("train_config", "epoch", "log"):
         if key in metadata:
             info[key] = json.loads(metadata[key])

@@ -1977,9 +1977,10 @@ def test_a_resume_on_another_host_warns_and_goes_on(tmp_path, recwarn):
     assert json.loads(metadata["earlier_platforms"]) == [elsewhere]
     sidecar = export_weights(ckpt, tmp_path / "w.safetensors", "stand-in").with_suffix(".json")
     assert json.loads(sidecar.read_text())["earlier_platforms"] == [elsewhere]
-    # trained from Python (no command line): the export's stand-in, no empty record
+    # trained and resumed from Python (no command line): the export's stand-in names it
     assert json.loads(sidecar.read_text())["command"] == "stand-in"
-    assert "commands" not in metadata and "resumed" not in json.loads(sidecar.read_text())
+    assert json.loads(metadata["commands"]) == {"command": ""}
+    assert "resumed" not in json.loads(sidecar.read_text())
     recwarn.clear()
     train(tiny_config(epochs=4), tmp_path, resume=True, progress=False)  # here again: quiet
     assert not [w for w in recwarn if "another host" in str(w.message)]

@@ -215,6 +215,22 @@ def test_an_episode_no_draw_can_start_unsolved_warns():
     assert f"(links={links!r}, n_nodes=15" in str(caught[0].message)
     assert "comm_range" not in str(caught[0].message)
 
+    class Plain:  # object's repr (an address): named by its type, so one per setting
+        max_range = 3.5
+
+        def linked(self, d2):
+            return d2 <= 12
+
+    class Long(Plain):
+        def __repr__(self):
+            return "Long(" + ", ".join(map(str, range(20000))) + ")"
+
+    for model, name in ((Plain(), "links=<Plain>, n_nodes"), (Long(), "...) (Long), n_nodes")):
+        with pytest.warns(uanet_swarm.StartsSolvedWarning) as caught:
+            uanet_swarm.generate_episode(replace(cfg, links=model), 7)
+        message = str(caught[0].message)
+        assert name in message and len(message) < 400
+
 
 def test_state_is_the_whole_swarm_for_a_centralised_critic():
     """state(): obstacles, replayed nodes and each live agent's cell, read back from the

@@ -174,7 +174,7 @@ def test_mission_example_flies_the_task_while_connected(user_path, capsys):
                          (["--seed", "-1"], "got 100, 10 and -1"),
                          (["--threshold", "1.5"], "threshold"),
                          (["--threshold", "nan"], "threshold"),
-                         (["--distance", "100"], "at most 31 king moves")):
+                         (["--distance", "21"], "at most 20 king moves")):
         with pytest.raises(SystemExit):  # a usage error, before any episode
             mission.main(bad)
         assert message in capsys.readouterr().err

@@ -610,3 +610,32 @@ def test_a_mobility_file_is_read_once_while_it_stays_as_it_is(tmp_path) -> None:
     path.unlink()
     with pytest.raises((OSError, ValueError), match="tracks.npz"):
         resolve_mobility(path)  # gone: named, not served from memory
+
+
+def test_threads_asking_for_one_mobility_file_at_once_read_it_once(tmp_path,
+                                                                   monkeypatch) -> None:
+    import shutil
+    import threading
+    import time
+
+    from uanet_swarm.mobility.replay import SHIPPED
+
+    path = tmp_path / "tracks.npz"
+    shutil.copyfile(SHIPPED, path)
+    reads = []
+    real = ReplayMobility.from_file.__func__
+
+    def slow_read(cls, *args, **kwargs):
+        reads.append(1)
+        time.sleep(0.05)  # long enough for every thread to arrive meanwhile
+        return real(cls, *args, **kwargs)
+
+    monkeypatch.setattr(ReplayMobility, "from_file", classmethod(slow_read))
+    got = []
+    threads = [threading.Thread(target=lambda: got.append(resolve_mobility(path)))
+               for _ in range(4)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert len(reads) == 1 and len({id(m) for m in got}) == 1

@@ -17,7 +17,7 @@ import numpy as np
 
 from uanet_swarm.config import SPLITS, EnvConfig
 from uanet_swarm.connectivity import network_connectivity
-from uanet_swarm.core import is_finite_real, is_int, reaches_threshold
+from uanet_swarm.core import is_finite_real, is_int, reaches_threshold, short_repr
 from uanet_swarm.mobility import (
     Mobility,
     MobilityEpisode,
@@ -43,7 +43,7 @@ class StartsSolvedWarning(UserWarning):
     @classmethod
     def of(cls, seed: int, fnc: float, config: EnvConfig) -> StartsSolvedWarning:
         links = (f"comm_range={config.comm_range}" if config.links is None
-                 else f"links={config.links!r}")  # the setting that decides the links
+                 else f"links={_name_of(config.links)}")  # the setting that decides them
         warning = cls(f"an episode starts solved: no draw in max_reset_tries="
                       f"{config.max_reset_tries} gave FNC at t = 0 below threshold="
                       f"{config.threshold} ({links}, n_nodes={config.n_nodes}, "
@@ -51,6 +51,17 @@ class StartsSolvedWarning(UserWarning):
                       "the episode")
         warning.seed, warning.fnc = int(seed), float(fnc)  # kept by pickle (__dict__)
         return warning
+
+
+def _name_of(links: Any) -> str:
+    """A link model as a warning names it: its short repr, or its type's name where the
+    repr is object's own (an address, other for every instance) or fails."""
+    if type(links).__repr__ is object.__repr__:
+        return f"<{type(links).__name__}>"
+    try:
+        return short_repr(links, limit=200)  # a model with a few settings stays whole
+    except Exception:  # a user's __repr__ may raise: the warning still comes
+        return f"<{type(links).__name__}>"
 
 
 @dataclass(frozen=True)

@@ -83,12 +83,11 @@ def _file_source(path: Path) -> ReplayMobility:
                stat.st_mtime_ns, stat.st_ctime_ns)
     except OSError:  # missing or unreadable: from_file names it
         return ReplayMobility.from_file(path)
-    with _FILES_LOCK:
+    with _FILES_LOCK:  # held while reading too: threads asking at once read it once
         source = _FILES.get(key)
-    if source is None:
-        source = ReplayMobility.from_file(path)
-        with _FILES_LOCK:
+        if source is None:
+            source = ReplayMobility.from_file(path)
             if len(_FILES) >= 4:
-                _FILES.pop(next(iter(_FILES)), None)  # the oldest
+                del _FILES[next(iter(_FILES))]  # the oldest
             _FILES[key] = source
     return source
