@@ -91,8 +91,8 @@ def _build(args: argparse.Namespace) -> int:
           f"({reports.dropped} dropped) -> {tracks.flight_patterns().size} tracks, cut at "
           f"the split's blocks into {tracks.length.size} pieces of {tracks.uv.shape[0]} "
           f"points: {out} ({out.stat().st_size / 1e3:.0f} kB)")
+    cfg = tracks.config
     for name in _empty_splits(tracks):
-        cfg = tracks.config
         print(f"warning: no track falls in the {name} split, so the env cannot draw "
               f"{name} episodes from {out} (every {cfg.test_every}th block of "
               f"{cfg.block_s:g} s is the test split's, the others the training split's): "
@@ -142,9 +142,10 @@ def _stats(args: argparse.Namespace) -> int:
     n_episodes = max(1, min(HANDOVER_EPISODES, HANDOVER_WORK // (args.n_nodes * args.n_steps)))
     drawn = (f"{n_episodes} episodes (seeds 0..{n_episodes - 1}, random start frames)"
              if n_episodes > 1 else "1 episode (seed 0, a random start frame)")
+    empty = _empty_splits(tracks)
     for s, name in enumerate(splits):
         frames = int(tracks.frames[s])
-        if name in _empty_splits(tracks):
+        if name in empty:
             print(f"{name}: {frames} frames ({frames * cfg.step_s / 60:.0f} min), no track "
                   f"pieces: the env cannot draw {name} episodes from this file")
             continue
@@ -166,7 +167,7 @@ def _stats(args: argparse.Namespace) -> int:
               f"{np.median(pieces):.0f}); handovers per episode (a slot's flight ends, "
               f"another takes the slot): mean {np.mean(handovers):.1f} over {drawn}")
     for name in splits if args.solvable > 0 else ():
-        if name in _empty_splits(tracks):
+        if name in empty:
             continue
         share = _solvable_share(mob, name, args.solvable)
         print(f"{name}: solvable by a single relay at the env defaults: {100 * share:.1f} % "
